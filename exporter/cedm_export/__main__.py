@@ -1,0 +1,62 @@
+"""python -m cedm_export {export,golden} ..."""
+
+import argparse
+import sys
+
+from .envs import ENVS
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m cedm_export", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    e = sub.add_parser("export", help="a reference checkpoint + its dataset -> one policy .safetensors")
+    e.add_argument("--arch", required=True, choices=["dt", "cedt"])
+    e.add_argument("--checkpoint", required=True, help="torch state_dict (plain, or under state_dict/model_state)")
+    e.add_argument("--dataset", required=True, help="the training dataset (.safetensors, D4RL keys)")
+    e.add_argument("--env", required=True, choices=sorted(ENVS))
+    e.add_argument("--out", required=True)
+    e.add_argument("--target-return", type=float, help="DT: initial return (default: kzl's first target per env)")
+    e.add_argument("--return-scale", type=float, help="DT: return scale (default 1000)")
+    e.add_argument("--context-len", type=int, default=20)
+    e.add_argument("--n-bins", type=int, default=30)
+    e.add_argument("--feature-index", type=int, help="observation index binned (default: the env's x-velocity)")
+    e.add_argument("--target", default="best", help="'best' (highest-return episode) or an episode index")
+    e.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
+    e.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"])
+    e.add_argument("--n-head", type=int, default=1, help="attention heads (not recoverable from shapes)")
+    e.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"])
+    e.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
+    g = sub.add_parser("golden", help="random-weight reference model + expected actions for parity tests")
+    g.add_argument("--arch", required=True, choices=["dt", "cedt"])
+    g.add_argument("--env", default="hopper", choices=sorted(ENVS))
+    g.add_argument("--out-dir", required=True)
+    g.add_argument("--steps", type=int, default=240)
+    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--hidden", type=int, default=128)
+    g.add_argument("--layers", type=int, default=3)
+    g.add_argument("--heads", type=int, default=1)
+    g.add_argument("--context-len", type=int, default=20)
+    g.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"])
+    g.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
+
+    a = p.parse_args(argv)
+    if a.cmd == "export":
+        from .export import export
+
+        cfg = export(a.arch, a.checkpoint, a.dataset, a.env, a.out, a.target_return, a.return_scale, a.context_len,
+                     a.n_bins, a.feature_index, a.target, a.hist_mode, a.dtype, a.n_head, a.activation, a.force)
+        print(f"wrote {a.out}: {cfg['arch']} {cfg['env']} S={cfg['state_dim']} A={cfg['act_dim']} "
+              f"H={cfg['hidden_size']} L={cfg['n_layer']} K={cfg['context_len']} ({a.dtype})")
+    elif a.cmd == "golden":
+        from .golden import make_golden
+
+        stem = make_golden(a.arch, a.env, a.out_dir, a.steps, a.seed, a.hidden, a.layers, a.heads, a.context_len,
+                           a.activation, hist_mode=a.hist_mode)
+        print(f"wrote {a.out_dir}/{stem}.*")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

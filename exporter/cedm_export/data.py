@@ -1,0 +1,68 @@
+"""Dataset files (.safetensors with the D4RL keys) and episodes."""
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+REQUIRED = {"observations": 2, "actions": 2, "rewards": 1, "terminals": 1, "timeouts": 1}
+
+
+def load_dataset(path):
+    try:
+        d = load_file(str(path))
+    except Exception as e:  # safetensors raises several types for a bad file
+        raise SystemExit(f"error: cannot read dataset {path}: {e}. Expected a .safetensors file with the D4RL keys "
+                         f"{', '.join(REQUIRED)} (make one with `cedm datagen` or `python -m cedm_export dataset`).")
+    for k, nd in REQUIRED.items():
+        if k not in d:
+            raise SystemExit(f"error: dataset {path} has no '{k}' tensor; it needs {', '.join(REQUIRED)}")
+        if d[k].ndim != nd:
+            raise SystemExit(f"error: dataset {path}: '{k}' has {d[k].ndim} dims, expected {nd}")
+    n = d["observations"].shape[0]
+    for k in REQUIRED:
+        if d[k].shape[0] != n:
+            raise SystemExit(f"error: dataset {path}: '{k}' has {d[k].shape[0]} rows but observations has {n}")
+    return d
+
+
+def episodes(d):
+    """(start, end) of each complete episode: it ends at a terminal or a timeout; a trailing
+    partial episode is dropped, as the references' loaders do."""
+    done = (d["terminals"].astype(bool)) | (d["timeouts"].astype(bool))
+    out, start = [], 0
+    for i in np.nonzero(done)[0]:
+        out.append((start, int(i) + 1))
+        start = int(i) + 1
+    return out
+
+
+def save_dataset(path, obs, act, rew, term, tout, extra=None, metadata=None):
+    t = {
+        "observations": np.ascontiguousarray(obs, dtype=np.float32),
+        "actions": np.ascontiguousarray(act, dtype=np.float32),
+        "rewards": np.ascontiguousarray(rew, dtype=np.float32),
+        "terminals": np.ascontiguousarray(term, dtype=np.uint8),
+        "timeouts": np.ascontiguousarray(tout, dtype=np.uint8),
+    }
+    for k, v in (extra or {}).items():
+        t[k] = np.ascontiguousarray(v)
+    save_file(t, str(path), metadata=metadata)
+
+
+def synthetic_dataset(env, seed, n_episodes=6, ep_len=300):
+    """A small random dataset with the env's dims, for golden files and tests. Observations have
+    per-dimension offsets and scales so that normalisation matters."""
+    from .envs import env_info
+
+    info = env_info(env)
+    rng = np.random.default_rng(seed)
+    s, a = info["state_dim"], info["act_dim"]
+    n = n_episodes * ep_len
+    loc = rng.normal(0, 2, s)
+    scale = rng.uniform(0.3, 3.0, s)
+    obs = (rng.normal(0, 1, (n, s)) * scale + loc).astype(np.float32)
+    act = np.tanh(rng.normal(0, 1, (n, a))).astype(np.float32)
+    rew = rng.normal(1.0, 1.5, n).astype(np.float32)
+    term = np.zeros(n, np.uint8)
+    tout = np.zeros(n, np.uint8)
+    tout[ep_len - 1 :: ep_len] = 1
+    return dict(observations=obs, actions=act, rewards=rew, terminals=term, timeouts=tout)

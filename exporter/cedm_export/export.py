@@ -1,0 +1,175 @@
+"""Policy export: a reference checkpoint plus its training dataset become one .safetensors policy
+file (weights under the references' names, normalisation, bins, target rows, JSON config)."""
+
+import json
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+from . import FORMAT_VERSION
+from .binning import dist_to_go_rows, edges_from_range, target_histogram
+from .data import episodes, load_dataset
+from .dt import BUFFER_SUFFIXES, expected_keys
+from .envs import env_info
+
+ARCHS = ("dt", "cedt")
+DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
+
+
+def fail(msg):
+    raise SystemExit(f"error: {msg}")
+
+
+def load_checkpoint(path):
+    """A torch state_dict as the references save it: plain, or under 'state_dict'/'model_state'."""
+    try:
+        obj = torch.load(str(path), map_location="cpu", weights_only=True)
+    except Exception as e:
+        fail(f"cannot load checkpoint {path}: {e}. Expected a file written by torch.save(model.state_dict()).")
+    if isinstance(obj, dict):
+        for wrapper in ("state_dict", "model_state"):
+            if wrapper in obj and isinstance(obj[wrapper], dict):
+                obj = obj[wrapper]
+                break
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        fail(f"checkpoint {path} is not a state_dict (a dict of tensors), plain or under 'state_dict' / 'model_state'")
+    return {k: v for k, v in obj.items() if not k.endswith(BUFFER_SUFFIXES)}
+
+
+def shape_of(sd, name, path):
+    if name not in sd:
+        fail(f"checkpoint {path} has no tensor '{name}'; is it a DT/CEDT checkpoint in the kzl/decision-transformer layout?")
+    return tuple(sd[name].shape)
+
+
+def dt_dims(sd, path):
+    """Dims of a DT/CEDT state_dict, read from tensor shapes, then every tensor checked."""
+    h, s = shape_of(sd, "embed_state.weight", path)
+    _, a = shape_of(sd, "embed_action.weight", path)
+    _, c = shape_of(sd, "embed_return.weight", path)
+    t_ep, _ = shape_of(sd, "embed_timestep.weight", path)
+    n_layer = 0
+    while f"transformer.h.{n_layer}.ln_1.weight" in sd:
+        n_layer += 1
+    if n_layer == 0:
+        fail(f"checkpoint {path} has no transformer.h.0.* blocks")
+    _, inner = shape_of(sd, "transformer.h.0.mlp.c_fc.weight", path)
+    dims = dict(hidden_size=h, state_dim=s, act_dim=a, cond_dim=c, max_ep_len=t_ep, n_layer=n_layer, n_inner=inner)
+    want = {
+        "transformer.wte.weight": (1, h), "transformer.ln_f.weight": (h,), "transformer.ln_f.bias": (h,),
+        "embed_timestep.weight": (t_ep, h), "embed_return.weight": (h, c), "embed_return.bias": (h,),
+        "embed_state.weight": (h, s), "embed_state.bias": (h,), "embed_action.weight": (h, a),
+        "embed_action.bias": (h,), "embed_ln.weight": (h,), "embed_ln.bias": (h,),
+        "predict_state.weight": (s, h), "predict_state.bias": (s,), "predict_action.0.weight": (a, h),
+        "predict_action.0.bias": (a,), "predict_return.weight": (1, h), "predict_return.bias": (1,),
+    }
+    for i in range(n_layer):
+        p = f"transformer.h.{i}."
+        want.update({
+            p + "ln_1.weight": (h,), p + "ln_1.bias": (h,), p + "attn.c_attn.weight": (h, 3 * h),
+            p + "attn.c_attn.bias": (3 * h,), p + "attn.c_proj.weight": (h, h), p + "attn.c_proj.bias": (h,),
+            p + "ln_2.weight": (h,), p + "ln_2.bias": (h,), p + "mlp.c_fc.weight": (h, inner),
+            p + "mlp.c_fc.bias": (inner,), p + "mlp.c_proj.weight": (inner, h), p + "mlp.c_proj.bias": (h,),
+        })
+    assert set(want) == set(expected_keys(n_layer))
+    for k, shp in want.items():
+        got = shape_of(sd, k, path)
+        if got != shp:
+            fail(f"checkpoint {path}: tensor '{k}' has shape {list(got)}, expected {list(shp)} for hidden size {h}")
+    extra = sorted(set(sd) - set(want))
+    if extra:
+        fail(f"checkpoint {path} has tensors a DT/CEDT does not: {', '.join(extra[:5])}; "
+             "HF transformers' DecisionTransformerModel uses other names (encoder.*, wpe) and is not this layout")
+    for k, v in sd.items():
+        if not torch.isfinite(v.float()).all():
+            fail(f"checkpoint {path}: tensor '{k}' holds NaN or Inf; re-train or pick an earlier checkpoint")
+    return dims
+
+
+def git_commit():
+    try:
+        here = Path(__file__).resolve().parent
+        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                              timeout=5).stdout.strip() or "unknown"
+    except Exception:
+        return "unknown"
+
+
+def normalisation(d):
+    """State mean/std as the references compute them: over every observation of every (complete)
+    trajectory, float32 mean, float32 std + 1e-6."""
+    eps = episodes(d)
+    if not eps:
+        fail("the dataset holds no complete episode (no terminal or timeout is set)")
+    obs = np.concatenate([d["observations"][s:e] for s, e in eps], axis=0)
+    return obs.mean(axis=0), obs.std(axis=0) + 1e-6, eps
+
+
+def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale=None, context_len=20,
+           n_bins=30, feature_index=None, target="best", hist_mode="cdt", dtype="f32", n_head=1,
+           activation="relu", overwrite=False, state_dict=None):
+    if arch not in ARCHS:
+        fail(f"--arch {arch} is not one of {', '.join(ARCHS)}")
+    info = env_info(env)
+    out = Path(out)
+    if out.exists() and not overwrite:
+        fail(f"{out} exists; pass --force to overwrite it or choose another --out")
+    sd = state_dict if state_dict is not None else load_checkpoint(checkpoint)
+    dims = dt_dims(sd, checkpoint)
+    if dims["hidden_size"] % n_head:
+        fail(f"hidden size {dims['hidden_size']} is not divisible by --n-head {n_head}")
+    if (dims["state_dim"], dims["act_dim"]) != (info["state_dim"], info["act_dim"]):
+        fail(f"checkpoint has state/action dims {dims['state_dim']}/{dims['act_dim']} but {env} has "
+             f"{info['state_dim']}/{info['act_dim']}; check --env")
+    d = load_dataset(dataset)
+    if d["observations"].shape[1] != dims["state_dim"] or d["actions"].shape[1] != dims["act_dim"]:
+        fail(f"dataset {dataset} has observation/action dims {d['observations'].shape[1]}/{d['actions'].shape[1]}, "
+             f"the checkpoint {dims['state_dim']}/{dims['act_dim']}")
+    mean, std, eps = normalisation(d)
+
+    config = dict(
+        arch=arch, state_dim=dims["state_dim"], act_dim=dims["act_dim"], hidden_size=dims["hidden_size"],
+        n_layer=dims["n_layer"], n_head=n_head, n_inner=dims["n_inner"], context_len=context_len,
+        max_ep_len=dims["max_ep_len"], activation=activation, env=env,
+        provenance=dict(dataset=str(dataset), checkpoint=str(checkpoint), exporter_commit=git_commit()),
+    )
+    tensors = {k: v.detach().to(DTYPES[dtype]).contiguous() for k, v in sd.items()}
+    tensors["cedm.state_mean"] = torch.from_numpy(mean.astype(np.float32))
+    tensors["cedm.state_std"] = torch.from_numpy(std.astype(np.float32))
+
+    if arch == "dt":
+        if dims["cond_dim"] != 1:
+            fail(f"embed_return takes {dims['cond_dim']} inputs: this is a histogram-conditioned checkpoint, use --arch cedt")
+        config.update(conditioning="return_to_go",
+                      target_return=float(target_return if target_return is not None else info["target_return"]),
+                      return_scale=float(return_scale if return_scale is not None else info["return_scale"]))
+    else:
+        if dims["cond_dim"] != n_bins:
+            fail(f"embed_return takes {dims['cond_dim']} inputs but --n-bins is {n_bins}")
+        fi = info["feature_index"] if feature_index is None else feature_index
+        if not 0 <= fi < dims["state_dim"]:
+            fail(f"--feature-index {fi} is outside the observation (0..{dims['state_dim'] - 1})")
+        feats = [d["observations"][s:e, fi] for s, e in eps]
+        r_min = min(min(f) for f in feats)  # builtin min over float32 scalars, as CDT
+        r_max = max(max(f) for f in feats)
+        edges = edges_from_range(r_min, r_max, n_bins)
+        returns = np.array([d["rewards"][s:e].sum() for s, e in eps])
+        if target == "best":
+            ti = int(np.argsort(returns)[-1])
+        else:
+            ti = int(target)
+            if not 0 <= ti < len(eps):
+                fail(f"--target {ti}: the dataset has {len(eps)} episodes (0..{len(eps) - 1})")
+        rows = dist_to_go_rows(feats[ti], edges, hist_mode)
+        tensors["cedm.bin_edges"] = torch.from_numpy(edges)
+        tensors["cedm.target_rows"] = torch.from_numpy(rows.astype(np.float32))
+        tensors["cedm.target_hist"] = torch.from_numpy(target_histogram(feats[ti], edges))
+        config.update(conditioning="histogram", feature_index=fi, n_bins=n_bins, hist_mode=hist_mode,
+                      target_episode=ti, target_return=float(returns[ti]), target_len=int(len(feats[ti])))
+    meta = {"format_version": FORMAT_VERSION, "config": json.dumps(config, sort_keys=True)}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_file(tensors, str(out), metadata=meta)
+    return config

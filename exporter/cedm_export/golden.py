@@ -1,0 +1,110 @@
+"""Golden files: a random-weight reference model of one kind, exported as a policy, and its
+actions at every step of a recorded sequence, computed by the reference evaluation loop."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.numpy import save_file as save_np
+
+from .data import episodes, save_dataset, synthetic_dataset
+from .dt import DecisionTransformer
+from .envs import env_info
+from .export import export
+
+
+def randomise(model, seed):
+    """Weights large enough that every path matters (PyTorch's GPT-2 init makes near-zero actions)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if p.dim() == 1 and ("ln" in name.split(".")[-2] or name.split(".")[-2] == "embed_ln"):
+                p.copy_((1.0 if name.endswith("weight") else 0.0) + 0.1 * torch.randn(p.shape, generator=g))
+            elif p.dim() == 1:
+                p.copy_(0.1 * torch.randn(p.shape, generator=g))
+            else:
+                fan_in = p.shape[0] if ".h." in name or name == "transformer.wte.weight" else p.shape[-1]
+                if name == "embed_timestep.weight":
+                    fan_in = 1
+                p.copy_(torch.randn(p.shape, generator=g) / math.sqrt(fan_in))
+
+
+def build_model(arch, env, hidden, layers, heads, context_len, activation, n_bins):
+    info = env_info(env)
+    cond_dim = 1 if arch == "dt" else n_bins
+    return DecisionTransformer(info["state_dim"], info["act_dim"], hidden, layers, heads, 4 * hidden, activation,
+                               context_len, 1000, cond_dim)
+
+
+def rollout(model, obs, act, rew, mean, std, cond_rows, target, scale, feed):
+    """The reference eval loop (kzl evaluate_episode_rtg / CDT eval) over a recorded episode:
+    states from the recording, RTG from its rewards, actions in the context recorded or own."""
+    T, S = obs.shape
+    A = act.shape[1]
+    mean_t, std_t = torch.from_numpy(mean), torch.from_numpy(std)
+    states = torch.from_numpy(obs[0]).reshape(1, S).to(dtype=torch.float32)
+    actions = torch.zeros((0, A), dtype=torch.float32)
+    if cond_rows is None:
+        conds = torch.tensor(target / scale, dtype=torch.float32).reshape(1, 1)
+    else:
+        conds = torch.from_numpy(cond_rows[0:1].astype(np.float32))
+    timesteps = torch.tensor(0, dtype=torch.long).reshape(1, 1)
+    out = np.zeros((T, A), np.float32)
+    for t in range(T):
+        actions = torch.cat([actions, torch.zeros((1, A))], dim=0)
+        a = model.get_action((states.to(dtype=torch.float32) - mean_t) / std_t, actions, conds.reshape(-1, conds.shape[-1])
+                             if cond_rows is not None else conds.reshape(-1, 1), timesteps)
+        out[t] = a.numpy()
+        actions[-1] = torch.from_numpy(act[t]) if feed == "recorded" else a
+        if t + 1 == T:
+            break
+        states = torch.cat([states, torch.from_numpy(obs[t + 1]).reshape(1, S)], dim=0)
+        reward = float(rew[t])
+        if cond_rows is None:
+            pred = conds[0, -1] - (reward / scale)
+            conds = torch.cat([conds, pred.reshape(1, 1)], dim=1)
+        else:
+            conds = torch.cat([conds, torch.from_numpy(cond_rows[t + 1 : t + 2].astype(np.float32))], dim=0)
+        timesteps = torch.cat([timesteps, torch.ones((1, 1), dtype=torch.long) * (t + 1)], dim=1)
+    return out
+
+
+def make_golden(arch, env, out_dir, steps=240, seed=0, hidden=128, layers=3, heads=1, context_len=20,
+                activation="relu", n_bins=30, hist_mode="cdt", dtypes=("f32", "f16", "bf16")):
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(seed)
+    stem = f"{arch}_{env}" + (f"_{hist_mode}" if arch != "dt" and hist_mode != "cdt" else "")
+    data = synthetic_dataset(env, seed, ep_len=max(steps + 20, 300))
+    ds_path = out_dir / f"{stem}.dataset.safetensors"
+    save_dataset(ds_path, data["observations"], data["actions"], data["rewards"], data["terminals"],
+                 data["timeouts"])
+    model = build_model(arch, env, hidden, layers, heads, context_len, activation, n_bins).eval()
+    randomise(model, seed)
+    ckpt = out_dir / f"{stem}.pt"
+    torch.save(model.state_dict(), ckpt)
+    configs = {}
+    for dt in dtypes:
+        configs[dt] = export(arch, ckpt, ds_path, env, out_dir / f"{stem}.{dt}.policy.safetensors", dtype=dt,
+                             n_head=heads, activation=activation, context_len=context_len, n_bins=n_bins,
+                             hist_mode=hist_mode, overwrite=True)
+    cfg = configs[dtypes[0]]
+    # the recorded sequence: a dataset episode (the target itself for CEDT, whose rows bound its length)
+    eps = episodes(data)
+    s, _ = eps[cfg.get("target_episode", 1)]
+    obs, act, rew = (data[k][s : s + steps] for k in ("observations", "actions", "rewards"))
+    from safetensors.numpy import load_file
+
+    pol = load_file(str(out_dir / f"{stem}.{dtypes[0]}.policy.safetensors"))
+    rows = pol.get("cedm.target_rows")
+    target, scale = cfg.get("target_return", 0.0), cfg.get("return_scale", 1.0)
+    golden = dict(observations=obs, actions=act, rewards=rew)
+    for feed in ("recorded", "own"):
+        golden[f"expected_{feed}"] = rollout(model, obs, act, rew, pol["cedm.state_mean"], pol["cedm.state_std"],
+                                             rows, target, scale, feed)
+    save_np(golden, str(out_dir / f"{stem}.golden.safetensors"),
+            metadata={"arch": arch, "env": env, "steps": str(steps), "seed": str(seed)})
+    # a trajectory file for `cedm replay`
+    save_np(dict(observations=obs, actions=act, rewards=rew), str(out_dir / f"{stem}.trajectory.safetensors"))
+    return stem

@@ -1,0 +1,480 @@
+//! The policy file: one `.safetensors` with the reference's weights, normalisation, bins and
+//! target rows, and a JSON config in `__metadata__` (docs/format.md). Every tensor is looked up
+//! through [`PolicyFile`], which checks dtype, shape and finiteness and names the tensor in its
+//! error.
+
+use alloc::format;
+use alloc::string::{String, ToString};
+use alloc::vec::Vec;
+use core::fmt;
+
+use cedm_runtime::{BINS_MAX, Bins, Spec};
+use safetensors::{Dtype, SafeTensors};
+use serde::Deserialize;
+
+use crate::{Common, CondData};
+
+/// The format version this runtime reads.
+pub const FORMAT_VERSION: &str = "1";
+
+const HINT: &str =
+    "re-export the policy with `python -m cedm_export export ...` (see docs/format.md)";
+
+/// Architecture of a policy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Arch {
+    /// Decision Transformer, return-to-go conditioned (kzl/decision-transformer).
+    Dt,
+    /// DT conditioned on distribution-to-go histograms (frt03/generalized_dt layout).
+    Cedt,
+}
+
+impl Arch {
+    pub fn name(self) -> &'static str {
+        match self {
+            Arch::Dt => "dt",
+            Arch::Cedt => "cedt",
+        }
+    }
+
+    /// Whether the conditioning token is a histogram row.
+    pub fn is_histogram(self) -> bool {
+        matches!(self, Arch::Cedt)
+    }
+}
+
+/// The activation of the MLPs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    Relu,
+    /// Exact (erf) GELU.
+    Gelu,
+    /// The tanh approximation (HF `gelu_new`).
+    GeluNew,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ConditioningKind {
+    ReturnToGo,
+    Histogram,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum HistModeCfg {
+    Cdt,
+    Normalized,
+}
+
+/// Where a policy came from.
+#[derive(Debug, Clone, Default, Deserialize)]
+pub struct Provenance {
+    #[serde(default)]
+    pub dataset: String,
+    #[serde(default)]
+    pub checkpoint: String,
+    #[serde(default)]
+    pub exporter_commit: String,
+}
+
+/// The JSON config in `__metadata__["config"]`.
+#[derive(Debug, Clone, Deserialize)]
+pub struct PolicyConfig {
+    pub arch: Arch,
+    pub conditioning: ConditioningKind,
+    pub state_dim: usize,
+    pub act_dim: usize,
+    pub hidden_size: usize,
+    pub n_layer: usize,
+    pub n_head: usize,
+    pub n_inner: usize,
+    pub context_len: usize,
+    pub max_ep_len: usize,
+    pub activation: Activation,
+    pub env: String,
+    /// DT: initial return; CEDT: the target episode's return (informational).
+    #[serde(default)]
+    pub target_return: Option<f64>,
+    #[serde(default)]
+    pub return_scale: Option<f64>,
+    #[serde(default)]
+    pub feature_index: Option<usize>,
+    #[serde(default)]
+    pub n_bins: Option<usize>,
+    #[serde(default)]
+    pub hist_mode: Option<HistModeCfg>,
+    #[serde(default)]
+    pub target_episode: Option<usize>,
+    #[serde(default)]
+    pub target_len: Option<usize>,
+    #[serde(default)]
+    pub provenance: Provenance,
+}
+
+/// Why a policy file was refused.
+#[derive(Debug, Clone, PartialEq)]
+pub enum LoadError {
+    Io {
+        path: String,
+        message: String,
+    },
+    /// Not a safetensors file, or a truncated one.
+    Safetensors {
+        message: String,
+    },
+    /// `__metadata__` or one of its keys is missing.
+    Metadata {
+        key: &'static str,
+    },
+    Version {
+        found: String,
+    },
+    Config {
+        field: &'static str,
+        problem: String,
+    },
+    MissingTensor {
+        name: String,
+    },
+    Shape {
+        name: String,
+        expected: Vec<usize>,
+        found: Vec<usize>,
+    },
+    Dtype {
+        name: String,
+        found: String,
+        allowed: &'static str,
+    },
+    NonFinite {
+        name: String,
+        index: usize,
+    },
+}
+
+impl fmt::Display for LoadError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            LoadError::Io { path, message } => write!(f, "cannot read policy {path}: {message}"),
+            LoadError::Safetensors { message } => write!(
+                f,
+                "not a readable safetensors policy ({message}); the file may be truncated or not a \
+                 policy: {HINT}"
+            ),
+            LoadError::Metadata { key } => {
+                write!(f, "the policy has no __metadata__ key '{key}': {HINT}")
+            }
+            LoadError::Version { found } => write!(
+                f,
+                "policy format version {found:?}, but this runtime reads version {FORMAT_VERSION:?}: {HINT}"
+            ),
+            LoadError::Config { field, problem } => {
+                write!(f, "policy config field '{field}': {problem}: {HINT}")
+            }
+            LoadError::MissingTensor { name } => {
+                write!(f, "the policy has no tensor '{name}': {HINT}")
+            }
+            LoadError::Shape {
+                name,
+                expected,
+                found,
+            } => write!(
+                f,
+                "tensor '{name}' has shape {found:?} but the config implies {expected:?}: {HINT}"
+            ),
+            LoadError::Dtype {
+                name,
+                found,
+                allowed,
+            } => {
+                write!(
+                    f,
+                    "tensor '{name}' is stored as {found}; allowed: {allowed}: {HINT}"
+                )
+            }
+            LoadError::NonFinite { name, index } => write!(
+                f,
+                "tensor '{name}' holds NaN or Inf at flat index {index}; the checkpoint is broken \
+                 (re-train, or export an earlier checkpoint)"
+            ),
+        }
+    }
+}
+
+impl core::error::Error for LoadError {}
+
+/// Name, dtype and shape of one stored tensor (for `cedm inspect`).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct TensorInfo {
+    pub name: String,
+    pub dtype: String,
+    pub shape: Vec<usize>,
+}
+
+/// A parsed policy file: its tensors, borrowed from the bytes, and its config.
+#[derive(Debug)]
+pub struct PolicyFile<'a> {
+    st: SafeTensors<'a>,
+    pub config: PolicyConfig,
+}
+
+fn cfg_err(field: &'static str, problem: impl ToString) -> LoadError {
+    LoadError::Config {
+        field,
+        problem: problem.to_string(),
+    }
+}
+
+impl<'a> PolicyFile<'a> {
+    pub fn parse(bytes: &'a [u8]) -> Result<Self, LoadError> {
+        let st_err = |e: safetensors::SafeTensorError| LoadError::Safetensors {
+            message: format!("{e}"),
+        };
+        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(st_err)?;
+        let md = meta.metadata().as_ref().ok_or(LoadError::Metadata {
+            key: "format_version",
+        })?;
+        let version = md.get("format_version").ok_or(LoadError::Metadata {
+            key: "format_version",
+        })?;
+        if version != FORMAT_VERSION {
+            return Err(LoadError::Version {
+                found: version.clone(),
+            });
+        }
+        let json = md
+            .get("config")
+            .ok_or(LoadError::Metadata { key: "config" })?;
+        let config: PolicyConfig =
+            serde_json::from_str(json).map_err(|e| cfg_err("config", format!("{e}")))?;
+        let st = SafeTensors::deserialize(bytes).map_err(st_err)?;
+        let file = PolicyFile { st, config };
+        file.check_config()?;
+        Ok(file)
+    }
+
+    fn check_config(&self) -> Result<(), LoadError> {
+        let c = &self.config;
+        if c.hidden_size == 0 || c.n_head == 0 || c.hidden_size % c.n_head != 0 {
+            return Err(cfg_err(
+                "n_head",
+                format!(
+                    "{} heads do not divide hidden_size {}",
+                    c.n_head, c.hidden_size
+                ),
+            ));
+        }
+        if c.n_layer == 0 || c.n_inner == 0 {
+            return Err(cfg_err("n_layer", "n_layer and n_inner must be positive"));
+        }
+        let spec = self.spec();
+        if !spec.fits() {
+            return Err(cfg_err(
+                "state_dim",
+                format!(
+                    "state {} / action {} / context {} exceed this runtime's capacities ({} / {} / {})",
+                    c.state_dim,
+                    c.act_dim,
+                    c.context_len,
+                    cedm_runtime::S_MAX,
+                    cedm_runtime::A_MAX,
+                    cedm_runtime::K_MAX
+                ),
+            ));
+        }
+        let want_hist = c.arch.is_histogram();
+        let is_hist = c.conditioning == ConditioningKind::Histogram;
+        if want_hist != is_hist {
+            return Err(cfg_err(
+                "conditioning",
+                format!("{:?} does not fit arch {}", c.conditioning, c.arch.name()),
+            ));
+        }
+        if is_hist {
+            let n = c.n_bins.ok_or(cfg_err(
+                "n_bins",
+                "missing for a histogram-conditioned policy",
+            ))?;
+            if n == 0 || n > BINS_MAX {
+                return Err(cfg_err("n_bins", format!("{n} is outside 1..={BINS_MAX}")));
+            }
+        } else {
+            let scale = c.return_scale.ok_or(cfg_err("return_scale", "missing"))?;
+            if !(scale.is_finite() && scale > 0.0) {
+                return Err(cfg_err(
+                    "return_scale",
+                    format!("{scale} is not a positive number"),
+                ));
+            }
+            let target = c.target_return.ok_or(cfg_err("target_return", "missing"))?;
+            if !target.is_finite() {
+                return Err(cfg_err("target_return", "is not finite"));
+            }
+        }
+        Ok(())
+    }
+
+    pub fn spec(&self) -> Spec {
+        let c = &self.config;
+        Spec {
+            state_dim: c.state_dim,
+            act_dim: c.act_dim,
+            context_len: c.context_len,
+            max_ep_len: c.max_ep_len,
+        }
+    }
+
+    /// Every stored tensor, sorted by name.
+    pub fn tensors(&self) -> Vec<TensorInfo> {
+        let mut v: Vec<TensorInfo> = self
+            .st
+            .tensors()
+            .into_iter()
+            .map(|(name, t)| TensorInfo {
+                name,
+                dtype: format!("{:?}", t.dtype()),
+                shape: t.shape().to_vec(),
+            })
+            .collect();
+        v.sort_by(|a, b| a.name.cmp(&b.name));
+        v
+    }
+
+    fn view(
+        &self,
+        name: &str,
+        shape: &[usize],
+    ) -> Result<safetensors::tensor::TensorView<'a>, LoadError> {
+        let t = self.st.tensor(name).map_err(|_| LoadError::MissingTensor {
+            name: name.to_string(),
+        })?;
+        if t.shape() != shape {
+            return Err(LoadError::Shape {
+                name: name.to_string(),
+                expected: shape.to_vec(),
+                found: t.shape().to_vec(),
+            });
+        }
+        Ok(t)
+    }
+
+    /// A tensor as float32, converted once from f32, f16 or bf16, and checked finite.
+    pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
+        let t = self.view(name, shape)?;
+        let b = t.data();
+        let v: Vec<f32> = match t.dtype() {
+            Dtype::F32 => b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            Dtype::F16 => b
+                .chunks_exact(2)
+                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            Dtype::BF16 => b
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
+                .collect(),
+            d => {
+                return Err(LoadError::Dtype {
+                    name: name.to_string(),
+                    found: format!("{d:?}"),
+                    allowed: "F32, F16, BF16",
+                });
+            }
+        };
+        check_finite(name, v.iter().map(|x| x.is_finite()))?;
+        Ok(v)
+    }
+
+    /// A float64 tensor (bin edges, target histogram), checked finite.
+    pub fn f64(&self, name: &str, shape: &[usize]) -> Result<Vec<f64>, LoadError> {
+        let t = self.view(name, shape)?;
+        if t.dtype() != Dtype::F64 {
+            return Err(LoadError::Dtype {
+                name: name.to_string(),
+                found: format!("{:?}", t.dtype()),
+                allowed: "F64",
+            });
+        }
+        let v: Vec<f64> = t
+            .data()
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
+            .collect();
+        check_finite(name, v.iter().map(|x| x.is_finite()))?;
+        Ok(v)
+    }
+
+    /// The leading dimension of a 2-D tensor (the target length of `cedm.target_rows`).
+    pub fn rows_of(&self, name: &str) -> Result<usize, LoadError> {
+        let t = self.st.tensor(name).map_err(|_| LoadError::MissingTensor {
+            name: name.to_string(),
+        })?;
+        t.shape().first().copied().ok_or(LoadError::Shape {
+            name: name.to_string(),
+            expected: Vec::from([0, 0]),
+            found: t.shape().to_vec(),
+        })
+    }
+
+    /// Normalisation and conditioning, shared by every architecture.
+    pub fn common(&self) -> Result<Common, LoadError> {
+        let c = &self.config;
+        let s = c.state_dim;
+        let state_mean = self.f32("cedm.state_mean", &[s])?;
+        let state_std = self.f32("cedm.state_std", &[s])?;
+        if let Some(i) = state_std.iter().position(|&v| v <= 0.0) {
+            return Err(LoadError::Config {
+                field: "cedm.state_std",
+                problem: format!("entry {i} is not positive"),
+            });
+        }
+        let cond = match c.conditioning {
+            ConditioningKind::ReturnToGo => CondData::ReturnToGo {
+                target: c.target_return.unwrap_or_default(),
+                scale: c.return_scale.unwrap_or(1.0),
+            },
+            ConditioningKind::Histogram => {
+                let n = c.n_bins.unwrap_or_default();
+                let edges = self.f64("cedm.bin_edges", &[n + 1])?;
+                Bins::from_edges(&edges).map_err(|e| cfg_err("cedm.bin_edges", format!("{e}")))?;
+                let t = self.rows_of("cedm.target_rows")?;
+                if t == 0 {
+                    return Err(cfg_err(
+                        "cedm.target_rows",
+                        "the target trajectory is empty",
+                    ));
+                }
+                let rows = self.f32("cedm.target_rows", &[t, n])?;
+                let target_hist = self.f64("cedm.target_hist", &[n])?;
+                CondData::Histogram {
+                    rows,
+                    n_bins: n,
+                    edges,
+                    target_hist,
+                }
+            }
+        };
+        Ok(Common {
+            config: c.clone(),
+            spec: self.spec(),
+            state_mean,
+            state_std,
+            cond,
+        })
+    }
+}
+
+fn check_finite(name: &str, mut ok: impl Iterator<Item = bool>) -> Result<(), LoadError> {
+    match ok.position(|f| !f) {
+        Some(index) => Err(LoadError::NonFinite {
+            name: name.to_string(),
+            index,
+        }),
+        None => Ok(()),
+    }
+}

@@ -1,0 +1,186 @@
+//! Kernels. Each takes its output buffer and allocates nothing. The `*_ref` versions are the
+//! plain loops that serve as the oracle for the fast ones (tests compare them on random input).
+
+use crate::format::Activation;
+use crate::nn::{LayerNorm, Linear};
+
+/// Reference `out (R, N) = x (R, K) W (K, N) + b`, one dot product per output.
+pub fn linear_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
+    let (k, n) = (l.n_in, l.n_out);
+    for r in 0..rows {
+        for j in 0..n {
+            let mut acc = 0.0f32;
+            for i in 0..k {
+                acc += x[r * k + i] * l.w[i * n + j];
+            }
+            out[r * n + j] = l.b[j] + acc;
+        }
+    }
+}
+
+/// Fast `out (R, N) = x (R, K) W (K, N) + b`: four rows share each pass over a weight row, and
+/// the inner loop is a contiguous axpy the compiler vectorises.
+pub fn linear(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
+    let (k, n) = (l.n_in, l.n_out);
+    debug_assert!(x.len() >= rows * k && out.len() >= rows * n);
+    let mut r = 0;
+    while r + 4 <= rows {
+        let (o0, rest) = out[r * n..(r + 4) * n].split_at_mut(n);
+        let (o1, rest) = rest.split_at_mut(n);
+        let (o2, o3) = rest.split_at_mut(n);
+        for o in [&mut *o0, &mut *o1, &mut *o2, &mut *o3] {
+            o.copy_from_slice(&l.b);
+        }
+        for i in 0..k {
+            let w = &l.w[i * n..(i + 1) * n];
+            let (x0, x1, x2, x3) = (
+                x[r * k + i],
+                x[(r + 1) * k + i],
+                x[(r + 2) * k + i],
+                x[(r + 3) * k + i],
+            );
+            for j in 0..n {
+                let wj = w[j];
+                o0[j] += x0 * wj;
+                o1[j] += x1 * wj;
+                o2[j] += x2 * wj;
+                o3[j] += x3 * wj;
+            }
+        }
+        r += 4;
+    }
+    while r < rows {
+        linear_row(&x[r * k..(r + 1) * k], l, &mut out[r * n..(r + 1) * n]);
+        r += 1;
+    }
+}
+
+/// One row of [`linear`].
+pub fn linear_row(x: &[f32], l: &Linear, out: &mut [f32]) {
+    let n = l.n_out;
+    out[..n].copy_from_slice(&l.b);
+    for (i, &xi) in x[..l.n_in].iter().enumerate() {
+        let w = &l.w[i * n..(i + 1) * n];
+        for (o, &wj) in out[..n].iter_mut().zip(w) {
+            *o += xi * wj;
+        }
+    }
+}
+
+/// LayerNorm of each of `rows` rows of width `C`, in place.
+pub fn layer_norm(x: &mut [f32], rows: usize, ln: &LayerNorm) {
+    let c = ln.w.len();
+    for row in x[..rows * c].chunks_exact_mut(c) {
+        let mean = row.iter().sum::<f32>() / c as f32;
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
+        let inv = 1.0 / libm::sqrtf(var + ln.eps);
+        for ((v, w), b) in row.iter_mut().zip(&ln.w).zip(&ln.b) {
+            *v = (*v - mean) * inv * w + b;
+        }
+    }
+}
+
+/// LayerNorm of `x` into `out` (one or more rows).
+pub fn layer_norm_to(x: &[f32], rows: usize, ln: &LayerNorm, out: &mut [f32]) {
+    let c = ln.w.len();
+    out[..rows * c].copy_from_slice(&x[..rows * c]);
+    layer_norm(out, rows, ln);
+}
+
+/// Softmax of one row in place, the row maximum subtracted first.
+pub fn softmax(row: &mut [f32]) {
+    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    let mut sum = 0.0f32;
+    for v in row.iter_mut() {
+        *v = libm::expf(*v - max);
+        sum += *v;
+    }
+    for v in row.iter_mut() {
+        *v /= sum;
+    }
+}
+
+/// The activation in place.
+pub fn activate(x: &mut [f32], act: Activation) {
+    match act {
+        Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
+        Activation::Gelu => x.iter_mut().for_each(|v| *v = gelu_erf(*v)),
+        Activation::GeluNew => x.iter_mut().for_each(|v| *v = gelu_tanh(*v)),
+    }
+}
+
+/// `0.5 x (1 + erf(x / sqrt 2))`, torch's exact GELU.
+pub fn gelu_erf(x: f32) -> f32 {
+    0.5 * x * (1.0 + libm::erff(x * core::f32::consts::FRAC_1_SQRT_2))
+}
+
+/// `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))`, HF `gelu_new`.
+pub fn gelu_tanh(x: f32) -> f32 {
+    const C: f32 = 0.797_884_6; // sqrt(2 / pi)
+    0.5 * x * (1.0 + libm::tanhf(C * (x + 0.044715 * x * x * x)))
+}
+
+/// `x + y` elementwise into `x`.
+pub fn add_assign(x: &mut [f32], y: &[f32]) {
+    for (a, b) in x.iter_mut().zip(y) {
+        *a += b;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use alloc::vec;
+    use alloc::vec::Vec;
+
+    fn lcg(seed: &mut u64) -> f32 {
+        *seed = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+
+    #[test]
+    fn fast_linear_matches_reference() {
+        let mut s = 7u64;
+        for &(rows, k, n) in &[(1, 3, 5), (4, 8, 8), (7, 17, 33), (59, 128, 384)] {
+            let l = Linear {
+                w: (0..k * n).map(|_| lcg(&mut s)).collect(),
+                b: (0..n).map(|_| lcg(&mut s)).collect(),
+                n_in: k,
+                n_out: n,
+            };
+            let x: Vec<f32> = (0..rows * k).map(|_| lcg(&mut s)).collect();
+            let (mut a, mut b) = (vec![0.0; rows * n], vec![0.0; rows * n]);
+            linear_ref(&x, rows, &l, &mut a);
+            linear(&x, rows, &l, &mut b);
+            let worst = a
+                .iter()
+                .zip(&b)
+                .map(|(p, q)| (p - q).abs())
+                .fold(0.0, f32::max);
+            assert!(worst < 1e-4, "rows {rows} k {k} n {n}: max diff {worst}");
+        }
+    }
+
+    #[test]
+    fn layer_norm_softmax_and_activations_by_hand() {
+        let ln = LayerNorm {
+            w: vec![1.0, 2.0],
+            b: vec![0.0, 1.0],
+            eps: 0.0,
+        };
+        let mut x = [1.0f32, 3.0];
+        layer_norm(&mut x, 1, &ln);
+        assert_eq!(x, [-1.0, 3.0]);
+        let mut p = [0.0f32, 0.0, f32::ln(2.0)];
+        softmax(&mut p);
+        assert!((p[0] - 0.25).abs() < 1e-7 && (p[2] - 0.5).abs() < 1e-7);
+        assert_eq!(gelu_erf(0.0), 0.0);
+        assert!((gelu_erf(1.0) - 0.841_344_7).abs() < 1e-6);
+        assert!((gelu_tanh(1.0) - 0.841_192).abs() < 1e-5);
+        let mut r = [-1.0f32, 2.0];
+        activate(&mut r, Activation::Relu);
+        assert_eq!(r, [0.0, 2.0]);
+    }
+}

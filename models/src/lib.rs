@@ -1,0 +1,154 @@
+//! cedm-models: the policy file and the forward passes of the CEDM sequence models.
+//!
+//! A policy `.safetensors` (docs/format.md) goes in through [`Model::from_bytes`]; out comes an
+//! immutable [`Model`] that implements [`cedm_runtime::SequenceModel`], so a
+//! [`cedm_runtime::Policy`] can step it with no allocation after construction.
+//!
+//! `no_std` with `alloc`: weights and scratch are allocated once, at load; loading from a path is
+//! behind the `std` feature. Axis names in shape comments: `K` steps, `T` tokens, `C` channels,
+//! `S` state dim, `A` action dim, `B` bins.
+#![cfg_attr(not(feature = "std"), no_std)]
+
+extern crate alloc;
+
+pub mod dt;
+pub mod format;
+pub mod kernels;
+pub mod nn;
+
+use alloc::vec::Vec;
+
+use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec};
+
+pub use format::{Arch, LoadError, PolicyConfig, PolicyFile, TensorInfo};
+
+/// Conditioning data stored in the policy file.
+#[derive(Debug, Clone)]
+pub enum CondData {
+    ReturnToGo {
+        target: f64,
+        scale: f64,
+    },
+    Histogram {
+        rows: Vec<f32>,
+        n_bins: usize,
+        edges: Vec<f64>,
+        target_hist: Vec<f64>,
+    },
+}
+
+/// What every architecture shares: dimensions, normalisation and conditioning.
+#[derive(Debug, Clone)]
+pub struct Common {
+    pub config: PolicyConfig,
+    pub spec: Spec,
+    pub state_mean: Vec<f32>,
+    pub state_std: Vec<f32>,
+    pub cond: CondData,
+}
+
+impl Common {
+    fn conditioning(&self) -> Conditioning<'_> {
+        match &self.cond {
+            CondData::ReturnToGo { target, scale } => Conditioning::ReturnToGo {
+                target: *target,
+                scale: *scale,
+            },
+            CondData::Histogram { rows, n_bins, .. } => Conditioning::Histogram {
+                rows,
+                n_bins: *n_bins,
+            },
+        }
+    }
+}
+
+/// A loaded policy of any architecture. Immutable and `Sync`: one model serves many episodes.
+#[derive(Debug)]
+pub enum Model {
+    /// DT and CEDT (they differ only in the width of the conditioning token).
+    Dt(dt::Dt),
+}
+
+/// Per-episode scratch of a [`Model`].
+#[derive(Debug)]
+pub enum Scratch {
+    Dt(dt::DtScratch),
+}
+
+impl Model {
+    /// Parse and check a policy file held in memory (flash, `include_bytes!`, a read file).
+    pub fn from_bytes(bytes: &[u8]) -> Result<Model, LoadError> {
+        let file = PolicyFile::parse(bytes)?;
+        let common = file.common()?;
+        match common.config.arch {
+            Arch::Dt | Arch::Cedt => Ok(Model::Dt(dt::Dt::new(common, &file)?)),
+        }
+    }
+
+    /// Read and load a policy file.
+    #[cfg(feature = "std")]
+    pub fn from_path(path: impl AsRef<std::path::Path>) -> Result<Model, LoadError> {
+        let path = path.as_ref();
+        let bytes = std::fs::read(path).map_err(|e| LoadError::Io {
+            path: alloc::format!("{}", path.display()),
+            message: alloc::format!("{e}"),
+        })?;
+        Model::from_bytes(&bytes)
+    }
+
+    pub fn common(&self) -> &Common {
+        match self {
+            Model::Dt(m) => m.common(),
+        }
+    }
+
+    pub fn config(&self) -> &PolicyConfig {
+        &self.common().config
+    }
+
+    /// Scratch buffers for one episode, sized from the config.
+    pub fn scratch(&self) -> Scratch {
+        match self {
+            Model::Dt(m) => Scratch::Dt(m.scratch()),
+        }
+    }
+
+    /// A fresh episode of this policy.
+    pub fn policy(&self) -> Policy<'_, Model> {
+        Policy::new(self, self.scratch())
+    }
+
+    /// The full-window forward with the plain reference kernels: the oracle the fast step is
+    /// tested against. Allocates.
+    pub fn predict_reference(&self, ctx: &Context, action: &mut [f32]) {
+        match self {
+            Model::Dt(m) => m.forward_reference(ctx, action),
+        }
+    }
+}
+
+impl SequenceModel for Model {
+    type Scratch = Scratch;
+
+    fn spec(&self) -> Spec {
+        self.common().spec
+    }
+
+    fn state_mean(&self) -> &[f32] {
+        &self.common().state_mean
+    }
+
+    fn state_std(&self) -> &[f32] {
+        &self.common().state_std
+    }
+
+    fn conditioning(&self) -> Conditioning<'_> {
+        self.common().conditioning()
+    }
+
+    fn predict(&self, ctx: &Context, scratch: &mut Scratch, action: &mut [f32]) {
+        match (self, scratch) {
+            (Model::Dt(m), Scratch::Dt(s)) => m.forward(ctx, s, action),
+        }
+    }
+}

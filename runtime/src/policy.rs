@@ -1,0 +1,376 @@
+//! The step API: `reset()` for a new episode, then `step(observation, last_reward) -> action`
+//! every control step. Nothing here allocates; the model is borrowed immutably, so one model
+//! serves any number of concurrent episodes, each with its own [`Policy`].
+
+use crate::conditioning::{Conditioning, ReturnToGo};
+use crate::context::{Context, Slot};
+use crate::error::StepError;
+use crate::{A_MAX, COND_MAX, K_MAX, S_MAX};
+
+/// The dimensions a policy was exported with.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Spec {
+    pub state_dim: usize,
+    pub act_dim: usize,
+    /// Context length `K`.
+    pub context_len: usize,
+    /// Rows of the timestep embedding; a step at `t >= max_ep_len` is refused.
+    pub max_ep_len: usize,
+}
+
+impl Spec {
+    /// Whether every dimension fits the runtime's fixed capacities.
+    pub fn fits(&self) -> bool {
+        (1..=S_MAX).contains(&self.state_dim)
+            && (1..=A_MAX).contains(&self.act_dim)
+            && (1..=K_MAX).contains(&self.context_len)
+            && self.max_ep_len >= 1
+    }
+}
+
+/// A sequence model that predicts the newest step's action from a context window.
+pub trait SequenceModel {
+    /// Per-episode buffers, sized once from the config.
+    type Scratch;
+    fn spec(&self) -> Spec;
+    /// Observation mean and std `(S)` of the training data.
+    fn state_mean(&self) -> &[f32];
+    fn state_std(&self) -> &[f32];
+    fn conditioning(&self) -> Conditioning<'_>;
+    /// Write the action `(A)` predicted for the newest step of `ctx` (which holds at least one
+    /// step) into `action`. Must not allocate.
+    fn predict(&self, ctx: &Context, scratch: &mut Self::Scratch, action: &mut [f32]);
+}
+
+/// One episode of a policy: the model, borrowed, and everything the episode changes.
+#[derive(Debug)]
+pub struct Policy<'m, M: SequenceModel> {
+    model: &'m M,
+    scratch: M::Scratch,
+    spec: Spec,
+    ctx: Context,
+    rtg: Option<ReturnToGo>,
+    t: usize,
+    action: [f32; A_MAX],
+}
+
+impl<'m, M: SequenceModel> Policy<'m, M> {
+    /// A policy ready for its first episode. `scratch` comes from the model's constructor of
+    /// scratch buffers (the only place that allocates).
+    pub fn new(model: &'m M, scratch: M::Scratch) -> Self {
+        let spec = model.spec();
+        let rtg = match model.conditioning() {
+            Conditioning::ReturnToGo { target, scale } => Some(ReturnToGo::new(target, scale)),
+            Conditioning::Histogram { .. } => None,
+        };
+        Policy {
+            model,
+            scratch,
+            spec,
+            ctx: Context::new(spec.context_len),
+            rtg,
+            t: 0,
+            action: [0.0; A_MAX],
+        }
+    }
+
+    /// Forget the episode; the next `step` is step 0.
+    pub fn reset(&mut self) {
+        self.ctx.clear();
+        if let Some(r) = self.rtg.as_mut() {
+            r.reset();
+        }
+        self.t = 0;
+        self.action = [0.0; A_MAX];
+    }
+
+    pub fn model(&self) -> &'m M {
+        self.model
+    }
+
+    pub fn spec(&self) -> Spec {
+        self.spec
+    }
+
+    /// Steps taken in this episode.
+    pub fn t(&self) -> usize {
+        self.t
+    }
+
+    pub fn context(&self) -> &Context {
+        &self.ctx
+    }
+
+    /// The return-to-go that conditions the next step, for return-conditioned policies.
+    pub fn return_to_go(&self) -> Option<f32> {
+        self.rtg.map(|r| r.value())
+    }
+
+    /// Take one control step: `observation` is `s_t`, `last_reward` is `r_{t-1}` (ignored at
+    /// `t = 0`). Returns the action `a_t` (tanh output, not clipped, as the references).
+    ///
+    /// On error nothing changes, so the caller may fix the input and step again.
+    pub fn step(&mut self, observation: &[f32], last_reward: f64) -> Result<&[f32], StepError> {
+        let Spec {
+            state_dim,
+            act_dim,
+            max_ep_len,
+            ..
+        } = self.spec;
+        if observation.len() != state_dim {
+            return Err(StepError::ObservationLength {
+                expected: state_dim,
+                found: observation.len(),
+            });
+        }
+        if let Some(index) = observation.iter().position(|v| !v.is_finite()) {
+            return Err(StepError::NonFinite {
+                what: "observation",
+                index,
+            });
+        }
+        if self.t > 0 && !last_reward.is_finite() {
+            return Err(StepError::NonFinite {
+                what: "reward",
+                index: 0,
+            });
+        }
+        if self.t >= max_ep_len {
+            return Err(StepError::EpisodeOver { max_ep_len });
+        }
+
+        let mut slot = Slot::ZERO;
+        slot.timestep = self.t as u32;
+        let (mean, std) = (self.model.state_mean(), self.model.state_std());
+        for i in 0..state_dim {
+            slot.state[i] = (observation[i] - mean[i]) / std[i];
+        }
+        match (self.model.conditioning(), self.rtg.as_mut()) {
+            (Conditioning::Histogram { rows, n_bins }, _) => {
+                let target_len = rows.len() / n_bins;
+                if self.t >= target_len {
+                    return Err(StepError::TargetExhausted { target_len });
+                }
+                let row = &rows[self.t * n_bins..(self.t + 1) * n_bins];
+                slot.cond[..n_bins.min(COND_MAX)].copy_from_slice(row);
+            }
+            (Conditioning::ReturnToGo { .. }, Some(rtg)) => {
+                if self.t > 0 {
+                    rtg.after_reward(last_reward);
+                }
+                slot.cond[0] = rtg.value();
+            }
+            (Conditioning::ReturnToGo { .. }, None) => unreachable!("set in Policy::new"),
+        }
+
+        self.ctx.begin_step(slot);
+        let action = &mut self.action[..act_dim];
+        self.model.predict(&self.ctx, &mut self.scratch, action);
+        self.ctx.set_current_action(action);
+        self.t += 1;
+        Ok(&self.action[..act_dim])
+    }
+
+    /// Replace the action of the newest step in the context with the one actually taken (a
+    /// recorded action for teacher forcing, or a clipped or filtered one).
+    pub fn feed_action(&mut self, action: &[f32]) -> Result<(), StepError> {
+        let act_dim = self.spec.act_dim;
+        if action.len() != act_dim {
+            return Err(StepError::ActionLength {
+                expected: act_dim,
+                found: action.len(),
+            });
+        }
+        if let Some(index) = action.iter().position(|v| !v.is_finite()) {
+            return Err(StepError::NonFinite {
+                what: "action",
+                index,
+            });
+        }
+        if self.ctx.current().is_none() {
+            return Err(StepError::NoPendingStep);
+        }
+        self.ctx.set_current_action(action);
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A model whose action is a readable function of the window, to check the bookkeeping.
+    struct Probe {
+        rows: [f32; 6],
+        hist: bool,
+    }
+
+    impl SequenceModel for Probe {
+        type Scratch = ();
+        fn spec(&self) -> Spec {
+            Spec {
+                state_dim: 2,
+                act_dim: 1,
+                context_len: 2,
+                max_ep_len: 3,
+            }
+        }
+        fn state_mean(&self) -> &[f32] {
+            &[1.0, 0.0]
+        }
+        fn state_std(&self) -> &[f32] {
+            &[2.0, 1.0]
+        }
+        fn conditioning(&self) -> Conditioning<'_> {
+            if self.hist {
+                Conditioning::Histogram {
+                    rows: &self.rows,
+                    n_bins: 3,
+                }
+            } else {
+                Conditioning::ReturnToGo {
+                    target: 10.0,
+                    scale: 10.0,
+                }
+            }
+        }
+        /// action = newest cond[0] + newest normalised state[0] + sum of previous actions
+        fn predict(&self, ctx: &Context, _: &mut (), action: &mut [f32]) {
+            let newest = ctx.current().unwrap();
+            let prev: f32 = ctx.steps().map(|s| s.action[0]).sum();
+            action[0] = newest.cond[0] + newest.state[0] + prev;
+        }
+    }
+
+    #[test]
+    fn rtg_normalisation_and_placeholder() {
+        let m = Probe {
+            rows: [0.0; 6],
+            hist: false,
+        };
+        let mut p = Policy::new(&m, ());
+        // R0 = 1, s = (3-1)/2 = 1, no previous action (the placeholder is zero)
+        assert_eq!(p.step(&[3.0, 0.0], f64::NAN).unwrap(), &[2.0]);
+        // R1 = 1 - 5/10 = 0.5, s = 0, previous action 2
+        assert_eq!(p.step(&[1.0, 0.0], 5.0).unwrap(), &[2.5]);
+        p.feed_action(&[-1.0]).unwrap(); // teacher forcing replaces 2.5
+        // R2 = 0.5 - 0.0 = 0.5; window K=2 holds step 1 (action -1) and step 2
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[-0.5]);
+        assert_eq!(
+            p.step(&[1.0, 0.0], 0.0),
+            Err(StepError::EpisodeOver { max_ep_len: 3 })
+        );
+        p.reset();
+        assert_eq!(p.step(&[3.0, 0.0], 0.0).unwrap(), &[2.0]);
+    }
+
+    #[test]
+    fn histogram_rows_condition_each_step_and_run_out() {
+        let m = Probe {
+            rows: [7.0, 0.0, 0.0, 9.0, 0.0, 0.0],
+            hist: true,
+        };
+        let mut p = Policy::new(&m, ());
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[7.0]);
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[16.0]);
+        assert_eq!(
+            p.step(&[1.0, 0.0], 0.0),
+            Err(StepError::TargetExhausted { target_len: 2 })
+        );
+    }
+
+    #[test]
+    fn bad_inputs_are_refused_without_changing_state() {
+        let m = Probe {
+            rows: [0.0; 6],
+            hist: false,
+        };
+        let mut p = Policy::new(&m, ());
+        assert_eq!(p.feed_action(&[0.0]), Err(StepError::NoPendingStep));
+        assert_eq!(
+            p.step(&[1.0], 0.0),
+            Err(StepError::ObservationLength {
+                expected: 2,
+                found: 1
+            })
+        );
+        assert_eq!(
+            p.step(&[1.0, f32::NAN], 0.0),
+            Err(StepError::NonFinite {
+                what: "observation",
+                index: 1
+            })
+        );
+        assert_eq!(p.t(), 0);
+        p.step(&[1.0, 0.0], 0.0).unwrap();
+        assert_eq!(
+            p.step(&[1.0, 0.0], f64::INFINITY),
+            Err(StepError::NonFinite {
+                what: "reward",
+                index: 0
+            })
+        );
+        assert_eq!(
+            p.feed_action(&[0.0, 1.0]),
+            Err(StepError::ActionLength {
+                expected: 1,
+                found: 2
+            })
+        );
+        assert_eq!(p.t(), 1);
+    }
+}
+
+/// Which actions fill the context during a replay.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Feed {
+    /// The recorded actions (teacher forcing).
+    Recorded,
+    /// The policy's own previous outputs.
+    Own,
+}
+
+/// Run a policy over a recorded episode: `observations (T, S)`, `actions (T, A)`, `rewards (T)`
+/// row-major; the predicted actions go to `out (T', A)`. Returns `T'`, the steps taken: `T`, or
+/// fewer when the policy ends first (a histogram target shorter than the recording, or
+/// `max_ep_len`). The return-to-go follows the recorded rewards.
+pub fn replay<M: SequenceModel>(
+    policy: &mut Policy<'_, M>,
+    observations: &[f32],
+    actions: &[f32],
+    rewards: &[f32],
+    feed: Feed,
+    out: &mut [f32],
+) -> Result<usize, StepError> {
+    let Spec {
+        state_dim: s,
+        act_dim: a,
+        ..
+    } = policy.spec();
+    let steps = rewards.len();
+    if observations.len() != steps * s {
+        return Err(StepError::ObservationLength {
+            expected: steps * s,
+            found: observations.len(),
+        });
+    }
+    if actions.len() != steps * a || out.len() < steps * a {
+        return Err(StepError::ActionLength {
+            expected: steps * a,
+            found: actions.len().min(out.len()),
+        });
+    }
+    policy.reset();
+    for t in 0..steps {
+        let last_reward = if t == 0 { 0.0 } else { rewards[t - 1] as f64 };
+        match policy.step(&observations[t * s..(t + 1) * s], last_reward) {
+            Ok(act) => out[t * a..(t + 1) * a].copy_from_slice(act),
+            Err(StepError::TargetExhausted { .. } | StepError::EpisodeOver { .. }) => return Ok(t),
+            Err(e) => return Err(e),
+        }
+        if feed == Feed::Recorded {
+            policy.feed_action(&actions[t * a..(t + 1) * a])?;
+        }
+    }
+    Ok(steps)
+}
