@@ -258,7 +258,7 @@ impl<'a> PolicyFile<'a> {
 
     fn check_config(&self) -> Result<(), LoadError> {
         let c = &self.config;
-        if c.hidden_size == 0 || c.n_head == 0 || c.hidden_size % c.n_head != 0 {
+        if c.hidden_size == 0 || c.n_head == 0 || !c.hidden_size.is_multiple_of(c.n_head) {
             return Err(cfg_err(
                 "n_head",
                 format!(

@@ -1,0 +1,62 @@
+# cedm: `make run` and `make test` do all set-up they need on a fresh machine.
+SHELL := /bin/bash
+.DEFAULT_GOAL := help
+PY := .venv/bin/python
+CARGO ?= cargo
+GOLDEN := target/golden
+# golden kinds: arch env [options]
+GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "cedt --env walker2d" \
+                "cedt --env hopper --hist-mode normalized"
+
+.PHONY: help setup build golden nostd test test-rust test-py run bench lint fmt clean
+
+help:
+	@echo "make run    - set up, build, and run the bundled policy"
+	@echo "make test   - set up, then every test (Rust, no_std build, exporter)"
+	@echo "make bench  - criterion benches (step latency)"
+	@echo "make lint   - cargo fmt --check and clippy -D warnings"
+
+setup:
+	@scripts/setup.sh
+
+build: setup
+	$(CARGO) build --release --workspace
+
+$(GOLDEN)/.stamp: setup $(wildcard exporter/cedm_export/*.py)
+	@mkdir -p $(GOLDEN)
+	@for k in $(GOLDEN_KINDS); do $(PY) -m cedm_export golden --arch $$k --out-dir $(GOLDEN) --seed 3 || exit 1; done
+	@touch $@
+
+golden: $(GOLDEN)/.stamp
+
+nostd: golden
+	cd nostd-check && $(CARGO) build --release
+	cc -O2 -o nostd-check/target/driver nostd-check/driver.c nostd-check/target/release/libcedm_nostd_check.a
+	nostd-check/target/driver
+
+test-rust: golden
+	$(CARGO) test --workspace
+
+test-py: golden
+	$(CARGO) build --release -p cedm-deploy
+	CEDM_BIN=$(CURDIR)/target/release/cedm $(PY) -m pytest -q exporter/tests
+
+test: setup golden test-rust nostd test-py
+
+run: build
+	target/release/cedm inspect zoo/dt-hopper-demo.f16.safetensors
+	target/release/cedm replay --policy zoo/dt-hopper-demo.f16.safetensors --trajectory zoo/hopper-demo.trajectory.safetensors
+
+bench: setup
+	$(CARGO) bench -p cedm-bench
+
+lint:
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --workspace --all-targets -- -D warnings
+
+fmt:
+	$(CARGO) fmt --all
+
+clean:
+	$(CARGO) clean
+	rm -rf nostd-check/target

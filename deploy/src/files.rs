@@ -1,0 +1,110 @@
+//! Reading trajectory and state files given on the command line.
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::{Context as _, Result, bail};
+use safetensors::{Dtype, SafeTensors};
+
+/// A float tensor of any float dtype, widened to f64, with its shape.
+pub struct Array {
+    pub data: Vec<f64>,
+    pub shape: Vec<usize>,
+}
+
+/// Every tensor of a safetensors file as f64 (floats and integers).
+pub fn read_arrays(path: &Path) -> Result<HashMap<String, Array>> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .with_context(|| format!("{} is not a readable safetensors file", path.display()))?;
+    let mut out = HashMap::new();
+    for (name, t) in st.tensors() {
+        let b = t.data();
+        let data: Vec<f64> = match t.dtype() {
+            Dtype::F64 => b
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or_default()))
+                .collect(),
+            Dtype::F32 => b
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap_or_default()) as f64)
+                .collect(),
+            Dtype::U8 | Dtype::BOOL => b.iter().map(|&v| v as f64).collect(),
+            _ => continue,
+        };
+        out.insert(
+            name,
+            Array {
+                data,
+                shape: t.shape().to_vec(),
+            },
+        );
+    }
+    Ok(out)
+}
+
+/// Take `name` with `cols` columns (or a vector when `cols` is None) from a file's arrays.
+pub fn take(
+    arrays: &mut HashMap<String, Array>,
+    path: &Path,
+    name: &str,
+    cols: Option<usize>,
+) -> Result<Array> {
+    let a = arrays
+        .remove(name)
+        .with_context(|| format!("{} has no float tensor '{name}'", path.display()))?;
+    match (cols, a.shape.as_slice()) {
+        (Some(c), [_, n]) if *n == c => {}
+        (None, [_]) => {}
+        (Some(c), s) => bail!(
+            "{}: '{name}' has shape {s:?}, expected [T, {c}]",
+            path.display()
+        ),
+        (None, s) => bail!("{}: '{name}' has shape {s:?}, expected [T]", path.display()),
+    }
+    if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
+        bail!(
+            "{}: '{name}' holds NaN or Inf at flat index {i}",
+            path.display()
+        );
+    }
+    Ok(a)
+}
+
+/// A recorded episode for `cedm replay`.
+pub struct Trajectory {
+    pub observations: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub steps: usize,
+}
+
+impl Trajectory {
+    pub fn read(path: &Path, state_dim: usize, act_dim: usize) -> Result<Trajectory> {
+        let mut a = read_arrays(path)?;
+        let obs = take(&mut a, path, "observations", Some(state_dim))
+            .with_context(|| format!("the policy expects {state_dim}-dim observations"))?;
+        let act = take(&mut a, path, "actions", Some(act_dim))
+            .with_context(|| format!("the policy expects {act_dim}-dim actions"))?;
+        let rew = take(&mut a, path, "rewards", None)?;
+        let steps = rew.shape[0];
+        if obs.shape[0] != steps || act.shape[0] != steps {
+            bail!(
+                "{}: observations, actions and rewards have {}, {} and {steps} rows; they must agree",
+                path.display(),
+                obs.shape[0],
+                act.shape[0]
+            );
+        }
+        if steps == 0 {
+            bail!("{} holds an empty trajectory", path.display());
+        }
+        let f = |v: Array| v.data.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
+        Ok(Trajectory {
+            observations: f(obs),
+            actions: f(act),
+            rewards: f(rew),
+            steps,
+        })
+    }
+}

@@ -1,0 +1,211 @@
+//! `cedm`: inspect, replay and run CEDM policies.
+
+mod files;
+
+use std::fmt::Write as _;
+use std::io::Write as _;
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+
+use anyhow::{Context as _, Result, bail};
+use cedm_models::{CondData, Model, PolicyFile};
+use cedm_runtime::{Feed, SequenceModel, replay};
+use clap::{Parser, Subcommand, ValueEnum};
+
+/// Deploy Decision-Transformer-style policies (DT, CEDT) exported by `python -m cedm_export`.
+#[derive(Parser, Debug)]
+#[command(name = "cedm", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Print a policy's config and a summary of its tensors.
+    Inspect {
+        /// The policy .safetensors.
+        policy: PathBuf,
+        /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run a policy over a recorded episode and print the actions it predicts at every step.
+    Replay {
+        #[arg(long)]
+        policy: PathBuf,
+        /// A trajectory .safetensors with observations [T,S], actions [T,A], rewards [T].
+        #[arg(long)]
+        trajectory: PathBuf,
+        /// Which actions fill the context: the recorded ones (teacher forcing) or the policy's own.
+        #[arg(long, value_enum, default_value_t = FeedArg::Recorded)]
+        feed: FeedArg,
+        /// Print {"actions": [[...], ...]}.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Clone, Copy, Debug, ValueEnum)]
+enum FeedArg {
+    Recorded,
+    Own,
+}
+
+fn main() -> ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.cmd {
+        Cmd::Inspect { policy, json } => inspect(&policy, json),
+        Cmd::Replay {
+            policy,
+            trajectory,
+            feed,
+            json,
+        } => replay_cmd(&policy, &trajectory, feed, json),
+    }
+}
+
+fn load_model(path: &Path) -> Result<Model> {
+    Model::from_path(path).with_context(|| format!("loading policy {}", path.display()))
+}
+
+fn inspect(path: &Path, json: bool) -> Result<()> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let model =
+        Model::from_bytes(&bytes).with_context(|| format!("loading policy {}", path.display()))?;
+    let file = PolicyFile::parse(&bytes)?;
+    let cfg = model.config();
+    let tensors = file.tensors();
+    let params: usize = tensors
+        .iter()
+        .filter(|t| !t.name.starts_with("cedm."))
+        .map(|t| t.shape.iter().product::<usize>())
+        .sum();
+    let raw_config: serde_json::Value = {
+        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)?;
+        let md = meta.metadata().clone().unwrap_or_default();
+        serde_json::from_str(md.get("config").map(String::as_str).unwrap_or("{}"))?
+    };
+    if json {
+        let t: Vec<_> = tensors
+            .iter()
+            .map(|t| serde_json::json!({"name": t.name, "dtype": t.dtype, "shape": t.shape}))
+            .collect();
+        let out = serde_json::json!({"config": raw_config, "parameters": params, "tensors": t});
+        return emit(&serde_json::to_string_pretty(&out)?);
+    }
+    let mut o = String::new();
+    writeln!(o, "policy {}", path.display())?;
+    writeln!(
+        o,
+        "  {} on {}: S={} A={} hidden={} layers={} heads={} inner={} K={} max_ep_len={} activation={:?}",
+        cfg.arch.name(),
+        cfg.env,
+        cfg.state_dim,
+        cfg.act_dim,
+        cfg.hidden_size,
+        cfg.n_layer,
+        cfg.n_head,
+        cfg.n_inner,
+        cfg.context_len,
+        cfg.max_ep_len,
+        cfg.activation
+    )?;
+    match &model.common().cond {
+        CondData::ReturnToGo { target, scale } => writeln!(
+            o,
+            "  conditioning: return-to-go, target {target}, scale {scale}"
+        ),
+        CondData::Histogram {
+            rows,
+            n_bins,
+            edges,
+            ..
+        } => writeln!(
+            o,
+            "  conditioning: {n_bins}-bin histogram of obs[{}] over [{:.4}, {:.4}], mode {:?}, target episode {:?} ({} rows)",
+            cfg.feature_index.unwrap_or_default(),
+            edges[0],
+            edges[*n_bins],
+            cfg.hist_mode,
+            cfg.target_episode,
+            rows.len() / n_bins
+        ),
+    }?;
+    writeln!(
+        o,
+        "  provenance: dataset {}, checkpoint {}, exporter {}",
+        cfg.provenance.dataset, cfg.provenance.checkpoint, cfg.provenance.exporter_commit
+    )?;
+    writeln!(o, "  {} tensors, {params} model parameters", tensors.len())?;
+    for t in &tensors {
+        writeln!(o, "    {:<40} {:<5} {:?}", t.name, t.dtype, t.shape)?;
+    }
+    emit(&o)
+}
+
+fn replay_cmd(policy: &Path, trajectory: &Path, feed: FeedArg, json: bool) -> Result<()> {
+    let model = load_model(policy)?;
+    let spec = model.spec();
+    let traj = files::Trajectory::read(trajectory, spec.state_dim, spec.act_dim)?;
+    let feed = match feed {
+        FeedArg::Recorded => Feed::Recorded,
+        FeedArg::Own => Feed::Own,
+    };
+    let mut out = vec![0.0f32; traj.steps * spec.act_dim];
+    let mut p = model.policy();
+    let steps = replay(
+        &mut p,
+        &traj.observations,
+        &traj.actions,
+        &traj.rewards,
+        feed,
+        &mut out,
+    )
+    .with_context(|| format!("replaying {}", trajectory.display()))?;
+    if steps == 0 {
+        bail!("the policy took no step");
+    }
+    let rows: Vec<&[f32]> = out[..steps * spec.act_dim].chunks(spec.act_dim).collect();
+    if steps < traj.steps {
+        eprintln!(
+            "note: the policy stopped after {steps} of {} steps (end of its target trajectory)",
+            traj.steps
+        );
+    }
+    if json {
+        return emit(&serde_json::to_string(
+            &serde_json::json!({ "actions": rows }),
+        )?);
+    }
+    let mut o = String::new();
+    for (t, r) in rows.iter().enumerate() {
+        let cells: Vec<String> = r.iter().map(|v| format!("{v:+.5}")).collect();
+        writeln!(o, "{t:5}  {}", cells.join(" "))?;
+    }
+    emit(&o)
+}
+
+/// Write to stdout; a closed pipe (`| head`) is not an error.
+fn emit(text: &str) -> Result<()> {
+    let mut out = std::io::stdout().lock();
+    match out.write_all(text.as_bytes()).and_then(|_| {
+        if text.ends_with('\n') {
+            Ok(())
+        } else {
+            out.write_all(b"\n")
+        }
+    }) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e.into()),
+        _ => Ok(()),
+    }
+}
