@@ -25,6 +25,7 @@ build: setup
 $(GOLDEN)/.stamp: setup $(wildcard exporter/cedm_export/*.py)
 	@mkdir -p $(GOLDEN)
 	@for k in $(GOLDEN_KINDS); do $(PY) -m cedm_export golden --arch $$k --out-dir $(GOLDEN) --seed 3 || exit 1; done
+	@$(PY) -W ignore::DeprecationWarning -m cedm_export simref --out-dir $(GOLDEN)
 	@touch $@
 
 golden: $(GOLDEN)/.stamp

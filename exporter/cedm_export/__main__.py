@@ -41,6 +41,10 @@ def main(argv=None):
     g.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"])
     g.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
 
+    r = sub.add_parser("simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests")
+    r.add_argument("--out-dir", required=True)
+    r.add_argument("--seed", type=int, default=0)
+
     a = p.parse_args(argv)
     if a.cmd == "export":
         from .export import export
@@ -55,6 +59,11 @@ def main(argv=None):
         stem = make_golden(a.arch, a.env, a.out_dir, a.steps, a.seed, a.hidden, a.layers, a.heads, a.context_len,
                            a.activation, hist_mode=a.hist_mode)
         print(f"wrote {a.out_dir}/{stem}.*")
+    elif a.cmd == "simref":
+        from .simref import make_simref
+
+        make_simref(a.out_dir, a.seed)
+        print(f"wrote {a.out_dir}/sim_*.safetensors")
     return 0
 
 

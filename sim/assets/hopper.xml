@@ -1,0 +1,39 @@
+<!-- cedm's Hopper for MuJoCo 3.x: local coordinates, physics of Gymnasium Hopper-v4 (D4RL's
+     hopper-v2). Parameters from envs.md §3.2; checked against the compiled Gymnasium model by
+     exporter/tests/test_mjcf.py. Lengths are written as the float values Gymnasium's local
+     model compiles to, so trajectories agree step for step. -->
+<mujoco model="cedm-hopper">
+  <compiler angle="degree" inertiafromgeom="true"/>
+  <option integrator="RK4" timestep="0.002"/>
+  <default>
+    <joint armature="1" damping="1" limited="true"/>
+    <geom conaffinity="1" condim="1" contype="1" margin="0.001" solimp=".8 .8 .01" solref=".02 1"/>
+    <motor ctrllimited="true" ctrlrange="-1 1"/>
+  </default>
+  <worldbody>
+    <geom name="floor" type="plane" size="20 20 .125" condim="3" conaffinity="1"/>
+    <body name="torso" pos="0 0 1.25">
+      <joint name="rootx" type="slide" axis="1 0 0" pos="0 0 -1.25" limited="false" armature="0" damping="0" stiffness="0"/>
+      <joint name="rootz" type="slide" axis="0 0 1" pos="0 0 -1.25" ref="1.25" limited="false" armature="0" damping="0" stiffness="0"/>
+      <joint name="rooty" type="hinge" axis="0 1 0" pos="0 0 0" limited="false" armature="0" damping="0" stiffness="0"/>
+      <geom name="torso_geom" type="capsule" size="0.05 0.19999999999999996" friction="0.9"/>
+      <body name="thigh" pos="0 0 -0.19999999999999996">
+        <joint name="thigh_joint" type="hinge" axis="0 -1 0" pos="0 0 0" range="-150 0"/>
+        <geom name="thigh_geom" type="capsule" pos="0 0 -0.22500000000000009" size="0.05 0.22500000000000003" friction="0.9"/>
+        <body name="leg" pos="0 0 -0.70000000000000007">
+          <joint name="leg_joint" type="hinge" axis="0 -1 0" pos="0 0 0.25" range="-150 0"/>
+          <geom name="leg_geom" type="capsule" size="0.04 0.25" friction="0.9"/>
+          <body name="foot" pos="0.13 0 -0.35">
+            <joint name="foot_joint" type="hinge" axis="0 -1 0" pos="-0.13 0 0.1" range="-45 45"/>
+            <geom name="foot_geom" type="capsule" pos="-0.065 0 0.1" quat="0.70710678118654757 0 -0.70710678118654746 0" size="0.06 0.195" friction="2.0"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="thigh_joint" gear="200"/>
+    <motor joint="leg_joint" gear="200"/>
+    <motor joint="foot_joint" gear="200"/>
+  </actuator>
+</mujoco>

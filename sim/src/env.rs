@@ -1,0 +1,132 @@
+//! The environment interface shared by the three tasks.
+
+use std::fmt;
+
+/// Fixed facts of a task.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnvSpec {
+    /// D4RL / Gymnasium name stem: `halfcheetah`, `hopper`, `walker2d`.
+    pub name: &'static str,
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub nq: usize,
+    pub nv: usize,
+    /// Control period: model timestep times frame skip.
+    pub dt: f64,
+    /// Observation index of the root x-velocity (the default binning feature).
+    pub x_velocity_index: usize,
+    /// Steps after which an episode is truncated.
+    pub max_steps: usize,
+}
+
+/// What a step reports besides the observation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepInfo {
+    /// `(qpos[0] after - qpos[0] before) / dt`, the velocity the reward uses.
+    pub x_velocity: f64,
+    /// `qpos[0]` after the step.
+    pub x_position: f64,
+}
+
+/// The result of one step; `obs` borrows the environment's observation buffer.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Step<'a> {
+    pub obs: &'a [f64],
+    pub reward: f64,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub info: StepInfo,
+}
+
+/// Why the simulator refused a request.
+#[derive(Debug, Clone, PartialEq)]
+pub enum SimError {
+    /// The linked MuJoCo is not 3.17.0.
+    MujocoVersion {
+        found: i32,
+    },
+    /// The bundled MJCF failed to compile (a build defect).
+    Model {
+        message: String,
+    },
+    ActionLength {
+        expected: usize,
+        found: usize,
+    },
+    NonFinite {
+        what: &'static str,
+        index: usize,
+    },
+    StateLength {
+        what: &'static str,
+        expected: usize,
+        found: usize,
+    },
+    /// A step after termination or truncation.
+    EpisodeOver,
+    UnknownEnv {
+        name: String,
+    },
+}
+
+impl fmt::Display for SimError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            SimError::MujocoVersion { found } => write!(
+                f,
+                "the linked MuJoCo library reports version {found}, but cedm needs 3.17.0 ({}); \
+                 run `make setup`, which installs it from the mujoco==3.17.0 wheel into .mujoco/lib",
+                crate::MUJOCO_VERSION
+            ),
+            SimError::Model { message } => write!(f, "the bundled MJCF did not compile: {message}"),
+            SimError::ActionLength { expected, found } => {
+                write!(
+                    f,
+                    "action has {found} values, the task has {expected} actuators"
+                )
+            }
+            SimError::NonFinite { what, index } => {
+                write!(
+                    f,
+                    "{what}[{index}] is NaN or infinite; the step was refused and the state is unchanged"
+                )
+            }
+            SimError::StateLength {
+                what,
+                expected,
+                found,
+            } => {
+                write!(f, "{what} has {found} values, the model has {expected}")
+            }
+            SimError::EpisodeOver => {
+                write!(
+                    f,
+                    "the episode has terminated or been truncated; call reset() before stepping again"
+                )
+            }
+            SimError::UnknownEnv { name } => {
+                write!(
+                    f,
+                    "unknown env '{name}'; choose halfcheetah, hopper or walker2d"
+                )
+            }
+        }
+    }
+}
+
+impl std::error::Error for SimError {}
+
+/// A task: reset it, then step it until it terminates or is truncated.
+pub trait Env {
+    fn spec(&self) -> EnvSpec;
+    /// `mj_resetData`, the v4 reset noise drawn from a generator seeded with `seed`, then
+    /// `mj_forward`. Returns the first observation.
+    fn reset(&mut self, seed: u64) -> &[f64];
+    /// Start from an exact state (`qpos (nq)`, `qvel (nv)`); the step count restarts at 0.
+    fn set_state(&mut self, qpos: &[f64], qvel: &[f64]) -> Result<&[f64], SimError>;
+    /// Apply `action (A)` for one control period.
+    fn step(&mut self, action: &[f64]) -> Result<Step<'_>, SimError>;
+    fn observation(&self) -> &[f64];
+    fn qpos(&self) -> &[f64];
+    fn qvel(&self) -> &[f64];
+}

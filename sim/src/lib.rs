@@ -1,0 +1,27 @@
+//! cedm-sim: the D4RL locomotion tasks (HalfCheetah, Hopper, Walker2d) on MuJoCo 3.17 through
+//! mujoco-rs, behaving as Gymnasium v4 defines them (which is D4RL's gym v2 with the same
+//! defaults): observation layout, reward, strict health checks, the healthy bonus on the
+//! terminating step, truncation at 1000 steps, v4 reset noise. See `envs.md` facts restated in
+//! the docs of [`Task`].
+//!
+//! The project's own MJCF files (`sim/assets/`) are compiled into the binary.
+
+mod env;
+mod locomotion;
+pub mod score;
+
+pub use env::{Env, EnvSpec, SimError, Step, StepInfo};
+pub use locomotion::{Locomotion, Task};
+
+/// The MuJoCo version the bindings were generated for, as `mj_version()` reports it (3017000).
+pub const MUJOCO_VERSION: i32 = mujoco_rs::mujoco_c::mjVERSION_HEADER as i32;
+
+/// Check that the linked MuJoCo library is 3.17.0 (mujoco-rs would panic on another).
+pub fn check_mujoco() -> Result<(), SimError> {
+    // SAFETY: mj_version only reads a constant of the loaded library.
+    let found = unsafe { mujoco_rs::mujoco_c::mj_version() };
+    if found != MUJOCO_VERSION {
+        return Err(SimError::MujocoVersion { found });
+    }
+    Ok(())
+}
