@@ -1,6 +1,7 @@
 //! `cedm`: inspect, replay and run CEDM policies.
 
 mod files;
+mod sim;
 
 use std::fmt::Write as _;
 use std::io::Write as _;
@@ -27,6 +28,36 @@ enum Cmd {
         /// The policy .safetensors.
         policy: PathBuf,
         /// Print JSON instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Step a MuJoCo task from a given state through given actions (open loop).
+    Sim {
+        /// halfcheetah, hopper or walker2d.
+        #[arg(long)]
+        env: String,
+        /// A .safetensors with qpos [nq] and qvel [nv] (f64 or f32).
+        #[arg(long)]
+        init_state: PathBuf,
+        /// A .safetensors with actions [T, A] (f32 or f64).
+        #[arg(long)]
+        actions: PathBuf,
+        /// Print {"observations", "rewards", "terminated", "x_velocity"}.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Run a policy closed loop in its MuJoCo task and report returns and D4RL scores.
+    Rollout {
+        #[arg(long)]
+        policy: PathBuf,
+        /// The task; defaults to the env the policy was exported for.
+        #[arg(long)]
+        env: Option<String>,
+        #[arg(long, default_value_t = 3)]
+        episodes: usize,
+        /// Seed of the first episode's reset noise; episode i uses seed + i.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
         #[arg(long)]
         json: bool,
     },
@@ -71,6 +102,23 @@ fn run(cli: Cli) -> Result<()> {
             feed,
             json,
         } => replay_cmd(&policy, &trajectory, feed, json),
+        Cmd::Sim {
+            env,
+            init_state,
+            actions,
+            json,
+        } => sim::sim_cmd(&env, &init_state, &actions, json),
+        Cmd::Rollout {
+            policy,
+            env,
+            episodes,
+            seed,
+            json,
+        } => {
+            let model = load_model(&policy)?;
+            let env = env.unwrap_or_else(|| model.config().env.clone());
+            sim::rollout_cmd(&model, &env, episodes, seed, json)
+        }
     }
 }
 
@@ -196,7 +244,7 @@ fn replay_cmd(policy: &Path, trajectory: &Path, feed: FeedArg, json: bool) -> Re
 }
 
 /// Write to stdout; a closed pipe (`| head`) is not an error.
-fn emit(text: &str) -> Result<()> {
+pub(crate) fn emit(text: &str) -> Result<()> {
     let mut out = std::io::stdout().lock();
     match out.write_all(text.as_bytes()).and_then(|_| {
         if text.ends_with('\n') {

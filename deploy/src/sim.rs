@@ -1,0 +1,172 @@
+//! `cedm sim` (open-loop MuJoCo) and `cedm rollout` (a policy closed loop in MuJoCo).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::{Context as _, Result, bail};
+use cedm_models::Model;
+use cedm_runtime::{SequenceModel, StepError};
+use cedm_sim::{Env, Locomotion, Task, score};
+use serde::Serialize;
+
+use crate::emit;
+use crate::files::{read_arrays, take};
+
+#[derive(Serialize)]
+struct SimOut {
+    observations: Vec<Vec<f64>>,
+    rewards: Vec<f64>,
+    terminated: Vec<bool>,
+    x_velocity: Vec<f64>,
+}
+
+pub fn sim_cmd(env: &str, init: &Path, actions: &Path, json: bool) -> Result<()> {
+    let task = Task::from_name(env)?;
+    let mut e = Locomotion::new(task)?;
+    let sp = e.spec();
+    let mut st = read_arrays(init)?;
+    let qpos =
+        take(&mut st, init, "qpos", None).with_context(|| format!("{env} has nq = {}", sp.nq))?;
+    let qvel =
+        take(&mut st, init, "qvel", None).with_context(|| format!("{env} has nv = {}", sp.nv))?;
+    let mut at = read_arrays(actions)?;
+    let acts = take(&mut at, actions, "actions", Some(sp.act_dim))
+        .with_context(|| format!("{env} has {} actuators", sp.act_dim))?;
+    let obs0 = e
+        .set_state(&qpos.data, &qvel.data)
+        .with_context(|| format!("setting the state from {}", init.display()))?;
+    let mut out = SimOut {
+        observations: vec![obs0.to_vec()],
+        rewards: vec![],
+        terminated: vec![],
+        x_velocity: vec![],
+    };
+    for (t, a) in acts.data.chunks(sp.act_dim).enumerate() {
+        let s = e.step(a).with_context(|| format!("step {t}"))?;
+        out.observations.push(s.obs.to_vec());
+        out.rewards.push(s.reward);
+        out.terminated.push(s.terminated);
+        out.x_velocity.push(s.info.x_velocity);
+        if s.terminated || s.truncated {
+            break;
+        }
+    }
+    if json {
+        return emit(&serde_json::to_string(&out)?);
+    }
+    let ret: f64 = out.rewards.iter().sum();
+    let mut o = String::new();
+    writeln!(
+        o,
+        "{env}: {} steps{}, return {ret:.3} (D4RL-normalised {:.2})",
+        out.rewards.len(),
+        if out.terminated.last() == Some(&true) {
+            ", terminated"
+        } else {
+            ""
+        },
+        score::normalized_score(task.name(), ret).unwrap_or(f64::NAN)
+    )?;
+    emit(&o)
+}
+
+#[derive(Serialize)]
+struct Episode {
+    seed: u64,
+    steps: usize,
+    episode_return: f64,
+    normalized_score: f64,
+    terminated: bool,
+    /// Why the episode ended: terminated, truncated, target_exhausted or max_ep_len.
+    end: &'static str,
+}
+
+pub fn rollout_cmd(model: &Model, env: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
+    let task = Task::from_name(env)?;
+    let mut e = Locomotion::new(task)?;
+    let sp = e.spec();
+    let spec = model.spec();
+    if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
+        bail!(
+            "the policy acts on {}-dim observations with {} actions, {env} has {} and {}; choose --env {}",
+            spec.state_dim,
+            spec.act_dim,
+            sp.obs_dim,
+            sp.act_dim,
+            model.config().env
+        );
+    }
+    let mut policy = model.policy();
+    let mut obs32 = vec![0.0f32; sp.obs_dim];
+    let mut act64 = vec![0.0f64; sp.act_dim];
+    let mut results = Vec::with_capacity(episodes);
+    for i in 0..episodes as u64 {
+        policy.reset();
+        let obs = e.reset(seed + i);
+        obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
+        let (mut ret, mut last_reward, mut steps) = (0.0f64, 0.0f64, 0usize);
+        let end = loop {
+            let action = match policy.step(&obs32, last_reward) {
+                Ok(a) => a,
+                Err(StepError::TargetExhausted { .. }) => break "target_exhausted",
+                Err(StepError::EpisodeOver { .. }) => break "max_ep_len",
+                Err(err) => return Err(err).context("policy step"),
+            };
+            act64
+                .iter_mut()
+                .zip(action)
+                .for_each(|(o, &v)| *o = v as f64);
+            let s = e.step(&act64)?;
+            ret += s.reward;
+            last_reward = s.reward;
+            steps += 1;
+            obs32
+                .iter_mut()
+                .zip(s.obs)
+                .for_each(|(o, &v)| *o = v as f32);
+            if s.terminated {
+                break "terminated";
+            }
+            if s.truncated {
+                break "truncated";
+            }
+        };
+        results.push(Episode {
+            seed: seed + i,
+            steps,
+            episode_return: ret,
+            normalized_score: score::normalized_score(task.name(), ret).unwrap_or(f64::NAN),
+            terminated: end == "terminated",
+            end,
+        });
+    }
+    let mean =
+        |f: fn(&Episode) -> f64| results.iter().map(f).sum::<f64>() / results.len().max(1) as f64;
+    if json {
+        let out = serde_json::json!({
+            "env": task.name(),
+            "policy_arch": model.config().arch.name(),
+            "episodes": results,
+            "return_mean": mean(|e| e.episode_return),
+            "normalized_mean": mean(|e| e.normalized_score),
+        });
+        return emit(&serde_json::to_string_pretty(&out)?);
+    }
+    let mut o = String::new();
+    for r in &results {
+        writeln!(
+            o,
+            "episode seed {:>3}: {:>4} steps ({}), return {:>9.2}, D4RL-normalised {:>6.2}",
+            r.seed, r.steps, r.end, r.episode_return, r.normalized_score
+        )?;
+    }
+    writeln!(
+        o,
+        "{} episodes of {}: mean return {:.2}, mean D4RL-normalised score {:.2}",
+        results.len(),
+        task.name(),
+        mean(|e| e.episode_return),
+        mean(|e| e.normalized_score)
+    )?;
+    emit(&o)
+}

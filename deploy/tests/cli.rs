@@ -1,0 +1,168 @@
+//! The `cedm` binary end to end: JSON outputs against golden files, and clear refusals.
+
+use std::process::Command;
+
+use cedm_tests::{golden_dir, read_arrays};
+
+fn cedm(args: &[&str]) -> (bool, String, String) {
+    let out = Command::new(env!("CARGO_BIN_EXE_cedm"))
+        .args(args)
+        .output()
+        .expect("cedm runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+fn g(name: &str) -> String {
+    golden_dir().join(name).display().to_string()
+}
+
+#[test]
+fn sim_json_reproduces_gymnasium_and_stops_at_termination() {
+    let f = g("sim_hopper_long.safetensors");
+    let (ok, out, err) = cedm(&[
+        "sim",
+        "--env",
+        "hopper",
+        "--init-state",
+        &f,
+        "--actions",
+        &f,
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    let golden = read_arrays(&std::fs::read(&f).expect("golden"));
+    let (obs, shape) = &golden["observations"];
+    let rows = v["observations"].as_array().expect("rows");
+    assert_eq!(rows.len(), shape[0], "T+1 observation rows");
+    assert_eq!(
+        v["rewards"].as_array().expect("rewards").len(),
+        shape[0] - 1
+    );
+    let term = v["terminated"].as_array().expect("terminated");
+    assert_eq!(term.last(), Some(&serde_json::Value::Bool(true)));
+    let flat: Vec<f32> = rows
+        .iter()
+        .flat_map(|r| {
+            r.as_array()
+                .expect("row")
+                .iter()
+                .map(|x| x.as_f64().expect("f") as f32)
+        })
+        .collect();
+    assert_eq!(flat.len(), obs.len());
+    let worst = flat
+        .iter()
+        .zip(obs)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(worst < 1e-6, "{worst}");
+    assert!(
+        v["x_velocity"]
+            .as_array()
+            .is_some_and(|x| x.len() == shape[0] - 1)
+    );
+}
+
+#[test]
+fn replay_json_matches_the_golden_actions() {
+    let (ok, out, err) = cedm(&[
+        "replay",
+        "--policy",
+        &g("cedt_hopper.f32.policy.safetensors"),
+        "--trajectory",
+        &g("cedt_hopper.trajectory.safetensors"),
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    let golden = read_arrays(&std::fs::read(g("cedt_hopper.golden.safetensors")).expect("golden"));
+    let expected = &golden["expected_recorded"].0;
+    let got: Vec<f32> = v["actions"]
+        .as_array()
+        .expect("actions")
+        .iter()
+        .flat_map(|r| {
+            r.as_array()
+                .expect("row")
+                .iter()
+                .map(|x| x.as_f64().expect("f") as f32)
+        })
+        .collect();
+    assert_eq!(got.len(), expected.len());
+    let worst = got
+        .iter()
+        .zip(expected)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    assert!(worst <= 1e-5, "{worst}");
+}
+
+#[test]
+fn bad_inputs_get_clear_errors_not_panics() {
+    let f = g("sim_hopper_long.safetensors");
+    for (args, needle) in [
+        (
+            vec!["sim", "--env", "ant", "--init-state", &f, "--actions", &f],
+            "unknown env",
+        ),
+        (
+            vec![
+                "sim",
+                "--env",
+                "walker2d",
+                "--init-state",
+                &f,
+                "--actions",
+                &f,
+            ],
+            "6 actuators",
+        ),
+        (
+            vec!["inspect", "/nonexistent/policy.safetensors"],
+            "No such file",
+        ),
+        (vec!["inspect", &f], "no __metadata__"),
+        (
+            vec![
+                "rollout",
+                "--policy",
+                &g("dt_halfcheetah.f32.policy.safetensors"),
+                "--env",
+                "hopper",
+            ],
+            "choose --env halfcheetah",
+        ),
+    ] {
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok, "{args:?} succeeded");
+        assert!(err.contains(needle), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+}
+
+#[test]
+fn rollout_runs_a_policy_closed_loop_and_reports_d4rl_scores() {
+    let (ok, out, err) = cedm(&[
+        "rollout",
+        "--policy",
+        &g("dt_hopper.f16.policy.safetensors"),
+        "--episodes",
+        "2",
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    let eps = v["episodes"].as_array().expect("episodes");
+    assert_eq!(eps.len(), 2);
+    for e in eps {
+        let ret = e["episode_return"].as_f64().expect("return");
+        let norm = e["normalized_score"].as_f64().expect("score");
+        assert!((norm - 100.0 * (ret + 20.272305) / (3234.3 + 20.272305)).abs() < 1e-9);
+        assert!(e["steps"].as_u64().expect("steps") >= 1);
+    }
+}
