@@ -8,7 +8,7 @@ GOLDEN := target/golden
 GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "cedt --env walker2d" \
                 "cedt --env hopper --hist-mode normalized"
 
-.PHONY: help setup build golden nostd test test-rust test-py run bench lint fmt clean
+.PHONY: help setup build golden nostd test test-rust test-py run bench bench-sim lint fmt clean
 
 help:
 	@echo "make run    - set up, build, and run the bundled policy"
@@ -48,8 +48,11 @@ run: build
 	target/release/cedm inspect zoo/dt-hopper-demo.f16.safetensors
 	target/release/cedm replay --policy zoo/dt-hopper-demo.f16.safetensors --trajectory zoo/hopper-demo.trajectory.safetensors
 
-bench: setup
-	$(CARGO) bench -p cedm-bench
+bench: golden
+	$(CARGO) bench -p cedm-bench --bench bench_main
+
+bench-sim: build
+	$(PY) bench/sim_vs_gym.py
 
 lint:
 	$(CARGO) fmt --all --check

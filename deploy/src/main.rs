@@ -61,6 +61,15 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Time environment steps (for the Gymnasium comparison in bench/sim_vs_gym.py).
+    BenchSim {
+        #[arg(long)]
+        env: String,
+        #[arg(long, default_value_t = 20_000)]
+        steps: usize,
+        #[arg(long)]
+        json: bool,
+    },
     /// Run a policy over a recorded episode and print the actions it predicts at every step.
     Replay {
         #[arg(long)]
@@ -108,6 +117,7 @@ fn run(cli: Cli) -> Result<()> {
             actions,
             json,
         } => sim::sim_cmd(&env, &init_state, &actions, json),
+        Cmd::BenchSim { env, steps, json } => sim::bench_sim(&env, steps, json),
         Cmd::Rollout {
             policy,
             env,

@@ -170,3 +170,41 @@ pub fn rollout_cmd(model: &Model, env: &str, episodes: usize, seed: u64, json: b
     )?;
     emit(&o)
 }
+
+/// The action the step benchmarks apply at step `t`: smooth, saturating now and then, the same
+/// sequence in Rust and in bench/sim_vs_gym.py.
+pub fn bench_action(t: usize, i: usize) -> f64 {
+    1.2 * (0.05 * t as f64 + 0.7 * i as f64).sin()
+}
+
+pub fn bench_sim(env: &str, steps: usize, json: bool) -> Result<()> {
+    let task = Task::from_name(env)?;
+    let mut e = Locomotion::new(task)?;
+    let a = e.spec().act_dim;
+    let mut act = vec![0.0f64; a];
+    let (mut resets, mut seed) = (0usize, 0u64);
+    e.reset(seed);
+    let start = std::time::Instant::now();
+    for t in 0..steps {
+        act.iter_mut()
+            .enumerate()
+            .for_each(|(i, v)| *v = bench_action(t, i));
+        let s = e.step(&act)?;
+        if s.terminated || s.truncated {
+            seed += 1;
+            resets += 1;
+            e.reset(seed);
+        }
+    }
+    let secs = start.elapsed().as_secs_f64();
+    let out = serde_json::json!({"env": task.name(), "steps": steps, "resets": resets, "seconds": secs,
+                                 "steps_per_s": steps as f64 / secs});
+    if json {
+        return emit(&out.to_string());
+    }
+    emit(&format!(
+        "{}: {steps} steps in {secs:.3} s = {:.0} steps/s ({resets} resets)",
+        task.name(),
+        steps as f64 / secs
+    ))
+}
