@@ -46,7 +46,8 @@ test: setup golden test-rust nostd test-py
 
 run: build
 	target/release/cedm inspect zoo/dt-hopper-demo.f16.safetensors
-	target/release/cedm replay --policy zoo/dt-hopper-demo.f16.safetensors --trajectory zoo/hopper-demo.trajectory.safetensors
+	target/release/cedm replay --policy zoo/dt-hopper-demo.f16.safetensors --trajectory zoo/hopper-demo.trajectory.safetensors | tail -5
+	target/release/cedm rollout --policy zoo/dt-hopper-demo.f16.safetensors --episodes 3
 
 bench: golden
 	$(CARGO) bench -p cedm-bench --bench bench_main
