@@ -6,7 +6,8 @@ CARGO ?= cargo
 GOLDEN := target/golden
 # golden kinds: arch env [options]
 GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "cedt --env walker2d" \
-                "cedt --env hopper --hist-mode normalized"
+                "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
+                "dmamba --env hopper" "cedmamba --env halfcheetah"
 
 .PHONY: help setup build golden nostd test test-rust test-py run bench bench-sim lint fmt clean
 

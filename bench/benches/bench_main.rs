@@ -3,7 +3,7 @@
 
 use std::hint::black_box;
 
-use cedm_models::Model;
+use cedm_models::{Model, StepMode};
 use cedm_runtime::SequenceModel;
 use cedm_sim::{Env, Locomotion, Task};
 use cedm_tests::golden_bytes;
@@ -11,23 +11,35 @@ use criterion::{Criterion, criterion_group, criterion_main};
 
 fn policy_step(c: &mut Criterion) {
     let mut g = c.benchmark_group("policy_step");
-    for (stem, dtype) in [
-        ("dt_hopper", "f32"),
-        ("cedt_hopper", "f32"),
-        ("dt_halfcheetah", "f16"),
-    ] {
+    let cases = [
+        ("dt_hopper", "f32", StepMode::Window),
+        ("cedt_hopper", "f32", StepMode::Window),
+        ("dt_halfcheetah", "f16", StepMode::Window),
+        ("dc_hopper", "f32", StepMode::Window),
+        ("dc_hopper", "f32", StepMode::Stream),
+        ("cedc_walker2d", "f32", StepMode::Window),
+        ("cedc_walker2d", "f32", StepMode::Stream),
+        ("dmamba_hopper", "f32", StepMode::Window),
+        ("cedmamba_halfcheetah", "f32", StepMode::Window),
+    ];
+    for (stem, dtype, mode) in cases {
         let model = Model::from_bytes(&golden_bytes(&format!("{stem}.{dtype}.policy.safetensors")))
             .expect("policy");
         let s = model.spec().state_dim;
-        let mut policy = model.policy();
+        let mut policy = model.policy_with(mode);
         let obs: Vec<f32> = (0..s).map(|i| (i as f32 * 0.3).sin()).collect();
         // fill the window so every step runs the full K = 20 steps
         for _ in 0..25 {
             policy.step(&obs, 1.0).expect("step");
         }
-        g.bench_function(format!("{stem}/cpu_f32_from_{dtype}"), |b| {
+        let mode_name = if mode == StepMode::Window {
+            "window"
+        } else {
+            "stream"
+        };
+        g.bench_function(format!("{stem}/{mode_name}/cpu_f32_from_{dtype}"), |b| {
             b.iter(|| {
-                if policy.t() >= 290 {
+                if policy.t() >= 250 {
                     policy.reset();
                     for _ in 0..25 {
                         policy.step(&obs, 1.0).expect("step");

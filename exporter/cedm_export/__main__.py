@@ -11,7 +11,7 @@ def main(argv=None):
     sub = p.add_subparsers(dest="cmd", required=True)
 
     e = sub.add_parser("export", help="a reference checkpoint + its dataset -> one policy .safetensors")
-    e.add_argument("--arch", required=True, choices=["dt", "cedt"])
+    e.add_argument("--arch", required=True, choices=["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"])
     e.add_argument("--checkpoint", required=True, help="torch state_dict (plain, or under state_dict/model_state)")
     e.add_argument("--dataset", required=True, help="the training dataset (.safetensors, D4RL keys)")
     e.add_argument("--env", required=True, choices=sorted(ENVS))
@@ -24,12 +24,12 @@ def main(argv=None):
     e.add_argument("--target", default="best", help="'best' (highest-return episode) or an episode index")
     e.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
     e.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"])
-    e.add_argument("--n-head", type=int, default=1, help="attention heads (not recoverable from shapes)")
+    e.add_argument("--n-head", type=int, default=1, help="DT attention heads (not recoverable from shapes)")
     e.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"])
     e.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
     g = sub.add_parser("golden", help="random-weight reference model + expected actions for parity tests")
-    g.add_argument("--arch", required=True, choices=["dt", "cedt"])
+    g.add_argument("--arch", required=True, choices=["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"])
     g.add_argument("--env", default="hopper", choices=sorted(ENVS))
     g.add_argument("--out-dir", required=True)
     g.add_argument("--steps", type=int, default=240)

@@ -15,7 +15,7 @@ from .data import episodes, load_dataset
 from .dt import BUFFER_SUFFIXES, expected_keys
 from .envs import env_info
 
-ARCHS = ("dt", "cedt")
+ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
 
 
@@ -45,43 +45,90 @@ def shape_of(sd, name, path):
     return tuple(sd[name].shape)
 
 
-def dt_dims(sd, path):
-    """Dims of a DT/CEDT state_dict, read from tensor shapes, then every tensor checked."""
+FAMILY = {"dt": "dt", "cedt": "dt", "dc": "dc", "cedc": "dc", "dmamba": "dmamba", "cedmamba": "dmamba"}
+HISTOGRAM_ARCHS = ("cedt", "cedc", "cedmamba")
+
+
+def embed_shapes(h, s, a, c, t_ep):
+    return {
+        "embed_timestep.weight": (t_ep, h), "embed_return.weight": (h, c), "embed_return.bias": (h,),
+        "embed_state.weight": (h, s), "embed_state.bias": (h,), "embed_action.weight": (h, a),
+        "embed_action.bias": (h,), "embed_ln.weight": (h,), "embed_ln.bias": (h,),
+        "predict_action.0.weight": (a, h), "predict_action.0.bias": (a,),
+        "transformer.ln_f.weight": (h,), "transformer.ln_f.bias": (h,),
+    }
+
+
+def family_shapes(family, sd, path):
+    """Dims read from tensor shapes, and the shape every tensor of that family must have."""
     h, s = shape_of(sd, "embed_state.weight", path)
     _, a = shape_of(sd, "embed_action.weight", path)
     _, c = shape_of(sd, "embed_return.weight", path)
     t_ep, _ = shape_of(sd, "embed_timestep.weight", path)
+    first = {"dt": "ln_1.weight", "dc": "ln_1.weight", "dmamba": "norm_mamba.weight"}[family]
     n_layer = 0
-    while f"transformer.h.{n_layer}.ln_1.weight" in sd:
+    while f"transformer.h.{n_layer}.{first}" in sd:
         n_layer += 1
     if n_layer == 0:
-        fail(f"checkpoint {path} has no transformer.h.0.* blocks")
-    _, inner = shape_of(sd, "transformer.h.0.mlp.c_fc.weight", path)
-    dims = dict(hidden_size=h, state_dim=s, act_dim=a, cond_dim=c, max_ep_len=t_ep, n_layer=n_layer, n_inner=inner)
-    want = {
-        "transformer.wte.weight": (1, h), "transformer.ln_f.weight": (h,), "transformer.ln_f.bias": (h,),
-        "embed_timestep.weight": (t_ep, h), "embed_return.weight": (h, c), "embed_return.bias": (h,),
-        "embed_state.weight": (h, s), "embed_state.bias": (h,), "embed_action.weight": (h, a),
-        "embed_action.bias": (h,), "embed_ln.weight": (h,), "embed_ln.bias": (h,),
-        "predict_state.weight": (s, h), "predict_state.bias": (s,), "predict_action.0.weight": (a, h),
-        "predict_action.0.bias": (a,), "predict_return.weight": (1, h), "predict_return.bias": (1,),
-    }
-    for i in range(n_layer):
-        p = f"transformer.h.{i}."
-        want.update({
-            p + "ln_1.weight": (h,), p + "ln_1.bias": (h,), p + "attn.c_attn.weight": (h, 3 * h),
-            p + "attn.c_attn.bias": (3 * h,), p + "attn.c_proj.weight": (h, h), p + "attn.c_proj.bias": (h,),
-            p + "ln_2.weight": (h,), p + "ln_2.bias": (h,), p + "mlp.c_fc.weight": (h, inner),
-            p + "mlp.c_fc.bias": (inner,), p + "mlp.c_proj.weight": (inner, h), p + "mlp.c_proj.bias": (h,),
-        })
-    assert set(want) == set(expected_keys(n_layer))
+        fail(f"checkpoint {path} has no transformer.h.0.{first}: not a {family.upper()} checkpoint in the reference layout")
+    dims = dict(hidden_size=h, state_dim=s, act_dim=a, cond_dim=c, max_ep_len=t_ep, n_layer=n_layer)
+    want = embed_shapes(h, s, a, c, t_ep)
+    if family == "dt":
+        _, inner = shape_of(sd, "transformer.h.0.mlp.c_fc.weight", path)
+        dims["n_inner"] = inner
+        want.update({"transformer.wte.weight": (1, h), "predict_state.weight": (s, h), "predict_state.bias": (s,),
+                     "predict_return.weight": (1, h), "predict_return.bias": (1,)})
+        for i in range(n_layer):
+            p = f"transformer.h.{i}."
+            want.update({
+                p + "ln_1.weight": (h,), p + "ln_1.bias": (h,), p + "attn.c_attn.weight": (h, 3 * h),
+                p + "attn.c_attn.bias": (3 * h,), p + "attn.c_proj.weight": (h, h), p + "attn.c_proj.bias": (h,),
+                p + "ln_2.weight": (h,), p + "ln_2.bias": (h,), p + "mlp.c_fc.weight": (h, inner),
+                p + "mlp.c_fc.bias": (inner,), p + "mlp.c_proj.weight": (inner, h), p + "mlp.c_proj.bias": (h,),
+            })
+        assert set(want) == set(expected_keys(n_layer))
+    elif family == "dc":
+        _, _, w = shape_of(sd, "transformer.h.0.conv.rtg_conv1d.weight", path)
+        if "transformer.h.0.conv.act_conv1d.weight" not in sd:
+            fail(f"checkpoint {path} has no act_conv1d: remove_act_embs checkpoints (2 tokens per step) are not supported")
+        dims.update(n_inner=4 * h, conv_window=w)
+        for i in range(n_layer):
+            p = f"transformer.h.{i}."
+            want.update({p + "ln_1.weight": (h,), p + "ln_1.bias": (h,), p + "ln_2.weight": (h,), p + "ln_2.bias": (h,),
+                         p + "mlp.0.weight": (4 * h, h), p + "mlp.0.bias": (4 * h,), p + "mlp.2.weight": (h, 4 * h),
+                         p + "mlp.2.bias": (h,)})
+            for m in ("rtg", "obs", "act"):
+                want.update({p + f"conv.{m}_conv1d.weight": (h, 1, w), p + f"conv.{m}_conv1d.bias": (h,)})
+    else:
+        e, n = shape_of(sd, "transformer.h.0.mamba.A_log", path)
+        _, _, d_conv = shape_of(sd, "transformer.h.0.mamba.conv1d.weight", path)
+        rn, _ = shape_of(sd, "transformer.h.0.mamba.x_proj.weight", path)
+        r = rn - 2 * n
+        _, inner = shape_of(sd, "transformer.h.0.mlp_channels.0.weight", path)[::-1]
+        dims.update(n_inner=inner, d_inner=e, d_state=n, d_conv=d_conv, dt_rank=r)
+        for i in range(n_layer):
+            p = f"transformer.h.{i}."
+            want.update({
+                p + "norm_mamba.weight": (h,), p + "norm_mamba.bias": (h,), p + "mamba.A_log": (e, n),
+                p + "mamba.D": (e,), p + "mamba.in_proj.weight": (2 * e, h), p + "mamba.conv1d.weight": (e, 1, d_conv),
+                p + "mamba.conv1d.bias": (e,), p + "mamba.x_proj.weight": (r + 2 * n, e),
+                p + "mamba.dt_proj.weight": (e, r), p + "mamba.dt_proj.bias": (e,), p + "mamba.out_proj.weight": (h, e),
+                p + "ln_2.weight": (h,), p + "ln_2.bias": (h,), p + "mlp_channels.0.weight": (inner, h),
+                p + "mlp_channels.0.bias": (inner,), p + "mlp_channels.2.weight": (h, inner), p + "mlp_channels.2.bias": (h,),
+            })
+    return dims, want
+
+
+def checked_dims(family, sd, path):
+    dims, want = family_shapes(family, sd, path)
+    h = dims["hidden_size"]
     for k, shp in want.items():
         got = shape_of(sd, k, path)
         if got != shp:
             fail(f"checkpoint {path}: tensor '{k}' has shape {list(got)}, expected {list(shp)} for hidden size {h}")
     extra = sorted(set(sd) - set(want))
     if extra:
-        fail(f"checkpoint {path} has tensors a DT/CEDT does not: {', '.join(extra[:5])}; "
+        fail(f"checkpoint {path} has tensors a {family.upper()} does not: {', '.join(extra[:5])}; "
              "HF transformers' DecisionTransformerModel uses other names (encoder.*, wpe) and is not this layout")
     for k, v in sd.items():
         if not torch.isfinite(v.float()).all():
@@ -118,7 +165,10 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
     if out.exists() and not overwrite:
         fail(f"{out} exists; pass --force to overwrite it or choose another --out")
     sd = state_dict if state_dict is not None else load_checkpoint(checkpoint)
-    dims = dt_dims(sd, checkpoint)
+    family = FAMILY[arch]
+    dims = checked_dims(family, sd, checkpoint)
+    if family != "dt":
+        n_head, activation = 1, "gelu"  # DC and DMamba hard-code exact GELU and have no heads
     if dims["hidden_size"] % n_head:
         fail(f"hidden size {dims['hidden_size']} is not divisible by --n-head {n_head}")
     if (dims["state_dim"], dims["act_dim"]) != (info["state_dim"], info["act_dim"]):
@@ -134,15 +184,17 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
         arch=arch, state_dim=dims["state_dim"], act_dim=dims["act_dim"], hidden_size=dims["hidden_size"],
         n_layer=dims["n_layer"], n_head=n_head, n_inner=dims["n_inner"], context_len=context_len,
         max_ep_len=dims["max_ep_len"], activation=activation, env=env,
+        **{k: dims[k] for k in ("conv_window", "d_inner", "d_state", "d_conv", "dt_rank") if k in dims},
         provenance=dict(dataset=str(dataset), checkpoint=str(checkpoint), exporter_commit=git_commit()),
     )
     tensors = {k: v.detach().to(DTYPES[dtype]).contiguous() for k, v in sd.items()}
     tensors["cedm.state_mean"] = torch.from_numpy(mean.astype(np.float32))
     tensors["cedm.state_std"] = torch.from_numpy(std.astype(np.float32))
 
-    if arch == "dt":
+    if arch not in HISTOGRAM_ARCHS:
         if dims["cond_dim"] != 1:
-            fail(f"embed_return takes {dims['cond_dim']} inputs: this is a histogram-conditioned checkpoint, use --arch cedt")
+            fail(f"embed_return takes {dims['cond_dim']} inputs: this is a histogram-conditioned checkpoint, "
+                 f"use --arch ce{arch}")
         config.update(conditioning="return_to_go",
                       target_return=float(target_return if target_return is not None else info["target_return"]),
                       return_scale=float(return_scale if return_scale is not None else info["return_scale"]))

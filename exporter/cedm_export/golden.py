@@ -19,22 +19,40 @@ def randomise(model, seed):
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for name, p in model.named_parameters():
-            if p.dim() == 1 and ("ln" in name.split(".")[-2] or name.split(".")[-2] == "embed_ln"):
+            owner = name.split(".")[-2] if "." in name else ""
+            if name.endswith("A_log"):
+                p.copy_(torch.log(torch.rand(p.shape, generator=g) * 4 + 0.5))
+            elif name.endswith("mamba.D"):
+                p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=g))
+            elif name.endswith("dt_proj.bias"):
+                p.copy_(torch.log(torch.expm1(torch.rand(p.shape, generator=g) * 0.09 + 0.01)))  # softplus^-1 of U(.01,.1)
+            elif p.dim() == 3:  # depthwise conv (C, 1, W)
+                p.copy_(torch.randn(p.shape, generator=g) / math.sqrt(p.shape[-1]))
+            elif p.dim() == 1 and ("ln" in owner or owner in ("embed_ln", "norm_mamba")):
                 p.copy_((1.0 if name.endswith("weight") else 0.0) + 0.1 * torch.randn(p.shape, generator=g))
             elif p.dim() == 1:
                 p.copy_(0.1 * torch.randn(p.shape, generator=g))
             else:
-                fan_in = p.shape[0] if ".h." in name or name == "transformer.wte.weight" else p.shape[-1]
+                conv1d_hf = ".attn." in name or ".mlp.c_" in name or name == "transformer.wte.weight"
+                fan_in = p.shape[0] if conv1d_hf else p.shape[-1]
                 if name == "embed_timestep.weight":
                     fan_in = 1
                 p.copy_(torch.randn(p.shape, generator=g) / math.sqrt(fan_in))
 
 
 def build_model(arch, env, hidden, layers, heads, context_len, activation, n_bins):
+    from .dc import DecisionConvFormer
+    from .dmamba import DecisionMamba
+
     info = env_info(env)
-    cond_dim = 1 if arch == "dt" else n_bins
-    return DecisionTransformer(info["state_dim"], info["act_dim"], hidden, layers, heads, 4 * hidden, activation,
-                               context_len, 1000, cond_dim)
+    s, a = info["state_dim"], info["act_dim"]
+    cond_dim = n_bins if arch.startswith("ce") else 1
+    family = arch[2:] if arch.startswith("ce") else arch
+    if family == "dt":
+        return DecisionTransformer(s, a, hidden, layers, heads, 4 * hidden, activation, context_len, 1000, cond_dim)
+    if family == "dc":
+        return DecisionConvFormer(s, a, hidden, layers, 6, context_len, 1000, cond_dim)
+    return DecisionMamba(s, a, hidden, layers, context_len, 1000, cond_dim)
 
 
 def rollout(model, obs, act, rew, mean, std, cond_rows, target, scale, feed):
@@ -75,7 +93,7 @@ def make_golden(arch, env, out_dir, steps=240, seed=0, hidden=128, layers=3, hea
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    stem = f"{arch}_{env}" + (f"_{hist_mode}" if arch != "dt" and hist_mode != "cdt" else "")
+    stem = f"{arch}_{env}" + (f"_{hist_mode}" if arch.startswith("ce") and hist_mode != "cdt" else "")
     data = synthetic_dataset(env, seed, ep_len=max(steps + 20, 300))
     ds_path = out_dir / f"{stem}.dataset.safetensors"
     save_dataset(ds_path, data["observations"], data["actions"], data["rewards"], data["terminals"],

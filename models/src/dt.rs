@@ -23,7 +23,7 @@ use crate::format::{Activation, LoadError, PolicyFile};
 use crate::kernels::{
     activate, add_assign, layer_norm, layer_norm_to, linear, linear_ref, linear_row, softmax,
 };
-use crate::nn::{LayerNorm, Linear, Vb};
+use crate::nn::{LayerNorm, Linear, TokenEmbedding, Vb};
 
 /// Dimensions of a DT/CEDT.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -56,11 +56,7 @@ struct Block {
 pub struct Dt {
     common: Common,
     cfg: DtConfig,
-    embed_timestep: Vec<f32>, // (T_ep, C)
-    embed_return: Linear,
-    embed_state: Linear,
-    embed_action: Linear,
-    embed_ln: LayerNorm,
+    embed: TokenEmbedding,
     blocks: Vec<Block>,
     ln_f: LayerNorm,
     predict_action: Linear, // (C, A)
@@ -121,11 +117,7 @@ impl Dt {
         }
         let pa = vb.pp("predict_action");
         Ok(Dt {
-            embed_timestep: vb.get("embed_timestep.weight", &[cfg.max_ep_len, h])?,
-            embed_return: vb.linear("embed_return", cfg.cond_dim, h)?,
-            embed_state: vb.linear("embed_state", s, h)?,
-            embed_action: vb.linear("embed_action", a, h)?,
-            embed_ln: vb.layer_norm("embed_ln", h)?,
+            embed: TokenEmbedding::load(&vb, h, cfg.cond_dim, s, a, cfg.max_ep_len)?,
             ln_f: tf.layer_norm("ln_f", h)?,
             predict_action: pa.vb().linear("0", h, a)?,
             blocks,
@@ -155,16 +147,6 @@ impl Dt {
         }
     }
 
-    /// The three token inputs of a step, with the linear layer that embeds each.
-    fn token_inputs<'s>(&'s self, slot: &'s Slot) -> [(&'s [f32], &'s Linear); 3] {
-        let c = &self.cfg;
-        [
-            (&slot.cond[..c.cond_dim], &self.embed_return),
-            (&slot.state[..c.state_dim], &self.embed_state),
-            (&slot.action[..c.act_dim], &self.embed_action),
-        ]
-    }
-
     /// The action `(A)` for the newest step of `ctx`.
     ///
     /// # Shapes
@@ -177,18 +159,15 @@ impl Dt {
         debug_assert!(n >= 1);
         let t = 3 * n - 1;
         for (i, slot) in ctx.steps().enumerate() {
-            let ts = slot.timestep as usize;
-            let te = &self.embed_timestep[ts * h..(ts + 1) * h];
-            for (j, (inp, lin)) in self.token_inputs(slot).into_iter().enumerate() {
-                let row = 3 * i + j;
+            for kind in 0..3 {
+                let row = 3 * i + kind;
                 if row < t {
-                    let xr = &mut s.x[row * h..(row + 1) * h];
-                    linear_row(inp, lin, xr); // (C)
-                    add_assign(xr, te);
+                    self.embed
+                        .embed(slot, kind, &mut s.x[row * h..(row + 1) * h]); // (C)
                 }
             }
         }
-        layer_norm(&mut s.x, t, &self.embed_ln); // (T, C)
+        layer_norm(&mut s.x, t, &self.embed.ln); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
             // the last block only needs the newest state token's row past its keys and values
@@ -253,18 +232,13 @@ impl Dt {
         let mut x = vec![0.0f32; t * h];
         let mut mask = vec![0.0f32; t];
         for (i, (slot, real)) in slots.iter().enumerate() {
-            let ts = slot.timestep as usize;
-            for (j, (inp, lin)) in self.token_inputs(slot).into_iter().enumerate() {
-                let row = 3 * i + j;
-                linear_ref(inp, 1, lin, &mut x[row * h..(row + 1) * h]);
-                add_assign(
-                    &mut x[row * h..(row + 1) * h],
-                    &self.embed_timestep[ts * h..(ts + 1) * h],
-                );
+            for kind in 0..3 {
+                let row = 3 * i + kind;
+                self.embed.embed(slot, kind, &mut x[row * h..(row + 1) * h]);
                 mask[row] = if *real { 1.0 } else { 0.0 };
             }
         }
-        layer_norm(&mut x, t, &self.embed_ln);
+        layer_norm(&mut x, t, &self.embed.ln);
         let (nh, d) = (c.n_head, h / c.n_head);
         let scale = libm::sqrt(d as f64) as f32;
         for blk in &self.blocks {

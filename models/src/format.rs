@@ -28,6 +28,14 @@ pub enum Arch {
     Dt,
     /// DT conditioned on distribution-to-go histograms (frt03/generalized_dt layout).
     Cedt,
+    /// Decision ConvFormer (beanie00/Decision-ConvFormer).
+    Dc,
+    /// DC conditioned on histograms.
+    Cedc,
+    /// Decision Mamba (Toshihiro-Ota/decision-mamba, 'dmamba').
+    Dmamba,
+    /// DMamba conditioned on histograms.
+    Cedmamba,
 }
 
 impl Arch {
@@ -35,12 +43,16 @@ impl Arch {
         match self {
             Arch::Dt => "dt",
             Arch::Cedt => "cedt",
+            Arch::Dc => "dc",
+            Arch::Cedc => "cedc",
+            Arch::Dmamba => "dmamba",
+            Arch::Cedmamba => "cedmamba",
         }
     }
 
     /// Whether the conditioning token is a histogram row.
     pub fn is_histogram(self) -> bool {
-        matches!(self, Arch::Cedt)
+        matches!(self, Arch::Cedt | Arch::Cedc | Arch::Cedmamba)
     }
 }
 
@@ -110,6 +122,18 @@ pub struct PolicyConfig {
     pub target_episode: Option<usize>,
     #[serde(default)]
     pub target_len: Option<usize>,
+    /// DC: the convolution window `W`.
+    #[serde(default)]
+    pub conv_window: Option<usize>,
+    /// DMamba: `E = expand * C`, `N`, the conv width and `R`.
+    #[serde(default)]
+    pub d_inner: Option<usize>,
+    #[serde(default)]
+    pub d_state: Option<usize>,
+    #[serde(default)]
+    pub d_conv: Option<usize>,
+    #[serde(default)]
+    pub dt_rank: Option<usize>,
     #[serde(default)]
     pub provenance: Provenance,
 }
@@ -284,6 +308,20 @@ impl<'a> PolicyFile<'a> {
                     cedm_runtime::K_MAX
                 ),
             ));
+        }
+        let need = |field: &'static str, v: Option<usize>| match v {
+            Some(n) if n > 0 => Ok(()),
+            _ => Err(cfg_err(field, "missing or zero for this architecture")),
+        };
+        match c.arch {
+            Arch::Dc | Arch::Cedc => need("conv_window", c.conv_window)?,
+            Arch::Dmamba | Arch::Cedmamba => {
+                need("d_inner", c.d_inner)?;
+                need("d_state", c.d_state)?;
+                need("d_conv", c.d_conv)?;
+                need("dt_rank", c.dt_rank)?;
+            }
+            Arch::Dt | Arch::Cedt => {}
         }
         let want_hist = c.arch.is_histogram();
         let is_hist = c.conditioning == ConditioningKind::Histogram;

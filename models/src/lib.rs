@@ -11,6 +11,8 @@
 
 extern crate alloc;
 
+pub mod dc;
+pub mod dmamba;
 pub mod dt;
 pub mod format;
 pub mod kernels;
@@ -62,17 +64,33 @@ impl Common {
     }
 }
 
+/// How a step is computed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StepMode {
+    /// The whole K-step window every step, as the references do.
+    Window,
+    /// Only what is new since the last step, where that is exact (DC); other architectures
+    /// fall back to [`StepMode::Window`].
+    Stream,
+}
+
 /// A loaded policy of any architecture. Immutable and `Sync`: one model serves many episodes.
 #[derive(Debug)]
 pub enum Model {
     /// DT and CEDT (they differ only in the width of the conditioning token).
     Dt(dt::Dt),
+    /// DC and CEDC.
+    Dc(dc::Dc),
+    /// DMamba and CEDMamba.
+    Dmamba(dmamba::Dmamba),
 }
 
 /// Per-episode scratch of a [`Model`].
 #[derive(Debug)]
 pub enum Scratch {
     Dt(dt::DtScratch),
+    Dc(dc::DcScratch),
+    Dmamba(dmamba::DmambaScratch),
 }
 
 impl Model {
@@ -82,6 +100,8 @@ impl Model {
         let common = file.common()?;
         match common.config.arch {
             Arch::Dt | Arch::Cedt => Ok(Model::Dt(dt::Dt::new(common, &file)?)),
+            Arch::Dc | Arch::Cedc => Ok(Model::Dc(dc::Dc::new(common, &file)?)),
+            Arch::Dmamba | Arch::Cedmamba => Ok(Model::Dmamba(dmamba::Dmamba::new(common, &file)?)),
         }
     }
 
@@ -99,6 +119,8 @@ impl Model {
     pub fn common(&self) -> &Common {
         match self {
             Model::Dt(m) => m.common(),
+            Model::Dc(m) => m.common(),
+            Model::Dmamba(m) => m.common(),
         }
     }
 
@@ -106,10 +128,17 @@ impl Model {
         &self.common().config
     }
 
-    /// Scratch buffers for one episode, sized from the config.
+    /// Scratch buffers for one episode, sized from the config, for the fastest exact step.
     pub fn scratch(&self) -> Scratch {
+        self.scratch_with(StepMode::Stream)
+    }
+
+    /// Scratch for a chosen step mode.
+    pub fn scratch_with(&self, mode: StepMode) -> Scratch {
         match self {
             Model::Dt(m) => Scratch::Dt(m.scratch()),
+            Model::Dc(m) => Scratch::Dc(m.scratch(mode)),
+            Model::Dmamba(m) => Scratch::Dmamba(m.scratch()),
         }
     }
 
@@ -118,11 +147,24 @@ impl Model {
         Policy::new(self, self.scratch())
     }
 
+    /// A fresh episode with a chosen step mode.
+    pub fn policy_with(&self, mode: StepMode) -> Policy<'_, Model> {
+        Policy::new(self, self.scratch_with(mode))
+    }
+
     /// The full-window forward with the plain reference kernels: the oracle the fast step is
     /// tested against. Allocates.
     pub fn predict_reference(&self, ctx: &Context, action: &mut [f32]) {
         match self {
             Model::Dt(m) => m.forward_reference(ctx, action),
+            Model::Dc(m) => {
+                let mut s = m.scratch(StepMode::Window);
+                m.forward_window(ctx, &mut s, action)
+            }
+            Model::Dmamba(m) => {
+                let mut s = m.scratch();
+                m.forward(ctx, &mut s, action)
+            }
         }
     }
 }
@@ -149,6 +191,10 @@ impl SequenceModel for Model {
     fn predict(&self, ctx: &Context, scratch: &mut Scratch, action: &mut [f32]) {
         match (self, scratch) {
             (Model::Dt(m), Scratch::Dt(s)) => m.forward(ctx, s, action),
+            (Model::Dc(m), Scratch::Dc(s)) => m.forward(ctx, s, action),
+            (Model::Dmamba(m), Scratch::Dmamba(s)) => m.forward(ctx, s, action),
+            // scratch comes from Model::scratch of the same model; a mismatch is a caller bug
+            _ => action.fill(f32::NAN),
         }
     }
 }

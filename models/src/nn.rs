@@ -124,3 +124,106 @@ pub struct LayerNorm {
     pub b: Vec<f32>,
     pub eps: f32,
 }
+
+/// Depthwise 1-D convolution over the token axis (`nn.Conv1d(C, C, W, groups=C)`): weight
+/// stored `[C, 1, W]`, kept here as `[W, C]` so the channel loop is contiguous.
+#[derive(Debug, Clone)]
+pub struct DepthwiseConv {
+    pub w: Vec<f32>, // (W, C)
+    pub b: Vec<f32>, // (C)
+    pub width: usize,
+}
+
+impl<'f, 'a> Vb<'f, 'a> {
+    pub fn depthwise_conv(
+        &self,
+        name: &str,
+        c: usize,
+        width: usize,
+    ) -> Result<DepthwiseConv, LoadError> {
+        let s = self.pp(name);
+        let v = s.vb();
+        let w = v.get("weight", &[c, 1, width])?;
+        let mut wt = alloc::vec![0.0f32; width * c];
+        for ch in 0..c {
+            for k in 0..width {
+                wt[k * c + ch] = w[ch * width + k];
+            }
+        }
+        Ok(DepthwiseConv {
+            w: wt,
+            b: v.get("bias", &[c])?,
+            width,
+        })
+    }
+}
+
+/// The per-step token embeddings every architecture shares: `Linear(x) + E_time[t]` for the
+/// conditioning, state and action of a step, then one LayerNorm over all tokens.
+#[derive(Debug, Clone)]
+pub struct TokenEmbedding {
+    pub timestep: Vec<f32>, // (T_ep, C)
+    pub ret: Linear,        // (B or 1, C)
+    pub state: Linear,      // (S, C)
+    pub action: Linear,     // (A, C)
+    pub ln: LayerNorm,
+    pub hidden: usize,
+}
+
+impl TokenEmbedding {
+    pub fn load(
+        vb: &Vb<'_, '_>,
+        c: usize,
+        cond: usize,
+        s: usize,
+        a: usize,
+        t_ep: usize,
+    ) -> Result<Self, LoadError> {
+        Ok(TokenEmbedding {
+            timestep: vb.get("embed_timestep.weight", &[t_ep, c])?,
+            ret: vb.linear("embed_return", cond, c)?,
+            state: vb.linear("embed_state", s, c)?,
+            action: vb.linear("embed_action", a, c)?,
+            ln: vb.layer_norm("embed_ln", c)?,
+            hidden: c,
+        })
+    }
+
+    /// Token `kind` (0 conditioning, 1 state, 2 action) of `slot`, before the LayerNorm.
+    pub fn embed(&self, slot: &cedm_runtime::Slot, kind: usize, out: &mut [f32]) {
+        let h = self.hidden;
+        let (x, lin): (&[f32], &Linear) = match kind {
+            0 => (&slot.cond[..self.ret.n_in], &self.ret),
+            1 => (&slot.state[..self.state.n_in], &self.state),
+            _ => (&slot.action[..self.action.n_in], &self.action),
+        };
+        crate::kernels::linear_row(x, lin, &mut out[..h]);
+        let ts = slot.timestep as usize;
+        crate::kernels::add_assign(&mut out[..h], &self.timestep[ts * h..(ts + 1) * h]);
+    }
+}
+
+impl<'f, 'a> Vb<'f, 'a> {
+    /// `nn.Linear(n_in, n_out, bias=False)`; the bias is kept as zeros so one kernel serves.
+    pub fn linear_no_bias(
+        &self,
+        name: &str,
+        n_in: usize,
+        n_out: usize,
+    ) -> Result<Linear, LoadError> {
+        let s = self.pp(name);
+        let w = s.vb().get("weight", &[n_out, n_in])?;
+        let mut wt = alloc::vec![0.0f32; n_in * n_out];
+        for o in 0..n_out {
+            for i in 0..n_in {
+                wt[i * n_out + o] = w[o * n_in + i];
+            }
+        }
+        Ok(Linear {
+            w: wt,
+            b: alloc::vec![0.0; n_out],
+            n_in,
+            n_out,
+        })
+    }
+}

@@ -17,6 +17,8 @@ pub enum StepError {
     TargetExhausted { target_len: usize },
     /// `feed_action` was called before any step of the episode.
     NoPendingStep,
+    /// The model produced NaN or an infinity (a broken model or scratch); no action is given.
+    ModelOutput { index: usize },
 }
 
 impl fmt::Display for StepError {
@@ -49,6 +51,12 @@ impl fmt::Display for StepError {
             StepError::NoPendingStep => {
                 write!(f, "feed_action needs a step() first in this episode")
             }
+            StepError::ModelOutput { index } => write!(
+                f,
+                "the model's action[{index}] is NaN or infinite, so no action is given; call \
+                 reset() and check the policy file (`cedm inspect`) and that the scratch came \
+                 from the same model"
+            ),
         }
     }
 }

@@ -109,7 +109,9 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
     /// Take one control step: `observation` is `s_t`, `last_reward` is `r_{t-1}` (ignored at
     /// `t = 0`). Returns the action `a_t` (tanh output, not clipped, as the references).
     ///
-    /// On error nothing changes, so the caller may fix the input and step again.
+    /// On an input error nothing changes, so the caller may fix the input and step again. If the
+    /// model's output is not finite the step is refused with [`StepError::ModelOutput`]; the
+    /// episode should then be reset.
     pub fn step(&mut self, observation: &[f32], last_reward: f64) -> Result<&[f32], StepError> {
         let Spec {
             state_dim,
@@ -166,6 +168,10 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
         self.ctx.begin_step(slot);
         let action = &mut self.action[..act_dim];
         self.model.predict(&self.ctx, &mut self.scratch, action);
+        if let Some(index) = action.iter().position(|v| !v.is_finite()) {
+            action.fill(0.0);
+            return Err(StepError::ModelOutput { index });
+        }
         self.ctx.set_current_action(action);
         self.t += 1;
         Ok(&self.action[..act_dim])

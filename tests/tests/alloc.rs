@@ -33,7 +33,13 @@ static GLOBAL: Counting = Counting;
 
 #[test]
 fn steps_allocate_nothing_after_construction() {
-    for stem in ["dt_hopper", "cedt_walker2d"] {
+    for stem in [
+        "dt_hopper",
+        "cedt_walker2d",
+        "dc_hopper",
+        "cedc_walker2d",
+        "dmamba_hopper",
+    ] {
         let model = Model::from_bytes(&golden_bytes(&format!("{stem}.f32.policy.safetensors")))
             .expect("loads");
         let g = read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors")));

@@ -6,13 +6,18 @@ use cedm_models::Model;
 use cedm_runtime::{Feed, SequenceModel, replay};
 use cedm_tests::{golden_bytes, max_diff, read_arrays};
 
-/// Golden stems: both conditionings, all three envs, both histogram modes.
-const KINDS: &[&str] = &[
-    "dt_hopper",
-    "cedt_hopper",
-    "dt_halfcheetah",
-    "cedt_walker2d",
-    "cedt_hopper_normalized",
+/// Golden stems with their f32 bound: all six kinds, all three envs, both histogram modes.
+/// DMamba's bound is looser: its scan sums in another order than PyTorch's.
+const KINDS: &[(&str, f32)] = &[
+    ("dt_hopper", 1e-5),
+    ("cedt_hopper", 1e-5),
+    ("dt_halfcheetah", 1e-5),
+    ("cedt_walker2d", 1e-5),
+    ("cedt_hopper_normalized", 1e-5),
+    ("dc_hopper", 1e-5),
+    ("cedc_walker2d", 1e-5),
+    ("dmamba_hopper", 1e-4),
+    ("cedmamba_halfcheetah", 1e-4),
 ];
 
 fn check(stem: &str, dtype: &str, tol: f32) -> f32 {
@@ -49,9 +54,9 @@ fn check(stem: &str, dtype: &str, tol: f32) -> f32 {
 }
 
 #[test]
-fn f32_policies_match_pytorch_to_1e5_at_every_step() {
-    for stem in KINDS {
-        check(stem, "f32", 1e-5);
+fn f32_policies_match_pytorch_at_every_step() {
+    for (stem, tol) in KINDS {
+        check(stem, "f32", *tol);
     }
 }
 
@@ -59,7 +64,7 @@ fn f32_policies_match_pytorch_to_1e5_at_every_step() {
 /// reference and documented in docs/format.md.
 #[test]
 fn f16_and_bf16_policies_stay_within_measured_tolerance() {
-    for stem in KINDS {
+    for (stem, _) in KINDS {
         check(stem, "f16", 5e-3);
         check(stem, "bf16", 4e-2);
     }
@@ -69,7 +74,7 @@ fn f16_and_bf16_policies_stay_within_measured_tolerance() {
 /// masked reference forward, at every step.
 #[test]
 fn fast_step_equals_reference_forward() {
-    for stem in ["dt_hopper", "cedt_walker2d"] {
+    for stem in ["dt_hopper", "cedt_walker2d", "dc_hopper"] {
         let model = Model::from_bytes(&golden_bytes(&format!("{stem}.f32.policy.safetensors")))
             .expect("loads");
         let g = read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors")));
