@@ -13,7 +13,9 @@ fn policy_step(c: &mut Criterion) {
     let mut g = c.benchmark_group("policy_step");
     let cases = [
         ("dt_hopper", "f32", StepMode::Window),
+        ("dt_hopper", "f32", StepMode::Stream),
         ("cedt_hopper", "f32", StepMode::Window),
+        ("cedt_hopper", "f32", StepMode::Stream),
         ("dt_halfcheetah", "f16", StepMode::Window),
         ("dc_hopper", "f32", StepMode::Window),
         ("dc_hopper", "f32", StepMode::Stream),

@@ -18,12 +18,12 @@ use alloc::vec::Vec;
 
 use cedm_runtime::{Context, Slot};
 
-use crate::Common;
 use crate::format::{Activation, LoadError, PolicyFile};
 use crate::kernels::{
     activate, add_assign, layer_norm, layer_norm_to, linear, linear_ref, linear_row, softmax,
 };
 use crate::nn::{LayerNorm, Linear, TokenEmbedding, Vb};
+use crate::{Common, StepMode};
 
 /// Dimensions of a DT/CEDT.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -62,15 +62,38 @@ pub struct Dt {
     predict_action: Linear, // (C, A)
 }
 
+/// The scratch buffers a block works in, borrowed apart from the per-block caches.
+struct Parts<'s> {
+    x: &'s mut [f32],
+    a: &'s mut [f32],
+    scores: &'s mut [f32],
+    o: &'s mut [f32],
+    m: &'s mut [f32],
+}
+
+fn s_parts<'s>(
+    x: &'s mut [f32],
+    a: &'s mut [f32],
+    scores: &'s mut [f32],
+    o: &'s mut [f32],
+    m: &'s mut [f32],
+) -> Parts<'s> {
+    Parts { x, a, scores, o, m }
+}
+
 /// Per-episode buffers of a [`Dt`], sized for `3K` tokens.
 #[derive(Debug)]
 pub struct DtScratch {
+    mode: StepMode,
     x: Vec<f32>,      // (T, C) residual stream
     a: Vec<f32>,      // (T, C) normed input / attention output
-    qkv: Vec<f32>,    // (T, 3C)
+    qkv: Vec<f32>,    // (L, T, 3C): per block, the query/key/value rows of the window's tokens
+    emb: Vec<f32>,    // (T, C): the embedded (post embed_ln) tokens of the window
     scores: Vec<f32>, // (T)
     o: Vec<f32>,      // (T, C)
     m: Vec<f32>,      // (T, inner)
+    /// The step and window length the caches were last computed for.
+    valid: Option<(u32, usize)>,
 }
 
 impl Dt {
@@ -134,13 +157,16 @@ impl Dt {
         &self.cfg
     }
 
-    pub fn scratch(&self) -> DtScratch {
+    pub fn scratch(&self, mode: StepMode) -> DtScratch {
         let t = 3 * self.cfg.context_len;
         let h = self.cfg.hidden;
         DtScratch {
+            mode,
+            valid: None,
+            emb: vec![0.0; t * h],
             x: vec![0.0; t * h],
             a: vec![0.0; t * h],
-            qkv: vec![0.0; t * 3 * h],
+            qkv: vec![0.0; self.cfg.n_layer * t * 3 * h],
             scores: vec![0.0; t],
             o: vec![0.0; t * h],
             m: vec![0.0; t * self.cfg.n_inner],
@@ -149,71 +175,111 @@ impl Dt {
 
     /// The action `(A)` for the newest step of `ctx`.
     ///
+    /// In [`StepMode::Stream`] the scratch keeps, across steps, what is exactly reusable: while
+    /// the window still grows (the first `K` steps) no earlier token's hidden state changes, so
+    /// only the three new tokens go through the blocks, attending to cached keys and values;
+    /// once it slides, every token loses the dropped step from its attention, so only the
+    /// embeddings and the first block's query/key/value rows are reused.
+    ///
     /// # Shapes
     /// `n = ctx.len()` real steps give `T = 3n - 1` tokens of `C` channels; the output is the
     /// newest state token's action, `(A)`.
     pub fn forward(&self, ctx: &Context, s: &mut DtScratch, action: &mut [f32]) {
         let c = &self.cfg;
-        let h = c.hidden;
+        let (h, big_t) = (c.hidden, 3 * c.context_len);
         let n = ctx.len();
-        debug_assert!(n >= 1);
+        let Some(cur) = ctx.current() else { return };
         let t = 3 * n - 1;
+        let step = cur.timestep;
+        // rows [new..t) are new; earlier rows are cached (and shifted by a step when sliding)
+        let (new, growing) = match (s.mode, s.valid) {
+            (StepMode::Stream, Some((pt, pn))) if step > 0 && pt == step - 1 && pn + 1 == n => {
+                (t - 3, true)
+            }
+            (StepMode::Stream, Some((pt, pn)))
+                if step > 0 && pt == step - 1 && pn == n && n == c.context_len =>
+            {
+                s.emb.copy_within(3 * h..t * h, 0);
+                s.qkv.copy_within(9 * h..t * 3 * h, 0); // the first block's rows
+                (t - 3, false)
+            }
+            _ => (0, false),
+        };
         for (i, slot) in ctx.steps().enumerate() {
             for kind in 0..3 {
                 let row = 3 * i + kind;
-                if row < t {
-                    self.embed
-                        .embed(slot, kind, &mut s.x[row * h..(row + 1) * h]); // (C)
+                if (new..t).contains(&row) {
+                    let e = &mut s.emb[row * h..(row + 1) * h];
+                    self.embed.embed(slot, kind, e); // (C)
+                    layer_norm(e, 1, &self.embed.ln);
                 }
             }
         }
-        layer_norm(&mut s.x, t, &self.embed.ln); // (T, C)
+        s.x[..t * h].copy_from_slice(&s.emb[..t * h]); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
+            // growing: only new rows, all blocks; sliding: the first block reuses its q/k/v
+            let kv0 = if growing || li == 0 { new } else { 0 };
             // the last block only needs the newest state token's row past its keys and values
-            let q0 = if li == last { t - 1 } else { 0 };
-            self.block(blk, t, q0, s);
+            let q0 = if li == last {
+                t - 1
+            } else if growing {
+                new
+            } else {
+                0
+            };
+            let qkv = &mut s.qkv[li * big_t * 3 * h..(li + 1) * big_t * 3 * h];
+            self.block(
+                blk,
+                t,
+                kv0,
+                q0,
+                qkv,
+                s_parts(&mut s.x, &mut s.a, &mut s.scores, &mut s.o, &mut s.m),
+            );
         }
+        s.valid = Some((step, n));
         let row = &mut s.x[(t - 1) * h..t * h];
         layer_norm(row, 1, &self.ln_f);
         linear_row(row, &self.predict_action, action); // (A)
         action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
     }
 
-    /// One GPT-2 block over `t` tokens whose outputs are needed from row `q0` on.
-    fn block(&self, blk: &Block, t: usize, q0: usize, s: &mut DtScratch) {
+    /// One GPT-2 block over `t` tokens: query/key/value rows computed from `kv0` on (earlier
+    /// rows are in `qkv` already), outputs computed for rows `q0..t`.
+    fn block(&self, blk: &Block, t: usize, kv0: usize, q0: usize, qkv: &mut [f32], s: Parts<'_>) {
         let c = &self.cfg;
         let (h, nh) = (c.hidden, c.n_head);
         let d = h / nh;
         let scale = libm::sqrt(d as f64) as f32;
         let rows = t - q0;
-        layer_norm_to(&s.x, t, &blk.ln_1, &mut s.a);
-        linear(&s.a, t, &blk.c_attn, &mut s.qkv); // (T, 3C)
+        layer_norm_to(&s.x[kv0 * h..], t - kv0, &blk.ln_1, s.a);
+        linear(s.a, t - kv0, &blk.c_attn, &mut qkv[kv0 * 3 * h..]); // (T, 3C)
         for i in q0..t {
             for head in 0..nh {
-                let q = &s.qkv[i * 3 * h + head * d..][..d];
+                let q = &qkv[i * 3 * h + head * d..][..d];
                 let sc = &mut s.scores[..=i];
                 for (j, w) in sc.iter_mut().enumerate() {
-                    let k = &s.qkv[j * 3 * h + h + head * d..][..d];
+                    let k = &qkv[j * 3 * h + h + head * d..][..d];
                     *w = q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>() / scale;
                 }
                 softmax(sc);
                 let out = &mut s.a[(i - q0) * h + head * d..][..d];
                 out.fill(0.0);
                 for (j, &p) in sc.iter().enumerate() {
-                    let v = &s.qkv[j * 3 * h + 2 * h + head * d..][..d];
+                    let v = &qkv[j * 3 * h + 2 * h + head * d..][..d];
                     for (o, &vv) in out.iter_mut().zip(v) {
                         *o += p * vv;
                     }
                 }
             }
         }
-        linear(&s.a, rows, &blk.c_proj, &mut s.o); // (rows, C)
+        linear(s.a, rows, &blk.c_proj, s.o); // (rows, C)
         add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
-        layer_norm_to(&s.x[q0 * h..], rows, &blk.ln_2, &mut s.a);
-        linear(&s.a, rows, &blk.c_fc, &mut s.m); // (rows, inner)
+        layer_norm_to(&s.x[q0 * h..], rows, &blk.ln_2, s.a);
+        linear(s.a, rows, &blk.c_fc, s.m); // (rows, inner)
         activate(&mut s.m[..rows * c.n_inner], c.activation);
-        linear(&s.m, rows, &blk.c_proj2, &mut s.o); // (rows, C)
+        linear(s.m, rows, &blk.c_proj2, s.o); // (rows, C)
         add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
     }
 

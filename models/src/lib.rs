@@ -69,8 +69,9 @@ impl Common {
 pub enum StepMode {
     /// The whole K-step window every step, as the references do.
     Window,
-    /// Only what is new since the last step, where that is exact (DC); other architectures
-    /// fall back to [`StepMode::Window`].
+    /// Reuse what is exactly reusable from the last step: DC computes only the new tokens;
+    /// DT reuses cached keys and values (all blocks while the window grows, the first block's
+    /// once it slides); DMamba has nothing reusable and runs the window.
     Stream,
 }
 
@@ -136,7 +137,7 @@ impl Model {
     /// Scratch for a chosen step mode.
     pub fn scratch_with(&self, mode: StepMode) -> Scratch {
         match self {
-            Model::Dt(m) => Scratch::Dt(m.scratch()),
+            Model::Dt(m) => Scratch::Dt(m.scratch(mode)),
             Model::Dc(m) => Scratch::Dc(m.scratch(mode)),
             Model::Dmamba(m) => Scratch::Dmamba(m.scratch()),
         }

@@ -1,5 +1,6 @@
 //! Streaming steps equal the full-window forward at every step of long episodes, the padded
-//! start included: DC/CEDC computing only new tokens, against the reference's whole window.
+//! start included: DC/CEDC computing only new tokens, DT/CEDT reusing cached keys and values,
+//! each against the whole window.
 
 use cedm_models::{Model, StepMode};
 use cedm_runtime::{SequenceModel, StepError};
@@ -60,6 +61,28 @@ fn dc_stream_equals_window_for_1000_steps() {
 fn cedc_stream_equals_window_over_its_whole_target() {
     // a histogram policy runs for its target's length (300 rows here)
     assert!(compare("cedc_walker2d", 1000) >= 2 * 260);
+}
+
+#[test]
+fn dt_stream_equals_window_for_1000_steps() {
+    assert_eq!(compare("dt_hopper", 1000), 2000);
+    assert!(compare("cedt_walker2d", 1000) >= 2 * 260);
+}
+
+#[test]
+fn dt_stream_equals_the_literal_reference_forward() {
+    let model =
+        Model::from_bytes(&golden_bytes("dt_halfcheetah.f32.policy.safetensors")).expect("loads");
+    let s = model.spec().state_dim;
+    let mut stream = model.policy_with(StepMode::Stream);
+    let mut reference = vec![0.0f32; model.spec().act_dim];
+    let mut worst = 0.0f32;
+    for t in 0..45 {
+        let a = stream.step(&obs(t, s), 0.3).expect("step").to_vec();
+        model.predict_reference(stream.context(), &mut reference);
+        worst = worst.max(max_diff(&a, &reference).0);
+    }
+    assert!(worst <= 1e-5, "{worst:e}");
 }
 
 #[test]
