@@ -9,12 +9,13 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py run bench bench-sim lint fmt clean
+.PHONY: help setup build golden nostd test test-rust test-py run data bench bench-sim lint fmt clean
 
 help:
 	@echo "make run    - set up, build, and run the bundled policy"
 	@echo "make test   - set up, then every test (Rust, no_std build, exporter)"
 	@echo "make bench  - criterion benches (step latency)"
+	@echo "make data   - D4RL-style datasets for every env and level (slow)"
 	@echo "make lint   - cargo fmt --check and clippy -D warnings"
 
 setup:
@@ -49,6 +50,11 @@ run: build
 	target/release/cedm inspect zoo/dt-hopper-demo.f16.safetensors
 	target/release/cedm replay --policy zoo/dt-hopper-demo.f16.safetensors --trajectory zoo/hopper-demo.trajectory.safetensors | tail -5
 	target/release/cedm rollout --policy zoo/dt-hopper-demo.f16.safetensors --episodes 3
+
+# every env at every level into data/ (D4RL sizes; TRANSITIONS=N scales down). Trains ARS
+# behaviour policies first (cached in data/ars); tens of minutes on 2 cores.
+data: build
+	scripts/make_data.sh
 
 bench: golden
 	$(CARGO) bench -p cedm-bench --bench bench_main

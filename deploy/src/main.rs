@@ -1,5 +1,6 @@
 //! `cedm`: inspect, replay and run CEDM policies.
 
+mod data;
 mod files;
 mod sim;
 
@@ -61,6 +62,35 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Generate a D4RL-style dataset from ARS behaviour policies trained here.
+    Datagen {
+        #[arg(long)]
+        env: String,
+        /// random, medium, medium-replay, expert or medium-expert.
+        #[arg(long)]
+        level: String,
+        /// Transitions to keep (default 1M as D4RL; medium-replay keeps every training rollout).
+        #[arg(long)]
+        transitions: Option<usize>,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// ARS iterations (default per env: hopper 300, halfcheetah 150, walker2d 400).
+        #[arg(long)]
+        iterations: Option<usize>,
+        /// Where trained ARS runs are kept and reused.
+        #[arg(long, default_value = "data/ars")]
+        cache: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Overwrite --out if it exists.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Datasets: `cedm data info FILE`.
+    Data {
+        #[command(subcommand)]
+        cmd: DataCmd,
+    },
     /// Time environment steps (for the Gymnasium comparison in bench/sim_vs_gym.py).
     BenchSim {
         #[arg(long)]
@@ -81,6 +111,22 @@ enum Cmd {
         #[arg(long, value_enum, default_value_t = FeedArg::Recorded)]
         feed: FeedArg,
         /// Print {"actions": [[...], ...]}.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Subcommand, Debug)]
+enum DataCmd {
+    /// Episodes, returns (raw and D4RL-normalised), the best episode, the feature's histogram.
+    Info {
+        file: PathBuf,
+        /// The env, when the file does not say (imported D4RL files).
+        #[arg(long)]
+        env: Option<String>,
+        /// Observation index of the feature (default: the env's x-velocity).
+        #[arg(long)]
+        feature_index: Option<usize>,
         #[arg(long)]
         json: bool,
     },
@@ -118,6 +164,34 @@ fn run(cli: Cli) -> Result<()> {
             json,
         } => sim::sim_cmd(&env, &init_state, &actions, json),
         Cmd::BenchSim { env, steps, json } => sim::bench_sim(&env, steps, json),
+        Cmd::Datagen {
+            env,
+            level,
+            transitions,
+            seed,
+            iterations,
+            cache,
+            out,
+            force,
+        } => data::datagen_cmd(
+            &env,
+            &level,
+            transitions,
+            seed,
+            iterations,
+            &cache,
+            &out,
+            force,
+        ),
+        Cmd::Data {
+            cmd:
+                DataCmd::Info {
+                    file,
+                    env,
+                    feature_index,
+                    json,
+                },
+        } => data::info_cmd(&file, env, feature_index, json),
         Cmd::Rollout {
             policy,
             env,

@@ -45,6 +45,13 @@ def main(argv=None):
     r.add_argument("--out-dir", required=True)
     r.add_argument("--seed", type=int, default=0)
 
+    d = sub.add_parser("dataset", help="import a D4RL .hdf5 file or a Minari dataset folder")
+    d.add_argument("--d4rl", help="a D4RL .hdf5 file")
+    d.add_argument("--minari", help="a Minari dataset folder (with data/main_data.hdf5)")
+    d.add_argument("--env", choices=sorted(ENVS), help="record the env (for `cedm data info`)")
+    d.add_argument("--out", required=True)
+    d.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
     a = p.parse_args(argv)
     if a.cmd == "export":
         from .export import export
@@ -59,6 +66,11 @@ def main(argv=None):
         stem = make_golden(a.arch, a.env, a.out_dir, a.steps, a.seed, a.hidden, a.layers, a.heads, a.context_len,
                            a.activation, hist_mode=a.hist_mode)
         print(f"wrote {a.out_dir}/{stem}.*")
+    elif a.cmd == "dataset":
+        from .dataset import import_dataset
+
+        n, meta = import_dataset(a.out, a.d4rl, a.minari, a.env, a.force)
+        print(f"wrote {a.out}: {n} transitions from {meta['source']}")
     elif a.cmd == "simref":
         from .simref import make_simref
 

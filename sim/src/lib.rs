@@ -6,6 +6,8 @@
 //!
 //! The project's own MJCF files (`sim/assets/`) are compiled into the binary.
 
+pub mod ars;
+pub mod datagen;
 mod env;
 mod locomotion;
 pub mod score;

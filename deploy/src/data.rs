@@ -1,0 +1,269 @@
+//! `cedm datagen` (D4RL-style datasets from ARS behaviour policies) and `cedm data info`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context as _, Result, bail};
+use cedm_runtime::Bins;
+use cedm_sim::ars;
+use cedm_sim::datagen::{self, Dataset, Level};
+use cedm_sim::{Task, score};
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::emit;
+use crate::files::{read_arrays, take};
+
+fn bar(len: u64, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len);
+    let style = ProgressStyle::with_template(
+        "{msg:>12} [{bar:40}] {pos}/{len} {elapsed_precise} eta {eta}",
+    )
+    .unwrap_or_else(|_| ProgressStyle::default_bar())
+    .progress_chars("=> ");
+    pb.set_style(style);
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// Load the ARS run for (env, seed, iterations) from the cache folder, or train and save it.
+fn training(task: Task, seed: u64, iterations: usize, cache: &Path) -> Result<Vec<ars::Snapshot>> {
+    let file = cache.join(format!(
+        "ars-{}-seed{seed}-it{iterations}.safetensors",
+        task.name()
+    ));
+    if let Ok(bytes) = std::fs::read(&file) {
+        match datagen::snapshots_from_bytes(&bytes) {
+            Ok(s) if s.len() == iterations => return Ok(s),
+            _ => eprintln!(
+                "note: {} is not a complete training run; training again",
+                file.display()
+            ),
+        }
+    }
+    let pb = bar(iterations as u64, "ARS");
+    let snaps = ars::train(
+        task,
+        seed,
+        iterations,
+        2,
+        0,
+        |p| {
+            pb.set_position(p.iteration as u64 + 1);
+            pb.set_message(format!("ARS {:.0}", p.eval_return));
+        },
+        |_| {},
+    )?;
+    pb.finish_and_clear();
+    std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
+    let tmp = file.with_extension("partial");
+    std::fs::write(&tmp, datagen::snapshots_to_bytes(task, seed, &snaps)?)?;
+    std::fs::rename(&tmp, &file)?;
+    Ok(snaps)
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn datagen_cmd(
+    env: &str,
+    level: &str,
+    transitions: Option<usize>,
+    seed: u64,
+    iterations: Option<usize>,
+    cache: &Path,
+    out: &Path,
+    force: bool,
+) -> Result<()> {
+    let task = Task::from_name(env)?;
+    let Some(level) = Level::from_name(level) else {
+        bail!(
+            "unknown level '{level}'; choose random, medium, medium-replay, expert or medium-expert"
+        )
+    };
+    if out.exists() && !force {
+        bail!(
+            "{} exists; pass --force to overwrite it or choose another --out",
+            out.display()
+        );
+    }
+    let started = std::time::Instant::now();
+    let n = transitions.unwrap_or(1_000_000);
+    if n == 0 {
+        bail!("--transitions must be positive");
+    }
+    let iterations = iterations.unwrap_or_else(|| datagen::default_iterations(task));
+    let mut meta = serde_json::json!({
+        "env": task.name(), "level": level.name(), "seed": seed, "generator": datagen::GENERATOR,
+        "behaviour": "ARS V2-t linear policies", "behaviour_noise_std": datagen::BEHAVIOUR_NOISE,
+        "ars_iterations": iterations,
+    });
+    let ds = if level == Level::Random {
+        meta["behaviour"] = "uniform random actions in [-1, 1]".into();
+        datagen::random(task, n, seed)?
+    } else {
+        let snaps = training(task, seed, iterations, cache)?;
+        let (mi, ei) = datagen::pick_levels(task, &snaps).context("ARS produced no snapshot")?;
+        meta["medium_iteration"] = mi.into();
+        meta["expert_iteration"] = ei.into();
+        meta["medium_eval_return"] = snaps[mi].eval_return.into();
+        meta["expert_eval_return"] = snaps[ei].eval_return.into();
+        let sample = |snap: &ars::Snapshot, n: usize, seed: u64, what: &str| -> Result<Dataset> {
+            let pb = bar(n as u64, what);
+            let d = datagen::sample(task, &snap.policy, n, seed, |k| pb.set_position(k as u64))?;
+            pb.finish_and_clear();
+            Ok(d)
+        };
+        match level {
+            Level::Medium => sample(&snaps[mi], n, seed, "medium")?,
+            Level::Expert => sample(&snaps[ei], n, seed, "expert")?,
+            Level::MediumExpert => {
+                let mut d = sample(&snaps[mi], n, seed, "medium")?;
+                d.cut_to_complete();
+                d.append(&sample(&snaps[ei], n, seed.wrapping_add(1), "expert")?);
+                d
+            }
+            Level::MediumReplay => {
+                let pb = bar((mi + 1) as u64, "replay");
+                let mut d = Dataset::new(&cedm_sim::Locomotion::new(task)?);
+                ars::train(
+                    task,
+                    seed,
+                    mi + 1,
+                    2,
+                    mi + 1,
+                    |p| pb.set_position(p.iteration as u64 + 1),
+                    |e| d.push_episode(&e),
+                )?;
+                pb.finish_and_clear();
+                if let Some(n) = transitions {
+                    d.truncate(n);
+                }
+                d
+            }
+            Level::Random => unreachable!("handled above"),
+        }
+    };
+    let st = datagen::episode_stats(&ds.rewards, &ds.terminals, &ds.timeouts);
+    let mean = st.returns.iter().sum::<f64>() / st.episodes.max(1) as f64;
+    meta["episodes"] = st.episodes.into();
+    meta["return_mean"] = mean.into();
+    meta["normalized_mean"] = score::normalized_score(task.name(), mean)
+        .unwrap_or(f64::NAN)
+        .into();
+    meta["transitions"] = ds.len().into();
+    let bytes = ds.to_bytes(&meta)?;
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let tmp = out.with_extension("partial");
+    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, out)?;
+    eprintln!(
+        "wrote {}: {} {} transitions, {} episodes, mean return {mean:.1} (D4RL-normalised {:.1}) in {:.1} s",
+        out.display(),
+        ds.len(),
+        level.name(),
+        st.episodes,
+        score::normalized_score(task.name(), mean).unwrap_or(f64::NAN),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+pub fn info_cmd(
+    file: &PathBuf,
+    env: Option<String>,
+    feature_index: Option<usize>,
+    json: bool,
+) -> Result<()> {
+    let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
+    let (_, md) = safetensors::SafeTensors::read_metadata(&bytes)
+        .with_context(|| format!("{} is not a readable safetensors dataset", file.display()))?;
+    let meta: serde_json::Value = md
+        .metadata()
+        .as_ref()
+        .and_then(|m| m.get("dataset"))
+        .and_then(|s| serde_json::from_str(s).ok())
+        .unwrap_or(serde_json::Value::Null);
+    let env = env.or_else(|| meta["env"].as_str().map(String::from)).context(
+        "the dataset does not say its env (no cedm metadata); pass --env halfcheetah|hopper|walker2d",
+    )?;
+    let task = Task::from_name(&env)?;
+    let mut a = read_arrays(file)?;
+    let s = a
+        .get("observations")
+        .and_then(|o| o.shape.get(1).copied())
+        .with_context(|| format!("{} has no 2-D float 'observations' tensor", file.display()))?;
+    let obs = take(&mut a, file, "observations", Some(s))?;
+    let rew = take(&mut a, file, "rewards", None)?;
+    let term = take(&mut a, file, "terminals", None)?;
+    let tout = take(&mut a, file, "timeouts", None)?;
+    let n = rew.data.len();
+    if obs.shape[0] != n || term.data.len() != n || tout.data.len() != n {
+        bail!(
+            "{}: observations, rewards, terminals and timeouts must have the same length",
+            file.display()
+        );
+    }
+    let r32: Vec<f32> = rew.data.iter().map(|&v| v as f32).collect();
+    let t8: Vec<u8> = term.data.iter().map(|&v| (v != 0.0) as u8).collect();
+    let o8: Vec<u8> = tout.data.iter().map(|&v| (v != 0.0) as u8).collect();
+    let st = datagen::episode_stats(&r32, &t8, &o8);
+    if st.episodes == 0 {
+        bail!(
+            "{} holds no complete episode (no terminal or timeout set)",
+            file.display()
+        );
+    }
+    let norm = |r: f64| score::normalized_score(task.name(), r).unwrap_or(f64::NAN);
+    let mean = st.returns.iter().sum::<f64>() / st.episodes as f64;
+    let (min, max) = st
+        .returns
+        .iter()
+        .fold((f64::MAX, f64::MIN), |(lo, hi), &r| (lo.min(r), hi.max(r)));
+    let best = (0..st.episodes)
+        .max_by(|&i, &j| st.returns[i].total_cmp(&st.returns[j]))
+        .unwrap_or(0);
+    let fi = feature_index.unwrap_or(match task {
+        Task::Hopper => 5,
+        _ => 8,
+    });
+    if fi >= s {
+        bail!("--feature-index {fi} is outside the {s}-dim observation");
+    }
+    let feat: Vec<f32> = (0..n).map(|i| obs.data[i * s + fi] as f32).collect();
+    let (flo, fhi) = feat
+        .iter()
+        .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    let mut hist = vec![0u64; 30];
+    if let Ok(bins) = Bins::from_range(flo, fhi, 30) {
+        feat.iter().for_each(|&x| hist[bins.bin_of(x)] += 1);
+    }
+    let out = serde_json::json!({
+        "file": file.display().to_string(), "env": task.name(), "transitions": n, "episodes": st.episodes,
+        "return_mean": mean, "return_min": min, "return_max": max,
+        "normalized_mean": norm(mean), "normalized_min": norm(min), "normalized_max": norm(max),
+        "best_episode": {"index": best, "return": st.returns[best], "length": st.lengths[best]},
+        "feature": {"index": fi, "min": flo, "max": fhi, "bins": 30, "histogram": hist},
+        "metadata": meta,
+    });
+    if json {
+        return emit(&serde_json::to_string_pretty(&out)?);
+    }
+    let peak = hist.iter().copied().max().unwrap_or(1).max(1);
+    let bars: String = hist
+        .iter()
+        .map(|&c| [' ', '.', ':', '-', '=', '+', '*', '#'][(c * 7 / peak) as usize])
+        .collect();
+    emit(&format!(
+        "{}: {} {} transitions, {} episodes\n  return mean {mean:.1} min {min:.1} max {max:.1} \
+         (D4RL-normalised {:.1} / {:.1} / {:.1})\n  best episode {best}: return {:.1}, {} steps\n  \
+         obs[{fi}] range [{flo:.3}, {fhi:.3}], 30-bin histogram |{bars}|",
+        file.display(),
+        task.name(),
+        n,
+        st.episodes,
+        norm(mean),
+        norm(min),
+        norm(max),
+        st.returns[best],
+        st.lengths[best]
+    ))
+}

@@ -1,0 +1,106 @@
+"""D4RL and Minari import, on small files built here with h5py in each layout."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+from safetensors import safe_open
+from safetensors.numpy import load_file
+
+from cedm_export.data import episodes
+from cedm_export.dataset import import_dataset
+
+
+def d4rl_file(path, with_timeouts=True):
+    rng = np.random.default_rng(0)
+    n = 25
+    with h5py.File(path, "w") as f:
+        f["observations"] = rng.normal(size=(n, 11)).astype(np.float32)
+        f["next_observations"] = rng.normal(size=(n, 11)).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+        f["rewards"] = rng.normal(size=n).astype(np.float32)
+        term = np.zeros(n, bool)
+        term[9] = True
+        f["terminals"] = term
+        if with_timeouts:
+            tout = np.zeros(n, bool)
+            tout[19] = True
+            f["timeouts"] = tout
+        f["infos/qpos"] = rng.normal(size=(n, 6))
+        f["infos/qvel"] = rng.normal(size=(n, 6))
+    return n
+
+
+def test_d4rl_import_keeps_keys_and_episode_ends(tmp_path):
+    src = tmp_path / "hopper-medium-v2.hdf5"
+    n = d4rl_file(src)
+    out = tmp_path / "out.safetensors"
+    import_dataset(out, d4rl=src, env="hopper")
+    d = load_file(str(out))
+    assert set(d) == {"observations", "next_observations", "actions", "rewards", "terminals", "timeouts",
+                      "infos/qpos", "infos/qvel"}
+    assert d["observations"].shape == (n, 11) and d["terminals"].dtype == np.uint8
+    with h5py.File(src) as f:
+        np.testing.assert_array_equal(d["observations"], f["observations"][:])
+        np.testing.assert_array_equal(d["infos/qpos"], f["infos/qpos"][:])
+    assert episodes(d) == [(0, 10), (10, 20)]  # the 5 trailing steps are an incomplete episode
+    with safe_open(str(out), "np") as f:
+        assert json.loads(f.metadata()["dataset"])["env"] == "hopper"
+
+
+def test_d4rl_without_timeouts_is_cut_every_1000_steps(tmp_path):
+    src = tmp_path / "q.hdf5"
+    with h5py.File(src, "w") as f:
+        f["observations"] = np.zeros((2500, 11), np.float32)
+        f["actions"] = np.zeros((2500, 3), np.float32)
+        f["rewards"] = np.ones(2500, np.float32)
+        f["terminals"] = np.zeros(2500, bool)
+    out = tmp_path / "o.safetensors"
+    import_dataset(out, d4rl=src)
+    d = load_file(str(out))
+    assert list(np.nonzero(d["timeouts"])[0]) == [999, 1999]
+
+
+def test_minari_import_splits_observations_and_flags(tmp_path):
+    root = tmp_path / "mujoco" / "hopper" / "medium-v0"
+    (root / "data").mkdir(parents=True)
+    rng = np.random.default_rng(1)
+    lens = [7, 4]
+    with h5py.File(root / "data" / "main_data.hdf5", "w") as f:
+        for i, T in enumerate(lens):
+            g = f.create_group(f"episode_{i}")
+            g["observations"] = rng.normal(size=(T + 1, 11))
+            g["actions"] = rng.uniform(-1, 1, (T, 3))
+            g["rewards"] = rng.normal(size=T)
+            term = np.zeros(T, bool)
+            trunc = np.zeros(T, bool)
+            (term if i == 0 else trunc)[-1] = True
+            g["terminations"], g["truncations"] = term, trunc
+            g.create_group("infos")
+    (root / "metadata.json").write_text(json.dumps({"dataset_id": "mujoco/hopper/medium-v0"}))
+    out = tmp_path / "m.safetensors"
+    import_dataset(out, minari=root)
+    d = load_file(str(out))
+    assert d["observations"].shape == (11, 11) and d["next_observations"].shape == (11, 11)
+    assert list(d["terminals"]) == [0] * 6 + [1] + [0] * 4
+    assert list(d["timeouts"]) == [0] * 10 + [1]
+    with h5py.File(root / "data" / "main_data.hdf5") as f:
+        np.testing.assert_allclose(d["next_observations"][:7], f["episode_0/observations"][1:], rtol=1e-6)
+    assert episodes(d) == [(0, 7), (7, 11)]
+
+
+def test_bad_inputs_are_refused(tmp_path):
+    out = tmp_path / "o.safetensors"
+    with pytest.raises(SystemExit, match="exactly one"):
+        import_dataset(out)
+    (tmp_path / "x.hdf5").write_bytes(b"junk")
+    with pytest.raises(SystemExit, match="cannot open"):
+        import_dataset(out, d4rl=tmp_path / "x.hdf5")
+    with pytest.raises(SystemExit, match="not a Minari"):
+        import_dataset(out, minari=tmp_path)
+    src = tmp_path / "ok.hdf5"
+    d4rl_file(src)
+    import_dataset(out, d4rl=src)
+    with pytest.raises(SystemExit, match="--force"):
+        import_dataset(out, d4rl=src)

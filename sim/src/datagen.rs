@@ -1,0 +1,400 @@
+//! D4RL-style offline datasets made here (envs.md §6-7): behaviour policies trained by ARS, then
+//! `random`, `medium`, `medium-replay`, `expert` and `medium-expert` levels built the way D4RL
+//! built its own.
+//!
+//! * `random`: uniform actions in `[-1, 1]`.
+//! * `medium`: the first ARS snapshot whose evaluation reaches the medium target:
+//!   `min(D4RL's medium level, half the expert's return)` (D4RL: "about 1/3 of the expert";
+//!   Hopper 45, HalfCheetah 40, Walker2d about 70 normalised), sampled with behaviour noise.
+//! * `medium-replay`: every rollout ARS made up to the medium snapshot, in order (the analogue
+//!   of a SAC replay buffer up to the medium checkpoint).
+//! * `expert`: the snapshot with the best evaluation, sampled with behaviour noise.
+//! * `medium-expert`: medium cut after its last complete episode, then expert.
+//!
+//! Behaviour noise: D4RL's SAC policies sampled from a tanh-Gaussian; a linear policy is
+//! deterministic, so medium and expert rollouts add `N(0, 0.1^2)` to each action before the
+//! `[-1, 1]` clip. Episodes end at a fall (`terminals`) or at 1000 steps (`timeouts`); only
+//! complete episodes are collected, then the arrays are cut to the requested size, as D4RL did.
+
+use std::collections::HashMap;
+
+use rand::rngs::StdRng;
+use rand::{RngExt, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use safetensors::tensor::{Dtype, TensorView};
+
+use crate::ars::{Episode, LinearPolicy, Snapshot, rollout};
+use crate::env::{Env, SimError};
+use crate::locomotion::{Locomotion, Task};
+use crate::score;
+
+pub const GENERATOR: &str = "cedm-datagen 1";
+pub const BEHAVIOUR_NOISE: f64 = 0.1;
+
+/// A dataset level.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Level {
+    Random,
+    Medium,
+    MediumReplay,
+    Expert,
+    MediumExpert,
+}
+
+impl Level {
+    pub const ALL: [Level; 5] = [
+        Level::Random,
+        Level::Medium,
+        Level::MediumReplay,
+        Level::Expert,
+        Level::MediumExpert,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Level::Random => "random",
+            Level::Medium => "medium",
+            Level::MediumReplay => "medium-replay",
+            Level::Expert => "expert",
+            Level::MediumExpert => "medium-expert",
+        }
+    }
+
+    pub fn from_name(s: &str) -> Option<Level> {
+        Level::ALL.into_iter().find(|l| l.name() == s)
+    }
+}
+
+/// D4RL's medium level as a raw return (Hopper 45, HalfCheetah 40, Walker2d 70 normalised).
+pub fn d4rl_medium_return(task: Task) -> f64 {
+    let normalised = match task {
+        Task::Hopper => 45.0,
+        Task::HalfCheetah => 40.0,
+        Task::Walker2d => 70.0,
+    };
+    let (lo, hi) = score::reference_scores(task.name()).unwrap_or((0.0, 1.0));
+    lo + normalised / 100.0 * (hi - lo)
+}
+
+/// The medium and expert snapshots of a training run.
+pub fn pick_levels(task: Task, snapshots: &[Snapshot]) -> Option<(usize, usize)> {
+    let expert = (0..snapshots.len()).max_by(|&a, &b| {
+        snapshots[a]
+            .eval_return
+            .total_cmp(&snapshots[b].eval_return)
+    })?;
+    let target = d4rl_medium_return(task).min(0.5 * snapshots[expert].eval_return);
+    let medium = (0..=expert)
+        .find(|&i| snapshots[i].eval_return >= target)
+        .unwrap_or(expert);
+    Some((medium, expert))
+}
+
+/// Columns of a dataset, float32 as D4RL stores them (qpos/qvel float64, exact states).
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Dataset {
+    pub obs_dim: usize,
+    pub act_dim: usize,
+    pub nq: usize,
+    pub nv: usize,
+    pub observations: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub next_observations: Vec<f32>,
+    pub terminals: Vec<u8>,
+    pub timeouts: Vec<u8>,
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
+    /// Returns of the complete episodes, in order.
+    pub episode_returns: Vec<f64>,
+}
+
+impl Dataset {
+    pub fn new(env: &Locomotion) -> Self {
+        let sp = env.spec();
+        Dataset {
+            obs_dim: sp.obs_dim,
+            act_dim: sp.act_dim,
+            nq: sp.nq,
+            nv: sp.nv,
+            ..Default::default()
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.rewards.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.rewards.is_empty()
+    }
+
+    pub fn push_episode(&mut self, e: &Episode) {
+        for t in &e.transitions {
+            self.observations.extend(t.obs.iter().map(|&v| v as f32));
+            self.actions.extend(t.action.iter().map(|&v| v as f32));
+            self.rewards.push(t.reward as f32);
+            self.next_observations
+                .extend(t.next_obs.iter().map(|&v| v as f32));
+            self.terminals.push(t.terminal as u8);
+            self.timeouts.push(t.timeout as u8);
+            self.qpos.extend_from_slice(&t.qpos);
+            self.qvel.extend_from_slice(&t.qvel);
+        }
+        self.episode_returns.push(e.ret);
+    }
+
+    /// Cut to `n` transitions (the last episode may be left incomplete, as in D4RL).
+    pub fn truncate(&mut self, n: usize) {
+        if n >= self.len() {
+            return;
+        }
+        let (s, a) = (self.obs_dim, self.act_dim);
+        self.observations.truncate(n * s);
+        self.next_observations.truncate(n * s);
+        self.actions.truncate(n * a);
+        self.rewards.truncate(n);
+        self.terminals.truncate(n);
+        self.timeouts.truncate(n);
+        self.qpos.truncate(n * self.nq);
+        self.qvel.truncate(n * self.nv);
+        let mut done = 0;
+        let complete = (0..n)
+            .filter(|&i| self.terminals[i] == 1 || self.timeouts[i] == 1)
+            .count();
+        self.episode_returns.retain(|_| {
+            done += 1;
+            done <= complete
+        });
+    }
+
+    /// Cut after the last complete episode.
+    pub fn cut_to_complete(&mut self) {
+        let last = (0..self.len())
+            .rev()
+            .find(|&i| self.terminals[i] == 1 || self.timeouts[i] == 1);
+        self.truncate(last.map_or(0, |i| i + 1));
+    }
+
+    pub fn append(&mut self, o: &Dataset) {
+        self.observations.extend_from_slice(&o.observations);
+        self.actions.extend_from_slice(&o.actions);
+        self.rewards.extend_from_slice(&o.rewards);
+        self.next_observations
+            .extend_from_slice(&o.next_observations);
+        self.terminals.extend_from_slice(&o.terminals);
+        self.timeouts.extend_from_slice(&o.timeouts);
+        self.qpos.extend_from_slice(&o.qpos);
+        self.qvel.extend_from_slice(&o.qvel);
+        self.episode_returns.extend_from_slice(&o.episode_returns);
+    }
+
+    /// The safetensors bytes: D4RL keys, `infos/qpos`, `infos/qvel`, and one `__metadata__`
+    /// entry `dataset` holding a JSON object (one key, so the bytes are reproducible).
+    pub fn to_bytes(&self, meta: &serde_json::Value) -> Result<Vec<u8>, SimError> {
+        let n = self.len();
+        let f32b = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let f64b = |v: &[f64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+        let cols: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
+            (
+                "observations",
+                Dtype::F32,
+                vec![n, self.obs_dim],
+                f32b(&self.observations),
+            ),
+            (
+                "actions",
+                Dtype::F32,
+                vec![n, self.act_dim],
+                f32b(&self.actions),
+            ),
+            ("rewards", Dtype::F32, vec![n], f32b(&self.rewards)),
+            (
+                "next_observations",
+                Dtype::F32,
+                vec![n, self.obs_dim],
+                f32b(&self.next_observations),
+            ),
+            ("terminals", Dtype::U8, vec![n], self.terminals.clone()),
+            ("timeouts", Dtype::U8, vec![n], self.timeouts.clone()),
+            ("infos/qpos", Dtype::F64, vec![n, self.nq], f64b(&self.qpos)),
+            ("infos/qvel", Dtype::F64, vec![n, self.nv], f64b(&self.qvel)),
+        ];
+        let views: Result<Vec<(String, TensorView<'_>)>, _> = cols
+            .iter()
+            .map(|(k, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (k.to_string(), v)))
+            .collect();
+        let views = views.map_err(|e| SimError::Model {
+            message: format!("dataset tensor: {e}"),
+        })?;
+        let md = HashMap::from([("dataset".to_string(), meta.to_string())]);
+        safetensors::serialize(views, Some(md)).map_err(|e| SimError::Model {
+            message: format!("dataset: {e}"),
+        })
+    }
+}
+
+/// Episodes of uniform random actions until `n` transitions.
+pub fn random(task: Task, n: usize, seed: u64) -> Result<Dataset, SimError> {
+    let mut env = Locomotion::new(task)?;
+    let mut ds = Dataset::new(&env);
+    let mut rng = StdRng::seed_from_u64(seed ^ 0x5EED_0000);
+    let mut ep = 0u64;
+    while ds.len() < n {
+        let e = rollout(&mut env, seed.wrapping_add(ep), 1000, true, |_, a| {
+            a.iter_mut().for_each(|v| *v = rng.random_range(-1.0..=1.0));
+        })?;
+        ds.push_episode(&e);
+        ep += 1;
+    }
+    ds.truncate(n);
+    Ok(ds)
+}
+
+/// Episodes of `policy` with Gaussian behaviour noise until `n` transitions.
+pub fn sample(
+    task: Task,
+    policy: &LinearPolicy,
+    n: usize,
+    seed: u64,
+    mut tick: impl FnMut(usize),
+) -> Result<Dataset, SimError> {
+    let mut env = Locomotion::new(task)?;
+    let mut ds = Dataset::new(&env);
+    let mut rng = StdRng::seed_from_u64(seed ^ 0xBE4A_0000);
+    let noise = Normal::new(0.0, BEHAVIOUR_NOISE).map_err(|e| SimError::Model {
+        message: format!("{e}"),
+    })?;
+    let mut ep = 0u64;
+    while ds.len() < n {
+        let e = rollout(
+            &mut env,
+            seed.wrapping_add(1_000_000 + ep),
+            1000,
+            true,
+            |o, a| {
+                policy.act(o, None, a);
+                a.iter_mut()
+                    .for_each(|v| *v = (*v + noise.sample(&mut rng)).clamp(-1.0, 1.0));
+            },
+        )?;
+        ds.push_episode(&e);
+        tick(ds.len().min(n));
+        ep += 1;
+    }
+    ds.truncate(n);
+    Ok(ds)
+}
+
+/// Summary statistics of a dataset's complete episodes (for `cedm data info`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct EpisodeStats {
+    pub episodes: usize,
+    pub returns: Vec<f64>,
+    pub lengths: Vec<usize>,
+}
+
+/// Split by terminals/timeouts; a trailing incomplete episode is not counted.
+pub fn episode_stats(rewards: &[f32], terminals: &[u8], timeouts: &[u8]) -> EpisodeStats {
+    let (mut returns, mut lengths) = (Vec::new(), Vec::new());
+    let (mut ret, mut len) = (0.0f64, 0usize);
+    for i in 0..rewards.len() {
+        ret += rewards[i] as f64;
+        len += 1;
+        if terminals[i] != 0 || timeouts[i] != 0 {
+            returns.push(ret);
+            lengths.push(len);
+            ret = 0.0;
+            len = 0;
+        }
+    }
+    EpisodeStats {
+        episodes: returns.len(),
+        returns,
+        lengths,
+    }
+}
+
+/// Default ARS iterations per task (a few minutes for Hopper and HalfCheetah on 2 cores, about
+/// half an hour for Walker2d).
+pub fn default_iterations(task: Task) -> usize {
+    match task {
+        Task::Hopper => 300,
+        Task::HalfCheetah => 150,
+        Task::Walker2d => 400,
+    }
+}
+
+/// Serialise a training run's snapshots (the cache `cedm datagen` reuses).
+pub fn snapshots_to_bytes(task: Task, seed: u64, snaps: &[Snapshot]) -> Result<Vec<u8>, SimError> {
+    let Some(first) = snaps.first() else {
+        return Err(SimError::Model {
+            message: "no snapshots".into(),
+        });
+    };
+    let (a, s, i) = (first.policy.act_dim, first.policy.obs_dim, snaps.len());
+    let f64b =
+        |it: &mut dyn Iterator<Item = f64>| it.flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
+    let w = f64b(&mut snaps.iter().flat_map(|p| p.policy.w.iter().copied()));
+    let mu = f64b(&mut snaps.iter().flat_map(|p| p.policy.mu.iter().copied()));
+    let sd = f64b(&mut snaps.iter().flat_map(|p| p.policy.sigma.iter().copied()));
+    let ev = f64b(&mut snaps.iter().map(|p| p.eval_return));
+    let st = f64b(&mut snaps.iter().map(|p| p.env_steps as f64));
+    let cols = [
+        ("w", vec![i, a, s], &w),
+        ("mu", vec![i, s], &mu),
+        ("sigma", vec![i, s], &sd),
+        ("eval_return", vec![i], &ev),
+        ("env_steps", vec![i], &st),
+    ];
+    let views: Result<Vec<_>, _> = cols
+        .iter()
+        .map(|(k, shape, b)| {
+            TensorView::new(Dtype::F64, shape.clone(), b).map(|v| (k.to_string(), v))
+        })
+        .collect();
+    let views = views.map_err(|e| SimError::Model {
+        message: format!("{e}"),
+    })?;
+    let meta = serde_json::json!({"env": task.name(), "seed": seed, "iterations": i, "generator": GENERATOR, "algorithm": "ARS V2-t"});
+    let md = HashMap::from([("ars".to_string(), meta.to_string())]);
+    safetensors::serialize(views, Some(md)).map_err(|e| SimError::Model {
+        message: format!("{e}"),
+    })
+}
+
+/// Read snapshots written by [`snapshots_to_bytes`].
+pub fn snapshots_from_bytes(bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
+    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| format!("{e}"))?;
+    let get = |k: &str| -> Result<(Vec<f64>, Vec<usize>), String> {
+        let t = st.tensor(k).map_err(|_| format!("no tensor {k}"))?;
+        let v = t
+            .data()
+            .chunks_exact(8)
+            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
+            .collect();
+        Ok((v, t.shape().to_vec()))
+    };
+    let (w, ws) = get("w")?;
+    let (mu, _) = get("mu")?;
+    let (sd, _) = get("sigma")?;
+    let (ev, _) = get("eval_return")?;
+    let (steps, _) = get("env_steps")?;
+    let [i, a, s] = ws[..] else {
+        return Err("w is not [I, A, S]".into());
+    };
+    Ok((0..i)
+        .map(|k| Snapshot {
+            iteration: k,
+            policy: LinearPolicy {
+                w: w[k * a * s..(k + 1) * a * s].to_vec(),
+                mu: mu[k * s..(k + 1) * s].to_vec(),
+                sigma: sd[k * s..(k + 1) * s].to_vec(),
+                act_dim: a,
+                obs_dim: s,
+            },
+            eval_return: ev[k],
+            env_steps: steps[k] as u64,
+        })
+        .collect())
+}
