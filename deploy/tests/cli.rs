@@ -1,19 +1,9 @@
 //! The `cedm` binary end to end: JSON outputs against golden files, and clear refusals.
 
-use std::process::Command;
-
 use cedm_tests::{golden_dir, read_arrays};
 
 fn cedm(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_cedm"))
-        .args(args)
-        .output()
-        .expect("cedm runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
+    cedm_tests::run(env!("CARGO_BIN_EXE_cedm"), args)
 }
 
 fn g(name: &str) -> String {

@@ -2,20 +2,11 @@
 //! seed, and what a dataset must satisfy (episode ends, action range, states behind observations).
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use cedm_tests::read_arrays;
 
 fn cedm(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_cedm"))
-        .args(args)
-        .output()
-        .expect("cedm runs");
-    (
-        out.status.success(),
-        String::from_utf8_lossy(&out.stdout).into(),
-        String::from_utf8_lossy(&out.stderr).into(),
-    )
+    cedm_tests::run(env!("CARGO_BIN_EXE_cedm"), args)
 }
 
 fn tmp(name: &str) -> PathBuf {

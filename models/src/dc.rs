@@ -187,19 +187,8 @@ impl Dc {
     /// `T = 3K - 1` tokens (the newest action placeholder is read by nothing) of `C` channels.
     pub fn forward_window(&self, ctx: &Context, s: &mut DcScratch, action: &mut [f32]) {
         let (h, k) = (self.hidden, self.context_len);
-        let n = ctx.len();
         let t = 3 * k - 1;
-        let pads = core::iter::repeat_n(&Slot::ZERO, k - n);
-        for (i, slot) in pads.chain(ctx.steps()).enumerate() {
-            for kind in 0..3 {
-                let row = 3 * i + kind;
-                if row < t {
-                    self.embed
-                        .embed(slot, kind, &mut s.x[row * h..(row + 1) * h]);
-                }
-            }
-        }
-        layer_norm(&mut s.x, t, &self.embed.ln); // (T, C)
+        self.embed.embed_padded(ctx, k, t, &mut s.x); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
             let q0 = if li == last { t - 1 } else { 0 };

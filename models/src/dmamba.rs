@@ -20,7 +20,7 @@
 use alloc::vec;
 use alloc::vec::Vec;
 
-use cedm_runtime::{Context, Slot};
+use cedm_runtime::Context;
 
 use crate::Common;
 use crate::format::{Activation, LoadError, PolicyFile};
@@ -169,17 +169,7 @@ impl Dmamba {
     pub fn forward(&self, ctx: &Context, s: &mut DmambaScratch, action: &mut [f32]) {
         let (h, k, e, n) = (self.hidden, self.context_len, self.e, self.n);
         let t = 3 * k - 1;
-        let pads = core::iter::repeat_n(&Slot::ZERO, k - ctx.len());
-        for (i, slot) in pads.chain(ctx.steps()).enumerate() {
-            for kind in 0..3 {
-                let row = 3 * i + kind;
-                if row < t {
-                    self.embed
-                        .embed(slot, kind, &mut s.x[row * h..(row + 1) * h]);
-                }
-            }
-        }
-        layer_norm(&mut s.x, t, &self.embed.ln); // (T, C)
+        self.embed.embed_padded(ctx, k, t, &mut s.x); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
             let q0 = if li == last { t - 1 } else { 0 };

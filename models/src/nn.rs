@@ -61,12 +61,7 @@ impl<'f, 'a> Vb<'f, 'a> {
         let v = s.vb();
         let w = v.get("weight", &[n_out, n_in])?;
         let b = v.get("bias", &[n_out])?;
-        let mut wt = alloc::vec![0.0f32; n_in * n_out];
-        for o in 0..n_out {
-            for i in 0..n_in {
-                wt[i * n_out + o] = w[o * n_in + i];
-            }
-        }
+        let wt = transpose(&w, n_out, n_in);
         Ok(Linear {
             w: wt,
             b,
@@ -108,6 +103,17 @@ impl<'f, 'a> Scope<'f, 'a> {
     }
 }
 
+/// `(rows, cols)` row-major to `(cols, rows)`: the one transpose every layout change goes through.
+fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    let mut t = alloc::vec![0.0f32; rows * cols];
+    for r in 0..rows {
+        for c in 0..cols {
+            t[c * rows + r] = w[r * cols + c];
+        }
+    }
+    t
+}
+
 /// `y = x W + b` with `W` `[in, out]`.
 #[derive(Debug, Clone)]
 pub struct Linear {
@@ -144,12 +150,7 @@ impl<'f, 'a> Vb<'f, 'a> {
         let s = self.pp(name);
         let v = s.vb();
         let w = v.get("weight", &[c, 1, width])?;
-        let mut wt = alloc::vec![0.0f32; width * c];
-        for ch in 0..c {
-            for k in 0..width {
-                wt[k * c + ch] = w[ch * width + k];
-            }
-        }
+        let wt = transpose(&w, c, width);
         Ok(DepthwiseConv {
             w: wt,
             b: v.get("bias", &[c])?,
@@ -189,6 +190,28 @@ impl TokenEmbedding {
         })
     }
 
+    /// The window as DC and DMamba see it: left-padded to `k` steps with zero steps (timestep
+    /// 0), the first `rows` tokens embedded and normed into `out (rows, C)`.
+    pub fn embed_padded(
+        &self,
+        ctx: &cedm_runtime::Context,
+        k: usize,
+        rows: usize,
+        out: &mut [f32],
+    ) {
+        let h = self.hidden;
+        let pads = core::iter::repeat_n(&cedm_runtime::Slot::ZERO, k - ctx.len());
+        for (i, slot) in pads.chain(ctx.steps()).enumerate() {
+            for kind in 0..3 {
+                let row = 3 * i + kind;
+                if row < rows {
+                    self.embed(slot, kind, &mut out[row * h..(row + 1) * h]);
+                }
+            }
+        }
+        crate::kernels::layer_norm(out, rows, &self.ln);
+    }
+
     /// Token `kind` (0 conditioning, 1 state, 2 action) of `slot`, before the LayerNorm.
     pub fn embed(&self, slot: &cedm_runtime::Slot, kind: usize, out: &mut [f32]) {
         let h = self.hidden;
@@ -213,12 +236,7 @@ impl<'f, 'a> Vb<'f, 'a> {
     ) -> Result<Linear, LoadError> {
         let s = self.pp(name);
         let w = s.vb().get("weight", &[n_out, n_in])?;
-        let mut wt = alloc::vec![0.0f32; n_in * n_out];
-        for o in 0..n_out {
-            for i in 0..n_in {
-                wt[i * n_out + o] = w[o * n_in + i];
-            }
-        }
+        let wt = transpose(&w, n_out, n_in);
         Ok(Linear {
             w: wt,
             b: alloc::vec![0.0; n_out],

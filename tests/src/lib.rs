@@ -68,3 +68,16 @@ pub fn max_diff(a: &[f32], b: &[f32]) -> (f32, usize, f32, f32) {
     }
     worst
 }
+
+/// Run a binary (the `cedm` under test) and return (success, stdout, stderr).
+pub fn run(bin: &str, args: &[&str]) -> (bool, String, String) {
+    let out = std::process::Command::new(bin)
+        .args(args)
+        .output()
+        .expect("the binary runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
