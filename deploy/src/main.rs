@@ -252,6 +252,17 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
         cfg.max_ep_len,
         cfg.activation
     )?;
+    if let Some(w) = cfg.conv_window {
+        writeln!(o, "  convolution window {w} (exact streaming step)")?;
+    }
+    if let (Some(e), Some(n), Some(dc), Some(r)) =
+        (cfg.d_inner, cfg.d_state, cfg.d_conv, cfg.dt_rank)
+    {
+        writeln!(
+            o,
+            "  mamba: d_inner {e}, d_state {n}, d_conv {dc}, dt_rank {r} (window recomputed every step)"
+        )?;
+    }
     match &model.common().cond {
         CondData::ReturnToGo { target, scale } => writeln!(
             o,

@@ -156,3 +156,24 @@ fn rollout_runs_a_policy_closed_loop_and_reports_d4rl_scores() {
         assert!(e["steps"].as_u64().expect("steps") >= 1);
     }
 }
+
+#[test]
+fn inspect_handles_all_six_kinds() {
+    for (stem, arch) in [
+        ("dt_hopper", "dt"),
+        ("cedt_hopper", "cedt"),
+        ("dc_hopper", "dc"),
+        ("cedc_walker2d", "cedc"),
+        ("dmamba_hopper", "dmamba"),
+        ("cedmamba_halfcheetah", "cedmamba"),
+    ] {
+        let p = g(&format!("{stem}.f16.policy.safetensors"));
+        let (ok, out, err) = cedm(&["inspect", &p, "--json"]);
+        assert!(ok, "{stem}: {err}");
+        let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+        assert_eq!(v["config"]["arch"], arch);
+        assert!(v["parameters"].as_u64().is_some_and(|n| n > 10_000));
+        let (ok, out, _) = cedm(&["inspect", &p]);
+        assert!(ok && out.contains(&format!("{arch} on")), "{out}");
+    }
+}
