@@ -99,7 +99,8 @@ pub fn datagen_cmd(
         datagen::random(task, n, seed)?
     } else {
         let snaps = training(task, seed, iterations, cache)?;
-        let (mi, ei) = datagen::pick_levels(task, &snaps).context("ARS produced no snapshot")?;
+        let (mi, ei, expert_noisy) = datagen::pick_levels(task, &snaps)?;
+        meta["expert_noisy_return"] = expert_noisy.into();
         meta["medium_iteration"] = mi.into();
         meta["expert_iteration"] = ei.into();
         meta["medium_eval_return"] = snaps[mi].eval_return.into();

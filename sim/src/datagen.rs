@@ -4,15 +4,16 @@
 //!
 //! * `random`: uniform actions in `[-1, 1]`.
 //! * `medium`: the first ARS snapshot whose evaluation reaches the medium target:
-//!   `min(D4RL's medium level, half the expert's return)` (D4RL: "about 1/3 of the expert";
-//!   Hopper 45, HalfCheetah 40, Walker2d about 70 normalised), sampled with behaviour noise.
+//!   `min(D4RL's medium level, half the expert's return under behaviour noise)` (D4RL: "about
+//!   1/3 of the expert"; Hopper 45, HalfCheetah 40, Walker2d about 70 normalised), sampled with
+//!   behaviour noise.
 //! * `medium-replay`: every rollout ARS made up to the medium snapshot, in order (the analogue
 //!   of a SAC replay buffer up to the medium checkpoint).
-//! * `expert`: the snapshot with the best evaluation, sampled with behaviour noise.
+//! * `expert`: of the 10 best-evaluated snapshots, the best under behaviour noise, sampled so.
 //! * `medium-expert`: medium cut after its last complete episode, then expert.
 //!
 //! Behaviour noise: D4RL's SAC policies sampled from a tanh-Gaussian; a linear policy is
-//! deterministic, so medium and expert rollouts add `N(0, 0.1^2)` to each action before the
+//! deterministic, so medium and expert rollouts add `N(0, 0.03^2)` to each action before the
 //! `[-1, 1]` clip. Episodes end at a fall (`terminals`) or at 1000 steps (`timeouts`); only
 //! complete episodes are collected, then the arrays are cut to the requested size, as D4RL did.
 
@@ -29,7 +30,10 @@ use crate::locomotion::{Locomotion, Task};
 use crate::score;
 
 pub const GENERATOR: &str = "cedm-datagen 1";
-pub const BEHAVIOUR_NOISE: f64 = 0.1;
+/// Std of the Gaussian behaviour noise on medium and expert actions. Measured on the ARS
+/// policies here: at 0.1 HalfCheetah's best snapshots lose 60-80% of their return (they flip
+/// over), at 0.03 about 10-30%, Hopper's 0-10%.
+pub const BEHAVIOUR_NOISE: f64 = 0.03;
 
 /// A dataset level.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -76,18 +80,57 @@ pub fn d4rl_medium_return(task: Task) -> f64 {
     lo + normalised / 100.0 * (hi - lo)
 }
 
-/// The medium and expert snapshots of a training run.
-pub fn pick_levels(task: Task, snapshots: &[Snapshot]) -> Option<(usize, usize)> {
-    let expert = (0..snapshots.len()).max_by(|&a, &b| {
-        snapshots[a]
-            .eval_return
-            .total_cmp(&snapshots[b].eval_return)
+/// Mean return of `policy` acting with the behaviour noise, over `episodes` fixed seeds.
+pub fn noisy_return(task: Task, policy: &LinearPolicy, episodes: u64) -> Result<f64, SimError> {
+    let mut env = Locomotion::new(task)?;
+    let noise = Normal::new(0.0, BEHAVIOUR_NOISE).map_err(|e| SimError::Model {
+        message: format!("{e}"),
     })?;
-    let target = d4rl_medium_return(task).min(0.5 * snapshots[expert].eval_return);
+    let mut rng = StdRng::seed_from_u64(0x0E7A_1000);
+    let mut total = 0.0;
+    for ep in 0..episodes {
+        let e = rollout(&mut env, 0x0E7A_0000 + ep, 1000, false, |o, a| {
+            policy.act(o, None, a);
+            a.iter_mut()
+                .for_each(|v| *v = (*v + noise.sample(&mut rng)).clamp(-1.0, 1.0));
+        })?;
+        total += e.ret;
+    }
+    Ok(total / episodes as f64)
+}
+
+/// The medium and expert snapshots of a training run, and the expert's return under the
+/// behaviour noise.
+///
+/// A linear policy's clean evaluation can be a lucky spike, and some snapshots fall apart under
+/// noise, so the expert is the best, under behaviour noise, of the 10 snapshots with
+/// the highest clean evaluation (8 episodes each). Medium is the first snapshot (before the expert) whose clean
+/// evaluation reaches `min(D4RL's medium level, half the expert's noisy return)`.
+pub fn pick_levels(task: Task, snapshots: &[Snapshot]) -> Result<(usize, usize, f64), SimError> {
+    let mut by_eval: Vec<usize> = (0..snapshots.len()).collect();
+    by_eval.sort_by(|&a, &b| {
+        snapshots[b]
+            .eval_return
+            .total_cmp(&snapshots[a].eval_return)
+            .then(a.cmp(&b))
+    });
+    let mut best: Option<(usize, f64)> = None;
+    for &i in by_eval.iter().take(10) {
+        let r = noisy_return(task, &snapshots[i].policy, 8)?;
+        if best.is_none_or(|(_, b)| r > b) {
+            best = Some((i, r));
+        }
+    }
+    let Some((expert, expert_return)) = best else {
+        return Err(SimError::Model {
+            message: "no snapshots".into(),
+        });
+    };
+    let target = d4rl_medium_return(task).min(0.5 * expert_return);
     let medium = (0..=expert)
         .find(|&i| snapshots[i].eval_return >= target)
         .unwrap_or(expert);
-    Some((medium, expert))
+    Ok((medium, expert, expert_return))
 }
 
 /// Columns of a dataset, float32 as D4RL stores them (qpos/qvel float64, exact states).
