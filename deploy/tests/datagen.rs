@@ -121,7 +121,7 @@ fn every_level_at_small_size() {
         r(&expert),
         r(&replay)
     );
-    assert!(r(&expert) >= r(&medium) - 1e-9 || r(&expert) > r(&random));
+    assert!(r(&expert) > r(&medium), "the expert level beats the medium level");
     assert!(
         r(&medium) > r(&random),
         "a trained policy beats random actions"
