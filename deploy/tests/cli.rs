@@ -1,9 +1,23 @@
 //! The `cedm` binary end to end: JSON outputs against golden files, and clear refusals.
 
-use cedm_tests::{golden_dir, read_arrays};
+use cedm_tests::{golden_dir, max_diff, read_arrays};
 
 fn cedm(args: &[&str]) -> (bool, String, String) {
     cedm_tests::run(env!("CARGO_BIN_EXE_cedm"), args)
+}
+
+/// A JSON array of rows of numbers, flattened to f32.
+fn flat_rows(v: &serde_json::Value) -> Vec<f32> {
+    v.as_array()
+        .expect("rows")
+        .iter()
+        .flat_map(|r| {
+            r.as_array()
+                .expect("row")
+                .iter()
+                .map(|x| x.as_f64().expect("number") as f32)
+        })
+        .collect()
 }
 
 fn g(name: &str) -> String {
@@ -35,21 +49,9 @@ fn sim_json_reproduces_gymnasium_and_stops_at_termination() {
     );
     let term = v["terminated"].as_array().expect("terminated");
     assert_eq!(term.last(), Some(&serde_json::Value::Bool(true)));
-    let flat: Vec<f32> = rows
-        .iter()
-        .flat_map(|r| {
-            r.as_array()
-                .expect("row")
-                .iter()
-                .map(|x| x.as_f64().expect("f") as f32)
-        })
-        .collect();
+    let flat = flat_rows(&v["observations"]);
     assert_eq!(flat.len(), obs.len());
-    let worst = flat
-        .iter()
-        .zip(obs)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max);
+    let worst = max_diff(&flat, obs).0;
     assert!(worst < 1e-6, "{worst}");
     assert!(
         v["x_velocity"]
@@ -72,23 +74,9 @@ fn replay_json_matches_the_golden_actions() {
     let v: serde_json::Value = serde_json::from_str(&out).expect("json");
     let golden = read_arrays(&std::fs::read(g("cedt_hopper.golden.safetensors")).expect("golden"));
     let expected = &golden["expected_recorded"].0;
-    let got: Vec<f32> = v["actions"]
-        .as_array()
-        .expect("actions")
-        .iter()
-        .flat_map(|r| {
-            r.as_array()
-                .expect("row")
-                .iter()
-                .map(|x| x.as_f64().expect("f") as f32)
-        })
-        .collect();
+    let got = flat_rows(&v["actions"]);
     assert_eq!(got.len(), expected.len());
-    let worst = got
-        .iter()
-        .zip(expected)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max);
+    let worst = max_diff(&got, expected).0;
     assert!(worst <= 1e-5, "{worst}");
 }
 

@@ -121,7 +121,10 @@ fn every_level_at_small_size() {
         r(&expert),
         r(&replay)
     );
-    assert!(r(&expert) > r(&medium), "the expert level beats the medium level");
+    assert!(
+        r(&expert) > r(&medium),
+        "the expert level beats the medium level"
+    );
     assert!(
         r(&medium) > r(&random),
         "a trained policy beats random actions"
