@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Idempotent set-up of a fresh machine: the Python venv (.venv) with the exporter installed, and
-# the MuJoCo 3.17.0 library from the mujoco==3.17.0 wheel in .mujoco/lib for mujoco-rs to link.
+# the MuJoCo 3.17.0 library from the mujoco==3.17.0 wheel in .mujoco-installed-by-make-setup/lib for mujoco-rs to link.
 # Quick when already done: a stamp records the requirements it was made from.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -24,9 +24,9 @@ assert mujoco.__version__ == "3.17.0", f"mujoco {mujoco.__version__} in .venv, n
 print(pathlib.Path(mujoco.__file__).parent / "libmujoco.so.3.17.0")
 PY
 )
-if [ ! -f .mujoco/lib/libmujoco.so.3.17.0 ] || ! cmp -s "$lib" .mujoco/lib/libmujoco.so.3.17.0; then
-    echo "setup: installing libmujoco.so.3.17.0 into .mujoco/lib"
-    mkdir -p .mujoco/lib
-    cp "$lib" .mujoco/lib/libmujoco.so.3.17.0
-    ln -sf libmujoco.so.3.17.0 .mujoco/lib/libmujoco.so
+if [ ! -f .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0 ] || ! cmp -s "$lib" .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0; then
+    echo "setup: installing libmujoco.so.3.17.0 into .mujoco-installed-by-make-setup/lib"
+    mkdir -p .mujoco-installed-by-make-setup/lib
+    cp "$lib" .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0
+    ln -sf libmujoco.so.3.17.0 .mujoco-installed-by-make-setup/lib/libmujoco.so
 fi

@@ -6,7 +6,7 @@ fn main() {
     if !lib.is_file() {
         println!(
             "cargo::error=MuJoCo 3.17.0 not found at {} : run `make setup`, which copies it from the \
-             mujoco==3.17.0 Python wheel into .mujoco/lib",
+             mujoco==3.17.0 Python wheel into .mujoco-installed-by-make-setup/lib",
             lib.display()
         );
     }

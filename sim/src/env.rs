@@ -75,7 +75,7 @@ impl fmt::Display for SimError {
             SimError::MujocoVersion { found } => write!(
                 f,
                 "the linked MuJoCo library reports version {found}, but cedm needs 3.17.0 ({}); \
-                 run `make setup`, which installs it from the mujoco==3.17.0 wheel into .mujoco/lib",
+                 run `make setup`, which installs it from the mujoco==3.17.0 wheel into .mujoco-installed-by-make-setup/lib",
                 crate::MUJOCO_VERSION
             ),
             SimError::Model { message } => write!(f, "the bundled MJCF did not compile: {message}"),
