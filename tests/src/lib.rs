@@ -81,3 +81,33 @@ pub fn run(bin: &str, args: &[&str]) -> (bool, String, String) {
         String::from_utf8_lossy(&out.stderr).into(),
     )
 }
+
+/// A golden case: the policy of one kind exported at one dtype, and its golden file's arrays
+/// (`observations`, `actions`, `rewards`, `expected_recorded`, `expected_own`).
+#[derive(Debug)]
+pub struct Golden {
+    pub model: cedm_models::Model,
+    arrays: HashMap<String, Array>,
+}
+
+impl Golden {
+    pub fn load(stem: &str, dtype: &str) -> Golden {
+        let model = cedm_models::Model::from_bytes(&golden_bytes(&format!(
+            "{stem}.{dtype}.policy.safetensors"
+        )))
+        .unwrap_or_else(|e| panic!("{stem}.{dtype}: {e}"));
+        Golden {
+            model,
+            arrays: read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors"))),
+        }
+    }
+
+    /// One array, flat.
+    pub fn get(&self, key: &str) -> &[f32] {
+        &self
+            .arrays
+            .get(key)
+            .unwrap_or_else(|| panic!("the golden file has no '{key}'"))
+            .0
+    }
+}

@@ -3,9 +3,8 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use cedm_models::Model;
 use cedm_runtime::SequenceModel;
-use cedm_tests::{golden_bytes, read_arrays};
+use cedm_tests::Golden;
 
 struct Counting;
 
@@ -40,10 +39,13 @@ fn steps_allocate_nothing_after_construction() {
         "cedc_walker2d",
         "dmamba_hopper",
     ] {
-        let model = Model::from_bytes(&golden_bytes(&format!("{stem}.f32.policy.safetensors")))
-            .expect("loads");
-        let g = read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors")));
-        let (obs, act, rew) = (&g["observations"].0, &g["actions"].0, &g["rewards"].0);
+        let g = Golden::load(stem, "f32");
+        let (model, obs, act, rew) = (
+            &g.model,
+            g.get("observations"),
+            g.get("actions"),
+            g.get("rewards"),
+        );
         let spec = model.spec();
         let (s, a) = (spec.state_dim, spec.act_dim);
         let mut policy = model.policy();

@@ -2,9 +2,8 @@
 //! a 240-step recording, the padded first K steps included, with the context fed the recorded
 //! actions and the policy's own.
 
-use cedm_models::Model;
 use cedm_runtime::{Feed, SequenceModel, replay};
-use cedm_tests::{golden_bytes, max_diff, read_arrays};
+use cedm_tests::{Golden, max_diff};
 
 /// Golden stems with their f32 bound: all six kinds, all three envs, both histogram modes.
 /// DMamba's bound is looser: its scan sums in another order than PyTorch's.
@@ -21,17 +20,20 @@ const KINDS: &[(&str, f32)] = &[
 ];
 
 fn check(stem: &str, dtype: &str, tol: f32) -> f32 {
-    let model = Model::from_bytes(&golden_bytes(&format!("{stem}.{dtype}.policy.safetensors")))
-        .unwrap_or_else(|e| panic!("{stem}.{dtype}: {e}"));
-    let g = read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors")));
-    let (obs, act, rew) = (&g["observations"].0, &g["actions"].0, &g["rewards"].0);
+    let g = Golden::load(stem, dtype);
+    let (model, obs, act, rew) = (
+        &g.model,
+        g.get("observations"),
+        g.get("actions"),
+        g.get("rewards"),
+    );
     let a = model.spec().act_dim;
     let mut worst_all = 0.0f32;
     for (feed, key) in [
         (Feed::Recorded, "expected_recorded"),
         (Feed::Own, "expected_own"),
     ] {
-        let expected = &g[key].0;
+        let expected = g.get(key);
         let mut out = vec![0.0f32; expected.len()];
         let mut policy = model.policy();
         let steps = replay(&mut policy, obs, act, rew, feed, &mut out).expect("replay runs");
@@ -75,10 +77,13 @@ fn f16_and_bf16_policies_stay_within_measured_tolerance() {
 #[test]
 fn fast_step_equals_reference_forward() {
     for stem in ["dt_hopper", "cedt_walker2d", "dc_hopper"] {
-        let model = Model::from_bytes(&golden_bytes(&format!("{stem}.f32.policy.safetensors")))
-            .expect("loads");
-        let g = read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors")));
-        let (obs, act, rew) = (&g["observations"].0, &g["actions"].0, &g["rewards"].0);
+        let g = Golden::load(stem, "f32");
+        let (model, obs, act, rew) = (
+            &g.model,
+            g.get("observations"),
+            g.get("actions"),
+            g.get("rewards"),
+        );
         let spec = model.spec();
         let (s, a) = (spec.state_dim, spec.act_dim);
         let mut policy = model.policy();

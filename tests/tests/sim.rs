@@ -21,6 +21,42 @@ fn f64s(st: &SafeTensors<'_>, name: &str) -> (Vec<f64>, Vec<usize>) {
     (v, t.shape().to_vec())
 }
 
+/// One Gymnasium reference recording (exporter/cedm_export/simref.py).
+struct Recording {
+    qpos: Vec<f64>,
+    qvel: Vec<f64>,
+    qpos_before: Vec<f64>,
+    qvel_before: Vec<f64>,
+    actions: Vec<f64>,
+    observations: Vec<f64>,
+    rewards: Vec<f64>,
+    terminated: Vec<f64>,
+    x_velocity: Vec<f64>,
+    steps: usize,
+    act_dim: usize,
+}
+
+impl Recording {
+    fn load(task: Task, case: &str) -> Recording {
+        let bytes = golden_bytes(&format!("sim_{}_{case}.safetensors", task.name()));
+        let st = SafeTensors::deserialize(&bytes).expect("parses");
+        let (actions, ashape) = f64s(&st, "actions");
+        Recording {
+            qpos: f64s(&st, "qpos").0,
+            qvel: f64s(&st, "qvel").0,
+            qpos_before: f64s(&st, "qpos_before").0,
+            qvel_before: f64s(&st, "qvel_before").0,
+            observations: f64s(&st, "observations").0,
+            rewards: f64s(&st, "rewards").0,
+            terminated: f64s(&st, "terminated").0,
+            x_velocity: f64s(&st, "x_velocity").0,
+            actions,
+            steps: ashape[0],
+            act_dim: ashape[1],
+        }
+    }
+}
+
 fn worst(a: &[f64], b: &[f64]) -> f64 {
     a.iter()
         .zip(b)
@@ -41,19 +77,13 @@ fn open_loop_parity_with_gymnasium_v4() {
             if task == Task::HalfCheetah && case != "long" {
                 continue;
             }
-            let bytes = golden_bytes(&format!("sim_{}_{case}.safetensors", task.name()));
-            let st = SafeTensors::deserialize(&bytes).expect("parses");
-            let (qpos, _) = f64s(&st, "qpos");
-            let (qvel, _) = f64s(&st, "qvel");
-            let (acts, ashape) = f64s(&st, "actions");
-            let (obs, _) = f64s(&st, "observations");
-            let (rew, _) = f64s(&st, "rewards");
-            let (term, _) = f64s(&st, "terminated");
-            let (xv, _) = f64s(&st, "x_velocity");
-            let (steps, a) = (ashape[0], ashape[1]);
+            let r = Recording::load(task, case);
+            let (qpos, qvel, acts, obs) = (&r.qpos, &r.qvel, &r.actions, &r.observations);
+            let (rew, term, xv) = (&r.rewards, &r.terminated, &r.x_velocity);
+            let (steps, a) = (r.steps, r.act_dim);
             let mut env = Locomotion::new(task).expect("env");
             let s = env.spec().obs_dim;
-            let o0 = env.set_state(&qpos, &qvel).expect("state").to_vec();
+            let o0 = env.set_state(qpos, qvel).expect("state").to_vec();
             let (mut wo, mut wr) = (worst(&o0, &obs[..s]), 0.0f64);
             let mut terminated_at = None;
             for t in 0..steps {
@@ -93,15 +123,11 @@ fn open_loop_parity_with_gymnasium_v4() {
 fn re_synced_step_parity_with_gymnasium_v4() {
     for task in Task::ALL {
         for case in ["random", "saturating", "long"] {
-            let bytes = golden_bytes(&format!("sim_{}_{case}.safetensors", task.name()));
-            let st = SafeTensors::deserialize(&bytes).expect("parses");
-            let (qpos, _) = f64s(&st, "qpos_before");
-            let (qvel, _) = f64s(&st, "qvel_before");
-            let (acts, ashape) = f64s(&st, "actions");
-            let (obs, _) = f64s(&st, "observations");
-            let (rew, _) = f64s(&st, "rewards");
-            let (term, _) = f64s(&st, "terminated");
-            let (steps, a) = (ashape[0], ashape[1]);
+            let r = Recording::load(task, case);
+            let (qpos, qvel, acts, obs) =
+                (&r.qpos_before, &r.qvel_before, &r.actions, &r.observations);
+            let (rew, term) = (&r.rewards, &r.terminated);
+            let (steps, a) = (r.steps, r.act_dim);
             let mut env = Locomotion::new(task).expect("env");
             let sp = env.spec();
             let (s, nq, nv) = (sp.obs_dim, sp.nq, sp.nv);
