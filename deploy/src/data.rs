@@ -6,7 +6,7 @@ use anyhow::{Context as _, Result, bail};
 use cedm_runtime::Bins;
 use cedm_sim::ars;
 use cedm_sim::datagen::{self, Dataset, Level};
-use cedm_sim::{Task, score};
+use cedm_sim::{Env, Task, score};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::emit;
@@ -222,10 +222,10 @@ pub fn info_cmd(
     let best = (0..st.episodes)
         .max_by(|&i, &j| st.returns[i].total_cmp(&st.returns[j]))
         .unwrap_or(0);
-    let fi = feature_index.unwrap_or(match task {
-        Task::Hopper => 5,
-        _ => 8,
-    });
+    let fi = match feature_index {
+        Some(i) => i,
+        None => cedm_sim::Locomotion::new(task)?.spec().x_velocity_index,
+    };
     if fi >= s {
         bail!("--feature-index {fi} is outside the {s}-dim observation");
     }
