@@ -108,3 +108,30 @@ impl Trajectory {
         })
     }
 }
+
+/// Refuse an output path that exists (unless `force`) or whose folder cannot be written, before
+/// any long work starts.
+pub fn check_writable(path: &Path, force: bool) -> Result<()> {
+    if path.exists() && !force {
+        bail!(
+            "{} exists; pass --force to overwrite it or choose another path",
+            path.display()
+        );
+    }
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+        _ => std::path::PathBuf::from("."),
+    };
+    if !dir.is_dir() {
+        bail!(
+            "{}: the folder {} does not exist",
+            path.display(),
+            dir.display()
+        );
+    }
+    let probe = dir.join(format!(".cedm-write-check-{}", std::process::id()));
+    std::fs::write(&probe, b"")
+        .with_context(|| format!("cannot write into {}; choose another path", dir.display()))?;
+    let _ = std::fs::remove_file(&probe);
+    Ok(())
+}

@@ -1,7 +1,9 @@
 //! `cedm`: inspect, replay and run CEDM policies.
 
 mod data;
+mod eval;
 mod files;
+mod plot;
 mod sim;
 
 use std::fmt::Write as _;
@@ -14,7 +16,8 @@ use cedm_models::{CondData, Model, PolicyFile};
 use cedm_runtime::{Feed, SequenceModel, replay};
 use clap::{Parser, Subcommand, ValueEnum};
 
-/// Deploy Decision-Transformer-style policies (DT, CEDT) exported by `python -m cedm_export`.
+/// Deploy offline-RL sequence-model policies (DT, DC, DMamba and their CEDM variants) exported
+/// by `python -m cedm_export`.
 #[derive(Parser, Debug)]
 #[command(name = "cedm", version, about)]
 struct Cli {
@@ -59,6 +62,56 @@ enum Cmd {
         /// Seed of the first episode's reset noise; episode i uses seed + i.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Evaluate a policy closed loop against a target: returns, D4RL scores, W1 / KL / TV of the
+    /// x-velocity histogram, optionally EACE and the Figure 2 plot.
+    Eval {
+        #[arg(long)]
+        policy: PathBuf,
+        /// The task; defaults to the env the policy was exported for.
+        #[arg(long)]
+        env: Option<String>,
+        /// Run a policy in another env than its own (dims must still match).
+        #[arg(long)]
+        force_env: bool,
+        /// Episodes per target (CDT evaluates 20).
+        #[arg(long, default_value_t = 20)]
+        episodes: usize,
+        /// Seed of the first episode's reset noise; episode i uses seed + i.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// best, heldout:I (0-4 best, 5-9 median), a recorded episode FILE, or velocity:MEAN[:STD].
+        #[arg(long, default_value = "best")]
+        target: eval::TargetArg,
+        /// Also measure EACE, teacher-forced over this dataset's held-out episodes (for example
+        /// the zoo's heldout.safetensors).
+        #[arg(long)]
+        eace_dataset: Option<PathBuf>,
+        /// Threads the episodes are spread over (the result does not depend on it).
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Write the paper's Figure 2 for this run (histograms and returns) as SVG.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+        /// Overwrite --plot if it exists.
+        #[arg(long)]
+        force: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Expected Agent Calibration Error (the paper's appendix D.1: alpha 10, delta 0.1, 10
+    /// bins), teacher-forced over a dataset's recorded episodes.
+    Eace {
+        #[arg(long)]
+        policy: PathBuf,
+        /// A dataset with the D4RL keys (the zoo's heldout.safetensors, or the training dataset).
+        #[arg(long)]
+        dataset: PathBuf,
+        /// The policy's held-out episodes (default) or every episode of the file.
+        #[arg(long, value_enum, default_value_t = eval::EpisodeSet::Heldout)]
+        episodes: eval::EpisodeSet,
         #[arg(long)]
         json: bool,
     },
@@ -192,6 +245,80 @@ fn run(cli: Cli) -> Result<()> {
                     json,
                 },
         } => data::info_cmd(&file, env, feature_index, json),
+        Cmd::Eval {
+            policy,
+            env,
+            force_env,
+            episodes,
+            seed,
+            target,
+            eace_dataset,
+            threads,
+            plot,
+            force,
+            json,
+        } => {
+            if let Some(p) = &plot {
+                files::check_writable(p, force)?;
+            }
+            let model = load_model(&policy)?;
+            if env.as_deref().is_some_and(|e| e != model.config().env) && !force_env {
+                bail!(
+                    "the policy was made for {}, not {}; pass --force-env to run it there anyway",
+                    model.config().env,
+                    env.as_deref().unwrap_or_default()
+                );
+            }
+            let threads = threads
+                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+            if threads == 0 {
+                bail!("--threads 0: use at least one thread");
+            }
+            let report = eval::evaluate(
+                &model,
+                &policy,
+                env.as_deref(),
+                &target,
+                episodes,
+                seed,
+                threads,
+                eace_dataset.as_deref(),
+                !json,
+            )?;
+            eval::print_report(&report, json)?;
+            if let Some(p) = &plot {
+                plot::figure2(&report, p)?;
+                if !json {
+                    eprintln!("wrote {}", p.display());
+                }
+            }
+            Ok(())
+        }
+        Cmd::Eace {
+            policy,
+            dataset,
+            episodes,
+            json,
+        } => {
+            let model = load_model(&policy)?;
+            let r = eval::eace_over(&model, &dataset, episodes)?;
+            if json {
+                return emit(&serde_json::to_string_pretty(&r.to_json())?);
+            }
+            emit(&format!(
+                "EACE {:.4} over {} teacher-forced steps of {} {} of {} (alpha 10, delta 0.1, 10 bins); mean action error {:.4}",
+                r.eace.value(),
+                r.eace.steps(),
+                r.episodes,
+                if r.episodes == 1 {
+                    "episode"
+                } else {
+                    "episodes"
+                },
+                dataset.display(),
+                r.eace.mean_error()
+            ))
+        }
         Cmd::Rollout {
             policy,
             env,

@@ -81,6 +81,32 @@ struct Episode {
     end: &'static str,
 }
 
+/// A policy and a task must agree in dims; in name too unless the user forced another env.
+pub fn check_env(model: &Model, task: Task, forced: bool) -> Result<()> {
+    let spec = model.spec();
+    let e = Locomotion::new(task)?;
+    let sp = e.spec();
+    if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
+        bail!(
+            "the policy acts on {}-dim observations with {} actions, {} has {} and {}; choose --env {}",
+            spec.state_dim,
+            spec.act_dim,
+            task.name(),
+            sp.obs_dim,
+            sp.act_dim,
+            model.config().env
+        );
+    }
+    if model.config().env != task.name() && !forced {
+        bail!(
+            "the policy was made for {}, not {}; pass --force-env to run it there anyway",
+            model.config().env,
+            task.name()
+        );
+    }
+    Ok(())
+}
+
 pub fn rollout_cmd(model: &Model, env: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
     let task = Task::from_name(env)?;
     let mut e = Locomotion::new(task)?;

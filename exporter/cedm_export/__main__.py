@@ -52,7 +52,58 @@ def main(argv=None):
     d.add_argument("--out", required=True)
     d.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
+    t = sub.add_parser("train", help="train a policy with the paper's recipe, checkpointed and resumable, then export it",
+                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    t.add_argument("--arch", required=True, choices=["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"])
+    t.add_argument("--dataset", required=True, help="training dataset (.safetensors, D4RL keys; `cedm datagen`)")
+    t.add_argument("--env", required=True, choices=sorted(ENVS))
+    t.add_argument("--out-dir", required=True, help="run folder: checkpoint.pt, log.jsonl, heldout.safetensors, summary.json")
+    t.add_argument("--export", help="policy file written at the end (default: OUT_DIR/policy.safetensors)")
+    t.add_argument("--dtype", default="f16", choices=["f32", "f16", "bf16"], help="stored weight type of the export")
+    t.add_argument("--steps", type=int, default=100_000, help="gradient steps (10 iterations of 10,000)")
+    t.add_argument("--batch-size", type=int, default=64)
+    t.add_argument("--lr", type=float, default=1e-4)
+    t.add_argument("--weight-decay", type=float, default=1e-4)
+    t.add_argument("--warmup", type=int, default=10_000, help="linear warm-up steps")
+    t.add_argument("--clip", type=float, default=0.25, help="gradient-norm clip")
+    t.add_argument("--dropout", type=float, default=0.1)
+    t.add_argument("--hidden", type=int, default=128)
+    t.add_argument("--layers", type=int, default=3)
+    t.add_argument("--heads", type=int, default=1)
+    t.add_argument("--context-len", type=int, default=20)
+    t.add_argument("--n-bins", type=int, default=30)
+    t.add_argument("--conv-window", type=int, default=6, help="DC's window")
+    t.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
+    t.add_argument("--sampling", default="length", choices=["length", "uniform"],
+                   help="trajectory sampling: by length (kzl DT, DC, DMamba) or uniform (CDT)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    t.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
+    t.add_argument("--amp", default="auto", choices=["auto", "bf16", "off"], help="bf16 autocast (auto: on CPU)")
+    t.add_argument("--checkpoint-every", type=int, default=1000)
+    t.add_argument("--log-every", type=int, default=100)
+    t.add_argument("--resume", action="store_true", help="continue the run in --out-dir from its checkpoint")
+    t.add_argument("--force", action="store_true", help="overwrite --export if it exists")
+
     a = p.parse_args(argv)
+    if a.cmd == "train":
+        from pathlib import Path
+
+        from .train import TrainError, train
+
+        out = a.export or str(Path(a.out_dir) / "policy.safetensors")
+        try:
+            s = train(a.arch, a.dataset, a.env, a.out_dir, seed=a.seed, device=a.device, threads=a.threads,
+                      checkpoint_every=a.checkpoint_every, log_every=a.log_every, resume=a.resume, export_out=out,
+                      dtype=a.dtype, force=a.force or a.resume, hist_mode=a.hist_mode, amp=a.amp, steps=a.steps,
+                      batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay, warmup=a.warmup, clip=a.clip,
+                      dropout=a.dropout, hidden=a.hidden, layers=a.layers, heads=a.heads, context_len=a.context_len,
+                      n_bins=a.n_bins, conv_window=a.conv_window, sampling=a.sampling)
+        except TrainError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        print(f"trained {a.arch} {s['steps']} steps in {s['wall_seconds']} s (final loss {s['final_loss']:.4f}); wrote {out}")
+        return 0
     if a.cmd == "export":
         from .export import export
 

@@ -32,12 +32,13 @@ class Convolution(nn.Module):
 
 
 class Block(nn.Module):
-    def __init__(self, hidden, window):
+    def __init__(self, hidden, window, dropout=0.0):
         super().__init__()
         self.ln_1 = nn.LayerNorm(hidden)
         self.conv = Convolution(hidden, window)
         self.ln_2 = nn.LayerNorm(hidden)
-        self.mlp = nn.Sequential(nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden), nn.Dropout(0.0))
+        self.mlp = nn.Sequential(nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden),
+                                 nn.Dropout(dropout))
 
     def forward(self, x):
         x = x + self.conv(self.ln_1(x))
@@ -45,12 +46,14 @@ class Block(nn.Module):
 
 
 class Backbone(nn.Module):
-    def __init__(self, hidden, n_layer, window):
+    def __init__(self, hidden, n_layer, window, dropout=0.0):
         super().__init__()
-        self.h = nn.ModuleList([Block(hidden, window) for _ in range(n_layer)])
+        self.drop = nn.Dropout(dropout)
+        self.h = nn.ModuleList([Block(hidden, window, dropout) for _ in range(n_layer)])
         self.ln_f = nn.LayerNorm(hidden)
 
     def forward(self, x):
+        x = self.drop(x)
         for b in self.h:
             x = b(x)
         return self.ln_f(x)
@@ -94,10 +97,10 @@ class SequenceBase(nn.Module):
 
 class DecisionConvFormer(SequenceBase):
     def __init__(self, state_dim, act_dim, hidden_size=128, n_layer=3, window=6, max_length=20, max_ep_len=1000,
-                 cond_dim=1):
+                 cond_dim=1, dropout=0.0):
         super().__init__()
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size
         self.max_length, self.cond_dim = max_length, cond_dim
         self._embed(hidden_size, state_dim, act_dim, max_ep_len, cond_dim)
-        self.transformer = Backbone(hidden_size, n_layer, window)
+        self.transformer = Backbone(hidden_size, n_layer, window, dropout)
         self.predict_action = nn.Sequential(nn.Linear(hidden_size, act_dim), nn.Tanh())

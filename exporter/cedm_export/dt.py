@@ -37,7 +37,7 @@ class Conv1D(nn.Module):
 
 
 class Attention(nn.Module):
-    def __init__(self, nx, n_ctx, n_head):
+    def __init__(self, nx, n_ctx, n_head, dropout=0.0):
         super().__init__()
         assert nx % n_head == 0
         self.register_buffer("bias", torch.tril(torch.ones((n_ctx, n_ctx), dtype=torch.uint8)).view(1, 1, n_ctx, n_ctx))
@@ -46,6 +46,8 @@ class Attention(nn.Module):
         self.split_size = nx
         self.c_attn = Conv1D(3 * nx, nx)
         self.c_proj = Conv1D(nx, nx)
+        self.attn_dropout = nn.Dropout(dropout)
+        self.resid_dropout = nn.Dropout(dropout)
 
     def _attn(self, q, k, v, attention_mask):
         w = torch.matmul(q, k)
@@ -55,7 +57,7 @@ class Attention(nn.Module):
         w = torch.where(mask.bool(), w, self.masked_bias.to(w.dtype))
         if attention_mask is not None:
             w = w + attention_mask
-        w = F.softmax(w, dim=-1)
+        w = self.attn_dropout(F.softmax(w, dim=-1))
         return torch.matmul(w, v)
 
     def split_heads(self, x, k=False):
@@ -70,27 +72,28 @@ class Attention(nn.Module):
     def forward(self, x, attention_mask):
         q, k, v = self.c_attn(x).split(self.split_size, dim=2)
         a = self._attn(self.split_heads(q), self.split_heads(k, k=True), self.split_heads(v), attention_mask)
-        return self.c_proj(self.merge_heads(a))
+        return self.resid_dropout(self.c_proj(self.merge_heads(a)))
 
 
 class MLP(nn.Module):
-    def __init__(self, n_state, nx, activation):
+    def __init__(self, n_state, nx, activation, dropout=0.0):
         super().__init__()
         self.c_fc = Conv1D(n_state, nx)
         self.c_proj = Conv1D(nx, n_state)
         self.act = ACT[activation]
+        self.dropout = nn.Dropout(dropout)
 
     def forward(self, x):
-        return self.c_proj(self.act(self.c_fc(x)))
+        return self.dropout(self.c_proj(self.act(self.c_fc(x))))
 
 
 class Block(nn.Module):
-    def __init__(self, hidden, n_ctx, n_head, n_inner, activation):
+    def __init__(self, hidden, n_ctx, n_head, n_inner, activation, dropout=0.0):
         super().__init__()
         self.ln_1 = nn.LayerNorm(hidden, eps=1e-5)
-        self.attn = Attention(hidden, n_ctx, n_head)
+        self.attn = Attention(hidden, n_ctx, n_head, dropout)
         self.ln_2 = nn.LayerNorm(hidden, eps=1e-5)
-        self.mlp = MLP(n_inner, hidden, activation)
+        self.mlp = MLP(n_inner, hidden, activation, dropout)
 
     def forward(self, x, attention_mask):
         x = x + self.attn(self.ln_1(x), attention_mask)
@@ -98,30 +101,33 @@ class Block(nn.Module):
 
 
 class GPT2Model(nn.Module):
-    def __init__(self, hidden, n_layer, n_head, n_inner, activation, n_ctx=1024):
+    def __init__(self, hidden, n_layer, n_head, n_inner, activation, n_ctx=1024, dropout=0.0):
         super().__init__()
         self.wte = nn.Embedding(1, hidden)
-        self.h = nn.ModuleList([Block(hidden, n_ctx, n_head, n_inner, activation) for _ in range(n_layer)])
+        self.drop = nn.Dropout(dropout)
+        self.h = nn.ModuleList([Block(hidden, n_ctx, n_head, n_inner, activation, dropout) for _ in range(n_layer)])
         self.ln_f = nn.LayerNorm(hidden, eps=1e-5)
 
     def forward(self, inputs_embeds, attention_mask):
         mask = attention_mask[:, None, None, :].to(dtype=inputs_embeds.dtype)
         mask = (1.0 - mask) * -10000.0
-        h = inputs_embeds
+        h = self.drop(inputs_embeds)
         for block in self.h:
             h = block(h, mask)
         return self.ln_f(h)
 
 
 class DecisionTransformer(nn.Module):
-    """DT (cond_dim = 1, return-to-go) or CEDT (cond_dim = number of bins)."""
+    """DT (cond_dim = 1, return-to-go) or CEDT (cond_dim = number of bins). `dropout` is GPT-2's
+    embd/attn/resid pdrop (0.1 in training); it is a no-op in eval()."""
 
     def __init__(self, state_dim, act_dim, hidden_size=128, n_layer=3, n_head=1, n_inner=None,
-                 activation="relu", max_length=20, max_ep_len=1000, cond_dim=1):
+                 activation="relu", max_length=20, max_ep_len=1000, cond_dim=1, dropout=0.0):
         super().__init__()
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size
         self.max_length, self.cond_dim = max_length, cond_dim
-        self.transformer = GPT2Model(hidden_size, n_layer, n_head, n_inner or 4 * hidden_size, activation)
+        self.transformer = GPT2Model(hidden_size, n_layer, n_head, n_inner or 4 * hidden_size, activation,
+                                     dropout=dropout)
         self.embed_timestep = nn.Embedding(max_ep_len, hidden_size)
         self.embed_return = nn.Linear(cond_dim, hidden_size)
         self.embed_state = nn.Linear(state_dim, hidden_size)

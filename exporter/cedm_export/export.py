@@ -157,14 +157,23 @@ def normalisation(d):
 
 def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale=None, context_len=20,
            n_bins=30, feature_index=None, target="best", hist_mode="cdt", dtype="f32", n_head=1,
-           activation="relu", overwrite=False, state_dict=None):
+           activation="relu", overwrite=False, state_dict=None, training=None):
+    """Write one policy file. `state_dict` replaces reading `checkpoint` (training exports its
+    model directly); `training` (steps, seed, device, held-out episodes ...) joins the provenance.
+    Every kind carries the target's histogram and bin edges, so every kind is measured alike; the
+    held-out episodes' feature sequences (`cedm.heldout_features`) let `cedm eval --target
+    heldout:I` condition on them without the dataset."""
     if arch not in ARCHS:
         fail(f"--arch {arch} is not one of {', '.join(ARCHS)}")
     info = env_info(env)
     out = Path(out)
     if out.exists() and not overwrite:
         fail(f"{out} exists; pass --force to overwrite it or choose another --out")
-    sd = state_dict if state_dict is not None else load_checkpoint(checkpoint)
+    if state_dict is not None:
+        sd = {k: v for k, v in state_dict.items() if not k.endswith(BUFFER_SUFFIXES)}
+        checkpoint = checkpoint or "(trained in memory)"
+    else:
+        sd = load_checkpoint(checkpoint)
     family = FAMILY[arch]
     dims = checked_dims(family, sd, checkpoint)
     if family != "dt":
@@ -185,12 +194,42 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
         n_layer=dims["n_layer"], n_head=n_head, n_inner=dims["n_inner"], context_len=context_len,
         max_ep_len=dims["max_ep_len"], activation=activation, env=env,
         **{k: dims[k] for k in ("conv_window", "d_inner", "d_state", "d_conv", "dt_rank") if k in dims},
-        provenance=dict(dataset=str(dataset), checkpoint=str(checkpoint), exporter_commit=git_commit()),
+        provenance=dict(dataset=str(dataset), checkpoint=str(checkpoint), exporter_commit=git_commit(),
+                        **({"training": training} if training else {})),
     )
     tensors = {k: v.detach().to(DTYPES[dtype]).contiguous() for k, v in sd.items()}
     tensors["cedm.state_mean"] = torch.from_numpy(mean.astype(np.float32))
     tensors["cedm.state_std"] = torch.from_numpy(std.astype(np.float32))
 
+    fi = info["feature_index"] if feature_index is None else feature_index
+    if not 0 <= fi < dims["state_dim"]:
+        fail(f"--feature-index {fi} is outside the observation (0..{dims['state_dim'] - 1})")
+    feats = [d["observations"][s:e, fi] for s, e in eps]
+    r_min = min(min(f) for f in feats)  # builtin min over float32 scalars, as CDT
+    r_max = max(max(f) for f in feats)
+    edges = edges_from_range(r_min, r_max, n_bins)
+    returns = np.array([d["rewards"][s:e].sum() for s, e in eps])
+    if target == "best":
+        ti = int(np.argsort(returns)[-1])
+    else:
+        try:
+            ti = int(target)
+        except ValueError:
+            fail(f"--target {target!r}: use 'best' or an episode index (0..{len(eps) - 1})")
+        if not 0 <= ti < len(eps):
+            fail(f"--target {ti}: the dataset has {len(eps)} episodes (0..{len(eps) - 1})")
+    tensors["cedm.bin_edges"] = torch.from_numpy(edges)
+    tensors["cedm.target_hist"] = torch.from_numpy(target_histogram(feats[ti], edges))
+    config.update(feature_index=fi, n_bins=n_bins, target_episode=ti, target_len=int(len(feats[ti])))
+    if training and training.get("heldout_best"):
+        held = list(training["heldout_best"]) + list(training["heldout_median"])
+        t_max = max(len(feats[i]) for i in held)
+        hf = np.zeros((len(held), t_max), np.float32)
+        for j, i in enumerate(held):
+            hf[j, : len(feats[i])] = feats[i]
+        tensors["cedm.heldout_features"] = torch.from_numpy(hf)
+        config["heldout"] = [dict(episode=int(i), rank="best" if j < len(training["heldout_best"]) else "median",
+                                  ret=float(returns[i]), len=int(len(feats[i]))) for j, i in enumerate(held)]
     if arch not in HISTOGRAM_ARCHS:
         if dims["cond_dim"] != 1:
             fail(f"embed_return takes {dims['cond_dim']} inputs: this is a histogram-conditioned checkpoint, "
@@ -201,26 +240,9 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
     else:
         if dims["cond_dim"] != n_bins:
             fail(f"embed_return takes {dims['cond_dim']} inputs but --n-bins is {n_bins}")
-        fi = info["feature_index"] if feature_index is None else feature_index
-        if not 0 <= fi < dims["state_dim"]:
-            fail(f"--feature-index {fi} is outside the observation (0..{dims['state_dim'] - 1})")
-        feats = [d["observations"][s:e, fi] for s, e in eps]
-        r_min = min(min(f) for f in feats)  # builtin min over float32 scalars, as CDT
-        r_max = max(max(f) for f in feats)
-        edges = edges_from_range(r_min, r_max, n_bins)
-        returns = np.array([d["rewards"][s:e].sum() for s, e in eps])
-        if target == "best":
-            ti = int(np.argsort(returns)[-1])
-        else:
-            ti = int(target)
-            if not 0 <= ti < len(eps):
-                fail(f"--target {ti}: the dataset has {len(eps)} episodes (0..{len(eps) - 1})")
         rows = dist_to_go_rows(feats[ti], edges, hist_mode)
-        tensors["cedm.bin_edges"] = torch.from_numpy(edges)
         tensors["cedm.target_rows"] = torch.from_numpy(rows.astype(np.float32))
-        tensors["cedm.target_hist"] = torch.from_numpy(target_histogram(feats[ti], edges))
-        config.update(conditioning="histogram", feature_index=fi, n_bins=n_bins, hist_mode=hist_mode,
-                      target_episode=ti, target_return=float(returns[ti]), target_len=int(len(feats[ti])))
+        config.update(conditioning="histogram", hist_mode=hist_mode, target_return=float(returns[ti]))
     meta = {"format_version": FORMAT_VERSION, "config": json.dumps(config, sort_keys=True)}
     out.parent.mkdir(parents=True, exist_ok=True)
     save_file(tensors, str(out), metadata=meta)

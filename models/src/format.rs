@@ -12,7 +12,7 @@ use cedm_runtime::{BINS_MAX, Bins, Spec};
 use safetensors::{Dtype, SafeTensors};
 use serde::Deserialize;
 
-use crate::{Common, CondData};
+use crate::{Common, CondData, HeldOut, Measure};
 
 /// The format version this runtime reads.
 pub const FORMAT_VERSION: &str = "1";
@@ -92,6 +92,15 @@ pub struct Provenance {
     pub exporter_commit: String,
 }
 
+/// One held-out target episode in the config (`cedm_export train`).
+#[derive(Debug, Clone, Deserialize)]
+pub struct HeldOutCfg {
+    pub episode: usize,
+    pub rank: String,
+    pub ret: f64,
+    pub len: usize,
+}
+
 /// The JSON config in `__metadata__["config"]`.
 #[derive(Debug, Clone, Deserialize)]
 pub struct PolicyConfig {
@@ -134,6 +143,9 @@ pub struct PolicyConfig {
     pub d_conv: Option<usize>,
     #[serde(default)]
     pub dt_rank: Option<usize>,
+    /// The held-out targets, in the order of `cedm.heldout_features` (5 best, 5 median).
+    #[serde(default)]
+    pub heldout: Vec<HeldOutCfg>,
     #[serde(default)]
     pub provenance: Provenance,
 }
@@ -497,13 +509,71 @@ impl<'a> PolicyFile<'a> {
                 }
             }
         };
+        let measure = self.measure()?;
         Ok(Common {
             config: c.clone(),
             spec: self.spec(),
             state_mean,
             state_std,
             cond,
+            measure,
         })
+    }
+
+    fn has(&self, name: &str) -> bool {
+        self.st.tensor(name).is_ok()
+    }
+
+    /// The feature, bins, target histogram and held-out targets, when the file carries them.
+    fn measure(&self) -> Result<Option<Measure>, LoadError> {
+        let c = &self.config;
+        if !self.has("cedm.bin_edges") {
+            return Ok(None);
+        }
+        let n = match c.n_bins {
+            Some(n) if (1..=BINS_MAX).contains(&n) => n,
+            _ => {
+                return Err(cfg_err(
+                    "n_bins",
+                    "missing or out of range beside cedm.bin_edges",
+                ));
+            }
+        };
+        let fi = c
+            .feature_index
+            .ok_or(cfg_err("feature_index", "missing beside cedm.bin_edges"))?;
+        if fi >= c.state_dim {
+            return Err(cfg_err(
+                "feature_index",
+                format!("{fi} is outside the observation (0..{})", c.state_dim),
+            ));
+        }
+        let edges = self.f64("cedm.bin_edges", &[n + 1])?;
+        let bins =
+            Bins::from_edges(&edges).map_err(|e| cfg_err("cedm.bin_edges", format!("{e}")))?;
+        let target_hist = self.f64("cedm.target_hist", &[n])?;
+        let mut heldout = Vec::new();
+        if !c.heldout.is_empty() {
+            let t_max = c.heldout.iter().map(|h| h.len).max().unwrap_or(0);
+            let all = self.f32("cedm.heldout_features", &[c.heldout.len(), t_max])?;
+            for (i, h) in c.heldout.iter().enumerate() {
+                if h.len == 0 {
+                    return Err(cfg_err("heldout", format!("held-out target {i} is empty")));
+                }
+                heldout.push(HeldOut {
+                    rank: h.rank.clone(),
+                    episode: h.episode,
+                    ret: h.ret,
+                    features: all[i * t_max..i * t_max + h.len].to_vec(),
+                });
+            }
+        }
+        Ok(Some(Measure {
+            feature_index: fi,
+            bins,
+            target_hist,
+            heldout,
+        }))
     }
 }
 

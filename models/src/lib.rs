@@ -22,7 +22,7 @@ use alloc::vec::Vec;
 
 use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec};
 
-pub use format::{Arch, LoadError, PolicyConfig, PolicyFile, TensorInfo};
+pub use format::{Arch, HeldOutCfg, LoadError, PolicyConfig, PolicyFile, TensorInfo};
 
 /// Conditioning data stored in the policy file.
 #[derive(Debug, Clone)]
@@ -39,6 +39,30 @@ pub enum CondData {
     },
 }
 
+/// A held-out target episode of the training dataset, as the policy file carries it.
+#[derive(Debug, Clone)]
+pub struct HeldOut {
+    /// "best" or "median" (CDT's two groups of five).
+    pub rank: alloc::string::String,
+    /// The episode's index in the training dataset and its return.
+    pub episode: usize,
+    pub ret: f64,
+    /// The binned feature at every step.
+    pub features: Vec<f32>,
+}
+
+/// How a policy's behaviour is measured: the feature, its bins, the target's histogram and the
+/// held-out targets. Every kind trained by `cedm_export train` carries it, return-conditioned ones
+/// included; older files may not.
+#[derive(Debug, Clone)]
+pub struct Measure {
+    pub feature_index: usize,
+    pub bins: cedm_runtime::Bins,
+    /// The default target's whole-episode histogram, summing to 1.
+    pub target_hist: Vec<f64>,
+    pub heldout: Vec<HeldOut>,
+}
+
 /// What every architecture shares: dimensions, normalisation and conditioning.
 #[derive(Debug, Clone)]
 pub struct Common {
@@ -47,6 +71,7 @@ pub struct Common {
     pub state_mean: Vec<f32>,
     pub state_std: Vec<f32>,
     pub cond: CondData,
+    pub measure: Option<Measure>,
 }
 
 impl Common {

@@ -19,6 +19,8 @@ pub enum StepError {
     NoPendingStep,
     /// The model produced NaN or an infinity (a broken model or scratch); no action is given.
     ModelOutput { index: usize },
+    /// `set_conditioning` was given a target of the wrong kind or width.
+    Conditioning { expected: &'static str },
 }
 
 impl fmt::Display for StepError {
@@ -51,6 +53,11 @@ impl fmt::Display for StepError {
             StepError::NoPendingStep => {
                 write!(f, "feed_action needs a step() first in this episode")
             }
+            StepError::Conditioning { expected } => write!(
+                f,
+                "the new target does not fit the policy: it needs {expected} (`cedm inspect` \
+                 shows the policy's conditioning)"
+            ),
             StepError::ModelOutput { index } => write!(
                 f,
                 "the model's action[{index}] is NaN or infinite, so no action is given; call \

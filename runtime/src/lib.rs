@@ -19,6 +19,8 @@ pub mod binning;
 pub mod conditioning;
 pub mod context;
 pub mod error;
+#[cfg(feature = "std")]
+pub mod metrics;
 pub mod policy;
 
 pub use binning::{Bins, FeatureHistogram, HistMode};

@@ -49,6 +49,8 @@ pub struct Policy<'m, M: SequenceModel> {
     scratch: M::Scratch,
     spec: Spec,
     ctx: Context,
+    /// What conditions each step: the model's own target unless `set_conditioning` changed it.
+    cond: Conditioning<'m>,
     rtg: Option<ReturnToGo>,
     t: usize,
     action: [f32; A_MAX],
@@ -59,7 +61,8 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
     /// scratch buffers (the only place that allocates).
     pub fn new(model: &'m M, scratch: M::Scratch) -> Self {
         let spec = model.spec();
-        let rtg = match model.conditioning() {
+        let cond = model.conditioning();
+        let rtg = match cond {
             Conditioning::ReturnToGo { target, scale } => Some(ReturnToGo::new(target, scale)),
             Conditioning::Histogram { .. } => None,
         };
@@ -68,6 +71,7 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
             scratch,
             spec,
             ctx: Context::new(spec.context_len),
+            cond,
             rtg,
             t: 0,
             action: [0.0; A_MAX],
@@ -82,6 +86,53 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
         }
         self.t = 0;
         self.action = [0.0; A_MAX];
+    }
+
+    /// Condition on another target than the model's own, from the next step on (call before
+    /// an episode, or `reset()` after): other distribution-to-go rows made with the model's bins,
+    /// or another initial return. The kind and width must be the model's; otherwise nothing
+    /// changes and [`StepError::Conditioning`] says why.
+    pub fn set_conditioning(&mut self, cond: Conditioning<'m>) -> Result<(), StepError> {
+        match (self.model.conditioning(), cond) {
+            (
+                Conditioning::Histogram { n_bins, .. },
+                Conditioning::Histogram { rows, n_bins: b },
+            ) => {
+                if b != n_bins || rows.is_empty() || !rows.len().is_multiple_of(b) {
+                    return Err(StepError::Conditioning {
+                        expected: "histogram rows of the model's bin count",
+                    });
+                }
+                if rows.iter().any(|v| !v.is_finite()) {
+                    return Err(StepError::NonFinite {
+                        what: "conditioning row",
+                        index: rows.iter().position(|v| !v.is_finite()).unwrap_or(0),
+                    });
+                }
+                self.rtg = None;
+            }
+            (Conditioning::ReturnToGo { .. }, Conditioning::ReturnToGo { target, scale }) => {
+                if !(target.is_finite() && scale.is_finite() && scale > 0.0) {
+                    return Err(StepError::Conditioning {
+                        expected: "a finite target return and a positive scale",
+                    });
+                }
+                self.rtg = Some(ReturnToGo::new(target, scale));
+            }
+            (Conditioning::Histogram { .. }, _) => {
+                return Err(StepError::Conditioning {
+                    expected: "histogram rows (this policy is histogram-conditioned)",
+                });
+            }
+            (Conditioning::ReturnToGo { .. }, _) => {
+                return Err(StepError::Conditioning {
+                    expected: "a return (this policy is return-conditioned)",
+                });
+            }
+        }
+        self.cond = cond;
+        self.reset();
+        Ok(())
     }
 
     pub fn model(&self) -> &'m M {
@@ -147,7 +198,7 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
         for i in 0..state_dim {
             slot.state[i] = (observation[i] - mean[i]) / std[i];
         }
-        match (self.model.conditioning(), self.rtg.as_mut()) {
+        match (self.cond, self.rtg.as_mut()) {
             (Conditioning::Histogram { rows, n_bins }, _) => {
                 let target_len = rows.len() / n_bins;
                 if self.t >= target_len {

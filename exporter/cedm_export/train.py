@@ -1,0 +1,384 @@
+"""Training: the paper's recipe (appendix tables 4-6, after Categorical DT) for all six kinds,
+with checkpoints that resume exactly, a JSON-lines log, and the result exported straight to a
+policy file.
+
+Data follow the references' `get_batch`: a trajectory is drawn with probability proportional to
+its length (kzl DT, DC and DMamba; `--sampling uniform` is CDT's choice), a start uniformly in
+it, and the next K steps taken; shorter windows are left-padded with state 0 *before*
+normalisation, action -10, conditioning 0, timestep 0 and mask 0. The loss is the action MSE
+over the real (unpadded) steps. The target protocol is CDT's (`targets`): episodes ranked by
+return, the 5 best and the 5 around the median held out of training, the best one the default
+target.
+
+Resuming: a checkpoint holds the model, AdamW, the warm-up schedule, the step, the batch
+sampler's numpy generator and torch's RNG (dropout), so a resumed run ends with the same
+weights as an uninterrupted one on the same machine and thread count.
+"""
+
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .binning import edges_from_range
+from .data import episodes, load_dataset, save_dataset
+from .envs import env_info
+
+ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
+N_HELD = 5
+
+
+class TrainError(Exception):
+    """A training input the run cannot use; the message names it and the fix."""
+
+
+def recipe(arch):
+    """The paper's defaults (tables 4-6): the same for every kind but the family's own sizes."""
+    return dict(steps=100_000, batch_size=64, lr=1e-4, weight_decay=1e-4, warmup=10_000, clip=0.25,
+                dropout=0.1, hidden=128, layers=3, heads=1, context_len=20, n_bins=30, activation="relu",
+                conv_window=6, gamma=1.0, sampling="length")
+
+
+def targets(returns):
+    """CDT's split (generalized_dt): indices of the 5 best episodes (best first) and the 5 around
+    the median, by ascending argsort of the return. Both are removed from training."""
+    order = np.argsort(returns, kind="stable")
+    n = len(order)
+    if n < 2 * N_HELD + 1:
+        raise TrainError(f"the dataset has {n} complete episodes; CDT's protocol holds {2 * N_HELD} out as "
+                         f"targets, so it needs at least {2 * N_HELD + 1}. Generate more with "
+                         "`cedm datagen --transitions N`")
+    best = [int(i) for i in order[::-1][:N_HELD]]
+    mid = [int(i) for i in order[n // 2 - 2 : n // 2 + 3]]
+    return best, mid
+
+
+def one_hot_bins(x, edges):
+    """np.histogram's bin of each value (values clipped to the range, the last bin closed)."""
+    lo, hi = np.float32(edges[0]), np.float32(edges[-1])
+    xc = np.clip(np.asarray(x, dtype=np.float32), lo, hi).astype(np.float64)
+    b = np.searchsorted(edges, xc, side="right") - 1
+    return np.clip(b, 0, len(edges) - 2)
+
+
+def cdt_rows_fast(x, edges, mode):
+    """binning.dist_to_go_rows without the Python loop (equal up to rounding): row t holds the
+    counts of x[t:], row 0 normalised in 'cdt' mode (the reference's aliasing), every row in
+    'normalized' mode."""
+    n_bins = len(edges) - 1
+    oh = np.zeros((len(x), n_bins))
+    oh[np.arange(len(x)), one_hot_bins(x, edges)] = 1.0
+    counts = np.cumsum(oh[::-1], axis=0)[::-1]
+    if mode == "normalized":
+        return counts / counts.sum(axis=1, keepdims=True)
+    counts[0] /= counts[0].sum()
+    return counts
+
+
+class Batches:
+    """The dataset laid out flat for get_batch, normalised once."""
+
+    def __init__(self, d, eps, train_idx, arch, cfg, scale, feature_index, edges):
+        self.K = cfg["context_len"]
+        self.hist = arch.startswith("ce")
+        obs = d["observations"].astype(np.float32)
+        all_obs = np.concatenate([obs[s:e] for s, e in eps], axis=0)
+        self.mean = all_obs.mean(axis=0)
+        self.std = all_obs.std(axis=0) + 1e-6
+        self.pad_state = ((0.0 - self.mean) / self.std).astype(np.float32)
+        sel = [eps[i] for i in train_idx]
+        self.starts = np.cumsum([0] + [e - s for s, e in sel[:-1]]).astype(np.int64)
+        self.lens = np.array([e - s for s, e in sel], dtype=np.int64)
+        self.states = np.concatenate([(obs[s:e] - self.mean) / self.std for s, e in sel]).astype(np.float32)
+        self.actions = np.concatenate([d["actions"][s:e] for s, e in sel]).astype(np.float32)
+        self.timesteps = np.concatenate([np.minimum(np.arange(e - s), 999) for s, e in sel]).astype(np.int64)
+        if self.hist:
+            self.cond = np.concatenate([cdt_rows_fast(obs[s:e, feature_index], edges, cfg["hist_mode"])
+                                        for s, e in sel]).astype(np.float32)
+        else:
+            rtg = []
+            for s, e in sel:
+                r = d["rewards"][s:e].astype(np.float64)
+                rtg.append(np.cumsum(r[::-1])[::-1] / scale)  # gamma = 1
+            self.cond = np.concatenate(rtg).astype(np.float32)[:, None]
+        p = self.lens / self.lens.sum() if cfg["sampling"] == "length" else None
+        self.p = p
+
+    def sample(self, rng, b):
+        K = self.K
+        ep = rng.choice(len(self.lens), size=b, p=self.p)
+        si = (rng.random(b) * self.lens[ep]).astype(np.int64)
+        tlen = np.minimum(K, self.lens[ep] - si)
+        j = np.arange(K)[None, :]
+        valid = j >= (K - tlen)[:, None]
+        t = si[:, None] + j - (K - tlen)[:, None]
+        g = np.where(valid, self.starts[ep][:, None] + t, 0)
+        states = np.where(valid[..., None], self.states[g], self.pad_state)
+        actions = np.where(valid[..., None], self.actions[g], -10.0).astype(np.float32)
+        cond = np.where(valid[..., None], self.cond[g], 0.0).astype(np.float32)
+        ts = np.where(valid, self.timesteps[g], 0)
+        return (torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(cond), torch.from_numpy(ts),
+                torch.from_numpy(valid.astype(np.int64)))
+
+
+def build(arch, cfg, state_dim, act_dim):
+    from .dc import DecisionConvFormer
+    from .dmamba import DecisionMamba
+    from .dt import DecisionTransformer
+
+    cond_dim = cfg["n_bins"] if arch.startswith("ce") else 1
+    family = arch[2:] if arch.startswith("ce") else arch
+    h, L, K, p = cfg["hidden"], cfg["layers"], cfg["context_len"], cfg["dropout"]
+    if family == "dt":
+        return DecisionTransformer(state_dim, act_dim, h, L, cfg["heads"], 4 * h, cfg["activation"], K, 1000,
+                                   cond_dim, dropout=p)
+    if family == "dc":
+        return DecisionConvFormer(state_dim, act_dim, h, L, cfg["conv_window"], K, 1000, cond_dim, dropout=p)
+    return DecisionMamba(state_dim, act_dim, h, L, K, 1000, cond_dim, dropout=p)
+
+
+def check_config(arch, cfg):
+    if arch not in ARCHS:
+        raise TrainError(f"--arch {arch} is not one of {', '.join(ARCHS)}")
+    for k in ("steps", "batch_size", "hidden", "layers", "heads", "context_len", "n_bins", "conv_window"):
+        if int(cfg[k]) < 1:
+            raise TrainError(f"--{k.replace('_', '-')} is {cfg[k]}; it must be at least 1")
+    if cfg["context_len"] > 64:
+        raise TrainError(f"--context-len {cfg['context_len']} is above the runtime's limit of 64")
+    if cfg["hidden"] % cfg["heads"]:
+        raise TrainError(f"--hidden {cfg['hidden']} is not divisible by --heads {cfg['heads']}")
+    if arch.startswith("ce") and not 2 <= cfg["n_bins"] <= 64:
+        raise TrainError(f"--n-bins {cfg['n_bins']} is outside 2..64 (the runtime's limit)")
+    if cfg["conv_window"] < 2:
+        raise TrainError(f"--conv-window {cfg['conv_window']} must be at least 2")
+    if not cfg["lr"] > 0 or cfg["warmup"] < 0 or not cfg["clip"] > 0 or not 0 <= cfg["dropout"] < 1:
+        raise TrainError("--lr and --clip must be positive, --warmup non-negative and --dropout in [0, 1)")
+
+
+def pick_device(device):
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and not torch.cuda.is_available():
+        raise TrainError("--device cuda: no CUDA device is visible to PyTorch; use --device cpu or auto")
+    return device
+
+
+def atomic_save(obj, path):
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, checkpoint_every=1000,
+          log_every=100, resume=False, export_out=None, dtype="f16", force=False, hist_mode="cdt",
+          feature_index=None, progress=True, amp="auto", **overrides):
+    """Train one policy in `run_dir` (checkpoint.pt, log.jsonl, heldout.safetensors) and export it to
+    `export_out` if given. Returns the summary dict also written to run_dir/summary.json."""
+    cfg = recipe(arch)
+    unknown = set(overrides) - set(cfg)
+    if unknown:
+        raise TrainError(f"unknown training options: {', '.join(sorted(unknown))}")
+    cfg.update({k: v for k, v in overrides.items() if v is not None})
+    cfg["hist_mode"] = hist_mode
+    check_config(arch, cfg)
+    info = env_info(env)
+    run_dir = Path(run_dir)
+    ckpt_path = run_dir / "checkpoint.pt"
+    if ckpt_path.exists() and not resume:
+        raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, or choose another --out-dir")
+    if export_out is not None:
+        export_out = Path(export_out)
+        if export_out.exists() and not force:
+            raise TrainError(f"{export_out} exists; pass --force to overwrite it or choose another --export")
+        check_writable(export_out.parent)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    check_writable(run_dir)
+    device = pick_device(device)
+    if threads:
+        torch.set_num_threads(int(threads))
+    use_bf16 = (amp == "bf16") or (amp == "auto" and device == "cpu")
+
+    d = load_dataset(dataset)
+    meta_env = dataset_env(dataset)
+    if meta_env is not None and meta_env != env:
+        raise TrainError(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env}")
+    s_dim, a_dim = d["observations"].shape[1], d["actions"].shape[1]
+    if (s_dim, a_dim) != (info["state_dim"], info["act_dim"]):
+        raise TrainError(f"dataset {dataset} has observation/action dims {s_dim}/{a_dim}, but {env} has "
+                         f"{info['state_dim']}/{info['act_dim']}; check --env")
+    eps = episodes(d)
+    returns = np.array([float(d["rewards"][s:e].astype(np.float64).sum()) for s, e in eps])
+    best, mid = targets(returns)
+    held = set(best + mid)
+    train_idx = [i for i in range(len(eps)) if i not in held]
+    fi = info["feature_index"] if feature_index is None else int(feature_index)
+    if not 0 <= fi < s_dim:
+        raise TrainError(f"--feature-index {fi} is outside the observation (0..{s_dim - 1})")
+    feats = np.concatenate([d["observations"][s:e, fi] for s, e in eps])
+    edges = edges_from_range(min(feats), max(feats), cfg["n_bins"])
+    scale = info["return_scale"]
+    data = Batches(d, eps, train_idx, arch, cfg, scale, fi, edges)
+
+    torch.manual_seed(seed)
+    model = build(arch, cfg, s_dim, a_dim).to(device)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    warm = max(cfg["warmup"], 1)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min((s + 1) / warm, 1.0))
+    rng = np.random.default_rng(seed)
+    step, wall = 0, 0.0
+    log_path = run_dir / "log.jsonl"
+    if resume and ckpt_path.exists():
+        ck = torch.load(ckpt_path, map_location=device, weights_only=False)
+        same = {k: v for k, v in ck["cfg"].items() if k != "steps"} == {k: v for k, v in cfg.items() if k != "steps"}
+        if ck["arch"] != arch or not same or ck["dataset_episodes"] != len(eps) or ck["seed"] != seed:
+            raise TrainError(f"{ckpt_path} is from another run (arch, recipe or dataset differ); "
+                             "resume with the same arguments or choose another --out-dir")
+        model.load_state_dict(ck["model"])
+        opt.load_state_dict(ck["opt"])
+        sched.load_state_dict(ck["sched"])
+        rng.bit_generator.state = ck["np_rng"]
+        torch.set_rng_state(ck["torch_rng"])
+        step, wall = ck["step"], ck["wall"]
+        keep = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["step"] <= step] \
+            if log_path.exists() else []
+        log_path.write_text("".join(ln + "\n" for ln in keep))
+    elif log_path.exists():
+        log_path.unlink()
+
+    write_heldout(run_dir / "heldout.safetensors", d, eps, best, mid, returns, env, dataset)
+
+    def save_ckpt():
+        atomic_save(dict(arch=arch, cfg=cfg, step=step, wall=wall, model=model.state_dict(), opt=opt.state_dict(),
+                         sched=sched.state_dict(), np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
+                         dataset_episodes=len(eps), seed=seed), ckpt_path)
+
+    bar = Progress(cfg["steps"], step, enabled=progress)
+    model.train()
+    family_has_mask = arch in ("dt", "cedt")
+    t_log, loss_acc, n_acc = time.perf_counter(), 0.0, 0
+    with open(log_path, "a") as log:
+        while step < cfg["steps"]:
+            t0 = time.perf_counter()
+            states, actions, cond, ts, mask = (x.to(device) for x in data.sample(rng, cfg["batch_size"]))
+            with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=use_bf16):
+                if family_has_mask:
+                    pred = model(states, actions, cond, ts, mask)
+                else:
+                    pred = model(states, actions, cond, ts)
+            m = mask.bool()
+            loss = F.mse_loss(pred.float()[m], actions[m])
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg["clip"])
+            opt.step()
+            sched.step()
+            step += 1
+            wall += time.perf_counter() - t0
+            lv = loss.item()
+            loss_acc += lv
+            n_acc += 1
+            if not math.isfinite(lv):
+                raise TrainError(f"the loss became {lv} at step {step}; lower --lr or check the dataset "
+                                 f"(the last good checkpoint is {ckpt_path})")
+            if step % log_every == 0 or step == cfg["steps"]:
+                now = time.perf_counter()
+                rec = dict(step=step, loss=loss_acc / n_acc, lr=sched.get_last_lr()[0],
+                           seconds_per_step=(now - t_log) / n_acc)
+                log.write(json.dumps(rec) + "\n")
+                log.flush()
+                bar.update(step, rec["loss"])
+                t_log, loss_acc, n_acc = now, 0.0, 0
+            if step % checkpoint_every == 0 or step == cfg["steps"]:
+                save_ckpt()
+    bar.close()
+    summary = dict(arch=arch, env=env, dataset=str(dataset), seed=seed, steps=step, device=device,
+                   threads=torch.get_num_threads(), bf16_autocast=use_bf16, wall_seconds=round(wall, 1),
+                   final_loss=last_loss(log_path), heldout_best=best, heldout_median=mid,
+                   target_episode=best[0], target_return=float(returns[best[0]]), recipe=cfg)
+    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    if export_out is not None:
+        export_trained(arch, model, cfg, dataset, env, export_out, dtype, summary, fi, hist_mode)
+    return summary
+
+
+def export_trained(arch, model, cfg, dataset, env, out, dtype, summary, feature_index, hist_mode):
+    from .export import export
+
+    sd = {k: v.detach().float().cpu() for k, v in model.state_dict().items()}
+    training = {k: summary[k] for k in ("steps", "seed", "device", "threads", "bf16_autocast", "wall_seconds",
+                                        "final_loss", "heldout_best", "heldout_median")}
+    return export(arch, None, dataset, env, out, target_return=summary["target_return"], context_len=cfg["context_len"],
+                  n_bins=cfg["n_bins"], feature_index=feature_index, target="best", hist_mode=hist_mode, dtype=dtype,
+                  n_head=cfg["heads"], activation=cfg["activation"], overwrite=True, state_dict=sd,
+                  training=training)
+
+
+def last_loss(log_path):
+    lines = log_path.read_text().splitlines() if log_path.exists() else []
+    return json.loads(lines[-1])["loss"] if lines else None
+
+
+def dataset_env(path):
+    """The env a cedm dataset's metadata names, or None when it names none."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "np") as f:
+        meta = f.metadata() or {}
+    try:
+        return json.loads(meta.get("dataset", "{}")).get("env")
+    except ValueError:
+        return None
+
+
+def write_heldout(path, d, eps, best, mid, returns, env, dataset):
+    """The 10 held-out episodes as a dataset file of their own (D4RL keys, best first, then the
+    median ones), for `cedm eval --target FILE` and `cedm eace --dataset`."""
+    idx = best + mid
+    keys = [k for k in ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations",
+                        "infos/qpos", "infos/qvel") if k in d]
+    cat = {k: np.concatenate([d[k][eps[i][0]:eps[i][1]] for i in idx]) for k in keys}
+    tout = cat["timeouts"].copy()
+    ends = np.cumsum([eps[i][1] - eps[i][0] for i in idx]) - 1
+    tout[ends] = np.where(cat["terminals"][ends] > 0, 0, 1)  # every episode ends on a flag
+    extra = {k: cat[k] for k in keys if k not in ("observations", "actions", "rewards", "terminals", "timeouts")}
+    meta = dict(env=env, level="heldout", source=str(dataset), episodes=[int(i) for i in idx],
+                ranks=["best"] * len(best) + ["median"] * len(mid), returns=[float(returns[i]) for i in idx])
+    tmp = path.with_name(path.name + ".tmp")
+    save_dataset(tmp, cat["observations"], cat["actions"], cat["rewards"], cat["terminals"], tout, extra,
+                 metadata={"dataset": json.dumps(meta, sort_keys=True)})
+    os.replace(tmp, path)
+
+
+def check_writable(folder):
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    if not os.access(folder, os.W_OK):
+        raise TrainError(f"cannot write into {folder}; choose a folder you can write")
+
+
+class Progress:
+    """A one-line progress bar on stderr (only on a terminal unless forced)."""
+
+    def __init__(self, total, start, enabled=True):
+        self.total, self.t0, self.s0 = total, time.perf_counter(), start
+        self.on = enabled and sys.stderr.isatty()
+
+    def update(self, step, loss):
+        if not self.on:
+            return
+        done = step / self.total
+        rate = (step - self.s0) / max(time.perf_counter() - self.t0, 1e-9)
+        eta = (self.total - step) / max(rate, 1e-9)
+        bar = "#" * int(30 * done)
+        sys.stderr.write(f"\r[{bar:<30}] {step}/{self.total} loss {loss:.4f} {rate:.1f} it/s eta {eta / 60:.1f} min")
+        sys.stderr.flush()
+
+    def close(self):
+        if self.on:
+            sys.stderr.write("\n")

@@ -1,0 +1,178 @@
+"""Training at tiny size: it runs, lowers the loss, resumes exactly, holds CDT's targets out, and
+its export loads in the Rust runtime."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from safetensors import safe_open
+from safetensors.numpy import load_file
+
+from cedm_export.binning import dist_to_go_rows, edges_from_range
+from cedm_export.data import save_dataset
+from cedm_export.dmamba import selective_scan
+from cedm_export.train import Batches, TrainError, cdt_rows_fast, recipe, targets, train
+
+TINY = dict(hidden=16, layers=1, warmup=20, log_every=10, checkpoint_every=10, progress=False)
+
+
+def dataset(path, n_episodes=16, seed=0):
+    """Episodes whose actions are a fixed function of the observation, so there is something to
+    learn, of different lengths and returns."""
+    rng = np.random.default_rng(seed)
+    obs, act, rew, term, tout = [], [], [], [], []
+    w = rng.normal(0, 0.5, (11, 3))
+    for e in range(n_episodes):
+        n = 30 + 7 * e
+        o = rng.normal(0, 1, (n, 11)).astype(np.float32) + np.arange(11, dtype=np.float32)
+        obs.append(o)
+        act.append(np.tanh((o - np.arange(11)) @ w).astype(np.float32))
+        rew.append(rng.normal(1 + 0.1 * e, 0.3, n).astype(np.float32))
+        t = np.zeros(n, np.uint8)
+        u = np.zeros(n, np.uint8)
+        (t if e % 2 else u)[-1] = 1
+        term.append(t)
+        tout.append(u)
+    cat = np.concatenate
+    save_dataset(path, cat(obs), cat(act), cat(rew), cat(term), cat(tout),
+                 metadata={"dataset": json.dumps({"env": "hopper", "level": "test"})})
+    return path
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    return dataset(tmp_path_factory.mktemp("d") / "d.safetensors")
+
+
+def weights(run):
+    return torch.load(run / "checkpoint.pt", weights_only=False)["model"]
+
+
+@pytest.mark.parametrize("arch", ["dt", "cedc", "dmamba"])
+def test_resumed_run_ends_with_the_same_weights(tmp_path, data, arch):
+    whole = train(arch, data, "hopper", tmp_path / "whole", steps=30, **TINY)
+    train(arch, data, "hopper", tmp_path / "cut", steps=20, **TINY)
+    cut = train(arch, data, "hopper", tmp_path / "cut", steps=30, resume=True, **TINY)
+    a, b = weights(tmp_path / "whole"), weights(tmp_path / "cut")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert whole["final_loss"] == cut["final_loss"]
+    log = [json.loads(x) for x in (tmp_path / "cut" / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in log] == [10, 20, 30]
+    assert set(log[0]) >= {"step", "loss", "lr", "seconds_per_step"}
+
+
+def test_a_resume_with_another_recipe_is_refused(tmp_path, data):
+    train("dt", data, "hopper", tmp_path / "r", steps=10, **TINY)
+    with pytest.raises(TrainError, match="another run"):
+        train("dt", data, "hopper", tmp_path / "r", steps=20, resume=True, **{**TINY, "hidden": 32})
+    with pytest.raises(TrainError, match="--resume"):
+        train("dt", data, "hopper", tmp_path / "r", steps=20, **TINY)
+
+
+def test_training_lowers_the_loss(tmp_path, data):
+    s = train("cedt", data, "hopper", tmp_path / "r", steps=300, lr=1e-3, **{**TINY, "log_every": 50})
+    log = [json.loads(x)["loss"] for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
+    assert log[-1] < 0.5 * log[0], log
+    assert s["steps"] == 300 and s["final_loss"] == log[-1]
+
+
+def test_cdt_targets_are_held_out(tmp_path, data):
+    d = load_file(str(data))
+    ends = np.nonzero(d["terminals"] | d["timeouts"])[0]
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    returns = np.array([d["rewards"][s : e + 1].sum() for s, e in zip(starts, ends)])
+    best, mid = targets(returns)
+    order = list(np.argsort(returns))
+    assert best == order[::-1][:5] and best[0] == int(np.argmax(returns))
+    n = len(order)
+    assert mid == order[n // 2 - 2 : n // 2 + 3]
+    s = train("dt", data, "hopper", tmp_path / "r", steps=10, export_out=tmp_path / "p.safetensors", **TINY)
+    assert s["heldout_best"] == best and s["heldout_median"] == mid
+    held = load_file(str(tmp_path / "r" / "heldout.safetensors"))
+    want = np.concatenate([d["observations"][starts[i] : ends[i] + 1] for i in best + mid])
+    np.testing.assert_array_equal(held["observations"], want)
+    assert int((held["terminals"] | held["timeouts"]).sum()) == 10
+    with safe_open(str(tmp_path / "p.safetensors"), "np") as f:
+        cfg = json.loads(f.metadata()["config"])
+        hf = f.get_tensor("cedm.heldout_features")
+    assert [h["episode"] for h in cfg["heldout"]] == best + mid
+    assert cfg["target_return"] == pytest.approx(returns[best[0]], rel=1e-6)  # DT: conditioned on the target
+    assert cfg["provenance"]["training"]["steps"] == 10
+    e0 = best[0]
+    np.testing.assert_array_equal(hf[0, : ends[e0] + 1 - starts[e0]], d["observations"][starts[e0] : ends[e0] + 1, 5])
+
+
+def test_batches_pad_as_the_references(data):
+    d = load_file(str(data))
+    from cedm_export.data import episodes
+
+    eps = episodes(d)
+    cfg = {**recipe("cedt"), "hist_mode": "cdt", "context_len": 20}
+    f = np.concatenate([d["observations"][s:e, 5] for s, e in eps])
+    edges = edges_from_range(f.min(), f.max(), 30)
+    b = Batches(d, eps, list(range(len(eps))), "cedt", cfg, 1000.0, 5, edges)
+    states, actions, cond, ts, mask = b.sample(np.random.default_rng(1), 256)
+    pad = mask == 0
+    assert pad.any() and (~pad).any()
+    mean, std = b.mean, b.std
+    np.testing.assert_allclose(states[pad].numpy(), np.broadcast_to((0 - mean) / std, (int(pad.sum()), 11)), rtol=1e-6)
+    assert (actions[pad] == -10).all() and (cond[pad] == 0).all() and (ts[pad] == 0).all()
+    # padding is on the left only: once real, a row stays real
+    m = mask.numpy()
+    assert (np.diff(m, axis=1) >= 0).all()
+
+
+def test_fast_rows_equal_the_reference_loop():
+    rng = np.random.default_rng(3)
+    x = rng.normal(0, 1, 200).astype(np.float32)
+    edges = edges_from_range(x.min(), x.max(), 30)
+    for mode in ("cdt", "normalized"):
+        np.testing.assert_allclose(cdt_rows_fast(x, edges, mode), dist_to_go_rows(x, edges, mode), rtol=1e-12)
+
+
+def test_batched_scan_equals_the_sequential_one():
+    g = torch.Generator().manual_seed(0)
+    b, L, e, n = 3, 37, 24, 16
+    x = torch.randn(b, L, e, generator=g)
+    delta = torch.nn.functional.softplus(torch.randn(b, L, e, generator=g))
+    A = -torch.exp(torch.randn(e, n, generator=g))
+    B, C = torch.randn(b, L, n, generator=g), torch.randn(b, L, n, generator=g)
+    D = torch.randn(e, generator=g)
+    ref = selective_scan(x, delta, A, B, C, D, "sequential")
+    fast = selective_scan(x, delta, A, B, C, D, "batched")
+    assert (ref - fast).abs().max().item() <= 1e-5
+
+
+def test_bad_training_inputs_are_refused(tmp_path, data):
+    with pytest.raises(TrainError, match="walker2d"):
+        train("dt", data, "walker2d", tmp_path / "a", steps=1, **TINY)
+    with pytest.raises(TrainError, match="--context-len"):
+        train("dt", data, "hopper", tmp_path / "b", steps=1, **{**TINY, "context_len": 0})
+    small = dataset(tmp_path / "small.safetensors", n_episodes=6)
+    with pytest.raises(TrainError, match="at least 11"):
+        train("dt", small, "hopper", tmp_path / "c", steps=1, **TINY)
+
+
+def test_cli_trains_and_the_runtime_loads_the_export(tmp_path, data):
+    py = sys.executable
+    out = tmp_path / "p.safetensors"
+    r = subprocess.run([py, "-m", "cedm_export", "train", "--arch", "cedmamba", "--dataset", str(data), "--env",
+                        "hopper", "--out-dir", str(tmp_path / "r"), "--steps", "10", "--hidden", "16", "--layers", "1",
+                        "--export", str(out), "--log-every", "5"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert out.exists()
+    again = subprocess.run([py, "-m", "cedm_export", "train", "--arch", "cedmamba", "--dataset", str(data), "--env",
+                            "hopper", "--out-dir", str(tmp_path / "r"), "--steps", "10"], capture_output=True, text=True)
+    assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
+    cedm = os.environ.get("CEDM_BIN")
+    if cedm:
+        ins = subprocess.run([cedm, "inspect", str(out), "--json"], capture_output=True, text=True)
+        assert ins.returncode == 0, ins.stderr
+        cfg = json.loads(ins.stdout)["config"]
+        assert cfg["arch"] == "cedmamba" and cfg["provenance"]["training"]["steps"] == 10
