@@ -115,6 +115,21 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// W1, KL and TV between two histograms on the same equal-width bins (as `cedm eval`
+    /// computes them), for comparing saved runs.
+    Metrics {
+        /// The first histogram (the rollout): comma-separated counts or probabilities.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        p: Vec<f64>,
+        /// The second histogram (the target), on the same bins.
+        #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+        q: Vec<f64>,
+        /// Bin width.
+        #[arg(long, default_value_t = 1.0)]
+        width: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Generate a D4RL-style dataset from ARS behaviour policies trained here.
     Datagen {
         #[arg(long)]
@@ -294,6 +309,7 @@ fn run(cli: Cli) -> Result<()> {
             }
             Ok(())
         }
+        Cmd::Metrics { p, q, width, json } => metrics_cmd(&p, &q, width, json),
         Cmd::Eace {
             policy,
             dataset,
@@ -331,6 +347,42 @@ fn run(cli: Cli) -> Result<()> {
             sim::rollout_cmd(&model, &env, episodes, seed, json)
         }
     }
+}
+
+fn metrics_cmd(p: &[f64], q: &[f64], width: f64, json: bool) -> Result<()> {
+    use cedm_runtime::metrics::{Distances, KL_EPS};
+    if p.len() != q.len() || p.is_empty() {
+        bail!(
+            "--p has {} bins and --q {}; give two non-empty histograms over the same bins",
+            p.len(),
+            q.len()
+        );
+    }
+    if !(width.is_finite() && width > 0.0) {
+        bail!("--width {width}: give the bins' positive width");
+    }
+    let norm = |h: &[f64], name: &str| -> Result<Vec<f64>> {
+        if let Some(i) = h.iter().position(|v| !v.is_finite() || *v < 0.0) {
+            bail!("--{name}[{i}] = {} is not a non-negative number", h[i]);
+        }
+        let s: f64 = h.iter().sum();
+        if s <= 0.0 {
+            bail!("--{name} sums to zero; a histogram needs some mass");
+        }
+        Ok(h.iter().map(|v| v / s).collect())
+    };
+    let (p, q) = (norm(p, "p")?, norm(q, "q")?);
+    let d = Distances::between(&p, &q, width);
+    if json {
+        return emit(
+            &serde_json::json!({"w1": d.w1, "kl": d.kl, "tv": d.tv, "kl_direction": "KL(p || q)", "kl_eps": KL_EPS})
+                .to_string(),
+        );
+    }
+    emit(&format!(
+        "W1 {:.6}  KL(p||q) {:.6} (eps {KL_EPS:e})  TV {:.6}",
+        d.w1, d.kl, d.tv
+    ))
 }
 
 fn load_model(path: &Path) -> Result<Model> {

@@ -19,10 +19,9 @@ from .dc import SequenceBase
 def selective_scan(x, delta, A, B, C, D, mode="sequential"):
     """y[l] = C[l] . h_l + D x[l] with h_l = exp(delta[l] A) h_{l-1} + delta[l] B[l] x[l], h_{-1} = 0.
 
-    'sequential' is the reference loop (selective_scan_ref / mamba-minimal). 'batched' computes
-    every step's exp(delta A) and delta B x in one go and leaves only the two-op recurrence in the
-    loop: the same products in the same order, so it equals the reference (tested to 1e-6); it
-    makes CPU training about 3x faster because autograd records 3 nodes a token instead of 9."""
+    'sequential' is the reference loop (selective_scan_ref / mamba-minimal). 'training' is the
+    same loop on per-token float32 slices; 'fused' is fastscan's C loop (CPU training; falls back
+    to 'training' without a C compiler). Both equal the reference (tested to 1e-5)."""
     b, L, e = x.shape
     if mode == "sequential":
         h = torch.zeros(b, e, A.shape[1], device=x.device)
@@ -33,17 +32,27 @@ def selective_scan(x, delta, A, B, C, D, mode="sequential"):
             h = dA * h + dBx
             ys.append((h * C[:, t, None, :]).sum(-1) + D * x[:, t])
         return torch.stack(ys, dim=1)
-    if mode != "batched":
+    if mode == "fused":
+        from . import fastscan
+
+        if fastscan.available() and x.device.type == "cpu":
+            return fastscan.scan(x, delta, A, B, C, D)
+        mode = "training"
+    if mode != "training":
         raise ValueError(f"unknown scan {mode!r}")
-    dA = torch.exp(delta[..., None] * A)  # (b, L, E, N)
-    dBx = delta[..., None] * B[:, :, None, :] * x[..., None]
-    h = torch.zeros_like(dBx[:, 0])
-    hs = []
-    for dA_t, dBx_t in zip(dA.unbind(1), dBx.unbind(1)):  # unbind: its backward is one stack, not L scatters
-        h = dA_t * h + dBx_t
-        hs.append(h)
-    hs = torch.stack(hs, dim=1)
-    return (hs * C[:, :, None, :]).sum(-1) + D * x
+    # the same products in the same order as the reference, on float32 per-token slices made by
+    # unbind, whose backward is one stack (indexing delta[:, t] instead makes L full-size zero
+    # gradients per input in backward, which is what made CPU training slow)
+    f = [v.float().contiguous() for v in (x, delta, B, C)]
+    xs, ds, Bs, Cs = (v.unbind(1) for v in f)
+    h = torch.zeros(b, e, A.shape[1], device=x.device)
+    ys = []
+    for x_t, d_t, B_t, C_t in zip(xs, ds, Bs, Cs):
+        dA = torch.exp(d_t[:, :, None] * A)
+        dBx = d_t[:, :, None] * B_t[:, None, :] * x_t[:, :, None]
+        h = dA * h + dBx
+        ys.append((h * C_t[:, None, :]).sum(-1) + D * x_t)
+    return torch.stack(ys, dim=1)
 
 
 class Mamba(nn.Module):

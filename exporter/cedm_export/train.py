@@ -140,7 +140,11 @@ def build(arch, cfg, state_dim, act_dim):
                                    cond_dim, dropout=p)
     if family == "dc":
         return DecisionConvFormer(state_dim, act_dim, h, L, cfg["conv_window"], K, 1000, cond_dim, dropout=p)
-    return DecisionMamba(state_dim, act_dim, h, L, K, 1000, cond_dim, dropout=p)
+    model = DecisionMamba(state_dim, act_dim, h, L, K, 1000, cond_dim, dropout=p)
+    for m in model.modules():
+        if hasattr(m, "scan"):
+            m.scan = "fused"  # fastscan's C loop on CPU (equal to the sequential scan), else a torch loop
+    return model
 
 
 def check_config(arch, cfg):

@@ -136,7 +136,12 @@ def test_fast_rows_equal_the_reference_loop():
         np.testing.assert_allclose(cdt_rows_fast(x, edges, mode), dist_to_go_rows(x, edges, mode), rtol=1e-12)
 
 
-def test_batched_scan_equals_the_sequential_one():
+@pytest.mark.parametrize("mode", ["training", "fused"])
+def test_training_scans_equal_the_sequential_one_with_their_gradients(mode):
+    from cedm_export import fastscan
+
+    if mode == "fused" and not fastscan.available():
+        pytest.skip("no C compiler for the fused scan")
     g = torch.Generator().manual_seed(0)
     b, L, e, n = 3, 37, 24, 16
     x = torch.randn(b, L, e, generator=g)
@@ -144,9 +149,16 @@ def test_batched_scan_equals_the_sequential_one():
     A = -torch.exp(torch.randn(e, n, generator=g))
     B, C = torch.randn(b, L, n, generator=g), torch.randn(b, L, n, generator=g)
     D = torch.randn(e, generator=g)
-    ref = selective_scan(x, delta, A, B, C, D, "sequential")
-    fast = selective_scan(x, delta, A, B, C, D, "batched")
-    assert (ref - fast).abs().max().item() <= 1e-5
+    w = torch.randn(b, L, e, generator=g)
+    out = {}
+    for m in ("sequential", mode):
+        vs = [v.clone().requires_grad_() for v in (x, delta, A, B, C, D)]
+        y = selective_scan(*vs, m)
+        (y * w).sum().backward()
+        out[m] = [y] + [v.grad for v in vs]
+    for name, ref, got in zip(["y", "x", "delta", "A", "B", "C", "D"], out["sequential"], out[mode]):
+        err = ((ref - got).abs().max() / ref.abs().max()).item()
+        assert err <= 1e-5, (name, err)
 
 
 def test_bad_training_inputs_are_refused(tmp_path, data):

@@ -1,0 +1,173 @@
+"""The selective scan for CPU training as one fused C loop (forward and backward), called through
+ctypes: the PyTorch loop over 3K tokens records ~20 autograd nodes per token and runs a DMamba
+training step in about 1.5 s on one core; this runs it in a fraction of that.
+
+The C source below is compiled with the system C compiler on first use into a per-user cache
+folder (`CEDM_CACHE`, default ~/.cache/cedm_export). Without a compiler `available()` is False
+and training falls back to the PyTorch loop. Only training uses it; inference and the golden
+references use dmamba.selective_scan's 'sequential' loop. Equality with that loop (outputs and
+every gradient) is tested in tests/test_train.py.
+
+Shapes: x, delta (b, L, E); A (E, N); B, C (b, L, N); D (E); float32, contiguous.
+"""
+
+import ctypes
+import hashlib
+import os
+import subprocess
+from pathlib import Path
+
+import torch
+
+SOURCE = r"""
+#include <math.h>
+#include <string.h>
+/* Vectorised over the E channels (contiguous in x, delta, y). At = A transposed (N, E); the saved
+   H is (b, L, N, E); exp(d A) is recomputed in backward rather than stored. h_l = exp(d_l A) h_{l-1} + d_l B_l x_l;  y_l = C_l . h_l + D x_l. */
+void scan_fwd(int b, int L, int E, int N, const float* restrict x, const float* restrict d,
+              const float* restrict At, const float* restrict B, const float* restrict C,
+              const float* restrict D, float* restrict y, float* restrict H) {
+    for (int i = 0; i < b; i++)
+    for (int l = 0; l < L; l++) {
+        size_t t = (size_t)i * L + l;
+        const float* restrict xl = x + t * E; const float* restrict dl = d + t * E;
+        float* restrict yl = y + t * E;
+        for (int e = 0; e < E; e++) yl[e] = D[e] * xl[e];
+        for (int n = 0; n < N; n++) {
+            const float* restrict a = At + (size_t)n * E;
+            float* restrict Hl = H + (t * N + n) * E;
+            const float* restrict Hp = l > 0 ? H + ((t - 1) * N + n) * E : 0;
+            float bn = B[t * N + n], cn = C[t * N + n];
+            for (int e = 0; e < E; e++) {
+                float g = expf(dl[e] * a[e]);
+                float hp = Hp ? Hp[e] : 0.f;
+                float h = g * hp + dl[e] * bn * xl[e];
+                Hl[e] = h;
+                yl[e] += cn * h;
+            }
+        }
+    }
+}
+/* Reverse-time adjoint of scan_fwd; dh is scratch (N, E); gradients accumulate into zeroed outputs. */
+void scan_bwd(int b, int L, int E, int N, const float* restrict x, const float* restrict d,
+              const float* restrict At, const float* restrict B, const float* restrict C,
+              const float* restrict D, const float* restrict H,
+              const float* restrict gy, float* restrict gx, float* restrict gd, float* restrict gAt,
+              float* restrict gB, float* restrict gC, float* restrict gD, float* restrict dh) {
+    for (int i = 0; i < b; i++) {
+        memset(dh, 0, sizeof(float) * (size_t)N * E);
+        for (int l = L - 1; l >= 0; l--) {
+            size_t t = (size_t)i * L + l;
+            const float* restrict xl = x + t * E; const float* restrict dl = d + t * E;
+            const float* restrict gl = gy + t * E;
+            float* restrict gxl = gx + t * E; float* restrict gdl = gd + t * E;
+            for (int e = 0; e < E; e++) { gxl[e] = gl[e] * D[e]; gD[e] += gl[e] * xl[e]; gdl[e] = 0.f; }
+            for (int n = 0; n < N; n++) {
+                const float* restrict a = At + (size_t)n * E;
+                float* restrict ga = gAt + (size_t)n * E;
+                const float* restrict Hl = H + (t * N + n) * E;
+                const float* restrict Hp = l > 0 ? H + ((t - 1) * N + n) * E : 0;
+                float* restrict dhn = dh + (size_t)n * E;
+                float bn = B[t * N + n], cn = C[t * N + n], gc = 0.f, gb = 0.f;
+                for (int e = 0; e < E; e++) {
+                    gc += gl[e] * Hl[e];
+                    float s = dhn[e] + gl[e] * cn;            /* dL/dh_l */
+                    float dx = dl[e] * xl[e];
+                    gb += s * dx;                              /* through d B x */
+                    gxl[e] += s * dl[e] * bn;
+                    float hp = Hp ? Hp[e] : 0.f;
+                    float g = expf(dl[e] * a[e]);
+                    float gdA = s * hp * g;                    /* through exp(d A) h_{l-1} */
+                    gdl[e] += s * bn * xl[e] + gdA * a[e];
+                    ga[e] += gdA * dl[e];
+                    dhn[e] = s * g;                            /* to h_{l-1} */
+                }
+                gC[t * N + n] += gc;
+                gB[t * N + n] += gb;
+            }
+        }
+    }
+}
+"""
+
+_lib = None
+_tried = False
+
+
+def _load():
+    global _lib, _tried
+    if _tried:
+        return _lib
+    _tried = True
+    cache = Path(os.environ.get("CEDM_CACHE", Path.home() / ".cache" / "cedm_export"))
+    flags = ["-O3", "-ffast-math", "-march=native", "-fPIC", "-shared"]  # built and used on this machine only
+    tag = hashlib.sha256((SOURCE + " ".join(flags) + _cpu()).encode()).hexdigest()[:16]
+    so = cache / f"fastscan-{tag}.so"
+    try:
+        if not so.exists():
+            cache.mkdir(parents=True, exist_ok=True)
+            src = cache / f"fastscan-{tag}.c"
+            src.write_text(SOURCE)
+            tmp = so.with_name(so.name + f".{os.getpid()}.tmp")
+            cc = os.environ.get("CC", "cc")
+            subprocess.run([cc, *flags, "-o", str(tmp), str(src), "-lm"],
+                           check=True, capture_output=True, timeout=120)
+            os.replace(tmp, so)
+        lib = ctypes.CDLL(str(so))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    fp = ctypes.POINTER(ctypes.c_float)
+    i = ctypes.c_int
+    lib.scan_fwd.argtypes = [i, i, i, i] + [fp] * 8
+    lib.scan_bwd.argtypes = [i, i, i, i] + [fp] * 15
+    _lib = lib
+    return lib
+
+
+def _cpu():
+    try:
+        return next(ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        return ""
+
+
+def available():
+    return _load() is not None
+
+
+def _p(t):
+    return ctypes.cast(t.data_ptr(), ctypes.POINTER(ctypes.c_float))
+
+
+class _Scan(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, delta, A, B, C, D):
+        x, delta, B, C, D = (v.detach().float().contiguous() for v in (x, delta, B, C, D))
+        At = A.detach().float().t().contiguous()  # (N, E)
+        b, L, E = x.shape
+        N = At.shape[0]
+        y = torch.empty(b, L, E)
+        H = torch.empty(b, L, N, E)
+        _lib.scan_fwd(b, L, E, N, _p(x), _p(delta), _p(At), _p(B), _p(C), _p(D), _p(y), _p(H))
+        ctx.save_for_backward(x, delta, At, B, C, D, H)
+        return y
+
+    @staticmethod
+    def backward(ctx, gy):
+        x, delta, At, B, C, D, H = ctx.saved_tensors
+        gy = gy.float().contiguous()
+        b, L, E = x.shape
+        N = At.shape[0]
+        gx, gd = torch.empty_like(x), torch.empty_like(delta)
+        gAt, gB, gC, gD = torch.zeros_like(At), torch.zeros_like(B), torch.zeros_like(C), torch.zeros_like(D)
+        dh = torch.empty(N, E)
+        _lib.scan_bwd(b, L, E, N, _p(x), _p(delta), _p(At), _p(B), _p(C), _p(D), _p(H), _p(gy),
+                      _p(gx), _p(gd), _p(gAt), _p(gB), _p(gC), _p(gD), _p(dh))
+        return gx, gd, gAt.t(), gB, gC, gD
+
+
+def scan(x, delta, A, B, C, D):
+    """The fused selective scan (differentiable); the caller checks `available()` first."""
+    if _load() is None:
+        raise RuntimeError("the fused scan could not be compiled; use dmamba.selective_scan")
+    return _Scan.apply(x, delta, A, B, C, D)
