@@ -9,7 +9,7 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py run data bench bench-sim lint fmt clean
+.PHONY: help setup build golden nostd test test-rust test-py capi run data bench bench-sim lint fmt clean
 
 help:
 	@echo "make run    - set up, build, and run the bundled policy"
@@ -44,7 +44,20 @@ test-py: golden
 	$(CARGO) build --release -p cedm-deploy
 	CEDM_BIN=$(CURDIR)/target/release/cedm $(PY) -m pytest -q exporter/tests
 
-test: setup golden test-rust nostd test-py
+# the C ABI (capi/, header capi/include/cedm.h written by its build): examples/c/replay.c linked
+# against libcedm.so and libcedm.a must print exactly the actions of `cedm replay --feed recorded`
+CAPI_OUT := target/capi
+CAPI_CFLAGS := -std=c11 -O2 -Wall -Wextra -Werror -Icapi/include
+capi: setup
+	$(CARGO) build --release -p cedm-deploy
+	$(CARGO) build --release -p cedm-capi
+	@mkdir -p $(CAPI_OUT)
+	$(CC) $(CAPI_CFLAGS) -o $(CAPI_OUT)/replay examples/c/replay.c -Ltarget/release -lcedm -Wl,-rpath,'$$ORIGIN/../release'
+	$(CC) $(CAPI_CFLAGS) -o $(CAPI_OUT)/replay-static examples/c/replay.c target/release/libcedm.a -lgcc_s -lutil -lrt -lpthread -lm -ldl -lc
+	$(PY) examples/c/compare_replay.py --cedm target/release/cedm --policy zoo/dt-hopper-demo.f16.safetensors \
+	    --trajectory zoo/hopper-demo.trajectory.safetensors $(CAPI_OUT)/replay $(CAPI_OUT)/replay-static
+
+test: setup golden test-rust nostd test-py capi
 
 run: build
 	target/release/cedm inspect zoo/dt-hopper-demo.f16.safetensors

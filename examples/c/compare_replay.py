@@ -1,0 +1,63 @@
+"""Check that the C example (examples/c/replay.c, through the C ABI) predicts the same actions as
+`cedm replay --json --feed recorded` on the same policy and trajectory files.
+
+Both run the same Rust code (cedm_runtime::Policy over cedm_models::Model, teacher-forced), so
+the actions must be identical as float32: the bound is 0. The C program prints 9 significant
+digits and `cedm` prints JSON numbers; both read back to the exact float32.
+
+    python compare_replay.py --cedm target/release/cedm --policy P --trajectory T REPLAY [REPLAY...]
+"""
+
+import argparse
+import json
+import subprocess
+import sys
+
+import numpy as np
+
+BOUND = 0.0
+
+
+def run(cmd):
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    if r.returncode != 0:
+        sys.exit(f"capi: {' '.join(cmd)} failed ({r.returncode}):\n{r.stderr}")
+    return r.stdout
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--cedm", required=True)
+    ap.add_argument("--policy", required=True)
+    ap.add_argument("--trajectory", required=True)
+    ap.add_argument("replay", nargs="+", help="C example binaries to check")
+    a = ap.parse_args()
+
+    ref = json.loads(
+        run([a.cedm, "replay", "--policy", a.policy, "--trajectory", a.trajectory,
+             "--feed", "recorded", "--json"])
+    )
+    want = np.array(ref["actions"], dtype=np.float64).astype(np.float32)
+    failed = False
+    for exe in a.replay:
+        rows = [line.split() for line in run([exe, a.policy, a.trajectory]).splitlines()]
+        steps = [int(r[0]) for r in rows]
+        got = np.array([[float(v) for v in r[1:]] for r in rows], dtype=np.float64).astype(np.float32)
+        if steps != list(range(len(rows))) or got.shape != want.shape:
+            print(f"capi: {exe}: {got.shape} actions (steps {steps[:3]}...), "
+                  f"cedm replay gave {want.shape}")
+            failed = True
+            continue
+        diff = np.abs(got.astype(np.float64) - want.astype(np.float64))
+        worst = float(diff.max())
+        t, i = np.unravel_index(int(diff.argmax()), diff.shape)
+        ok = worst <= BOUND
+        where = "" if ok else f" at step {t}, action {i}: {float(got[t, i])} vs {float(want[t, i])}"
+        print(f"capi: {exe}: {got.shape[0]} steps x {got.shape[1]}, max |C - cedm replay| = "
+              f"{worst:.3g} (bound {BOUND:g}){where} -> {'ok' if ok else 'FAILED'}")
+        failed |= not ok
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
