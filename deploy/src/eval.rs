@@ -190,13 +190,13 @@ pub fn resolve_target(model: &Model, arg: &TargetArg, seed: u64) -> Result<Targe
                 );
             }
             let t = obs.shape[0];
-            if let Some(n) = episode_count(&a, t) {
-                if n > 1 {
-                    bail!(
-                        "{} holds {n} episodes; a target is one episode: use heldout:I, or save one episode",
-                        path.display()
-                    );
-                }
+            if let Some(n) = episode_count(&a, t)
+                && n > 1
+            {
+                bail!(
+                    "{} holds {n} episodes; a target is one episode: use heldout:I, or save one episode",
+                    path.display()
+                );
             }
             let fi = m.feature_index;
             let features: Vec<f32> = (0..t).map(|r| obs.data[r * s + fi] as f32).collect();
