@@ -22,12 +22,30 @@ def balancing(rng, t, a, env):
     return np.clip(u + 0.05 * rng.uniform(-1, 1, a), -1, 1)
 
 
-# case: (steps, action generator); the recorded actions are replayed open loop
+# case: (steps, action generator); the recorded actions are replayed open loop. Every case runs
+# a whole episode (1000 steps) unless the env terminates first: under random and saturating
+# actions HalfCheetah's contacts make a 1-ulp difference in the model grow to order 1 within a
+# few hundred steps, so these catch any model difference.
 CASES = {
-    "random": (300, lambda rng, t, a, env: rng.uniform(-1, 1, a)),
-    "saturating": (300, lambda rng, t, a, env: rng.uniform(-3, 3, a)),
+    "random": (1000, lambda rng, t, a, env: rng.uniform(-1, 1, a)),
+    "saturating": (1000, lambda rng, t, a, env: rng.uniform(-3, 3, a)),
     "long": (1000, balancing),
 }
+
+# Gymnasium's compiled model: the mass-derived fields that the compiler and mj_setConst
+# compute, and the statistics (meaninertia scales the constraint solver's convergence test).
+MODEL_FIELDS = ["body_mass", "body_inertia", "body_ipos", "body_iquat", "body_subtreemass",
+                "body_invweight0", "dof_invweight0", "dof_M0", "actuator_acc0", "actuator_length0"]
+MODEL_STATS = ["meanmass", "meaninertia", "meansize", "extent", "center"]
+
+
+def model_constants(env_name):
+    import gymnasium
+
+    m = gymnasium.make(GYM_IDS[env_name]).unwrapped.model
+    d = {f: np.array(getattr(m, f), np.float64) for f in MODEL_FIELDS}
+    d.update({f"stat_{f}": np.atleast_1d(np.array(getattr(m.stat, f), np.float64)) for f in MODEL_STATS})
+    return d
 
 
 def record(env_name, case, seed):
@@ -62,6 +80,9 @@ def make_simref(out_dir, seed=0):
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     for env_name in GYM_IDS:
+        save_file({k: np.ascontiguousarray(v) for k, v in model_constants(env_name).items()},
+                  str(out_dir / f"sim_{env_name}_model.safetensors"),
+                  metadata={"env": env_name, "gymnasium_id": GYM_IDS[env_name]})
         for i, case in enumerate(CASES):
             d = record(env_name, case, seed + i)
             save_file({k: np.ascontiguousarray(v) for k, v in d.items()}, str(out_dir / f"sim_{env_name}_{case}.safetensors"),

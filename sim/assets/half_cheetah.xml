@@ -1,13 +1,16 @@
 <!-- cedm's HalfCheetah for MuJoCo 3.x: physics of Gymnasium HalfCheetah-v4 (D4RL's
-     halfcheetah-v2) with geom density 660.8849500774735 in place of the deprecated
-     settotalmass="14" (same masses and inertias to 1e-13, envs.md §3.1). Checked against the
-     compiled Gymnasium model by exporter/tests/test_mjcf.py. -->
+     halfcheetah-v2). Gymnasium's file has <compiler settotalmass="14">, which MuJoCo 3.x
+     deprecates; here the geoms keep the default density 1000 and cedm-sim scales the compiled
+     model to a total mass of 14 with mj_setTotalmass and mj_setConst (Locomotion::new in
+     sim/src/locomotion.rs), which gives Gymnasium's masses, inertias and derived constants bit
+     for bit. Compiled on its own, this file is 1.513 times too heavy. Checked against the
+     compiled Gymnasium model by exporter/tests/test_mjcf.py and tests/tests/sim.rs. -->
 <mujoco model="cedm-half-cheetah">
   <compiler angle="radian" inertiafromgeom="true"/>
   <option gravity="0 0 -9.81" timestep="0.01"/>
   <default>
     <joint armature=".1" damping=".01" limited="true" solimplimit="0 .8 .03" solreflimit=".02 1" stiffness="8"/>
-    <geom conaffinity="0" condim="3" contype="1" density="660.8849500774735" friction=".4 .1 .1" solimp="0.0 0.8 0.01" solref="0.02 1"/>
+    <geom conaffinity="0" condim="3" contype="1" friction=".4 .1 .1" solimp="0.0 0.8 0.01" solref="0.02 1"/>
     <motor ctrllimited="true" ctrlrange="-1 1"/>
   </default>
   <worldbody>

@@ -55,6 +55,16 @@ impl Task {
         }
     }
 
+    /// The total mass the compiled model is scaled to, where Gymnasium's MJCF asks for one with
+    /// the deprecated `<compiler settotalmass>`: HalfCheetah's 14 (its geoms have the default
+    /// density 1000 before scaling). Hopper and Walker2d set their densities and keep them.
+    fn total_mass(self) -> Option<f64> {
+        match self {
+            Task::HalfCheetah => Some(14.0),
+            Task::Hopper | Task::Walker2d => None,
+        }
+    }
+
     fn frame_skip(self) -> usize {
         match self {
             Task::HalfCheetah => 5,
@@ -111,12 +121,16 @@ pub struct Locomotion {
 }
 
 impl Locomotion {
-    /// Compile the task's MJCF (checking the MuJoCo version first).
+    /// Compile the task's MJCF (checking the MuJoCo version first), and scale it to the task's
+    /// total mass where it has one; after this the model is never changed again.
     pub fn new(task: Task) -> Result<Locomotion, SimError> {
         crate::check_mujoco()?;
-        let model = MjModel::from_xml_string(task.mjcf()).map_err(|e| SimError::Model {
+        let mut model = MjModel::from_xml_string(task.mjcf()).map_err(|e| SimError::Model {
             message: format!("{e}"),
         })?;
+        if let Some(total) = task.total_mass() {
+            set_total_mass(&mut model, total);
+        }
         Ok(Locomotion::with_model(task, Arc::new(model)))
     }
 
@@ -177,6 +191,28 @@ impl Locomotion {
             *o = if clip { v.clamp(-10.0, 10.0) } else { v };
         }
     }
+}
+
+/// What MuJoCo's compiler did for the deprecated `settotalmass` attribute, done the way its
+/// deprecation message says: `mj_setTotalmass` scales every body's mass and inertia, then
+/// `mj_setConst` recomputes the constants derived from them (subtree masses, `dof_M0`, the
+/// inverse weights, `actuator_acc0`). In MuJoCo 3.17 `mj_setConst` leaves the model statistics
+/// alone, so `meanmass` and `meaninertia` (the second scales the constraint solver's
+/// convergence test) are set here as the compiler computes them: the mean mass of the bodies
+/// other than the world, and the mean diagonal of the inertia matrix at `qpos0` (`dof_M0`).
+/// Everything then equals Gymnasium's compiled model bit for bit (`tests/tests/sim.rs`,
+/// `exporter/tests/test_mjcf.py`). No `unsafe` is needed: mujoco-rs wraps both calls.
+fn set_total_mass(model: &mut MjModel, total: f64) {
+    model.set_totalmass(total);
+    // mj_setConst works in a scratch mjData, which borrows the model and is dropped here
+    MjData::new(&mut *model).set_const();
+    // summed in index order and divided once, as the compiler does
+    let mean = |v: &[f64]| v.iter().fold(0.0, |s, x| s + x) / v.len() as f64;
+    let meanmass = mean(&model.body_mass()[1..]);
+    let meaninertia = mean(model.dof_m0());
+    let stat = model.stat_mut();
+    stat.meanmass = meanmass;
+    stat.meaninertia = meaninertia;
 }
 
 impl Env for Locomotion {

@@ -64,19 +64,14 @@ fn worst(a: &[f64], b: &[f64]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// Open loop: from Gymnasium's start state, the recorded actions, every observation and reward.
-/// Hopper and Walker2d agree bit for bit in every case. HalfCheetah's density-based masses
-/// (in place of the deprecated `settotalmass`) differ from Gymnasium's by about 1 ulp; under
-/// smooth actions that stays below 1e-10 over 1000 steps, but random and saturating actions
-/// make contact timing chaotic and the ulp grows to order 1 within 300 steps, so those two are
-/// checked re-synced (below) instead.
+/// Open loop: from Gymnasium's start state, the recorded actions, every observation and reward,
+/// bit for bit, for every task and case. The random and saturating cases run a whole episode
+/// (or until the env terminates): their contacts make any difference in the model, even 1 ulp in
+/// one mass, grow to order 1 within a few hundred steps.
 #[test]
 fn open_loop_parity_with_gymnasium_v4() {
     for task in Task::ALL {
         for case in ["random", "saturating", "long"] {
-            if task == Task::HalfCheetah && case != "long" {
-                continue;
-            }
             let r = Recording::load(task, case);
             let (qpos, qvel, acts, obs) = (&r.qpos, &r.qvel, &r.actions, &r.observations);
             let (rew, term, xv) = (&r.rewards, &r.terminated, &r.x_velocity);
@@ -106,7 +101,7 @@ fn open_loop_parity_with_gymnasium_v4() {
                 task.name()
             );
             assert!(
-                wo <= 1e-6 && wr <= 1e-6,
+                wo == 0.0 && wr == 0.0,
                 "{task:?} {case}: obs {wo:e}, reward {wr:e}"
             );
             if term[steps - 1] == 1.0 {
@@ -118,7 +113,9 @@ fn open_loop_parity_with_gymnasium_v4() {
 }
 
 /// Re-synced: before every step both simulators are in Gymnasium's recorded state, so each
-/// comparison is one step of dynamics, reward and health check, for every task and case.
+/// comparison is one step of dynamics, reward and health check, for every task and case. Not bit
+/// for bit: setting the state starts the constraint solver without the warm start that Gymnasium
+/// carried over from the previous step, which is worth up to about 1e-9 (HalfCheetah, long).
 #[test]
 fn re_synced_step_parity_with_gymnasium_v4() {
     for task in Task::ALL {
@@ -151,6 +148,49 @@ fn re_synced_step_parity_with_gymnasium_v4() {
             assert!(
                 wo <= 1e-6 && wr <= 1e-6,
                 "{task:?} {case}: obs {wo:e}, reward {wr:e}"
+            );
+        }
+    }
+}
+
+/// The compiled model's mass-derived constants and statistics equal Gymnasium's compiled v4 model
+/// bit for bit (HalfCheetah's through `mj_setTotalmass` and `mj_setConst` in place of the
+/// deprecated `settotalmass`).
+#[test]
+fn compiled_model_constants_equal_gymnasium_v4() {
+    for task in Task::ALL {
+        let bytes = golden_bytes(&format!("sim_{}_model.safetensors", task.name()));
+        let st = SafeTensors::deserialize(&bytes).expect("parses");
+        let m = Locomotion::new(task).expect("env").model();
+        let s = m.stat();
+        let ours: [(&str, Vec<f64>); 15] = [
+            ("body_mass", m.body_mass().to_vec()),
+            ("body_inertia", m.body_inertia().as_flattened().to_vec()),
+            ("body_ipos", m.body_ipos().as_flattened().to_vec()),
+            ("body_iquat", m.body_iquat().as_flattened().to_vec()),
+            ("body_subtreemass", m.body_subtreemass().to_vec()),
+            (
+                "body_invweight0",
+                m.body_invweight0().as_flattened().to_vec(),
+            ),
+            ("dof_invweight0", m.dof_invweight0().to_vec()),
+            ("dof_M0", m.dof_m0().to_vec()),
+            ("actuator_acc0", m.actuator_acc0().to_vec()),
+            ("actuator_length0", m.actuator_length0().to_vec()),
+            ("stat_meanmass", vec![s.meanmass]),
+            ("stat_meaninertia", vec![s.meaninertia]),
+            ("stat_meansize", vec![s.meansize]),
+            ("stat_extent", vec![s.extent]),
+            ("stat_center", s.center.to_vec()),
+        ];
+        for (name, v) in ours {
+            let (want, _) = f64s(&st, name);
+            assert_eq!(v.len(), want.len(), "{task:?} {name}: length");
+            let bits = |x: &[f64]| x.iter().map(|v| v.to_bits()).collect::<Vec<_>>();
+            assert!(
+                bits(&v) == bits(&want),
+                "{task:?} {name}: ours {v:?}, Gymnasium's {want:?} (max diff {:e})",
+                worst(&v, &want)
             );
         }
     }
