@@ -9,13 +9,14 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py capi run data bench bench-sim lint fmt clean
+.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim lint fmt clean
 
 help:
 	@echo "make run    - set up, build, and run the bundled policy"
 	@echo "make test   - set up, then every test (Rust, no_std build, exporter)"
 	@echo "make bench  - criterion benches (step latency)"
 	@echo "make data   - D4RL-style datasets for every env and level (slow)"
+	@echo "make zoo    - retrain the bundled policies from make data (hours on CPU), remake their cards"
 	@echo "make lint   - cargo fmt --check and clippy -D warnings"
 
 setup:
@@ -59,15 +60,25 @@ capi: setup
 
 test: setup golden test-rust nostd test-py capi
 
+# the main job: the bundled Hopper CEDT and DT closed loop against their target, with the paper's
+# metrics, EACE over the held-out targets, step latency, and Figure 2 (target/figure2-*.svg)
+RUN_ZOO := zoo/hopper-medium-replay
 run: build
-	target/release/cedm inspect zoo/dt-hopper-demo.f16.safetensors
-	target/release/cedm replay --policy zoo/dt-hopper-demo.f16.safetensors --trajectory zoo/hopper-demo.trajectory.safetensors | tail -5
-	target/release/cedm rollout --policy zoo/dt-hopper-demo.f16.safetensors --episodes 3
+	target/release/cedm eval --policy $(RUN_ZOO)/cedt.safetensors --episodes 20 \
+	    --eace-dataset $(RUN_ZOO)/heldout.safetensors --plot target/figure2-cedt.svg --force
+	target/release/cedm eval --policy $(RUN_ZOO)/dt.safetensors --episodes 20 \
+	    --eace-dataset $(RUN_ZOO)/heldout.safetensors --plot target/figure2-dt.svg --force
 
 # every env at every level into data/ (D4RL sizes; TRANSITIONS=N scales down). Trains ARS
 # behaviour policies first (cached in data/ars); tens of minutes on 2 cores.
 data: build
 	scripts/make_data.sh
+
+# retrain every bundled policy from `make data` outputs (resumable: runs/ keeps checkpoints;
+# STEPS=N, LANES=N), then remake zoo/cards.json and zoo/README.md with `cedm eval`
+zoo: build
+	scripts/zoo.sh
+	$(PY) scripts/zoo_cards.py
 
 bench: golden
 	$(CARGO) bench -p cedm-bench --bench bench_main

@@ -80,6 +80,8 @@ pub struct Target {
     /// The target episode's whole feature histogram, summing to 1.
     pub hist: Vec<f64>,
     pub len: usize,
+    /// The target episode's return, where it has one (reported, whatever the kind).
+    pub episode_return: Option<f64>,
 }
 
 fn measure_of(model: &Model) -> Result<&Measure> {
@@ -125,7 +127,7 @@ fn from_features(
         bail!("target {name}: feature at step {i} is NaN or infinite");
     }
     let hist = hist_of(&m.bins, features);
-    let (rows, ret) = if model.config().arch.is_histogram() {
+    let (rows, ret_cond) = if model.config().arch.is_histogram() {
         let mut rows = vec![0.0f32; features.len() * m.bins.len()];
         m.bins.dist_to_go(features, hist_mode(model), &mut rows)?;
         (Some(rows), None)
@@ -142,9 +144,10 @@ fn from_features(
     Ok(Target {
         name,
         rows,
-        ret,
+        ret: ret_cond,
         hist,
         len: features.len(),
+        episode_return: ret,
     })
 }
 
@@ -161,6 +164,7 @@ pub fn resolve_target(model: &Model, arg: &TargetArg, seed: u64) -> Result<Targe
             ret: None,
             hist: m.target_hist.clone(),
             len: cfg.target_len.unwrap_or(model.spec().max_ep_len),
+            episode_return: cfg.target_return,
         }),
         TargetArg::Heldout(i) => {
             let h = m.heldout.get(*i).with_context(|| {
@@ -465,7 +469,7 @@ pub fn evaluate(
         policy: policy_path.display().to_string(),
         arch: model.config().arch.name(),
         target: serde_json::json!({"name": target.name, "length": target.len,
-                                   "return": target.ret.or(model.config().target_return)}),
+                                   "return": target.episode_return}),
         return_mean: rm,
         return_std: rs,
         normalized_mean: nm,
