@@ -2,8 +2,9 @@
 ctypes: the PyTorch loop over 3K tokens records ~20 autograd nodes per token and runs a DMamba
 training step in about 1.5 s on one core; this runs it in a fraction of that.
 
-The C source below is compiled with the system C compiler on first use into a per-user cache
-folder (`CEDM_CACHE`, default ~/.cache/cedm_export). Without a compiler `available()` is False
+The C source below is compiled with the system C compiler on first use into a cache folder
+(`CEDM_CACHE`; default the repository's target/fastscan, or ~/.cache/cedm_export for an
+installed package), keyed by the source, the flags and the CPU model. Without a compiler `available()` is False
 and training falls back to the PyTorch loop. Only training uses it; inference and the golden
 references use dmamba.selective_scan's 'sequential' loop. Equality with that loop (outputs and
 every gradient) is tested in tests/test_train.py.
@@ -99,7 +100,9 @@ def _load():
     if _tried:
         return _lib
     _tried = True
-    cache = Path(os.environ.get("CEDM_CACHE", Path.home() / ".cache" / "cedm_export"))
+    repo = Path(__file__).resolve().parents[2]
+    default = repo / "target" / "fastscan" if (repo / "Cargo.toml").exists() else Path.home() / ".cache" / "cedm_export"
+    cache = Path(os.environ.get("CEDM_CACHE", default))
     flags = ["-O3", "-ffast-math", "-march=native", "-fPIC", "-shared"]  # built and used on this machine only
     tag = hashlib.sha256((SOURCE + " ".join(flags) + _cpu()).encode()).hexdigest()[:16]
     so = cache / f"fastscan-{tag}.so"

@@ -201,13 +201,14 @@ mod tests {
         e.add(&[0.0, 0.0], &[0.0, 0.0]);
         // error 0.3: confidence exp(-0.9) = 0.4066 (bin 4), inaccurate
         e.add(&[0.3, 0.0], &[0.0, 0.0]);
-        let c = (-0.9f64).exp();
+        let conf = |a: f32| (-10.0 * (a as f64).powi(2)).exp(); // actions are f32
+        let c = conf(0.3);
         assert!((e.value() - 0.5 * c).abs() < 1e-12, "{}", e.value());
         assert_eq!(e.bins()[4].0, 1);
         assert_eq!(e.bins()[9].0, 1);
         // error 0.05 < delta: confidence exp(-0.025) = 0.975 (bin 9), accurate
         e.add(&[0.05, 0.0], &[0.0, 0.0]);
-        let c9 = (1.0 + (-0.025f64).exp()) / 2.0;
+        let c9 = (1.0 + conf(0.05)) / 2.0;
         let want = (1.0 / 3.0) * c + (2.0 / 3.0) * (c9 - 1.0).abs();
         assert!((e.value() - want).abs() < 1e-12);
     }

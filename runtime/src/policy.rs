@@ -337,6 +337,65 @@ mod tests {
     }
 
     #[test]
+    fn another_target_conditions_the_next_episode() {
+        let m = Probe {
+            rows: [7.0, 0.0, 0.0, 9.0, 0.0, 0.0],
+            hist: true,
+        };
+        let mut p = Policy::new(&m, ());
+        let other = [1.0, 0.0, 0.0];
+        // wrong width and wrong kind are refused; the policy keeps its own target
+        assert!(matches!(
+            p.set_conditioning(Conditioning::Histogram {
+                rows: &other,
+                n_bins: 2
+            }),
+            Err(StepError::Conditioning { .. })
+        ));
+        assert!(matches!(
+            p.set_conditioning(Conditioning::ReturnToGo {
+                target: 1.0,
+                scale: 1.0
+            }),
+            Err(StepError::Conditioning { .. })
+        ));
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[7.0]);
+        p.set_conditioning(Conditioning::Histogram {
+            rows: &other,
+            n_bins: 3,
+        })
+        .unwrap();
+        assert_eq!(p.t(), 0, "a new target starts a new episode");
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[1.0]);
+        assert_eq!(
+            p.step(&[1.0, 0.0], 0.0),
+            Err(StepError::TargetExhausted { target_len: 1 })
+        );
+        p.reset(); // the override outlives a reset
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[1.0]);
+
+        let r = Probe {
+            rows: [0.0; 6],
+            hist: false,
+        };
+        let mut q = Policy::new(&r, ());
+        q.set_conditioning(Conditioning::ReturnToGo {
+            target: 30.0,
+            scale: 10.0,
+        })
+        .unwrap();
+        // R0 = 3, s = (3-1)/2 = 1
+        assert_eq!(q.step(&[3.0, 0.0], 0.0).unwrap(), &[4.0]);
+        assert!(
+            q.set_conditioning(Conditioning::ReturnToGo {
+                target: f64::NAN,
+                scale: 10.0
+            })
+            .is_err()
+        );
+    }
+
+    #[test]
     fn bad_inputs_are_refused_without_changing_state() {
         let m = Probe {
             rows: [0.0; 6],
