@@ -62,6 +62,9 @@ enum Cmd {
         /// Seed of the first episode's reset noise; episode i uses seed + i.
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Run a policy in another env than its own (dims must still match).
+        #[arg(long)]
+        force_env: bool,
         #[arg(long)]
         json: bool,
     },
@@ -340,10 +343,15 @@ fn run(cli: Cli) -> Result<()> {
             env,
             episodes,
             seed,
+            force_env,
             json,
         } => {
+            if episodes == 0 || episodes > 100_000 {
+                bail!("--episodes {episodes}: give 1 to 100000 episodes");
+            }
             let model = load_model(&policy)?;
             let env = env.unwrap_or_else(|| model.config().env.clone());
+            sim::check_env(&model, cedm_sim::Task::from_name(&env)?, force_env)?;
             sim::rollout_cmd(&model, &env, episodes, seed, json)
         }
     }
@@ -468,6 +476,44 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
         "  provenance: dataset {}, checkpoint {}, exporter {}",
         cfg.provenance.dataset, cfg.provenance.checkpoint, cfg.provenance.exporter_commit
     )?;
+    if let Some(t) = raw_config.pointer("/provenance/training") {
+        writeln!(
+            o,
+            "  trained: {} steps, seed {}, {} ({} threads), {} s, final loss {:.5}",
+            t["steps"],
+            t["seed"],
+            t["device"].as_str().unwrap_or("?"),
+            t["threads"],
+            t["wall_seconds"],
+            t["final_loss"].as_f64().unwrap_or(f64::NAN)
+        )?;
+    }
+    if let Some(m) = &model.common().measure {
+        writeln!(
+            o,
+            "  measured on obs[{}] in {} bins over [{:.4}, {:.4}]; {} held-out targets{}",
+            m.feature_index,
+            m.bins.len(),
+            m.bins.edges()[0],
+            m.bins.edges()[m.bins.len()],
+            m.heldout.len(),
+            if m.heldout.is_empty() {
+                ""
+            } else {
+                " (cedm eval --target heldout:I):"
+            }
+        )?;
+        for (i, h) in m.heldout.iter().enumerate() {
+            writeln!(
+                o,
+                "    heldout:{i}  {:<6} episode {:>5}, {:>4} steps, return {:.1}",
+                h.rank,
+                h.episode,
+                h.features.len(),
+                h.ret
+            )?;
+        }
+    }
     writeln!(o, "  {} tensors, {params} model parameters", tensors.len())?;
     for t in &tensors {
         writeln!(o, "    {:<40} {:<5} {:?}", t.name, t.dtype, t.shape)?;
