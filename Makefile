@@ -25,13 +25,17 @@ setup:
 build: setup
 	$(CARGO) build --release --workspace
 
-$(GOLDEN)/.stamp: setup $(wildcard exporter/cedm_export/*.py)
+# remade when the exporter or the venv changes (not on every run: `setup` is phony)
+$(GOLDEN)/.stamp: .venv/.cedm-setup $(wildcard exporter/cedm_export/*.py)
 	@mkdir -p $(GOLDEN)
-	@for k in $(GOLDEN_KINDS); do $(PY) -m cedm_export golden --arch $$k --out-dir $(GOLDEN) --seed 3 || exit 1; done
+	@for k in $(GOLDEN_KINDS); do $(PY) -m cedm_export golden --arch $$k --out-dir $(GOLDEN) --seed 3 --force || exit 1; done
 	@$(PY) -W ignore::DeprecationWarning -m cedm_export simref --out-dir $(GOLDEN)
 	@touch $@
 
-golden: $(GOLDEN)/.stamp
+.venv/.cedm-setup: exporter/requirements.txt exporter/pyproject.toml
+	@scripts/setup.sh
+
+golden: setup $(GOLDEN)/.stamp
 
 nostd: golden
 	cd nostd-check && $(CARGO) build --release

@@ -4,6 +4,7 @@ import argparse
 import sys
 
 from .envs import ENVS
+from .errors import CedmError
 
 
 def main(argv=None):
@@ -40,6 +41,7 @@ def main(argv=None):
     g.add_argument("--context-len", type=int, default=20)
     g.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"])
     g.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
+    g.add_argument("--force", action="store_true", help="overwrite this kind's files in --out-dir if they exist")
 
     r = sub.add_parser("simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests")
     r.add_argument("--out-dir", required=True)
@@ -86,22 +88,48 @@ def main(argv=None):
     t.add_argument("--force", action="store_true", help="overwrite --export if it exists")
 
     a = p.parse_args(argv)
+    try:
+        return run(a)
+    except CedmError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # a file we were asked to read or write
+        print(f"error: {e.strerror or e}: {e.filename or ''}; check the path and its permissions", file=sys.stderr)
+        return 2
+
+
+def positive(what, v, hi=None):
+    if v is None:
+        return
+    if v < 1 or (hi is not None and v > hi):
+        raise CedmError(f"{what} {v} must be between 1 and {hi}" if hi else f"{what} {v} must be at least 1")
+
+
+def run(a):
+    if a.cmd in ("export", "golden"):
+        positive("--context-len", a.context_len, 64)
+    if a.cmd == "export":
+        positive("--n-head", a.n_head)
+        positive("--n-bins", a.n_bins, 64)
+        if a.return_scale is not None and not a.return_scale > 0:
+            raise CedmError(f"--return-scale {a.return_scale} must be positive")
+    if a.cmd == "golden":
+        for what, v in (("--steps", a.steps), ("--hidden", a.hidden), ("--layers", a.layers), ("--heads", a.heads)):
+            positive(what, v)
+        if a.hidden % a.heads:
+            raise CedmError(f"--hidden {a.hidden} is not divisible by --heads {a.heads}")
     if a.cmd == "train":
         from pathlib import Path
 
-        from .train import TrainError, train
+        from .train import train
 
         out = a.export or str(Path(a.out_dir) / "policy.safetensors")
-        try:
-            s = train(a.arch, a.dataset, a.env, a.out_dir, seed=a.seed, device=a.device, threads=a.threads,
-                      checkpoint_every=a.checkpoint_every, log_every=a.log_every, resume=a.resume, export_out=out,
-                      dtype=a.dtype, force=a.force or a.resume, hist_mode=a.hist_mode, amp=a.amp, steps=a.steps,
-                      batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay, warmup=a.warmup, clip=a.clip,
-                      dropout=a.dropout, hidden=a.hidden, layers=a.layers, heads=a.heads, context_len=a.context_len,
-                      n_bins=a.n_bins, conv_window=a.conv_window, sampling=a.sampling)
-        except TrainError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        s = train(a.arch, a.dataset, a.env, a.out_dir, seed=a.seed, device=a.device, threads=a.threads,
+                  checkpoint_every=a.checkpoint_every, log_every=a.log_every, resume=a.resume, export_out=out,
+                  dtype=a.dtype, force=a.force or a.resume, hist_mode=a.hist_mode, amp=a.amp, steps=a.steps,
+                  batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay, warmup=a.warmup, clip=a.clip,
+                  dropout=a.dropout, hidden=a.hidden, layers=a.layers, heads=a.heads, context_len=a.context_len,
+                  n_bins=a.n_bins, conv_window=a.conv_window, sampling=a.sampling)
         print(f"trained {a.arch} {s['steps']} steps in {s['wall_seconds']} s (final loss {s['final_loss']:.4f}); wrote {out}")
         return 0
     if a.cmd == "export":
@@ -115,7 +143,7 @@ def main(argv=None):
         from .golden import make_golden
 
         stem = make_golden(a.arch, a.env, a.out_dir, a.steps, a.seed, a.hidden, a.layers, a.heads, a.context_len,
-                           a.activation, hist_mode=a.hist_mode)
+                           a.activation, hist_mode=a.hist_mode, force=a.force)
         print(f"wrote {a.out_dir}/{stem}.*")
     elif a.cmd == "dataset":
         from .dataset import import_dataset

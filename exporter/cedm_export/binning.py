@@ -5,13 +5,14 @@ float32 ones (NEP 50), so the float64 form is written out here rather than left 
 """
 
 import numpy as np
+from .errors import CedmError
 
 
 def edges_from_range(r_min, r_max, n_bins):
     a, b = float(np.float32(r_min)), float(np.float32(r_max))
     if not b > a:
-        raise SystemExit(
-            f"error: the feature is constant over the dataset (min = max = {a}); it cannot be binned. "
+        raise CedmError(
+            f"the feature is constant over the dataset (min = max = {a}); it cannot be binned. "
             "Choose another --feature-index."
         )
     step = (b - a) / n_bins
@@ -50,7 +51,8 @@ def dist_to_go_rows(modality, edges, mode="cdt", gamma=1.0):
             counts = counts + one_hot(modality[t], edges)
             rows[t] = counts / counts.sum()
         return rows
-    raise SystemExit(f"error: unknown --hist-mode {mode!r}; use cdt or normalized")
+    raise CedmError(
+            f"unknown --hist-mode {mode!r}; use cdt or normalized")
 
 
 def target_histogram(modality, edges):

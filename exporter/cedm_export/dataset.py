@@ -7,10 +7,12 @@ from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import save_file
+from .errors import CedmError
 
 
 def fail(msg):
-    raise SystemExit(f"error: {msg}")
+    raise CedmError(
+            f"{msg}")
 
 
 def _h5():

@@ -2,6 +2,7 @@
 file (weights under the references' names, normalisation, bins, target rows, JSON config)."""
 
 import json
+import os
 import subprocess
 from pathlib import Path
 
@@ -14,13 +15,14 @@ from .binning import dist_to_go_rows, edges_from_range, target_histogram
 from .data import episodes, load_dataset
 from .dt import BUFFER_SUFFIXES, expected_keys
 from .envs import env_info
+from .errors import CedmError
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
 
 
 def fail(msg):
-    raise SystemExit(f"error: {msg}")
+    raise CedmError(msg)
 
 
 def load_checkpoint(path):
@@ -136,6 +138,18 @@ def checked_dims(family, sd, path):
     return dims
 
 
+def dataset_env(path):
+    """The env a dataset's metadata names (cedm datagen and the importers write it), or None."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), "np") as f:
+            meta = f.metadata() or {}
+        return json.loads(meta.get("dataset", "{}")).get("env")
+    except Exception:
+        return None
+
+
 def git_commit():
     try:
         here = Path(__file__).resolve().parent
@@ -169,6 +183,9 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
     out = Path(out)
     if out.exists() and not overwrite:
         fail(f"{out} exists; pass --force to overwrite it or choose another --out")
+    parent = out.parent if str(out.parent) else Path(".")
+    if parent.exists() and not os.access(parent, os.W_OK):
+        fail(f"cannot write into {parent}; choose an --out in a folder you can write")
     if state_dict is not None:
         sd = {k: v for k, v in state_dict.items() if not k.endswith(BUFFER_SUFFIXES)}
         checkpoint = checkpoint or "(trained in memory)"
@@ -184,6 +201,9 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
         fail(f"checkpoint has state/action dims {dims['state_dim']}/{dims['act_dim']} but {env} has "
              f"{info['state_dim']}/{info['act_dim']}; check --env")
     d = load_dataset(dataset)
+    meta_env = dataset_env(dataset)
+    if meta_env is not None and meta_env != env:
+        fail(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env} or the right dataset")
     if d["observations"].shape[1] != dims["state_dim"] or d["actions"].shape[1] != dims["act_dim"]:
         fail(f"dataset {dataset} has observation/action dims {d['observations'].shape[1]}/{d['actions'].shape[1]}, "
              f"the checkpoint {dims['state_dim']}/{dims['act_dim']}")
@@ -243,7 +263,31 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
         rows = dist_to_go_rows(feats[ti], edges, hist_mode)
         tensors["cedm.target_rows"] = torch.from_numpy(rows.astype(np.float32))
         config.update(conditioning="histogram", hist_mode=hist_mode, target_return=float(returns[ti]))
+    check_config(config)
     meta = {"format_version": FORMAT_VERSION, "config": json.dumps(config, sort_keys=True)}
     out.parent.mkdir(parents=True, exist_ok=True)
-    save_file(tensors, str(out), metadata=meta)
+    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")  # written whole, then renamed: never a partial file
+    try:
+        save_file(tensors, str(tmp), metadata=meta)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
     return config
+
+
+K_MAX, S_MAX, A_MAX, BINS_MAX = 64, 64, 16, 64  # cedm_runtime's capacities (runtime/src/lib.rs)
+
+
+def check_config(c):
+    """What the runtime's loader refuses (models/src/format.rs), refused here first with the same words."""
+    if c["n_head"] < 1 or c["hidden_size"] % c["n_head"]:
+        fail(f"policy config field 'n_head': {c['n_head']} heads do not divide hidden_size {c['hidden_size']}")
+    if c["n_layer"] < 1 or c["n_inner"] < 1:
+        fail("policy config field 'n_layer': n_layer and n_inner must be positive")
+    if not (1 <= c["state_dim"] <= S_MAX and 1 <= c["act_dim"] <= A_MAX and 1 <= c["context_len"] <= K_MAX):
+        fail(f"policy config field 'state_dim': state {c['state_dim']} / action {c['act_dim']} / context "
+             f"{c['context_len']} exceed this runtime's capacities ({S_MAX} / {A_MAX} / {K_MAX})")
+    if c.get("conv_window") is not None and c["conv_window"] < 2:
+        fail(f"policy config field 'conv_window': {c['conv_window']} is below 2 (a window of 1 mixes no tokens)")
+    if c.get("n_bins") is not None and not 1 <= c["n_bins"] <= BINS_MAX:
+        fail(f"policy config field 'n_bins': {c['n_bins']} is outside 1..={BINS_MAX}")

@@ -11,6 +11,7 @@ from safetensors.numpy import save_file as save_np
 from .data import episodes, save_dataset, synthetic_dataset
 from .dt import DecisionTransformer
 from .envs import env_info
+from .errors import CedmError
 from .export import export
 
 
@@ -89,11 +90,15 @@ def rollout(model, obs, act, rew, mean, std, cond_rows, target, scale, feed):
 
 
 def make_golden(arch, env, out_dir, steps=240, seed=0, hidden=128, layers=3, heads=1, context_len=20,
-                activation="relu", n_bins=30, hist_mode="cdt", dtypes=("f32", "f16", "bf16")):
+                activation="relu", n_bins=30, hist_mode="cdt", dtypes=("f32", "f16", "bf16"), force=False):
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     stem = f"{arch}_{env}" + (f"_{hist_mode}" if arch.startswith("ce") and hist_mode != "cdt" else "")
+    existing = sorted(out_dir.glob(f"{stem}.*"))
+    if existing and not force:
+        raise CedmError(f"{existing[0]} exists (and {len(existing) - 1} more of {stem}); pass --force to overwrite "
+                        "them or choose another --out-dir")
     data = synthetic_dataset(env, seed, ep_len=max(steps + 20, 300))
     ds_path = out_dir / f"{stem}.dataset.safetensors"
     save_dataset(ds_path, data["observations"], data["actions"], data["rewards"], data["terminals"],

@@ -29,12 +29,13 @@ import torch.nn.functional as F
 from .binning import edges_from_range
 from .data import episodes, load_dataset, save_dataset
 from .envs import env_info
+from .errors import CedmError
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 N_HELD = 5
 
 
-class TrainError(Exception):
+class TrainError(CedmError):
     """A training input the run cannot use; the message names it and the fix."""
 
 
@@ -209,6 +210,8 @@ def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, c
     use_bf16 = (amp == "bf16") or (amp == "auto" and device == "cpu")
 
     d = load_dataset(dataset)
+    from .export import dataset_env
+
     meta_env = dataset_env(dataset)
     if meta_env is not None and meta_env != env:
         raise TrainError(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env}")
@@ -326,18 +329,6 @@ def export_trained(arch, model, cfg, dataset, env, out, dtype, summary, feature_
 def last_loss(log_path):
     lines = log_path.read_text().splitlines() if log_path.exists() else []
     return json.loads(lines[-1])["loss"] if lines else None
-
-
-def dataset_env(path):
-    """The env a cedm dataset's metadata names, or None when it names none."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), "np") as f:
-        meta = f.metadata() or {}
-    try:
-        return json.loads(meta.get("dataset", "{}")).get("env")
-    except ValueError:
-        return None
 
 
 def write_heldout(path, d, eps, best, mid, returns, env, dataset):

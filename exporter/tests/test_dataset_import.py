@@ -8,6 +8,7 @@ import pytest
 from safetensors import safe_open
 from safetensors.numpy import load_file
 
+from cedm_export.errors import CedmError
 from cedm_export.data import episodes
 from cedm_export.dataset import import_dataset
 
@@ -92,15 +93,15 @@ def test_minari_import_splits_observations_and_flags(tmp_path):
 
 def test_bad_inputs_are_refused(tmp_path):
     out = tmp_path / "o.safetensors"
-    with pytest.raises(SystemExit, match="exactly one"):
+    with pytest.raises(CedmError, match="exactly one"):
         import_dataset(out)
     (tmp_path / "x.hdf5").write_bytes(b"junk")
-    with pytest.raises(SystemExit, match="cannot open"):
+    with pytest.raises(CedmError, match="cannot open"):
         import_dataset(out, d4rl=tmp_path / "x.hdf5")
-    with pytest.raises(SystemExit, match="not a Minari"):
+    with pytest.raises(CedmError, match="not a Minari"):
         import_dataset(out, minari=tmp_path)
     src = tmp_path / "ok.hdf5"
     d4rl_file(src)
     import_dataset(out, d4rl=src)
-    with pytest.raises(SystemExit, match="--force"):
+    with pytest.raises(CedmError, match="--force"):
         import_dataset(out, d4rl=src)

@@ -8,6 +8,7 @@ import torch
 from safetensors import safe_open
 from safetensors.numpy import load_file
 
+from cedm_export.errors import CedmError
 from cedm_export.binning import dist_to_go_rows, edges_from_range
 from cedm_export.data import save_dataset, synthetic_dataset
 from cedm_export.dt import DecisionTransformer, expected_keys
@@ -90,7 +91,7 @@ def test_reference_dist_to_go_quirk_and_edges():
 
 
 def refuse(capsys, fn, *needles):
-    with pytest.raises(SystemExit) as e:
+    with pytest.raises(CedmError) as e:
         fn()
     msg = str(e.value)
     for n in needles:
