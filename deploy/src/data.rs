@@ -77,11 +77,13 @@ pub fn datagen_cmd(
             "unknown level '{level}'; choose random, medium, medium-replay, expert or medium-expert"
         )
     };
-    if out.exists() && !force {
-        bail!(
-            "{} exists; pass --force to overwrite it or choose another --out",
-            out.display()
-        );
+    // refused now, not after the training: an existing or unwritable --out, an unwritable --cache
+    crate::files::check_writable(out, force)?;
+    if level != Level::Random {
+        std::fs::create_dir_all(cache)
+            .with_context(|| format!("cannot create --cache {}", cache.display()))?;
+        crate::files::check_writable(&cache.join(".probe"), true)
+            .with_context(|| format!("--cache {} is not writable", cache.display()))?;
     }
     let started = std::time::Instant::now();
     let n = transitions.unwrap_or(1_000_000);
@@ -100,6 +102,15 @@ pub fn datagen_cmd(
     } else {
         let snaps = training(task, seed, iterations, cache)?;
         let (mi, ei, expert_noisy) = datagen::pick_levels(task, &snaps)?;
+        if mi >= ei || snaps[mi].eval_return >= expert_noisy {
+            bail!(
+                "after {iterations} ARS iterations the medium snapshot (iteration {mi}, return {:.0}) is \
+                 not below the expert (iteration {ei}, return {expert_noisy:.0} under noise): the levels \
+                 would not be distinct; train longer (--iterations, default {})",
+                snaps[mi].eval_return,
+                datagen::default_iterations(task)
+            );
+        }
         meta["expert_noisy_return"] = expert_noisy.into();
         meta["medium_iteration"] = mi.into();
         meta["expert_iteration"] = ei.into();
@@ -183,6 +194,14 @@ pub fn info_cmd(
         .and_then(|m| m.get("dataset"))
         .and_then(|s| serde_json::from_str(s).ok())
         .unwrap_or(serde_json::Value::Null);
+    if let (Some(given), Some(recorded)) = (env.as_deref(), meta["env"].as_str())
+        && given != recorded
+    {
+        bail!(
+            "{} was made for {recorded}, not --env {given}; drop --env or pass the right file",
+            file.display()
+        );
+    }
     let env = env.or_else(|| meta["env"].as_str().map(String::from)).context(
         "the dataset does not say its env (no cedm metadata); pass --env halfcheetah|hopper|walker2d",
     )?;

@@ -99,6 +99,27 @@ impl Trajectory {
         if steps == 0 {
             bail!("{} holds an empty trajectory", path.display());
         }
+        // a dataset (several episodes) is not a trajectory: replaying it would run across
+        // episode boundaries as if they were one episode
+        let ends = |k: &str| {
+            a.get(k).map(|v| {
+                v.data
+                    .iter()
+                    .take(steps.saturating_sub(1))
+                    .filter(|&&x| x > 0.0)
+                    .count()
+            })
+        };
+        let inner = ends("terminals").unwrap_or(0) + ends("timeouts").unwrap_or(0);
+        if inner > 0 {
+            bail!(
+                "{} holds {} episodes (terminals/timeouts end some before its last row): it is a \
+                 dataset, not one recorded episode; cut one episode out, or use `cedm eace --dataset` \
+                 for every episode",
+                path.display(),
+                inner + 1
+            );
+        }
         let f = |v: Array| v.data.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
         Ok(Trajectory {
             observations: f(obs),
@@ -122,13 +143,13 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };
-    if !dir.is_dir() {
-        bail!(
-            "{}: the folder {} does not exist",
+    std::fs::create_dir_all(&dir).with_context(|| {
+        format!(
+            "{}: cannot create the folder {}",
             path.display(),
             dir.display()
-        );
-    }
+        )
+    })?;
     let probe = dir.join(format!(".cedm-write-check-{}", std::process::id()));
     std::fs::write(&probe, b"")
         .with_context(|| format!("cannot write into {}; choose another path", dir.display()))?;

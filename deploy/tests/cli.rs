@@ -165,3 +165,98 @@ fn inspect_handles_all_six_kinds() {
         assert!(ok && out.contains(&format!("{arch} on")), "{out}");
     }
 }
+
+fn zoo(rel: &str) -> String {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../zoo")
+        .join(rel)
+        .display()
+        .to_string()
+}
+
+/// Classes of wrong input found by trying the binary as a new user would: each is refused
+/// before any long work, with the problem and the fix named, and no panic.
+#[test]
+fn wrong_inputs_are_refused_with_the_fix() {
+    let held = zoo("hopper-medium-replay/heldout.safetensors");
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-wrong-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let cache = tmp.join("ars").display().to_string();
+    let under_a_file = format!("{demo}/x.safetensors");
+    let medium_out = tmp.join("m.safetensors").display().to_string();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        // a dataset where one episode is expected
+        (
+            vec!["replay", "--policy", &demo, "--trajectory", &held],
+            "10 episodes",
+        ),
+        // a file made for one env, named for another
+        (
+            vec!["data", "info", &held, "--env", "walker2d"],
+            "made for hopper",
+        ),
+        (
+            vec!["rollout", "--policy", &demo, "--env", "walker2d"],
+            "acts on 11-dim",
+        ),
+        (
+            vec![
+                "rollout",
+                "--policy",
+                &demo,
+                "--episodes",
+                "18446744073709551615",
+            ],
+            "1 to 100000",
+        ),
+        (
+            vec!["rollout", "--policy", &demo, "--episodes", "0"],
+            "1 to 100000",
+        ),
+        // an output that cannot be written, refused before training
+        (
+            vec![
+                "datagen",
+                "--env",
+                "hopper",
+                "--level",
+                "medium",
+                "--transitions",
+                "100",
+                "--cache",
+                &cache,
+                "--out",
+                &under_a_file,
+            ],
+            "cannot create",
+        ),
+        // too few ARS iterations: medium and expert would not be distinct
+        (
+            vec![
+                "datagen",
+                "--env",
+                "hopper",
+                "--level",
+                "medium",
+                "--transitions",
+                "100",
+                "--iterations",
+                "2",
+                "--cache",
+                &cache,
+                "--out",
+                &medium_out,
+            ],
+            "not below the expert",
+        ),
+    ];
+    for (args, says) in cases {
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok, "{args:?} succeeded");
+        assert!(err.contains(says), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
+    assert!(!tmp.join("m.safetensors").exists());
+    std::fs::remove_dir_all(&tmp).ok();
+}

@@ -426,6 +426,27 @@ pub fn snapshots_from_bytes(bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
     let [i, a, s] = ws[..] else {
         return Err("w is not [I, A, S]".into());
     };
+    let dtype_ok = ["w", "mu", "sigma", "eval_return", "env_steps"]
+        .iter()
+        .all(|k| {
+            st.tensor(k)
+                .is_ok_and(|t| t.dtype() == safetensors::Dtype::F64)
+        });
+    if !dtype_ok {
+        return Err("its tensors are not all float64".into());
+    }
+    let want = [
+        (w.len(), i * a * s, "w"),
+        (mu.len(), i * s, "mu"),
+        (sd.len(), i * s, "sigma"),
+        (ev.len(), i, "eval_return"),
+        (steps.len(), i, "env_steps"),
+    ];
+    if let Some((got, need, k)) = want.iter().find(|(got, need, _)| got != need) {
+        return Err(format!(
+            "'{k}' holds {got} values where w [{i}, {a}, {s}] needs {need}"
+        ));
+    }
     Ok((0..i)
         .map(|k| Snapshot {
             iteration: k,
