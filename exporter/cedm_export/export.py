@@ -43,7 +43,7 @@ def load_checkpoint(path):
 
 def shape_of(sd, name, path):
     if name not in sd:
-        fail(f"checkpoint {path} has no tensor '{name}'; is it a DT/CEDT checkpoint in the kzl/decision-transformer layout?")
+        fail(f"checkpoint {path} has no tensor '{name}'; is it a checkpoint in its reference's layout (kzl/decision-transformer, generalized_dt, Decision-ConvFormer or decision-mamba)?")
     return tuple(sd[name].shape)
 
 
