@@ -88,16 +88,15 @@ pub fn figure2(report: &Report, path: &Path) -> Result<()> {
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(56)
-            .build_cartesian_2d(0..rets.len(), lo..hi * 1.05)?;
+            .build_cartesian_2d(0.0..rets.len() as f64, lo..hi * 1.05)?;
         c2.configure_mesh()
             .x_desc("episode")
             .y_desc("return")
             .draw()?;
-        c2.draw_series(
-            rets.iter()
-                .enumerate()
-                .map(|(i, &r)| Rectangle::new([(i, lo), (i + 1, r)], GREEN.mix(0.6).filled())),
-        )?;
+        c2.draw_series(rets.iter().enumerate().map(|(i, &r)| {
+            let x = i as f64;
+            Rectangle::new([(x + 0.15, lo), (x + 0.85, r)], GREEN.mix(0.6).filled())
+        }))?;
         root.present()?;
     }
     let tmp = path.with_extension("svg.tmp");
