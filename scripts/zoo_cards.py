@@ -115,8 +115,8 @@ def readme(cards):
         "(`heldout.safetensors` beside each policy). Return-conditioned kinds (dt, dc, dmamba) are conditioned",
         "on the target's return.",
         "",
-        "| policy | dataset (seed) | steps | wall (s) | device | normalised | W1 | KL | TV | EACE | p50 step (us) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| policy | dataset (seed) | steps | wall (s) | device | normalised | W1 | KL | TV | EACE |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for key, c in sorted(cards.items()):
         e = c["eval"]
@@ -124,12 +124,12 @@ def readme(cards):
             f"| `{c['policy']}` | {c['env']}-{c['dataset_level'] or '?'} ({c['dataset_seed']}) | {c['training_steps']:,} / "
             f"{c['recipe_steps']:,} | {c['wall_seconds']:.0f} | {c['device']}, {c['threads']} thread | "
             f"{e['normalized_mean']:.1f} ± {e['normalized_std']:.1f} | {e['w1']:.3f} | {e['kl']:.3f} | {e['tv']:.3f} | "
-            f"{e['eace']:.3f} | {e['step_p50_us']:.0f} |")
+            f"{e['eace']:.3f} |")
     cpus = sorted({c["cpu"] for c in cards.values()})
     lines += [
         "",
-        f"Measured on {', '.join(cpus)} (2 cores, shared with other training runs, so wall times and step",
-        "latencies are loaded figures). Each policy's training command, final loss and check run are in",
+        f"Measured on {', '.join(cpus)} (2 cores, shared with other training runs, so wall times are",
+        "loaded figures; step latency belongs to `cedm bench`). Each policy's training command, final loss and check run are in",
         "`cards.json`; `deploy/tests/zoo.rs` repeats each check run (5 episodes, seeds 100-104) and requires",
         "the normalised return within 5 points and W1 within 0.1 of it (on the machine that made the cards the",
         "rollouts are bit-identical; the margin is for other CPUs, whose float rounding may differ).",
