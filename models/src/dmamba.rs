@@ -24,7 +24,10 @@ use cedm_runtime::Context;
 
 use crate::Common;
 use crate::format::{Activation, LoadError, PolicyFile};
-use crate::kernels::{activate, add_assign, layer_norm, layer_norm_to, linear, linear_row};
+use crate::kernels::{
+    Scan, activate, add_assign, layer_norm, layer_norm_to, linear, linear_row, mul_silu, scan,
+    silu_inplace, softplus_inplace,
+};
 use crate::nn::{DepthwiseConv, LayerNorm, Linear, TokenEmbedding, Vb};
 
 #[derive(Debug, Clone)]
@@ -34,7 +37,7 @@ struct Block {
     conv: DepthwiseConv, // (4, E)
     x_proj: Linear,      // (E, R + 2N), no bias
     dt_proj: Linear,     // (R, E)
-    a: Vec<f32>,         // (E, N) = -exp(A_log)
+    a_t: Vec<f32>,       // (N, E) = -exp(A_log), transposed so the scan runs over channels
     d: Vec<f32>,         // (E)
     out_proj: Linear,    // (E, C), no bias
     ln_2: LayerNorm,
@@ -68,22 +71,9 @@ pub struct DmambaScratch {
     xdbl: Vec<f32>,  // (T, R + 2N)
     delta: Vec<f32>, // (T, E)
     y: Vec<f32>,     // (T, E)
-    h: Vec<f32>,     // (E, N)
+    h: Vec<f32>,     // (N, E)
     m: Vec<f32>,     // (T, inner)
     o: Vec<f32>,     // (T, C)
-}
-
-fn silu(v: f32) -> f32 {
-    v / (1.0 + libm::expf(-v))
-}
-
-/// torch's softplus (beta 1, threshold 20).
-fn softplus(v: f32) -> f32 {
-    if v > 20.0 {
-        v
-    } else {
-        libm::log1pf(libm::expf(v))
-    }
 }
 
 impl Dmamba {
@@ -117,7 +107,9 @@ impl Dmamba {
                 conv: m.depthwise_conv("conv1d", e, dconv)?,
                 x_proj: m.linear_no_bias("x_proj", e, r + 2 * n)?,
                 dt_proj: m.linear("dt_proj", r, e)?,
-                a: a_log.iter().map(|v| -libm::expf(*v)).collect(),
+                a_t: (0..n * e)
+                    .map(|i| -libm::expf(a_log[(i % e) * n + i / e]))
+                    .collect(),
                 d: m.get("D", &[e])?,
                 out_proj: m.linear_no_bias("out_proj", e, h)?,
                 ln_2: b.layer_norm("ln_2", h)?,
@@ -193,7 +185,7 @@ impl Dmamba {
                         *o += wv * xv;
                     }
                 }
-                out.iter_mut().for_each(|v| *v = silu(*v));
+                silu_inplace(out);
             }
             linear(&s.xc, t, &blk.x_proj, &mut s.xdbl); // (T, R + 2N)
             let rn = self.r + 2 * n;
@@ -204,31 +196,25 @@ impl Dmamba {
                     &mut s.delta[p * e..(p + 1) * e],
                 );
             }
-            s.delta[..t * e].iter_mut().for_each(|v| *v = softplus(*v));
+            softplus_inplace(&mut s.delta[..t * e]);
             // the selective scan from a zero state
-            s.h.fill(0.0);
-            for p in 0..t {
-                let bvec = &s.xdbl[p * rn + self.r..p * rn + self.r + n];
-                let cvec = &s.xdbl[p * rn + self.r + n..(p + 1) * rn];
-                for ch in 0..e {
-                    let (dl, xl) = (s.delta[p * e + ch], s.xc[p * e + ch]);
-                    let hs = &mut s.h[ch * n..(ch + 1) * n];
-                    let a = &blk.a[ch * n..(ch + 1) * n];
-                    let mut acc = 0.0f32;
-                    for j in 0..n {
-                        hs[j] = libm::expf(dl * a[j]) * hs[j] + dl * bvec[j] * xl;
-                        acc += hs[j] * cvec[j];
-                    }
-                    s.y[p * e + ch] = acc + blk.d[ch] * xl;
-                }
-            }
+            scan(Scan {
+                t,
+                e,
+                n,
+                delta: &s.delta,
+                x: &s.xc,
+                bc: &s.xdbl[self.r..],
+                stride: rn,
+                a_t: &blk.a_t,
+                d: &blk.d,
+                h: &mut s.h,
+                y: &mut s.y,
+            });
             // gate and project only the rows the next stage needs
             for p in q0..t {
-                let y = &mut s.y[p * e..(p + 1) * e];
                 let z = &s.xz[p * 2 * e + e..(p + 1) * 2 * e];
-                for (yv, &zv) in y.iter_mut().zip(z) {
-                    *yv *= silu(zv);
-                }
+                mul_silu(&mut s.y[p * e..(p + 1) * e], z);
             }
             linear(&s.y[q0 * e..], rows, &blk.out_proj, &mut s.o); // (rows, C)
             add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);

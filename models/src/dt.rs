@@ -20,7 +20,8 @@ use cedm_runtime::{Context, Slot};
 
 use crate::format::{Activation, LoadError, PolicyFile};
 use crate::kernels::{
-    activate, add_assign, layer_norm, layer_norm_to, linear, linear_ref, linear_row, softmax,
+    activate, add_assign, axpy, dot, layer_norm, layer_norm_to, linear, linear_ref, linear_row,
+    softmax,
 };
 use crate::nn::{LayerNorm, Linear, TokenEmbedding, Vb};
 use crate::{Common, StepMode};
@@ -261,16 +262,13 @@ impl Dt {
                 let sc = &mut s.scores[..=i];
                 for (j, w) in sc.iter_mut().enumerate() {
                     let k = &qkv[j * 3 * h + h + head * d..][..d];
-                    *w = q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>() / scale;
+                    *w = dot(q, k) / scale;
                 }
                 softmax(sc);
                 let out = &mut s.a[(i - q0) * h + head * d..][..d];
                 out.fill(0.0);
                 for (j, &p) in sc.iter().enumerate() {
-                    let v = &qkv[j * 3 * h + 2 * h + head * d..][..d];
-                    for (o, &vv) in out.iter_mut().zip(v) {
-                        *o += p * vv;
-                    }
+                    axpy(out, p, &qkv[j * 3 * h + 2 * h + head * d..][..d]);
                 }
             }
         }

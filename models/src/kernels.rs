@@ -1,8 +1,36 @@
 //! Kernels. Each takes its output buffer and allocates nothing. The `*_ref` versions are the
 //! plain loops that serve as the oracle for the fast ones (tests compare them on random input).
+//!
+//! Each public kernel dispatches on [`cpu::path`] (chosen once): the x86-64 AVX-512 or AVX2
+//! kernels of [`crate::simd`] where the CPU has them, else the portable code here, which is
+//! also what `no_std` builds and other targets run. `*_on(path, ..)` runs a given path (tests
+//! compare every available path with the reference).
 
+use crate::cpu::{self, Path};
 use crate::format::Activation;
 use crate::nn::{LayerNorm, Linear};
+
+/// Runs `$simd` (a `crate::simd::{avx512,avx2}::*` call, written with `$m` for the module) on
+/// the SIMD paths, `$portable` otherwise.
+macro_rules! dispatch {
+    ($path:expr, $m:ident => $simd:expr, $portable:expr) => {
+        match $path {
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            Path::Avx512 if Path::Avx512.is_available() => {
+                use crate::simd::avx512 as $m;
+                // SAFETY: the CPU supports AVX-512F (checked by `is_available`).
+                unsafe { $simd }
+            }
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            Path::Avx2 if Path::Avx2.is_available() => {
+                use crate::simd::avx2 as $m;
+                // SAFETY: the CPU supports AVX2 and FMA (checked by `is_available`).
+                unsafe { $simd }
+            }
+            _ => $portable,
+        }
+    };
+}
 
 /// Reference `out (R, N) = x (R, K) W (K, N) + b`, one dot product per output.
 pub fn linear_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
@@ -18,9 +46,24 @@ pub fn linear_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     }
 }
 
-/// Fast `out (R, N) = x (R, K) W (K, N) + b`: four rows share each pass over a weight row, and
-/// the inner loop is a contiguous axpy the compiler vectorises.
+/// Fast `out (R, N) = x (R, K) W (K, N) + b`.
+#[inline]
 pub fn linear(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
+    linear_on(cpu::path(), x, rows, l, out)
+}
+
+/// [`linear`] on a given path (the portable one where `path` cannot run here or `l` was not
+/// packed).
+pub fn linear_on(path: Path, x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
+    if l.packed.is_empty() {
+        return linear_portable(x, rows, l, out);
+    }
+    dispatch!(path, m => m::linear(x, rows, l, out), linear_portable(x, rows, l, out))
+}
+
+/// The portable [`linear`]: four rows share each pass over a weight row, and the inner loop is
+/// a contiguous axpy the compiler vectorises.
+pub fn linear_portable(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     let (k, n) = (l.n_in, l.n_out);
     debug_assert!(x.len() >= rows * k && out.len() >= rows * n);
     let mut r = 0;
@@ -50,13 +93,18 @@ pub fn linear(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
         r += 4;
     }
     while r < rows {
-        linear_row(&x[r * k..(r + 1) * k], l, &mut out[r * n..(r + 1) * n]);
+        linear_row_portable(&x[r * k..(r + 1) * k], l, &mut out[r * n..(r + 1) * n]);
         r += 1;
     }
 }
 
 /// One row of [`linear`].
+#[inline]
 pub fn linear_row(x: &[f32], l: &Linear, out: &mut [f32]) {
+    linear(x, 1, l, out)
+}
+
+fn linear_row_portable(x: &[f32], l: &Linear, out: &mut [f32]) {
     let n = l.n_out;
     out[..n].copy_from_slice(&l.b);
     for (i, &xi) in x[..l.n_in].iter().enumerate() {
@@ -67,8 +115,8 @@ pub fn linear_row(x: &[f32], l: &Linear, out: &mut [f32]) {
     }
 }
 
-/// LayerNorm of each of `rows` rows of width `C`, in place.
-pub fn layer_norm(x: &mut [f32], rows: usize, ln: &LayerNorm) {
+/// Reference LayerNorm of each of `rows` rows of width `C`, in place.
+pub fn layer_norm_ref(x: &mut [f32], rows: usize, ln: &LayerNorm) {
     let c = ln.w.len();
     for row in x[..rows * c].chunks_exact_mut(c) {
         let mean = row.iter().sum::<f32>() / c as f32;
@@ -80,6 +128,16 @@ pub fn layer_norm(x: &mut [f32], rows: usize, ln: &LayerNorm) {
     }
 }
 
+/// LayerNorm of each of `rows` rows of width `C`, in place.
+#[inline]
+pub fn layer_norm(x: &mut [f32], rows: usize, ln: &LayerNorm) {
+    layer_norm_on(cpu::path(), x, rows, ln)
+}
+
+pub fn layer_norm_on(path: Path, x: &mut [f32], rows: usize, ln: &LayerNorm) {
+    dispatch!(path, m => m::layer_norm(x, rows, ln), layer_norm_ref(x, rows, ln))
+}
+
 /// LayerNorm of `x` into `out` (one or more rows).
 pub fn layer_norm_to(x: &[f32], rows: usize, ln: &LayerNorm, out: &mut [f32]) {
     let c = ln.w.len();
@@ -87,8 +145,8 @@ pub fn layer_norm_to(x: &[f32], rows: usize, ln: &LayerNorm, out: &mut [f32]) {
     layer_norm(out, rows, ln);
 }
 
-/// Softmax of one row in place, the row maximum subtracted first.
-pub fn softmax(row: &mut [f32]) {
+/// Reference softmax of one row in place, the row maximum subtracted first.
+pub fn softmax_ref(row: &mut [f32]) {
     let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0.0f32;
     for v in row.iter_mut() {
@@ -100,13 +158,33 @@ pub fn softmax(row: &mut [f32]) {
     }
 }
 
-/// The activation in place.
-pub fn activate(x: &mut [f32], act: Activation) {
+/// Softmax of one row in place, the row maximum subtracted first.
+#[inline]
+pub fn softmax(row: &mut [f32]) {
+    softmax_on(cpu::path(), row)
+}
+
+pub fn softmax_on(path: Path, row: &mut [f32]) {
+    dispatch!(path, m => m::softmax(row), softmax_ref(row))
+}
+
+/// Reference activation in place.
+pub fn activate_ref(x: &mut [f32], act: Activation) {
     match act {
         Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
         Activation::Gelu => x.iter_mut().for_each(|v| *v = gelu_erf(*v)),
         Activation::GeluNew => x.iter_mut().for_each(|v| *v = gelu_tanh(*v)),
     }
+}
+
+/// The activation in place.
+#[inline]
+pub fn activate(x: &mut [f32], act: Activation) {
+    activate_on(cpu::path(), x, act)
+}
+
+pub fn activate_on(path: Path, x: &mut [f32], act: Activation) {
+    dispatch!(path, m => m::activate(x, act), activate_ref(x, act))
 }
 
 /// `0.5 x (1 + erf(x / sqrt 2))`, torch's exact GELU.
@@ -120,11 +198,123 @@ pub fn gelu_tanh(x: f32) -> f32 {
     0.5 * x * (1.0 + libm::tanhf(C * (x + 0.044715 * x * x * x)))
 }
 
+/// `x sigmoid(x)`.
+pub fn silu(v: f32) -> f32 {
+    v / (1.0 + libm::expf(-v))
+}
+
+/// torch's softplus (beta 1, threshold 20).
+pub fn softplus(v: f32) -> f32 {
+    if v > 20.0 {
+        v
+    } else {
+        libm::log1pf(libm::expf(v))
+    }
+}
+
+/// SiLU in place.
+pub fn silu_inplace(x: &mut [f32]) {
+    dispatch!(cpu::path(), m => m::silu_inplace(x), x.iter_mut().for_each(|v| *v = silu(*v)))
+}
+
+/// Softplus in place.
+pub fn softplus_inplace(x: &mut [f32]) {
+    softplus_inplace_on(cpu::path(), x)
+}
+
+pub fn softplus_inplace_on(path: Path, x: &mut [f32]) {
+    dispatch!(path, m => m::softplus_inplace(x), x.iter_mut().for_each(|v| *v = softplus(*v)))
+}
+
+/// `y *= silu(z)` elementwise.
+pub fn mul_silu(y: &mut [f32], z: &[f32]) {
+    dispatch!(cpu::path(), m => m::mul_silu(y, z), y.iter_mut().zip(z).for_each(|(a, &b)| *a *= silu(b)))
+}
+
+/// `sum_i a_i b_i`.
+#[inline]
+pub fn dot(a: &[f32], b: &[f32]) -> f32 {
+    dot_on(cpu::path(), a, b)
+}
+
+pub fn dot_on(path: Path, a: &[f32], b: &[f32]) -> f32 {
+    dispatch!(path, m => m::dot(a, b), a.iter().zip(b).map(|(x, y)| x * y).sum())
+}
+
+/// `y += alpha x`.
+#[inline]
+pub fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
+    axpy_on(cpu::path(), y, alpha, x)
+}
+
+pub fn axpy_on(path: Path, y: &mut [f32], alpha: f32, x: &[f32]) {
+    dispatch!(path, m => m::axpy(y, alpha, x), y.iter_mut().zip(x).for_each(|(o, &v)| *o += alpha * v))
+}
+
 /// `x + y` elementwise into `x`.
 pub fn add_assign(x: &mut [f32], y: &[f32]) {
     for (a, b) in x.iter_mut().zip(y) {
         *a += b;
     }
+}
+
+/// The operands of DMamba's selective scan over `t` tokens, `e` channels, state size `n`.
+#[derive(Debug)]
+pub struct Scan<'a> {
+    pub t: usize,
+    pub e: usize,
+    pub n: usize,
+    pub delta: &'a [f32], // (T, E)
+    pub x: &'a [f32],     // (T, E)
+    /// per token, `B (N)` then `C (N)` at `bc[p * stride..]`
+    pub bc: &'a [f32],
+    pub stride: usize,
+    pub a_t: &'a [f32],   // (N, E) = -exp(A_log) transposed
+    pub d: &'a [f32],     // (E)
+    pub h: &'a mut [f32], // (N, E) state, zeroed first
+    pub y: &'a mut [f32], // (T, E)
+}
+
+/// Reference selective scan from a zero state: `h_l = exp(delta_l A) h_{l-1} + delta_l B_l x_l`,
+/// `y_l = C_l h_l + D x_l`, one channel and one state at a time.
+pub fn scan_ref(s: Scan<'_>) {
+    let Scan {
+        t,
+        e,
+        n,
+        delta,
+        x,
+        bc,
+        stride,
+        a_t,
+        d,
+        h,
+        y,
+    } = s;
+    h[..n * e].fill(0.0);
+    for p in 0..t {
+        let (bv, cv) = (&bc[p * stride..][..n], &bc[p * stride + n..][..n]);
+        for ch in 0..e {
+            let (dl, xl) = (delta[p * e + ch], x[p * e + ch]);
+            let mut acc = 0.0f32;
+            for j in 0..n {
+                let hj = &mut h[j * e + ch];
+                *hj = libm::expf(dl * a_t[j * e + ch]) * *hj + dl * bv[j] * xl;
+                acc += *hj * cv[j];
+            }
+            y[p * e + ch] = acc + d[ch] * xl;
+        }
+    }
+}
+
+/// The selective scan (see [`Scan`]).
+#[inline]
+pub fn scan(s: Scan<'_>) {
+    scan_on(cpu::path(), s)
+}
+
+pub fn scan_on(path: Path, s: Scan<'_>) {
+    dispatch!(path, m => m::scan(s), scan_ref(s))
 }
 
 #[cfg(test)]
@@ -144,12 +334,12 @@ mod tests {
     fn fast_linear_matches_reference() {
         let mut s = 7u64;
         for &(rows, k, n) in &[(1, 3, 5), (4, 8, 8), (7, 17, 33), (59, 128, 384)] {
-            let l = Linear {
-                w: (0..k * n).map(|_| lcg(&mut s)).collect(),
-                b: (0..n).map(|_| lcg(&mut s)).collect(),
-                n_in: k,
-                n_out: n,
-            };
+            let l = Linear::new(
+                (0..k * n).map(|_| lcg(&mut s)).collect(),
+                (0..n).map(|_| lcg(&mut s)).collect(),
+                k,
+                n,
+            );
             let x: Vec<f32> = (0..rows * k).map(|_| lcg(&mut s)).collect();
             let (mut a, mut b) = (vec![0.0; rows * n], vec![0.0; rows * n]);
             linear_ref(&x, rows, &l, &mut a);

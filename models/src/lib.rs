@@ -11,12 +11,15 @@
 
 extern crate alloc;
 
+pub mod cpu;
 pub mod dc;
 pub mod dmamba;
 pub mod dt;
 pub mod format;
 pub mod kernels;
 pub mod nn;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub mod simd;
 
 use alloc::vec::Vec;
 

@@ -61,25 +61,19 @@ impl<'f, 'a> Vb<'f, 'a> {
         let v = s.vb();
         let w = v.get("weight", &[n_out, n_in])?;
         let b = v.get("bias", &[n_out])?;
-        let wt = transpose(&w, n_out, n_in);
-        Ok(Linear {
-            w: wt,
-            b,
-            n_in,
-            n_out,
-        })
+        Ok(Linear::new(transpose(&w, n_out, n_in), b, n_in, n_out))
     }
 
     /// HF `Conv1D(nf=n_out, nx=n_in)`: weight stored `[in, out]`, kept as is.
     pub fn conv1d_hf(&self, name: &str, n_in: usize, n_out: usize) -> Result<Linear, LoadError> {
         let s = self.pp(name);
         let v = s.vb();
-        Ok(Linear {
-            w: v.get("weight", &[n_in, n_out])?,
-            b: v.get("bias", &[n_out])?,
+        Ok(Linear::new(
+            v.get("weight", &[n_in, n_out])?,
+            v.get("bias", &[n_out])?,
             n_in,
             n_out,
-        })
+        ))
     }
 
     /// `nn.LayerNorm(c)` with eps 1e-5.
@@ -121,6 +115,27 @@ pub struct Linear {
     pub b: Vec<f32>, // (out)
     pub n_in: usize,
     pub n_out: usize,
+    /// `W` and `b` in the SIMD kernels' panel layout (`simd::pack`), made once here; empty
+    /// where no SIMD path can run (no_std, other targets).
+    pub packed: Vec<f32>,
+}
+
+impl Linear {
+    /// A layer from `w (in, out)` and `b (out)`, packed for the SIMD kernels.
+    pub fn new(w: Vec<f32>, b: Vec<f32>, n_in: usize, n_out: usize) -> Linear {
+        assert!(w.len() == n_in * n_out && b.len() == n_out);
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        let packed = crate::simd::pack(&w, &b, n_in, n_out);
+        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        let packed = Vec::new();
+        Linear {
+            w,
+            b,
+            n_in,
+            n_out,
+            packed,
+        }
+    }
 }
 
 /// LayerNorm over the last axis: `(x - mean) / sqrt(var + eps) * w + b`, biased variance.
@@ -237,11 +252,6 @@ impl<'f, 'a> Vb<'f, 'a> {
         let s = self.pp(name);
         let w = s.vb().get("weight", &[n_out, n_in])?;
         let wt = transpose(&w, n_out, n_in);
-        Ok(Linear {
-            w: wt,
-            b: alloc::vec![0.0; n_out],
-            n_in,
-            n_out,
-        })
+        Ok(Linear::new(wt, alloc::vec![0.0; n_out], n_in, n_out))
     }
 }
