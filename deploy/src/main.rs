@@ -1,5 +1,6 @@
 //! `cedm`: inspect, replay and run CEDM policies.
 
+mod bench;
 mod data;
 mod eval;
 mod files;
@@ -159,6 +160,8 @@ enum Cmd {
         #[command(subcommand)]
         cmd: DataCmd,
     },
+    /// Time policy steps on one pinned core, the context full: p50/p99/p99.9/max latency.
+    Bench(bench::BenchArgs),
     /// Time environment steps (for the Gymnasium comparison in bench/sim_vs_gym.py).
     BenchSim {
         #[arg(long)]
@@ -231,6 +234,7 @@ fn run(cli: Cli) -> Result<()> {
             actions,
             json,
         } => sim::sim_cmd(&env, &init_state, &actions, json),
+        Cmd::Bench(args) => bench::bench_cmd(&args),
         Cmd::BenchSim { env, steps, json } => sim::bench_sim(&env, steps, json),
         Cmd::Datagen {
             env,

@@ -1,0 +1,252 @@
+//! `cedm bench`: policy step latency on one pinned core, the context full, synthetic inputs.
+//!
+//! Pinning uses `sched_setaffinity` through `libc` (already in the dependency graph; one call,
+//! no extra crate). The thread is pinned to `--core`, or else to the first CPU of the mask it
+//! was started with, so `taskset -c N cedm bench ...` pins it to `N`. Allocations are counted
+//! by this binary's global allocator ([`Counting`]), over every step of the timed loop
+//! (the refills after a reset included).
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::Instant;
+
+use anyhow::{Context as _, Result, bail};
+use cedm_models::cpu;
+use cedm_models::{Model, StepMode};
+use cedm_runtime::SequenceModel;
+use clap::ValueEnum;
+
+/// Counts allocations for `allocations_per_step`; forwards everything to the system allocator.
+#[derive(Debug)]
+pub struct Counting;
+
+static ALLOCS: AtomicU64 = AtomicU64::new(0);
+
+// SAFETY: every call is forwarded unchanged to `System`, which upholds the contract.
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: forwarded unchanged to the system allocator
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: forwarded unchanged to the system allocator
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        // SAFETY: forwarded unchanged to the system allocator
+        unsafe { System.dealloc(ptr, layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        ALLOCS.fetch_add(1, Ordering::Relaxed);
+        // SAFETY: forwarded unchanged to the system allocator
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+/// How each step is computed (see `cedm_models::StepMode`).
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum ModeArg {
+    Window,
+    Stream,
+}
+
+/// Which kernels run.
+#[derive(Clone, Copy, Debug, ValueEnum)]
+pub enum KernelsArg {
+    /// The widest the CPU supports.
+    Auto,
+    Portable,
+    Avx2,
+    Avx512,
+}
+
+/// The arguments of `cedm bench`.
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    #[arg(long)]
+    pub policy: std::path::PathBuf,
+    /// Timed steps.
+    #[arg(long, default_value_t = 2000)]
+    pub steps: usize,
+    #[arg(long, value_enum, default_value_t = ModeArg::Window)]
+    pub mode: ModeArg,
+    /// The core to pin to (default: the first of the inherited affinity mask).
+    #[arg(long)]
+    pub core: Option<usize>,
+    #[arg(long, value_enum, default_value_t = KernelsArg::Auto)]
+    pub kernels: KernelsArg,
+    /// Untimed steps first (caches, branch predictors, CPU clocks).
+    #[arg(long, default_value_t = 200)]
+    pub warmup: usize,
+    /// Print one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Pin the calling thread to one core: `want`, or the first of its current mask.
+fn pin(want: Option<usize>) -> Result<usize> {
+    // SAFETY: `cpu_set_t` is plain data; all-zero is the empty set.
+    let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+    let size = std::mem::size_of::<libc::cpu_set_t>();
+    // SAFETY: `set` is a valid, writable `cpu_set_t` of `size` bytes; pid 0 is this thread.
+    if unsafe { libc::sched_getaffinity(0, size, &mut set) } != 0 {
+        bail!("sched_getaffinity: {}", std::io::Error::last_os_error());
+    }
+    let n = libc::CPU_SETSIZE as usize;
+    // SAFETY: `CPU_ISSET` reads `set` at an index below `CPU_SETSIZE`.
+    let core = match want {
+        Some(c) => c,
+        None => (0..n)
+            .find(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+            .context("empty affinity mask")?,
+    };
+    if core >= n {
+        bail!("core {core} is beyond CPU_SETSIZE");
+    }
+    // SAFETY: as above; `CPU_ZERO`/`CPU_SET` write only inside `set`, `core < CPU_SETSIZE`.
+    unsafe {
+        libc::CPU_ZERO(&mut set);
+        libc::CPU_SET(core, &mut set);
+        if libc::sched_setaffinity(0, size, &set) != 0 {
+            bail!(
+                "sched_setaffinity to core {core}: {}",
+                std::io::Error::last_os_error()
+            );
+        }
+    }
+    Ok(core)
+}
+
+/// The `q` quantile of sorted `v` (nearest rank).
+fn quantile(v: &[f64], q: f64) -> f64 {
+    let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
+    v[i]
+}
+
+pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
+    if a.steps == 0 {
+        bail!("--steps must be at least 1");
+    }
+    let chosen = match a.kernels {
+        KernelsArg::Auto => cpu::detect(),
+        KernelsArg::Portable => cpu::Path::Portable,
+        KernelsArg::Avx2 => cpu::Path::Avx2,
+        KernelsArg::Avx512 => cpu::Path::Avx512,
+    };
+    if let Err(p) = cpu::set_path(chosen) {
+        bail!("this CPU cannot run the {} kernels", p.name());
+    }
+    let core = pin(a.core)?;
+    let model = load(&a.policy)?;
+    let cfg = model.config();
+    let k = cfg.context_len;
+    let mode = match a.mode {
+        ModeArg::Window => StepMode::Window,
+        ModeArg::Stream => StepMode::Stream,
+    };
+    let mut policy = model.policy_with(mode);
+    let s = model.spec().state_dim;
+    let obs: Vec<Vec<f32>> = (0..64)
+        .map(|t| {
+            (0..s)
+                .map(|i| (0.3 * i as f32 + 0.1 * t as f32).sin())
+                .collect()
+        })
+        .collect();
+    // an episode runs to `horizon` steps, then restarts and refills the window untimed
+    let horizon = (cfg.max_ep_len.saturating_sub(1)).clamp(k + 2, 1000);
+    let mut lat = Vec::with_capacity(a.steps);
+    let mut i = 0usize;
+    let mut step = |policy: &mut cedm_runtime::Policy<'_, Model>| -> Result<f32> {
+        i += 1;
+        Ok(policy.step(&obs[i % obs.len()], 1.0)?[0])
+    };
+    let refill = |policy: &mut cedm_runtime::Policy<'_, Model>,
+                  step: &mut dyn FnMut(&mut cedm_runtime::Policy<'_, Model>) -> Result<f32>|
+     -> Result<()> {
+        policy.reset();
+        for _ in 0..k {
+            step(policy)?;
+        }
+        Ok(())
+    };
+    refill(&mut policy, &mut step)?;
+    let mut sink = 0.0f32;
+    for _ in 0..a.warmup {
+        if policy.t() >= horizon {
+            refill(&mut policy, &mut step)?;
+        }
+        sink += step(&mut policy)?;
+    }
+    let before = ALLOCS.load(Ordering::Relaxed);
+    for _ in 0..a.steps {
+        if policy.t() >= horizon {
+            refill(&mut policy, &mut step)?;
+        }
+        let t0 = Instant::now();
+        sink += std::hint::black_box(step(&mut policy)?);
+        lat.push(t0.elapsed().as_secs_f64() * 1e6);
+    }
+    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
+    if !sink.is_finite() {
+        bail!("the policy produced a non-finite action");
+    }
+    let mean = lat.iter().sum::<f64>() / lat.len() as f64;
+    lat.sort_by(f64::total_cmp);
+    let (p50, p99, p999, max) = (
+        quantile(&lat, 0.5),
+        quantile(&lat, 0.99),
+        quantile(&lat, 0.999),
+        lat[lat.len() - 1],
+    );
+    let per_step = allocs as f64 / a.steps as f64;
+    let mode_name = match a.mode {
+        ModeArg::Window => "window",
+        ModeArg::Stream => "stream",
+    };
+    if a.json {
+        let v = serde_json::json!({
+            "policy": a.policy.display().to_string(),
+            "arch": cfg.arch.name(),
+            "context_len": k,
+            "hidden": cfg.hidden_size,
+            "n_layer": cfg.n_layer,
+            "mode": mode_name,
+            "kernels": chosen.name(),
+            "core": core,
+            "steps": a.steps,
+            "p50_us": p50,
+            "p99_us": p99,
+            "p999_us": p999,
+            "max_us": max,
+            "mean_us": mean,
+            "allocations_per_step": per_step,
+        });
+        println!("{v}");
+    } else {
+        println!(
+            "{} ({}, K {k}, H {}, {} layers), {mode_name}, {} kernels, core {core}, {} steps",
+            a.policy.display(),
+            cfg.arch.name(),
+            cfg.hidden_size,
+            cfg.n_layer,
+            chosen.name(),
+            a.steps
+        );
+        println!(
+            "p50 {p50:.1} us  p99 {p99:.1} us  p99.9 {p999:.1} us  max {max:.1} us  \
+             mean {mean:.1} us  allocations/step {per_step}"
+        );
+    }
+    Ok(())
+}
+
+fn load(path: &Path) -> Result<Model> {
+    Model::from_path(path).with_context(|| format!("loading policy {}", path.display()))
+}
