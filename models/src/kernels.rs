@@ -353,6 +353,199 @@ mod tests {
         }
     }
 
+    fn rand_vec(s: &mut u64, n: usize, scale: f32) -> Vec<f32> {
+        (0..n).map(|_| scale * lcg(s)).collect()
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(p, q)| (p - q).abs())
+            .fold(0.0, f32::max)
+    }
+
+    /// Every path this CPU has; the test names them so a failure says which.
+    fn paths() -> Vec<Path> {
+        cpu::available().collect()
+    }
+
+    /// The shapes a step uses (1, 3 or 59 rows against 128x128 .. 512x128, DMamba's 256x40 and
+    /// 8x256, a head's 128x3) and odd ones: rows not a multiple of the micro-kernel's, columns
+    /// not a multiple of a panel or a vector, K of 1.
+    #[test]
+    fn linear_matches_reference_on_every_path() {
+        let mut s = 11u64;
+        let shapes = [
+            (1, 128, 128),
+            (3, 128, 512),
+            (59, 128, 384),
+            (59, 512, 128),
+            (59, 256, 40),
+            (1, 8, 256),
+            (1, 128, 3),
+            (1, 1, 1),
+            (2, 1, 33),
+            (5, 7, 31),
+            (6, 13, 65),
+            (7, 17, 97),
+            (9, 3, 16),
+        ];
+        for path in paths() {
+            for &(rows, k, n) in &shapes {
+                let l = Linear::new(rand_vec(&mut s, k * n, 1.0), rand_vec(&mut s, n, 1.0), k, n);
+                let x = rand_vec(&mut s, rows * k, 1.0);
+                // a sentinel past the output: the kernel must not write beyond rows * n
+                let (mut a, mut b) = (vec![0.0; rows * n], vec![7.0; rows * n + 1]);
+                linear_ref(&x, rows, &l, &mut a);
+                linear_on(path, &x, rows, &l, &mut b);
+                let worst = max_diff(&a, &b[..rows * n]);
+                let tol = 1e-6 * (k as f32).sqrt() * 4.0;
+                assert!(
+                    worst < tol,
+                    "{path:?} rows {rows} k {k} n {n}: max diff {worst}"
+                );
+                assert_eq!(
+                    b[rows * n],
+                    7.0,
+                    "{path:?} rows {rows} k {k} n {n}: wrote past"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn layer_norm_softmax_activations_match_reference_on_every_path() {
+        let mut s = 5u64;
+        for path in paths() {
+            for &(rows, c) in &[(1, 128), (59, 128), (3, 7), (2, 33), (1, 1), (4, 200)] {
+                let ln = LayerNorm {
+                    w: rand_vec(&mut s, c, 1.0),
+                    b: rand_vec(&mut s, c, 1.0),
+                    eps: 1e-5,
+                };
+                let x = rand_vec(&mut s, rows * c, 3.0);
+                let (mut a, mut b) = (x.clone(), x.clone());
+                layer_norm_ref(&mut a, rows, &ln);
+                layer_norm_on(path, &mut b, rows, &ln);
+                let worst = max_diff(&a, &b);
+                assert!(worst < 1e-5, "{path:?} layer_norm {rows}x{c}: {worst}");
+            }
+            for n in [1, 2, 7, 16, 17, 31, 59, 150] {
+                let x = rand_vec(&mut s, n, 20.0);
+                let (mut a, mut b) = (x.clone(), x.clone());
+                softmax_ref(&mut a);
+                softmax_on(path, &mut b);
+                let worst = max_diff(&a, &b);
+                assert!(worst < 1e-6, "{path:?} softmax {n}: {worst}");
+                let y = rand_vec(&mut s, n, 1.0);
+                let d = (dot_on(path, &x, &y) - dot_on(Path::Portable, &x, &y)).abs();
+                assert!(d < 1e-4, "{path:?} dot {n}: {d}");
+                let (mut a, mut b) = (y.clone(), y.clone());
+                axpy_on(Path::Portable, &mut a, 0.3, &x);
+                axpy_on(path, &mut b, 0.3, &x);
+                assert!(max_diff(&a, &b) < 1e-5, "{path:?} axpy {n}");
+            }
+            for act in [Activation::Relu, Activation::Gelu, Activation::GeluNew] {
+                // -10..10 in fine steps, then a ragged tail
+                let x: Vec<f32> = (0..2003).map(|i| -10.0 + i as f32 * 0.01).collect();
+                let (mut a, mut b) = (x.clone(), x.clone());
+                activate_ref(&mut a, act);
+                activate_on(path, &mut b, act);
+                let worst = max_diff(&a, &b);
+                assert!(worst < 2e-6, "{path:?} {act:?}: {worst}");
+            }
+            let x: Vec<f32> = (0..1001).map(|i| -30.0 + i as f32 * 0.06).collect();
+            let (mut a, mut b) = (x.clone(), x.clone());
+            a.iter_mut().for_each(|v| *v = softplus(*v));
+            softplus_inplace_on(path, &mut b);
+            for ((p, q), v) in a.iter().zip(&b).zip(&x) {
+                assert!(
+                    (p - q).abs() <= 2e-6 * p.abs().max(1e-6),
+                    "{path:?} softplus({v}): {p} vs {q}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn vector_exp_ln_erf_hold_to_libm() {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        for path in paths() {
+            // SAFETY: each probe runs only on a path the CPU has.
+            let f = |w: u8, v: f32| unsafe {
+                match path {
+                    Path::Avx512 => crate::simd::avx512::probe::f(w, v),
+                    Path::Avx2 => crate::simd::avx2::probe::f(w, v),
+                    Path::Portable => f32::NAN,
+                }
+            };
+            if path == Path::Portable {
+                continue;
+            }
+            for i in 0..4000 {
+                let v = -87.0 + i as f32 * 0.0437;
+                let (e, r) = (f(0, v), libm::expf(v));
+                assert!((e - r).abs() <= 3e-7 * r, "{path:?} exp({v}): {e} vs {r}");
+                let u = 1e-30 + (i as f32 * 0.37).exp2() * 1e-3;
+                let (l, r) = (f(1, u), libm::logf(u));
+                assert!(
+                    (l - r).abs() <= 3e-7 * r.abs().max(1.0),
+                    "{path:?} ln({u}): {l} vs {r}"
+                );
+                let x = -5.0 + i as f32 * 0.0025;
+                let (a, r) = (f(2, x), libm::erff(x));
+                assert!((a - r).abs() <= 5e-7, "{path:?} erf({x}): {a} vs {r}");
+            }
+            assert_eq!(f(0, -1e4), f(0, -87.3), "{path:?}: exp clamps below");
+        }
+    }
+
+    #[test]
+    fn scan_matches_reference_on_every_path() {
+        let mut s = 3u64;
+        for path in paths() {
+            for &(t, e, n, r) in &[
+                (59, 256, 16, 8),
+                (5, 19, 3, 2),
+                (4, 33, 16, 1),
+                (1, 8, 1, 1),
+            ] {
+                let stride = r + 2 * n;
+                let delta: Vec<f32> = rand_vec(&mut s, t * e, 1.0)
+                    .iter()
+                    .map(|v| softplus(*v))
+                    .collect();
+                let x = rand_vec(&mut s, t * e, 1.0);
+                let bc = rand_vec(&mut s, t * stride, 1.0);
+                let a_t: Vec<f32> = rand_vec(&mut s, n * e, 1.0)
+                    .iter()
+                    .map(|v| -libm::expf(2.0 * v))
+                    .collect();
+                let d = rand_vec(&mut s, e, 1.0);
+                let (mut h1, mut h2) = (vec![1.0; n * e], vec![1.0; n * e]);
+                let (mut y1, mut y2) = (vec![0.0; t * e], vec![0.0; t * e]);
+                let op = |h, y| Scan {
+                    t,
+                    e,
+                    n,
+                    delta: &delta,
+                    x: &x,
+                    bc: &bc[r..],
+                    stride,
+                    a_t: &a_t,
+                    d: &d,
+                    h,
+                    y,
+                };
+                scan_ref(op(&mut h1, &mut y1));
+                scan_on(path, op(&mut h2, &mut y2));
+                let worst = max_diff(&y1, &y2);
+                assert!(worst < 1e-5, "{path:?} scan t {t} e {e} n {n}: {worst}");
+            }
+        }
+    }
+
     #[test]
     fn layer_norm_softmax_and_activations_by_hand() {
         let ln = LayerNorm {

@@ -9,7 +9,7 @@
 //!
 //! Transcendentals: `exp` is Cephes' `expf` (range reduction by `ln 2` in two parts and a
 //! degree-5 polynomial, about 1 ulp), `ln` Cephes' `logf`, `erf` Abramowitz-Stegun 7.1.26
-//! (absolute error under 1.5e-7); tests hold each to libm.
+//! (absolute error 1.5e-7 by the formula, under 5e-7 in float32); tests hold each to libm.
 
 /// Columns per packed weight panel.
 pub const NR: usize = 32;
