@@ -9,7 +9,7 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py capi run data bench bench-sim lint fmt clean
+.PHONY: help setup build golden nostd test test-rust test-py capi run data bench bench-sim bench-peers lint fmt clean
 
 help:
 	@echo "make run    - set up, build, and run the bundled policy"
@@ -74,6 +74,11 @@ bench: golden
 
 bench-sim: build
 	$(PY) bench/sim_vs_gym.py
+
+# cedm bench vs PyTorch eager, TorchScript and ONNX Runtime on one core (CORE=1), into docs/benchmarks.md
+CORE ?= 1
+bench-peers: build
+	$(PY) bench/peers.py --core $(CORE)
 
 lint:
 	$(CARGO) fmt --all --check

@@ -1,5 +1,6 @@
-//! `make bench`: the latency of one policy step (windowed, K = 20, context full) and of one
-//! MuJoCo env step. Policies come from the golden files (`make golden`).
+//! `make bench`: the latency of one policy step (K = 20, context full; windowed and streaming,
+//! from f32 and f16 files), of each kernel at the shapes a step uses on every kernel path the
+//! CPU has, and of one MuJoCo env step. Policies come from the golden files (`make golden`).
 
 use std::hint::black_box;
 
@@ -16,12 +17,16 @@ fn policy_step(c: &mut Criterion) {
         ("dt_hopper", "f32", StepMode::Stream),
         ("cedt_hopper", "f32", StepMode::Window),
         ("cedt_hopper", "f32", StepMode::Stream),
+        ("dt_hopper", "f16", StepMode::Window),
+        ("dt_hopper", "bf16", StepMode::Window),
         ("dt_halfcheetah", "f16", StepMode::Window),
         ("dc_hopper", "f32", StepMode::Window),
         ("dc_hopper", "f32", StepMode::Stream),
+        ("dc_hopper", "f16", StepMode::Stream),
         ("cedc_walker2d", "f32", StepMode::Window),
         ("cedc_walker2d", "f32", StepMode::Stream),
         ("dmamba_hopper", "f32", StepMode::Window),
+        ("dmamba_hopper", "f16", StepMode::Window),
         ("cedmamba_halfcheetah", "f32", StepMode::Window),
     ];
     for (stem, dtype, mode) in cases {
@@ -48,6 +53,78 @@ fn policy_step(c: &mut Criterion) {
                     }
                 }
                 black_box(policy.step(black_box(&obs), 1.0).expect("step")[0])
+            })
+        });
+    }
+    g.finish();
+}
+
+/// Each kernel at the shapes a step uses (K = 20: 59 tokens, H = 128, inner 512, DMamba
+/// E = 256, N = 16), on every path this CPU has.
+fn kernels(c: &mut Criterion) {
+    use cedm_models::cpu;
+    use cedm_models::format::Activation;
+    use cedm_models::kernels as k;
+    use cedm_models::nn::{LayerNorm, Linear};
+    let mut g = c.benchmark_group("kernel");
+    let v = |n: usize| -> Vec<f32> { (0..n).map(|i| (i as f32 * 0.37).sin()).collect() };
+    for path in cpu::available() {
+        let p = path.name();
+        for (rows, n_in, n_out) in [
+            (59, 128, 384),
+            (59, 128, 128),
+            (59, 128, 512),
+            (59, 512, 128),
+            (3, 128, 512),
+            (1, 128, 512),
+            (1, 512, 128),
+            (59, 128, 256),
+            (59, 256, 40),
+        ] {
+            let l = Linear::new(v(n_in * n_out), v(n_out), n_in, n_out);
+            let x = v(rows * n_in);
+            let mut out = vec![0.0; rows * n_out];
+            g.bench_function(format!("linear_{rows}x{n_in}x{n_out}/{p}_f32"), |b| {
+                b.iter(|| k::linear_on(path, black_box(&x), rows, &l, &mut out))
+            });
+        }
+        let ln = LayerNorm { w: v(128), b: v(128), eps: 1e-5 };
+        let mut x = v(59 * 128);
+        g.bench_function(format!("layer_norm_59x128/{p}_f32"), |b| {
+            b.iter(|| k::layer_norm_on(path, black_box(&mut x), 59, &ln))
+        });
+        for act in [Activation::Gelu, Activation::Relu] {
+            let mut m = v(59 * 512);
+            g.bench_function(format!("{act:?}_59x512/{p}_f32").to_lowercase(), |b| {
+                b.iter(|| k::activate_on(path, black_box(&mut m), act))
+            });
+        }
+        let mut sc = v(59);
+        g.bench_function(format!("softmax_59/{p}_f32"), |b| {
+            b.iter(|| k::softmax_on(path, black_box(&mut sc)))
+        });
+        let (t, e, n) = (59, 256, 16);
+        let (delta, xs, bc, a_t, d) = (v(t * e), v(t * e), v(t * 40), v(n * e), v(e));
+        let a_t: Vec<f32> = a_t.iter().map(|a| -a.abs() - 0.5).collect();
+        let (mut h, mut y) = (vec![0.0; n * e], vec![0.0; t * e]);
+        g.bench_function(format!("scan_59x256x16/{p}_f32"), |b| {
+            b.iter(|| {
+                k::scan_on(
+                    path,
+                    k::Scan {
+                        t,
+                        e,
+                        n,
+                        delta: &delta,
+                        x: &xs,
+                        bc: &bc[8..],
+                        stride: 40,
+                        a_t: &a_t,
+                        d: &d,
+                        h: &mut h,
+                        y: &mut y,
+                    },
+                )
             })
         });
     }
@@ -82,5 +159,5 @@ fn env_step(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, policy_step, env_step);
+criterion_group!(benches, policy_step, kernels, env_step);
 criterion_main!(benches);
