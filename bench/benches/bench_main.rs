@@ -88,7 +88,11 @@ fn kernels(c: &mut Criterion) {
                 b.iter(|| k::linear_on(path, black_box(&x), rows, &l, &mut out))
             });
         }
-        let ln = LayerNorm { w: v(128), b: v(128), eps: 1e-5 };
+        let ln = LayerNorm {
+            w: v(128),
+            b: v(128),
+            eps: 1e-5,
+        };
         let mut x = v(59 * 128);
         g.bench_function(format!("layer_norm_59x128/{p}_f32"), |b| {
             b.iter(|| k::layer_norm_on(path, black_box(&mut x), 59, &ln))

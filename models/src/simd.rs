@@ -57,6 +57,9 @@ macro_rules! kernels {
 
         /// `e^x`, Cephes `expf`; inputs clamped to `[-87.3, 88.3]` so `2^n` stays normal (below,
         /// the result is 1e-38 where libm gives a denormal or 0).
+        ///
+        /// # Safety
+        /// The CPU supports this module's target features.
         #[inline]
         #[target_feature(enable = $feat)]
         pub fn exp(x: V) -> V {
@@ -69,12 +72,15 @@ macro_rules! kernels {
             p = fma(p, r, splat(8.333_452e-3));
             p = fma(p, r, splat(4.166_579_6e-2));
             p = fma(p, r, splat(1.666_666_5e-1));
-            p = fma(p, r, splat(5.000_000_1e-1));
+            p = fma(p, r, splat(0.5));
             let y = fma(mul(p, r), r, add(r, splat(1.0)));
             mul(y, pow2(n))
         }
 
         /// `ln x` for positive normal `x`, Cephes `logf`.
+        ///
+        /// # Safety
+        /// The CPU supports this module's target features.
         #[inline]
         #[target_feature(enable = $feat)]
         pub fn ln(x: V) -> V {
@@ -92,7 +98,7 @@ macro_rules! kernels {
                 -1.666_805_8e-1,
                 2.000_071_4e-1,
                 -2.499_999_4e-1,
-                3.333_333_1e-1,
+                3.333_333e-1,
             ] {
                 y = fma(y, m, splat(c));
             }
@@ -366,6 +372,7 @@ macro_rules! kernels {
         /// The CPU supports this module's target features; `x` holds `M` rows of `k`, `w`
         /// `P` panels of `(k + 1) NR`, `out` `M` rows of `ncols.min(P NR)` writable floats.
         #[inline]
+        #[allow(clippy::too_many_arguments)]
         #[target_feature(enable = $feat)]
         unsafe fn micro<const M: usize, const P: usize>(
             x: *const f32,
