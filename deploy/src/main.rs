@@ -4,6 +4,7 @@ mod data;
 mod eval;
 mod files;
 mod plot;
+mod run;
 mod sim;
 
 use std::fmt::Write as _;
@@ -182,6 +183,9 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
+    /// Run a policy closed loop as a controller: optionally paced in real time, with latency,
+    /// jitter, missed deadlines, memory and faults reported (docs/deploy.md).
+    Run(run::RunArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -219,6 +223,7 @@ fn main() -> ExitCode {
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Inspect { policy, json } => inspect(&policy, json),
+        Cmd::Run(a) => run::run_cmd(&a),
         Cmd::Replay {
             policy,
             trajectory,

@@ -76,6 +76,17 @@ struct Stream {
     tm: Vec<f32>,  // (4C)
 }
 
+impl DcScratch {
+    /// Bytes of the buffers on the heap (`Vec` capacities), window and stream parts.
+    pub fn heap_bytes(&self) -> usize {
+        let s = &self.stream;
+        [&self.x, &self.u, &self.m, &self.o, &s.history, &s.tok, &s.tu, &s.tc, &s.tm]
+            .iter()
+            .map(|v| v.capacity() * size_of::<f32>())
+            .sum()
+    }
+}
+
 impl Dc {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dc, LoadError> {
         let c = &common.config;

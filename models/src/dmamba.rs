@@ -73,6 +73,19 @@ pub struct DmambaScratch {
     o: Vec<f32>,     // (T, C)
 }
 
+impl DmambaScratch {
+    /// Bytes of the buffers on the heap (`Vec` capacities).
+    pub fn heap_bytes(&self) -> usize {
+        [
+            &self.x, &self.u, &self.xz, &self.xc, &self.xdbl, &self.delta, &self.y, &self.h,
+            &self.m, &self.o,
+        ]
+        .iter()
+        .map(|v| v.capacity() * size_of::<f32>())
+        .sum()
+    }
+}
+
 fn silu(v: f32) -> f32 {
     v / (1.0 + libm::expf(-v))
 }

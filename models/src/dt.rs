@@ -96,6 +96,16 @@ pub struct DtScratch {
     valid: Option<(u32, usize)>,
 }
 
+impl DtScratch {
+    /// Bytes of the buffers on the heap (`Vec` capacities).
+    pub fn heap_bytes(&self) -> usize {
+        [&self.x, &self.a, &self.qkv, &self.emb, &self.scores, &self.o, &self.m]
+            .iter()
+            .map(|v| v.capacity() * size_of::<f32>())
+            .sum()
+    }
+}
+
 impl Dt {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dt, LoadError> {
         let c = &common.config;

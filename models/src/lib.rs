@@ -119,6 +119,18 @@ pub enum Scratch {
     Dmamba(dmamba::DmambaScratch),
 }
 
+impl Scratch {
+    /// Bytes of the scratch buffers on the heap; with `size_of::<Policy<Model>>()` (rings,
+    /// return-to-go, the last action) this is what one episode costs besides the shared weights.
+    pub fn heap_bytes(&self) -> usize {
+        match self {
+            Scratch::Dt(s) => s.heap_bytes(),
+            Scratch::Dc(s) => s.heap_bytes(),
+            Scratch::Dmamba(s) => s.heap_bytes(),
+        }
+    }
+}
+
 impl Model {
     /// Parse and check a policy file held in memory (flash, `include_bytes!`, a read file).
     pub fn from_bytes(bytes: &[u8]) -> Result<Model, LoadError> {

@@ -177,6 +177,16 @@ impl Locomotion {
         self.model.clone()
     }
 
+    /// MuJoCo's warnings since the last reset (instability, contact or constraint overflow,
+    /// bad qacc: MuJoCo then resets the state itself), summed over the warning kinds.
+    pub fn warnings(&self) -> u64 {
+        self.data
+            .warning()
+            .iter()
+            .map(|w| w.number.max(0) as u64)
+            .sum()
+    }
+
     /// Steps taken since the last reset.
     pub fn steps(&self) -> usize {
         self.steps

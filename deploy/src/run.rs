@@ -1,0 +1,472 @@
+//! `cedm run`: a policy closed loop in its MuJoCo task as a controller would run it, optionally
+//! paced in real time, with step latency, schedule jitter, missed deadlines, memory and faults
+//! measured (docs/deploy.md).
+//!
+//! Pacing keeps an absolute schedule: the deadline of step `k` is `start + k * period`, so a
+//! late step never pushes the later ones back. A step that overruns the next deadline is counted
+//! as missed and the ticks it overran are skipped rather than run back to back.
+
+use std::fmt::Write as _;
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result, bail};
+use cedm_models::{Model, PolicyFile};
+use cedm_runtime::{Policy, StepError};
+use cedm_sim::{Env, Locomotion, Task, score};
+use clap::{Args, ValueEnum};
+use serde::Serialize;
+
+use crate::emit;
+
+/// The largest values the flags accept: beyond them a run is a typo, not a plan.
+const MAX_EPISODES: usize = 100_000;
+const MAX_HZ: f64 = 10_000.0;
+const MAX_BUDGET_US: u64 = 10_000_000;
+const MAX_FAULTS: usize = 1_000_000;
+/// Sleep until this long before a deadline, then spin: `thread::sleep` overshoots by tens of
+/// microseconds on an idle Linux machine and by more on a loaded one.
+const SPIN: Duration = Duration::from_micros(500);
+
+#[derive(Args, Debug)]
+pub struct RunArgs {
+    #[arg(long)]
+    policy: PathBuf,
+    /// The task; defaults to the env the policy was exported for.
+    #[arg(long)]
+    env: Option<String>,
+    /// Run a policy in another env than its own (dims must still match).
+    #[arg(long)]
+    force_env: bool,
+    #[arg(long, default_value_t = 1)]
+    episodes: usize,
+    /// Seed of the first episode's reset noise; episode i uses seed + i.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Pace the steps at the control rate (the env's control period unless --hz).
+    #[arg(long)]
+    realtime: bool,
+    /// Control rate in Hz for --realtime (default: 1 / the env's control period, 125 Hz).
+    #[arg(long)]
+    hz: Option<f64>,
+    /// Budget of one policy step in microseconds; a step over it is a fault (default: a
+    /// quarter of the control period).
+    #[arg(long)]
+    budget_us: Option<u64>,
+    /// What is applied when a step faults: the last action again, or zeros.
+    #[arg(long, value_enum, default_value_t = SafeAction::Hold)]
+    safe_action: SafeAction,
+    /// End the episode after this many faults in a row.
+    #[arg(long, default_value_t = 10)]
+    max_faults: usize,
+    /// Testing: make every Nth observation NaN before the policy sees it.
+    #[arg(long, hide = true)]
+    inject_nan_every: Option<usize>,
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SafeAction {
+    /// Apply the last action again.
+    Hold,
+    /// Apply zeros.
+    Zero,
+}
+
+/// Fault counts by cause.
+#[derive(Default, Debug, Clone, Copy, Serialize)]
+struct Faults {
+    /// A non-finite or wrong-length observation (a sensor or simulator NaN state).
+    observation: usize,
+    /// A policy step that took longer than the budget; its action was not used.
+    over_budget: usize,
+    /// The model produced a non-finite action.
+    model_output: usize,
+    /// MuJoCo raised a warning during the step (instability, contact overflow, ...).
+    simulator_warning: usize,
+}
+
+impl Faults {
+    fn total(&self) -> usize {
+        self.observation + self.over_budget + self.model_output + self.simulator_warning
+    }
+    fn add(&mut self, o: &Faults) {
+        self.observation += o.observation;
+        self.over_budget += o.over_budget;
+        self.model_output += o.model_output;
+        self.simulator_warning += o.simulator_warning;
+    }
+}
+
+#[derive(Serialize)]
+struct Episode {
+    seed: u64,
+    steps: usize,
+    episode_return: f64,
+    normalized_score: f64,
+    /// terminated, truncated, target_exhausted, max_ep_len or faults.
+    end: &'static str,
+    faults: Faults,
+    missed_deadlines: usize,
+}
+
+/// Percentiles of a set of durations, in microseconds.
+#[derive(Serialize, Default)]
+struct Stats {
+    p50_us: f64,
+    p99_us: f64,
+    p999_us: f64,
+    max_us: f64,
+    mean_us: f64,
+}
+
+impl Stats {
+    fn of(ns: &mut [u64]) -> Stats {
+        if ns.is_empty() {
+            return Stats::default();
+        }
+        ns.sort_unstable();
+        // nearest rank: the smallest value with at least q of the samples at or below it
+        let q = |p: f64| ns[((p * ns.len() as f64).ceil() as usize).clamp(1, ns.len()) - 1] as f64;
+        Stats {
+            p50_us: q(0.5) / 1e3,
+            p99_us: q(0.99) / 1e3,
+            p999_us: q(0.999) / 1e3,
+            max_us: *ns.last().unwrap_or(&0) as f64 / 1e3,
+            mean_us: ns.iter().sum::<u64>() as f64 / ns.len() as f64 / 1e3,
+        }
+    }
+}
+
+/// What the run measured.
+#[derive(Serialize)]
+struct Report {
+    env: &'static str,
+    policy_arch: &'static str,
+    realtime: bool,
+    hz: f64,
+    budget_us: f64,
+    safe_action: SafeAction,
+    max_faults: usize,
+    episodes: Vec<Episode>,
+    steps: usize,
+    return_mean: f64,
+    /// Observation in to action out, every step.
+    step_latency: Stats,
+    /// How late each step began against its deadline (--realtime only).
+    jitter: Option<Stats>,
+    missed_deadlines: usize,
+    faults: Faults,
+    /// VmRSS and VmHWM of this process at the end, from /proc/self/status.
+    rss_kib: Option<u64>,
+    peak_rss_kib: Option<u64>,
+    /// The weights as held in memory (f32), shared by every episode.
+    weight_bytes: usize,
+    /// One episode's state: the Policy (context rings, return-to-go) plus its scratch buffers.
+    episode_state_bytes: usize,
+}
+
+fn validate(a: &RunArgs) -> Result<()> {
+    if !(1..=MAX_EPISODES).contains(&a.episodes) {
+        bail!(
+            "--episodes {}: give 1 to {MAX_EPISODES} episodes",
+            a.episodes
+        );
+    }
+    if let Some(hz) = a.hz {
+        if !(hz.is_finite() && hz > 0.0 && hz <= MAX_HZ) {
+            bail!("--hz {hz}: give a control rate above 0 and at most {MAX_HZ} Hz");
+        }
+        if !a.realtime {
+            bail!("--hz paces a --realtime run; add --realtime or drop --hz");
+        }
+    }
+    if let Some(b) = a.budget_us
+        && !(1..=MAX_BUDGET_US).contains(&b)
+    {
+        bail!("--budget-us {b}: give 1 to {MAX_BUDGET_US} microseconds");
+    }
+    if !(1..=MAX_FAULTS).contains(&a.max_faults) {
+        bail!(
+            "--max-faults {}: give 1 to {MAX_FAULTS} consecutive faults",
+            a.max_faults
+        );
+    }
+    if a.inject_nan_every == Some(0) {
+        bail!("--inject-nan-every 0: give N >= 1 (every Nth observation becomes NaN)");
+    }
+    Ok(())
+}
+
+/// Bytes the weights take once loaded: every tensor of the file as f32.
+fn weight_bytes(file: &PolicyFile<'_>) -> usize {
+    file.tensors()
+        .iter()
+        .map(|t| t.shape.iter().product::<usize>() * size_of::<f32>())
+        .sum()
+}
+
+/// `VmRSS` and `VmHWM` in KiB (Linux only; `None` elsewhere).
+fn rss_kib() -> (Option<u64>, Option<u64>) {
+    let Ok(s) = std::fs::read_to_string("/proc/self/status") else {
+        return (None, None);
+    };
+    let field = |name: &str| {
+        s.lines()
+            .find_map(|l| l.strip_prefix(name))
+            .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+    };
+    (field("VmRSS:"), field("VmHWM:"))
+}
+
+/// Sleep to just before `deadline`, then spin to it.
+fn wait_until(deadline: Instant) {
+    let now = Instant::now();
+    if deadline > now + SPIN {
+        std::thread::sleep(deadline - now - SPIN);
+    }
+    while Instant::now() < deadline {
+        std::hint::spin_loop();
+    }
+}
+
+pub fn run_cmd(a: &RunArgs) -> Result<()> {
+    validate(a)?;
+    let bytes =
+        std::fs::read(&a.policy).with_context(|| format!("reading {}", a.policy.display()))?;
+    let model = Model::from_bytes(&bytes)
+        .with_context(|| format!("loading policy {}", a.policy.display()))?;
+    let file = PolicyFile::parse(&bytes)?;
+    let env = a.env.clone().unwrap_or_else(|| model.config().env.clone());
+    let task = Task::from_name(&env)?;
+    crate::sim::check_env(&model, task, a.force_env)?;
+    let mut e = Locomotion::new(task)?;
+    let sp = e.spec();
+    let hz = a.hz.unwrap_or(1.0 / sp.dt);
+    let period = Duration::from_secs_f64(1.0 / hz);
+    let budget = a
+        .budget_us
+        .map_or(period / 4, Duration::from_micros)
+        .max(Duration::from_nanos(1));
+
+    let mut policy = model.policy();
+    let episode_state_bytes = size_of::<Policy<'_, Model>>() + model.scratch().heap_bytes();
+    // every buffer the loop touches is made here, before the first step
+    let cap = a.episodes.saturating_mul(sp.max_steps).min(10_000_000);
+    let mut latency_ns: Vec<u64> = Vec::with_capacity(cap);
+    let mut jitter_ns: Vec<u64> = Vec::with_capacity(if a.realtime { cap } else { 0 });
+    let mut obs32 = vec![0.0f32; sp.obs_dim];
+    let mut action = vec![0.0f32; sp.act_dim];
+    let mut act64 = vec![0.0f64; sp.act_dim];
+    let mut episodes = Vec::with_capacity(a.episodes);
+    let mut total_steps = 0usize;
+    // one uncounted step first, so the first measured one does not pay for page faults
+    obs32
+        .iter_mut()
+        .zip(e.reset(a.seed))
+        .for_each(|(o, &v)| *o = v as f32);
+    let _ = policy.step(&obs32, 0.0);
+
+    for i in 0..a.episodes as u64 {
+        let seed = a.seed + i;
+        policy.reset();
+        let obs = e.reset(seed);
+        obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
+        action.fill(0.0);
+        let mut faults = Faults::default();
+        let (mut ret, mut steps, mut missed, mut in_a_row) = (0.0f64, 0usize, 0usize, 0usize);
+        // rewards of steps whose policy step faulted, owed to the next step's return-to-go
+        let mut owed_reward = 0.0f64;
+        let mut warnings_before = e.warnings();
+        let start = Instant::now();
+        let mut tick: u32 = 0;
+        let end = loop {
+            let deadline = start + period * tick;
+            if a.realtime {
+                wait_until(deadline);
+            }
+            let t0 = Instant::now();
+            if a.realtime {
+                jitter_ns.push(t0.saturating_duration_since(deadline).as_nanos() as u64);
+            }
+            if let Some(n) = a.inject_nan_every
+                && (steps + 1).is_multiple_of(n)
+            {
+                obs32[0] = f32::NAN;
+            }
+            let (mut fault, mut late) = (true, false);
+            match policy.step(&obs32, owed_reward) {
+                Ok(out) => {
+                    if t0.elapsed() > budget {
+                        faults.over_budget += 1;
+                        late = true;
+                    } else {
+                        action.copy_from_slice(out);
+                        fault = false;
+                    }
+                    owed_reward = 0.0;
+                }
+                Err(StepError::TargetExhausted { .. }) => break "target_exhausted",
+                Err(StepError::EpisodeOver { .. }) => break "max_ep_len",
+                Err(StepError::ModelOutput { .. }) => faults.model_output += 1,
+                // a wrong-length or non-finite observation (or reward): the policy is unchanged
+                Err(_) => faults.observation += 1,
+            }
+            if fault && a.safe_action == SafeAction::Zero {
+                action.fill(0.0);
+            }
+            if late {
+                // the context records the action actually applied (a refused step is not in
+                // the context at all, so there is nothing to correct)
+                policy
+                    .feed_action(&action)
+                    .context("recording the safe action")?;
+            }
+            latency_ns.push(t0.elapsed().as_nanos() as u64);
+            act64
+                .iter_mut()
+                .zip(&action)
+                .for_each(|(o, &v)| *o = v as f64);
+            let s = e.step(&act64).context("simulator step")?;
+            ret += s.reward;
+            owed_reward += s.reward;
+            steps += 1;
+            obs32
+                .iter_mut()
+                .zip(s.obs)
+                .for_each(|(o, &v)| *o = v as f32);
+            let (terminated, truncated) = (s.terminated, s.truncated);
+            let warnings = e.warnings();
+            if warnings > warnings_before {
+                faults.simulator_warning += 1;
+                fault = true;
+            }
+            warnings_before = warnings;
+            in_a_row = if fault { in_a_row + 1 } else { 0 };
+            if terminated {
+                break "terminated";
+            }
+            if truncated {
+                break "truncated";
+            }
+            if in_a_row >= a.max_faults {
+                break "faults";
+            }
+            tick += 1;
+            if a.realtime {
+                // overran the next deadline: count it and skip to the first tick still ahead
+                let now = Instant::now();
+                let next = start + period * tick;
+                if now > next {
+                    let behind = (now - next).as_nanos() / period.as_nanos().max(1);
+                    missed += 1;
+                    tick = tick.saturating_add(behind as u32 + 1);
+                }
+            }
+        };
+        total_steps += steps;
+        episodes.push(Episode {
+            seed,
+            steps,
+            episode_return: ret,
+            normalized_score: score::normalized_score(task.name(), ret).unwrap_or(f64::NAN),
+            end,
+            faults,
+            missed_deadlines: missed,
+        });
+    }
+
+    let mut faults = Faults::default();
+    episodes.iter().for_each(|ep| faults.add(&ep.faults));
+    let (rss, peak) = rss_kib();
+    let report = Report {
+        env: task.name(),
+        policy_arch: model.config().arch.name(),
+        realtime: a.realtime,
+        hz,
+        budget_us: budget.as_secs_f64() * 1e6,
+        safe_action: a.safe_action,
+        max_faults: a.max_faults,
+        steps: total_steps,
+        return_mean: episodes.iter().map(|e| e.episode_return).sum::<f64>()
+            / episodes.len() as f64,
+        missed_deadlines: episodes.iter().map(|e| e.missed_deadlines).sum(),
+        episodes,
+        step_latency: Stats::of(&mut latency_ns),
+        jitter: a.realtime.then(|| Stats::of(&mut jitter_ns)),
+        faults,
+        rss_kib: rss,
+        peak_rss_kib: peak,
+        weight_bytes: weight_bytes(&file),
+        episode_state_bytes,
+    };
+    print_report(&report, a.json)
+}
+
+fn print_report(r: &Report, json: bool) -> Result<()> {
+    if json {
+        return emit(&serde_json::to_string_pretty(r)?);
+    }
+    let mut o = String::new();
+    for ep in &r.episodes {
+        writeln!(
+            o,
+            "episode seed {:>3}: {:>4} steps ({}), return {:>9.2}, faults {}, missed deadlines {}",
+            ep.seed,
+            ep.steps,
+            ep.end,
+            ep.episode_return,
+            ep.faults.total(),
+            ep.missed_deadlines
+        )?;
+    }
+    let l = &r.step_latency;
+    writeln!(
+        o,
+        "{} episodes of {} ({}), {} steps{}",
+        r.episodes.len(),
+        r.env,
+        r.policy_arch,
+        r.steps,
+        if r.realtime {
+            format!(" paced at {:.1} Hz", r.hz)
+        } else {
+            " unpaced".to_string()
+        }
+    )?;
+    writeln!(
+        o,
+        "step latency (observation to action): p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us (budget {:.0} us)",
+        l.p50_us, l.p99_us, l.p999_us, l.max_us, r.budget_us
+    )?;
+    if let Some(j) = &r.jitter {
+        writeln!(
+            o,
+            "jitter against the schedule: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us; missed deadlines {}",
+            j.p50_us, j.p99_us, j.p999_us, j.max_us, r.missed_deadlines
+        )?;
+    }
+    let f = &r.faults;
+    writeln!(
+        o,
+        "faults {} (observation {}, over budget {}, model output {}, simulator warning {}), safe action {:?}",
+        f.total(),
+        f.observation,
+        f.over_budget,
+        f.model_output,
+        f.simulator_warning,
+        r.safe_action
+    )?;
+    let kib = |v: Option<u64>| v.map_or("n/a".to_string(), |v| format!("{v} KiB"));
+    writeln!(
+        o,
+        "memory: RSS {} (peak {}), weights {} B, per-episode state {} B",
+        kib(r.rss_kib),
+        kib(r.peak_rss_kib),
+        r.weight_bytes,
+        r.episode_state_bytes
+    )?;
+    emit(&o)
+}
