@@ -4,7 +4,9 @@ mod data;
 mod eval;
 mod files;
 mod plot;
+mod protocol;
 mod run;
+mod serve;
 mod sim;
 
 use std::fmt::Write as _;
@@ -186,6 +188,9 @@ enum Cmd {
     /// Run a policy closed loop as a controller: optionally paced in real time, with latency,
     /// jitter, missed deadlines, memory and faults reported (docs/deploy.md).
     Run(run::RunArgs),
+    /// Serve one policy to clients over stdio, a unix socket or UDP on loopback, in the binary
+    /// message format of docs/protocol.md (one episode state per client).
+    Serve(serve::ServeArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -224,6 +229,7 @@ fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
         Cmd::Inspect { policy, json } => inspect(&policy, json),
         Cmd::Run(a) => run::run_cmd(&a),
+        Cmd::Serve(a) => serve::serve_cmd(&a),
         Cmd::Replay {
             policy,
             trajectory,
