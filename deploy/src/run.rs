@@ -49,8 +49,8 @@ pub struct RunArgs {
     /// Control rate in Hz for --realtime (default: 1 / the env's control period, 125 Hz).
     #[arg(long)]
     hz: Option<f64>,
-    /// Budget of one policy step in microseconds; a step over it is a fault (default: a
-    /// quarter of the control period).
+    /// Budget of one policy step in microseconds; a step over it is a fault (default: three
+    /// quarters of the control period, leaving the rest to the simulator and the schedule).
     #[arg(long)]
     budget_us: Option<u64>,
     /// What is applied when a step faults: the last action again, or zeros.
@@ -166,6 +166,8 @@ struct Report {
     weight_bytes: usize,
     /// One episode's state: the Policy (context rings, return-to-go) plus its scratch buffers.
     episode_state_bytes: usize,
+    /// Of which the scratch buffers on the heap.
+    scratch_bytes: usize,
 }
 
 fn validate(a: &RunArgs) -> Result<()> {
@@ -248,11 +250,12 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
     let period = Duration::from_secs_f64(1.0 / hz);
     let budget = a
         .budget_us
-        .map_or(period / 4, Duration::from_micros)
+        .map_or(period * 3 / 4, Duration::from_micros)
         .max(Duration::from_nanos(1));
 
     let mut policy = model.policy();
-    let episode_state_bytes = size_of::<Policy<'_, Model>>() + model.scratch().heap_bytes();
+    let scratch_bytes = model.scratch().heap_bytes();
+    let episode_state_bytes = size_of::<Policy<'_, Model>>() + scratch_bytes;
     // every buffer the loop touches is made here, before the first step
     let cap = a.episodes.saturating_mul(sp.max_steps).min(10_000_000);
     let mut latency_ns: Vec<u64> = Vec::with_capacity(cap);
@@ -401,6 +404,7 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
         peak_rss_kib: peak,
         weight_bytes: weight_bytes(&file),
         episode_state_bytes,
+        scratch_bytes,
     };
     print_report(&report, a.json)
 }
