@@ -114,7 +114,9 @@ pub fn decode(msg: &[u8]) -> Result<Request<'_>, (Code, String)> {
         kind::FEED => Ok(Request::Feed { action: p }),
         k => Err((
             Code::Kind,
-            format!("unknown request kind 0x{k:02x}; requests are HELLO 1, RESET 2, STEP 3, FEED 4"),
+            format!(
+                "unknown request kind 0x{k:02x}; requests are HELLO 1, RESET 2, STEP 3, FEED 4"
+            ),
         )),
     }
 }

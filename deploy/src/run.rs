@@ -393,8 +393,7 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
         safe_action: a.safe_action,
         max_faults: a.max_faults,
         steps: total_steps,
-        return_mean: episodes.iter().map(|e| e.episode_return).sum::<f64>()
-            / episodes.len() as f64,
+        return_mean: episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64,
         missed_deadlines: episodes.iter().map(|e| e.missed_deadlines).sum(),
         episodes,
         step_latency: Stats::of(&mut latency_ns),

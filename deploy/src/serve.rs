@@ -98,13 +98,18 @@ impl<'m> Session<'m> {
             }
             Request::Step { last_reward, obs } => {
                 if !self.active {
-                    return Err((Code::NoEpisode, "STEP before RESET: send RESET first".into()));
+                    return Err((
+                        Code::NoEpisode,
+                        "STEP before RESET: send RESET first".into(),
+                    ));
                 }
                 protocol::read_f32s(obs, &mut self.obs, "the observation")?;
                 let t = self.policy.t() as u32;
                 match self.policy.step(&self.obs, last_reward) {
                     Ok(a) => self.act.copy_from_slice(a),
-                    Err(e @ (StepError::TargetExhausted { .. } | StepError::EpisodeOver { .. })) => {
+                    Err(
+                        e @ (StepError::TargetExhausted { .. } | StepError::EpisodeOver { .. }),
+                    ) => {
                         self.active = false;
                         return Err((Code::EpisodeOver, e.to_string()));
                     }
@@ -118,7 +123,10 @@ impl<'m> Session<'m> {
             }
             Request::Feed { action } => {
                 if !self.active {
-                    return Err((Code::NoEpisode, "FEED before RESET: send RESET first".into()));
+                    return Err((
+                        Code::NoEpisode,
+                        "FEED before RESET: send RESET first".into(),
+                    ));
                 }
                 protocol::read_f32s(action, &mut self.act, "the fed action")?;
                 self.policy
@@ -163,7 +171,9 @@ pub fn serve_cmd(a: &ServeArgs) -> Result<()> {
     }
     if let Some(addr) = a.udp {
         if !addr.ip().is_loopback() {
-            bail!("--udp {addr}: serve on a loopback address (127.0.0.1:PORT); the protocol has no authentication");
+            bail!(
+                "--udp {addr}: serve on a loopback address (127.0.0.1:PORT); the protocol has no authentication"
+            );
         }
         if a.idle_timeout_s == 0 {
             bail!("--idle-timeout-s 0: give at least one second");
@@ -217,7 +227,9 @@ fn serve_stream(model: &Model, r: &mut impl Read, w: &mut impl Write) -> io::Res
             protocol::error(
                 &mut out,
                 Code::TooLong,
-                &format!("a message of {n} bytes is over the limit of {MAX_MESSAGE}; it was skipped"),
+                &format!(
+                    "a message of {n} bytes is over the limit of {MAX_MESSAGE}; it was skipped"
+                ),
             );
         } else {
             session.handle(&msg, &mut out);
@@ -297,7 +309,12 @@ fn serve_udp(model: &Model, addr: SocketAddr, idle: Duration) -> Result<()> {
     loop {
         let (n, peer) = match sock.recv_from(&mut buf) {
             Ok(x) => x,
-            Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) => {
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+                ) =>
+            {
                 let now = Instant::now();
                 peers.retain(|_, (_, seen)| now.duration_since(*seen) < idle);
                 continue;
@@ -334,7 +351,10 @@ mod tests {
         input.extend_from_slice(&[1, 1, 0, 0]);
         let mut r = &input[..];
         let mut buf = Vec::new();
-        assert_eq!(read_frame(&mut r, &mut buf).unwrap(), Some(MAX_MESSAGE + 10));
+        assert_eq!(
+            read_frame(&mut r, &mut buf).unwrap(),
+            Some(MAX_MESSAGE + 10)
+        );
         assert_eq!(read_frame(&mut r, &mut buf).unwrap(), Some(4));
         assert_eq!(buf, [1, 1, 0, 0]);
         assert_eq!(read_frame(&mut r, &mut buf).unwrap(), None);

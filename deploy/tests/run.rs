@@ -27,7 +27,10 @@ fn two_episodes_unpaced_report_every_figure() {
     let v = run_json(&["--episodes", "2"]);
     let eps = v["episodes"].as_array().expect("episodes");
     assert_eq!(eps.len(), 2);
-    let steps: u64 = eps.iter().map(|e| e["steps"].as_u64().expect("steps")).sum();
+    let steps: u64 = eps
+        .iter()
+        .map(|e| e["steps"].as_u64().expect("steps"))
+        .sum();
     assert_eq!(v["steps"].as_u64(), Some(steps));
     assert_eq!(v["realtime"], false);
     assert!(v["jitter"].is_null());
@@ -64,7 +67,14 @@ fn realtime_paces_at_the_control_period() {
 #[test]
 fn injected_faults_are_counted_and_end_the_episode_cleanly() {
     // every observation NaN: each step holds the last action, and 5 in a row end the episode
-    let v = run_json(&["--inject-nan-every", "1", "--max-faults", "5", "--episodes", "2"]);
+    let v = run_json(&[
+        "--inject-nan-every",
+        "1",
+        "--max-faults",
+        "5",
+        "--episodes",
+        "2",
+    ]);
     for e in v["episodes"].as_array().expect("episodes") {
         assert_eq!(e["end"], "faults", "{e}");
         assert_eq!(e["faults"]["observation"].as_u64(), Some(5));

@@ -24,7 +24,12 @@ struct Server {
 impl Server {
     fn start() -> Server {
         let mut child = Command::new(env!("CARGO_BIN_EXE_cedm"))
-            .args(["serve", "--policy", &zoo("dt-hopper-demo.f16.safetensors"), "--stdio"])
+            .args([
+                "serve",
+                "--policy",
+                &zoo("dt-hopper-demo.f16.safetensors"),
+                "--stdio",
+            ])
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .spawn()
@@ -45,13 +50,16 @@ impl Server {
     /// Send one message (framed here) and return the reply's kind and payload.
     fn ask(&mut self, msg: &[u8]) -> (u8, Vec<u8>) {
         let w = self.stdin.as_mut().expect("stdin open");
-        w.write_all(&(msg.len() as u32).to_le_bytes()).expect("write");
+        w.write_all(&(msg.len() as u32).to_le_bytes())
+            .expect("write");
         w.write_all(msg).expect("write");
         w.flush().expect("flush");
         let mut len = [0u8; 4];
         self.stdout.read_exact(&mut len).expect("a reply");
         let mut reply = vec![0u8; u32::from_le_bytes(len) as usize];
-        self.stdout.read_exact(&mut reply).expect("the reply's bytes");
+        self.stdout
+            .read_exact(&mut reply)
+            .expect("the reply's bytes");
         assert!(reply.len() >= 4 && reply[0] == 1, "{reply:?}");
         (reply[1], reply[4..].to_vec())
     }
@@ -73,7 +81,8 @@ fn msg(kind: u8, payload: &[u8]) -> Vec<u8> {
 
 fn step(obs: &[f32], last_reward: f64) -> Vec<u8> {
     let mut p = last_reward.to_le_bytes().to_vec();
-    obs.iter().for_each(|v| p.extend_from_slice(&v.to_le_bytes()));
+    obs.iter()
+        .for_each(|v| p.extend_from_slice(&v.to_le_bytes()));
     msg(3, &p)
 }
 
@@ -111,7 +120,10 @@ fn stdio_answers_bad_messages_and_serves_the_replay_actions() {
         let r = if t == 0 { 0.0 } else { rewards[t - 1] as f64 };
         let (kind, p) = s.ask(&step(&obs[t * 11..(t + 1) * 11], r));
         assert_eq!(kind, 0x83);
-        assert_eq!(u32::from_le_bytes(p[..4].try_into().expect("t")) as usize, t);
+        assert_eq!(
+            u32::from_le_bytes(p[..4].try_into().expect("t")) as usize,
+            t
+        );
         served.extend(
             p[4..]
                 .chunks_exact(4)
@@ -135,7 +147,12 @@ fn stdio_answers_bad_messages_and_serves_the_replay_actions() {
     let v: serde_json::Value = serde_json::from_str(&out).expect("json");
     let want: Vec<f32> = v["actions"].as_array().expect("rows")[..steps]
         .iter()
-        .flat_map(|r| r.as_array().expect("row").iter().map(|x| x.as_f64().expect("f") as f32))
+        .flat_map(|r| {
+            r.as_array()
+                .expect("row")
+                .iter()
+                .map(|x| x.as_f64().expect("f") as f32)
+        })
         .collect();
     assert_eq!(served, want);
 

@@ -80,10 +80,12 @@ impl DcScratch {
     /// Bytes of the buffers on the heap (`Vec` capacities), window and stream parts.
     pub fn heap_bytes(&self) -> usize {
         let s = &self.stream;
-        [&self.x, &self.u, &self.m, &self.o, &s.history, &s.tok, &s.tu, &s.tc, &s.tm]
-            .iter()
-            .map(|v| v.capacity() * size_of::<f32>())
-            .sum()
+        [
+            &self.x, &self.u, &self.m, &self.o, &s.history, &s.tok, &s.tu, &s.tc, &s.tm,
+        ]
+        .iter()
+        .map(|v| v.capacity() * size_of::<f32>())
+        .sum()
     }
 }
 

@@ -77,8 +77,16 @@ impl DmambaScratch {
     /// Bytes of the buffers on the heap (`Vec` capacities).
     pub fn heap_bytes(&self) -> usize {
         [
-            &self.x, &self.u, &self.xz, &self.xc, &self.xdbl, &self.delta, &self.y, &self.h,
-            &self.m, &self.o,
+            &self.x,
+            &self.u,
+            &self.xz,
+            &self.xc,
+            &self.xdbl,
+            &self.delta,
+            &self.y,
+            &self.h,
+            &self.m,
+            &self.o,
         ]
         .iter()
         .map(|v| v.capacity() * size_of::<f32>())

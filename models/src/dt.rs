@@ -99,10 +99,18 @@ pub struct DtScratch {
 impl DtScratch {
     /// Bytes of the buffers on the heap (`Vec` capacities).
     pub fn heap_bytes(&self) -> usize {
-        [&self.x, &self.a, &self.qkv, &self.emb, &self.scores, &self.o, &self.m]
-            .iter()
-            .map(|v| v.capacity() * size_of::<f32>())
-            .sum()
+        [
+            &self.x,
+            &self.a,
+            &self.qkv,
+            &self.emb,
+            &self.scores,
+            &self.o,
+            &self.m,
+        ]
+        .iter()
+        .map(|v| v.capacity() * size_of::<f32>())
+        .sum()
     }
 }
 
