@@ -306,7 +306,14 @@ fn serve_udp(model: &Model, addr: SocketAddr, idle: Duration) -> Result<()> {
     // one byte more than the limit, to tell a long datagram from one exactly at it
     let mut buf = vec![0u8; MAX_MESSAGE + 1];
     let mut out = Vec::with_capacity(1024);
+    let mut swept = Instant::now();
     loop {
+        // at most once a second, busy or not: drop the peers silent for longer than `idle`
+        let now = Instant::now();
+        if now.duration_since(swept) >= Duration::from_secs(1) {
+            peers.retain(|_, (_, seen)| now.duration_since(*seen) < idle);
+            swept = now;
+        }
         let (n, peer) = match sock.recv_from(&mut buf) {
             Ok(x) => x,
             Err(e)
@@ -315,8 +322,6 @@ fn serve_udp(model: &Model, addr: SocketAddr, idle: Duration) -> Result<()> {
                     io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
                 ) =>
             {
-                let now = Instant::now();
-                peers.retain(|_, (_, seen)| now.duration_since(*seen) < idle);
                 continue;
             }
             // on Linux a previous reply to a closed port can surface here; the server goes on

@@ -7,6 +7,7 @@ import os
 import socket
 import struct
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -180,3 +181,14 @@ def test_reset_takes_a_target_return():
         with pytest.raises(cl.ServerError) as e:
             c.reset(math.inf)
         assert e.value.name == "conditioning"
+
+
+def test_the_gymnasium_example_runs_an_episode():
+    example = ROOT / "examples" / "python" / "gym_client.py"
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "exporter"))
+    out = subprocess.run(
+        [sys.executable, "-W", "ignore", str(example), "--cedm", BIN, "--policy", str(POLICY), "--episodes", "1"],
+        capture_output=True, text=True, timeout=120, env=env,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "serving dt: S=11 A=3" in out.stdout and "episode 0:" in out.stdout, out.stdout
