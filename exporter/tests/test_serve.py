@@ -192,3 +192,25 @@ def test_the_gymnasium_example_runs_an_episode():
     )
     assert out.returncode == 0, out.stderr
     assert "serving dt: S=11 A=3" in out.stdout and "episode 0:" in out.stdout, out.stdout
+
+
+def test_udp_drops_a_silent_peers_episode(traj):
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    proc = subprocess.Popen(
+        [BIN, "serve", "--policy", str(POLICY), "--udp", f"127.0.0.1:{port}", "--idle-timeout-s", "1"],
+        stderr=subprocess.PIPE,
+    )
+    try:
+        assert b"listening" in proc.stderr.readline()
+        with cl.Client.udp(port) as c:
+            c.reset()
+            c.step(traj[0][0])
+            time.sleep(2.5)  # past the idle timeout and a sweep
+            with pytest.raises(cl.ServerError) as e:
+                c.step(traj[0][1])
+            assert e.value.name == "no_episode"  # a fresh session: the old episode was freed
+    finally:
+        proc.kill()
+        proc.wait(timeout=10)
