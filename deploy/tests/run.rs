@@ -89,6 +89,8 @@ fn injected_faults_are_counted_and_end_the_episode_cleanly() {
         "2",
         "--safe-action",
         "zero",
+        "--budget-us",
+        "1000000", // no over-budget fault from a stall of this loaded machine
     ]);
     let e = &v["episodes"][0];
     assert_ne!(e["end"], "faults", "{e}");
