@@ -326,7 +326,16 @@ impl<'a> PolicyFile<'a> {
             _ => Err(cfg_err(field, "missing or zero for this architecture")),
         };
         match c.arch {
-            Arch::Dc | Arch::Cedc => need("conv_window", c.conv_window)?,
+            Arch::Dc | Arch::Cedc => {
+                need("conv_window", c.conv_window)?;
+                if c.conv_window.is_some_and(|w| w < 2) {
+                    return Err(cfg_err(
+                        "conv_window",
+                        "1 is below 2: the streaming step keeps W - 1 past tokens, and DC's \
+                         references use windows of 2 or more",
+                    ));
+                }
+            }
             Arch::Dmamba | Arch::Cedmamba => {
                 need("d_inner", c.d_inner)?;
                 need("d_state", c.d_state)?;

@@ -183,3 +183,35 @@ fn wrong_dtype_is_refused() {
     }));
     assert!(matches!(e, LoadError::Dtype { .. }), "{e}");
 }
+
+/// A DC whose window is 1, consistent in config and tensors, used to pass validation and panic at
+/// load; it is refused, naming the field.
+#[test]
+fn a_dc_window_of_one_is_refused() {
+    let dc = golden_bytes("dc_hopper.f32.policy.safetensors");
+    let e = refused(&rebuild(&dc, |md, tensors| {
+        let c = md["config"].replace("\"conv_window\": 6", "\"conv_window\": 1");
+        md.insert("config".into(), c);
+        for (name, _, shape, bytes) in tensors.iter_mut() {
+            if name.ends_with("_conv1d.weight") {
+                let (h, w) = (shape[0], shape[2]);
+                // keep the newest tap of each channel: [H, 1, W] -> [H, 1, 1]
+                let kept: Vec<u8> = (0..h)
+                    .flat_map(|c| bytes[(c * w + w - 1) * 4..(c * w + w) * 4].to_vec())
+                    .collect();
+                *bytes = kept;
+                *shape = vec![h, 1, 1];
+            }
+        }
+    }));
+    assert!(
+        matches!(
+            e,
+            LoadError::Config {
+                field: "conv_window",
+                ..
+            }
+        ),
+        "{e}"
+    );
+}
