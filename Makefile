@@ -66,7 +66,7 @@ test: setup golden test-rust nostd test-py capi
 
 # the main job: the bundled Hopper CEDT and DT closed loop against their target, with the paper's
 # metrics, EACE over the held-out targets, step latency, and Figure 2 (target/figure2-*.svg)
-RUN_ZOO := zoo/hopper-medium-replay
+RUN_ZOO := zoo/hopper-medium
 run: build
 	target/release/cedm eval --policy $(RUN_ZOO)/cedt.safetensors --episodes 20 \
 	    --eace-dataset $(RUN_ZOO)/heldout.safetensors --plot target/figure2-cedt.svg --force
