@@ -125,6 +125,11 @@ def readme(cards):
             f"{c['recipe_steps']:,} | {c['wall_seconds']:.0f} | {c['device']}, {c['threads']} thread | "
             f"{e['normalized_mean']:.1f} ± {e['normalized_std']:.1f} | {e['w1']:.3f} | {e['kl']:.3f} | {e['tv']:.3f} | "
             f"{e['eace']:.3f} |")
+    required = [f"hopper-medium-replay/{k}" for k in ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")] + \
+        ["hopper-medium/dt", "hopper-medium/cedt"]
+    missing = [k for k in required if k not in cards]
+    if missing:
+        lines += ["", "Not trained yet (their runs resume with `make zoo`): " + ", ".join(f"`{k}`" for k in missing) + "."]
     cpus = sorted({c["cpu"] for c in cards.values()})
     lines += [
         "",
