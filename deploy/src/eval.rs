@@ -7,18 +7,18 @@
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
-use std::time::Instant;
 
 use anyhow::{Context as _, Result, bail};
 use cedm_models::{Measure, Model};
 use cedm_runtime::metrics::{Distances, Eace, EaceParams, KL_EPS, normalise};
-use cedm_runtime::{Conditioning, FeatureHistogram, HistMode, SequenceModel, StepError};
-use cedm_sim::{Env, Locomotion, Task, score};
+use cedm_runtime::{Conditioning, FeatureHistogram, HistMode, SequenceModel};
+use cedm_sim::{Locomotion, Task, score};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use crate::emit;
 use crate::files::{Array, read_arrays};
+use crate::sim::EpisodeEnd;
 
 /// What the policy is asked to do (`--target`).
 #[derive(Clone, Debug, PartialEq)]
@@ -278,48 +278,13 @@ fn run_episode(
     {
         policy.set_conditioning(Conditioning::ReturnToGo { target: ret, scale })?;
     }
-    let sp = env.spec();
     let mut hist = FeatureHistogram::new(m.bins);
-    let mut obs32 = vec![0.0f32; sp.obs_dim];
-    let mut act64 = vec![0.0f64; sp.act_dim];
-    let obs = env.reset(seed);
-    obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
-    let (mut ret, mut last_reward, mut steps) = (0.0f64, 0.0f64, 0usize);
     let mut step_us = Vec::with_capacity(1000);
-    let end = loop {
-        let t0 = Instant::now();
-        let action = match policy.step(&obs32, last_reward) {
-            Ok(a) => a,
-            Err(StepError::TargetExhausted { .. }) => break "target_exhausted",
-            Err(StepError::EpisodeOver { .. }) => break "max_ep_len",
-            Err(err) => {
-                return Err(err)
-                    .with_context(|| format!("policy step {steps} of episode seed {seed}"));
-            }
-        };
-        step_us.push(t0.elapsed().as_secs_f32() * 1e6);
-        act64
-            .iter_mut()
-            .zip(action)
-            .for_each(|(o, &v)| *o = v as f64);
-        let s = env
-            .step(&act64)
-            .with_context(|| format!("env step {steps} of episode seed {seed}"))?;
-        ret += s.reward;
-        last_reward = s.reward;
-        steps += 1;
-        obs32
-            .iter_mut()
-            .zip(s.obs)
-            .for_each(|(o, &v)| *o = v as f32);
-        hist.add(obs32[fi]);
-        if s.terminated {
-            break "terminated";
-        }
-        if s.truncated {
-            break "truncated";
-        }
-    };
+    let EpisodeEnd { steps, ret, end } =
+        crate::sim::closed_loop(&mut policy, env, seed, |obs, us| {
+            hist.add(obs[fi]);
+            step_us.push(us);
+        })?;
     let counts = hist.counts().to_vec();
     let w1 = Distances::between(&normalise(&counts), &target.hist, m.bins.width()).w1;
     Ok(EpisodeResult {

@@ -107,6 +107,67 @@ pub fn check_env(model: &Model, task: Task, forced: bool) -> Result<()> {
     Ok(())
 }
 
+/// How a closed-loop episode ended.
+pub struct EpisodeEnd {
+    pub steps: usize,
+    pub ret: f64,
+    /// terminated, truncated, target_exhausted or max_ep_len.
+    pub end: &'static str,
+}
+
+/// One closed-loop episode of `policy` (already conditioned and reset) in `env`, from reset seed
+/// `seed`, until the env terminates or truncates, or the policy's target or timestep embedding
+/// runs out. `after_step` sees each new observation and the policy step's time in microseconds.
+pub fn closed_loop<M: SequenceModel>(
+    policy: &mut cedm_runtime::Policy<'_, M>,
+    env: &mut Locomotion,
+    seed: u64,
+    mut after_step: impl FnMut(&[f32], f32),
+) -> Result<EpisodeEnd> {
+    let sp = env.spec();
+    let mut obs32 = vec![0.0f32; sp.obs_dim];
+    let mut act64 = vec![0.0f64; sp.act_dim];
+    let obs = env.reset(seed);
+    obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
+    let (mut ret, mut last_reward, mut steps) = (0.0f64, 0.0f64, 0usize);
+    let end = loop {
+        let t0 = std::time::Instant::now();
+        let action = match policy.step(&obs32, last_reward) {
+            Ok(a) => a,
+            Err(StepError::TargetExhausted { .. }) => break "target_exhausted",
+            Err(StepError::EpisodeOver { .. }) => break "max_ep_len",
+            Err(err) => {
+                return Err(err)
+                    .with_context(|| format!("policy step {steps} of episode seed {seed}"));
+            }
+        };
+        let step_us = t0.elapsed().as_secs_f32() * 1e6;
+        act64
+            .iter_mut()
+            .zip(action)
+            .for_each(|(o, &v)| *o = v as f64);
+        let s = env
+            .step(&act64)
+            .with_context(|| format!("env step {steps} of episode seed {seed}"))?;
+        ret += s.reward;
+        last_reward = s.reward;
+        steps += 1;
+        obs32
+            .iter_mut()
+            .zip(s.obs)
+            .for_each(|(o, &v)| *o = v as f32);
+        let (terminated, truncated) = (s.terminated, s.truncated);
+        after_step(&obs32, step_us);
+        if terminated {
+            break "terminated";
+        }
+        if truncated {
+            break "truncated";
+        }
+    };
+    Ok(EpisodeEnd { steps, ret, end })
+}
+
 pub fn rollout_cmd(model: &Model, env: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
     let task = Task::from_name(env)?;
     let mut e = Locomotion::new(task)?;
@@ -123,40 +184,10 @@ pub fn rollout_cmd(model: &Model, env: &str, episodes: usize, seed: u64, json: b
         );
     }
     let mut policy = model.policy();
-    let mut obs32 = vec![0.0f32; sp.obs_dim];
-    let mut act64 = vec![0.0f64; sp.act_dim];
     let mut results = Vec::with_capacity(episodes);
     for i in 0..episodes as u64 {
         policy.reset();
-        let obs = e.reset(seed + i);
-        obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
-        let (mut ret, mut last_reward, mut steps) = (0.0f64, 0.0f64, 0usize);
-        let end = loop {
-            let action = match policy.step(&obs32, last_reward) {
-                Ok(a) => a,
-                Err(StepError::TargetExhausted { .. }) => break "target_exhausted",
-                Err(StepError::EpisodeOver { .. }) => break "max_ep_len",
-                Err(err) => return Err(err).context("policy step"),
-            };
-            act64
-                .iter_mut()
-                .zip(action)
-                .for_each(|(o, &v)| *o = v as f64);
-            let s = e.step(&act64)?;
-            ret += s.reward;
-            last_reward = s.reward;
-            steps += 1;
-            obs32
-                .iter_mut()
-                .zip(s.obs)
-                .for_each(|(o, &v)| *o = v as f32);
-            if s.terminated {
-                break "terminated";
-            }
-            if s.truncated {
-                break "truncated";
-            }
-        };
+        let EpisodeEnd { steps, ret, end } = closed_loop(&mut policy, &mut e, seed + i, |_, _| {})?;
         results.push(Episode {
             seed: seed + i,
             steps,
