@@ -192,15 +192,7 @@ fn guard(function: &str, body: impl FnOnce() -> Result<(), Failure>) -> c_int {
 /// If `ptr` is non-null and aligned, it must point to `len` initialised `T`s that are not
 /// written during `'a`.
 unsafe fn slice<'a, T>(ptr: *const T, len: usize, what: &str) -> Result<&'a [T], Failure> {
-    if ptr.is_null() || !ptr.is_aligned() {
-        return Err(Failure::pointer(what));
-    }
-    if len > isize::MAX as usize / size_of::<T>().max(1) {
-        return Err(Failure::new(
-            CEDM_ERR_LENGTH,
-            format!("{what}: length {len} is too large"),
-        ));
-    }
+    check_raw(ptr, len, what)?;
     // SAFETY: non-null and aligned (checked above), the size fits `isize` (checked above), and
     // the caller promises `len` readable, initialised elements not written during `'a`.
     Ok(unsafe { std::slice::from_raw_parts(ptr, len) })
@@ -212,6 +204,15 @@ unsafe fn slice<'a, T>(ptr: *const T, len: usize, what: &str) -> Result<&'a [T],
 /// If `ptr` is non-null and aligned, it must point to `len` writable `T`s (any bits valid for
 /// `T`) that nothing else reads or writes during `'a`.
 unsafe fn slice_mut<'a, T>(ptr: *mut T, len: usize, what: &str) -> Result<&'a mut [T], Failure> {
+    check_raw(ptr.cast_const(), len, what)?;
+    // SAFETY: non-null and aligned (checked above), the size fits `isize` (checked above), and
+    // the caller promises `len` writable elements that nothing else touches during `'a`.
+    Ok(unsafe { std::slice::from_raw_parts_mut(ptr, len) })
+}
+
+/// What `slice` and `slice_mut` check before making a slice: a non-null, aligned pointer and a
+/// length whose byte size fits `isize`.
+fn check_raw<T>(ptr: *const T, len: usize, what: &str) -> Result<(), Failure> {
     if ptr.is_null() || !ptr.is_aligned() {
         return Err(Failure::pointer(what));
     }
@@ -221,9 +222,7 @@ unsafe fn slice_mut<'a, T>(ptr: *mut T, len: usize, what: &str) -> Result<&'a mu
             format!("{what}: length {len} is too large"),
         ));
     }
-    // SAFETY: non-null and aligned (checked above), the size fits `isize` (checked above), and
-    // the caller promises `len` writable elements that nothing else touches during `'a`.
-    Ok(unsafe { std::slice::from_raw_parts_mut(ptr, len) })
+    Ok(())
 }
 
 /// A checked output pointer for one value.
