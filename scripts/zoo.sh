@@ -2,13 +2,15 @@
 # make zoo: train every bundled policy from `make data` outputs, export it (f16) into
 # zoo/<env>-<dataset>/<kind>.safetensors, and copy the held-out targets beside it.
 # Runs live in runs/ (checkpoint.pt, log.jsonl): an interrupted `make zoo` resumes where it stopped.
-# STEPS (default 10000) sets the length; LANES=2 trains two policies at a time, one core each.
+# STEPS (default 10000) sets the length; LANES=2 trains two policies at a time, one core each;
+# CPU0 moves lane 0 to another core.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
 STEPS=${STEPS:-10000}
 LANES=${LANES:-2}
 SEED=${SEED:-0}
+CPU0=${CPU0:-0} # lane l runs on core (l + CPU0) mod nproc
 # env dataset kind, in lanes: line i goes to lane i mod LANES
 ZOO=(
   "hopper medium-replay dt" "hopper medium-replay cedt"
@@ -41,7 +43,7 @@ lane() {
     for entry in "${ZOO[@]}"; do
         if [ $((i % LANES)) -eq "$l" ]; then
             # shellcheck disable=SC2086
-            train_one $entry $((l % $(nproc))) || exit 1
+            train_one $entry $(((l + CPU0) % $(nproc))) || exit 1
         fi
         i=$((i + 1))
     done

@@ -22,47 +22,84 @@ use alloc::vec::Vec;
 
 use cedm_runtime::{Context, Slot};
 
-use crate::format::{LoadError, PolicyFile};
-use crate::kernels::{activate, add_assign, layer_norm, layer_norm_to, linear, linear_row};
-use crate::nn::{DepthwiseConv, LayerNorm, Linear, TokenEmbedding, Vb};
+use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile};
+use crate::kernels::{Ops, add_assign};
+use crate::nn::{ActionHead, DepthwiseConv, LayerNorm, Mlp, ROWS, RowBufs, TokenEmbedding, Vb};
 use crate::{Common, StepMode};
+
+/// The sizes of a DC/CEDC, made once from the policy config.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DcConfig {
+    pub state_dim: usize,
+    pub act_dim: usize,
+    /// 1 for return-to-go, `B` for a histogram row.
+    pub cond_dim: usize,
+    pub hidden: usize,
+    pub n_layer: usize,
+    /// The MLP width, `4C` in the references.
+    pub n_inner: usize,
+    /// The convolution window `W`.
+    pub window: usize,
+    pub context_len: usize,
+    pub max_ep_len: usize,
+}
+
+impl DcConfig {
+    pub fn new(c: &PolicyConfig) -> Result<DcConfig, LoadError> {
+        Ok(DcConfig {
+            state_dim: c.state_dim,
+            act_dim: c.act_dim,
+            cond_dim: crate::cond_dim(c),
+            hidden: c.hidden_size,
+            n_layer: c.n_layer,
+            n_inner: c.n_inner,
+            window: crate::required(c.conv_window, "conv_window")?,
+            context_len: c.context_len,
+            max_ep_len: c.max_ep_len,
+        })
+    }
+
+    /// Tokens in a window as the step computes it, `3K - 1` (the newest action is read by none).
+    pub fn tokens(&self) -> usize {
+        3 * self.context_len - 1
+    }
+}
 
 #[derive(Debug, Clone)]
 struct Block {
     ln_1: LayerNorm,
     conv: [DepthwiseConv; 3], // rtg, obs, act: (W, C) each
-    ln_2: LayerNorm,
-    fc1: Linear, // (C, 4C)
-    fc2: Linear, // (4C, C)
+    mlp: Mlp,                 // ln_2, (C, 4C), GELU, (4C, C)
 }
 
 /// An immutable DC/CEDC.
 #[derive(Debug)]
 pub struct Dc {
     common: Common,
-    hidden: usize,
-    window: usize,
-    context_len: usize,
+    cfg: DcConfig,
     embed: TokenEmbedding,
     blocks: Vec<Block>,
-    ln_f: LayerNorm,
-    predict_action: Linear,
+    head: ActionHead,
     /// Per layer, the LN_1 outputs of the last `W - 1` tokens after `K - 1` padding steps,
     /// oldest first: `(L, W - 1, C)`.
     pad_history: Vec<f32>,
 }
 
-/// Per-episode buffers of a [`Dc`].
+/// Per-episode buffers of a [`Dc`]: those of its step mode (the other mode's are empty).
 #[derive(Debug)]
 pub struct DcScratch {
     mode: StepMode,
-    // window mode, (T, C) and (T, 4C)
-    x: Vec<f32>,
-    u: Vec<f32>,
-    m: Vec<f32>,
-    o: Vec<f32>,
-    // stream mode
+    window: WindowBufs,
     stream: Stream,
+}
+
+#[derive(Debug, Clone)]
+struct WindowBufs {
+    x: Vec<f32>, // (T, C) residual stream
+    u: Vec<f32>, // (T, C) LN_1 outputs, which the convolutions read
+    a: Vec<f32>, // (ROWS, C)
+    o: Vec<f32>, // (ROWS, C)
+    m: Vec<f32>, // (ROWS, inner)
 }
 
 #[derive(Debug, Clone)]
@@ -73,15 +110,15 @@ struct Stream {
     tok: Vec<f32>, // (C)
     tu: Vec<f32>,  // (C)
     tc: Vec<f32>,  // (C)
-    tm: Vec<f32>,  // (4C)
+    tm: Vec<f32>,  // (inner)
 }
 
 impl DcScratch {
-    /// Bytes of the buffers on the heap (`Vec` capacities), window and stream parts.
+    /// Bytes of the buffers on the heap (`Vec` capacities).
     pub fn heap_bytes(&self) -> usize {
-        let s = &self.stream;
+        let (w, s) = (&self.window, &self.stream);
         [
-            &self.x, &self.u, &self.m, &self.o, &s.history, &s.tok, &s.tu, &s.tc, &s.tm,
+            &w.x, &w.u, &w.a, &w.o, &w.m, &s.history, &s.tok, &s.tu, &s.tc, &s.tm,
         ]
         .iter()
         .map(|v| v.capacity() * size_of::<f32>())
@@ -91,60 +128,57 @@ impl DcScratch {
 
 impl Dc {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dc, LoadError> {
-        let c = &common.config;
-        let (h, s, a) = (c.hidden_size, c.state_dim, c.act_dim);
-        let cond = if c.arch.is_histogram() {
-            c.n_bins.unwrap_or(1)
-        } else {
-            1
-        };
-        let window = c.conv_window.unwrap_or(6);
+        let cfg = DcConfig::new(&common.config)?;
+        let (c, w) = (cfg.hidden, cfg.window);
         let vb = Vb::root(file);
         let tf = vb.pp("transformer");
-        let tf = tf.vb();
-        let mut blocks = Vec::with_capacity(c.n_layer);
-        for i in 0..c.n_layer {
-            let scope = tf.pp(&alloc::format!("h.{i}"));
-            let b = scope.vb();
+        let mut blocks = Vec::with_capacity(cfg.n_layer);
+        for i in 0..cfg.n_layer {
+            let b = tf.pp(&alloc::format!("h.{i}"));
             let conv = b.pp("conv");
-            let cv = conv.vb();
             blocks.push(Block {
-                ln_1: b.layer_norm("ln_1", h)?,
+                ln_1: b.layer_norm("ln_1", c)?,
                 conv: [
-                    cv.depthwise_conv("rtg_conv1d", h, window)?,
-                    cv.depthwise_conv("obs_conv1d", h, window)?,
-                    cv.depthwise_conv("act_conv1d", h, window)?,
+                    conv.depthwise_conv("rtg_conv1d", c, w)?,
+                    conv.depthwise_conv("obs_conv1d", c, w)?,
+                    conv.depthwise_conv("act_conv1d", c, w)?,
                 ],
-                ln_2: b.layer_norm("ln_2", h)?,
-                fc1: b.linear("mlp.0", h, 4 * h)?,
-                fc2: b.linear("mlp.2", 4 * h, h)?,
+                mlp: Mlp {
+                    ln: b.layer_norm("ln_2", c)?,
+                    fc1: b.linear("mlp.0", c, cfg.n_inner)?,
+                    fc2: b.linear("mlp.2", cfg.n_inner, c)?,
+                    act: Activation::Gelu,
+                },
             });
         }
-        let pa = vb.pp("predict_action");
         let mut dc = Dc {
-            embed: TokenEmbedding::load(&vb, h, cond, s, a, c.max_ep_len)?,
-            ln_f: tf.layer_norm("ln_f", h)?,
-            predict_action: pa.vb().linear("0", h, a)?,
-            hidden: h,
-            window,
-            context_len: c.context_len,
-            pad_history: vec![0.0; c.n_layer * (window - 1) * h],
+            embed: TokenEmbedding::load(
+                &vb,
+                c,
+                cfg.cond_dim,
+                cfg.state_dim,
+                cfg.act_dim,
+                cfg.max_ep_len,
+            )?,
+            head: ActionHead::load(&vb, &tf, c, cfg.act_dim)?,
+            pad_history: vec![0.0; cfg.n_layer * (w - 1) * c],
             blocks,
             common,
+            cfg,
         };
         // the stream state after K - 1 padding steps, from the window's zero rows
         let mut st = dc.new_stream();
-        for _ in 0..dc.context_len - 1 {
+        for _ in 0..cfg.context_len - 1 {
             for kind in 0..3 {
                 dc.stream_token(&mut st, &Slot::ZERO, kind);
             }
         }
-        let (w1, l) = (window - 1, dc.blocks.len());
-        for layer in 0..l {
+        let w1 = w - 1;
+        for layer in 0..cfg.n_layer {
             for j in 0..w1 {
-                let from = (layer * w1 + (st.head + j) % w1) * h;
-                let to = (layer * w1 + j) * h;
-                dc.pad_history[to..to + h].copy_from_slice(&st.history[from..from + h]);
+                let from = (layer * w1 + (st.head + j) % w1) * c;
+                let to = (layer * w1 + j) * c;
+                dc.pad_history[to..to + c].copy_from_slice(&st.history[from..from + c]);
             }
         }
         Ok(dc)
@@ -154,114 +188,145 @@ impl Dc {
         &self.common
     }
 
+    pub fn config(&self) -> &DcConfig {
+        &self.cfg
+    }
+
     fn new_stream(&self) -> Stream {
-        let h = self.hidden;
+        let c = self.cfg.hidden;
         Stream {
-            history: vec![0.0; self.blocks.len() * (self.window - 1) * h],
+            history: vec![0.0; self.cfg.n_layer * (self.cfg.window - 1) * c],
             head: 0,
             last_t: None,
-            tok: vec![0.0; h],
-            tu: vec![0.0; h],
-            tc: vec![0.0; h],
-            tm: vec![0.0; 4 * h],
+            tok: vec![0.0; c],
+            tu: vec![0.0; c],
+            tc: vec![0.0; c],
+            tm: vec![0.0; self.cfg.n_inner],
+        }
+    }
+
+    fn window_bufs(&self, rows_t: usize) -> WindowBufs {
+        let c = self.cfg.hidden;
+        WindowBufs {
+            x: vec![0.0; rows_t * c],
+            u: vec![0.0; rows_t * c],
+            a: vec![0.0; ROWS * c],
+            o: vec![0.0; ROWS * c],
+            m: vec![0.0; ROWS * self.cfg.n_inner],
         }
     }
 
     pub fn scratch(&self, mode: StepMode) -> DcScratch {
-        let t = 3 * self.context_len;
-        let h = self.hidden;
-        DcScratch {
-            mode,
-            x: vec![0.0; t * h],
-            u: vec![0.0; t * h],
-            m: vec![0.0; t * 4 * h],
-            o: vec![0.0; t * h],
-            stream: self.new_stream(),
+        let empty = WindowBufs {
+            x: Vec::new(),
+            u: Vec::new(),
+            a: Vec::new(),
+            o: Vec::new(),
+            m: Vec::new(),
+        };
+        match mode {
+            StepMode::Window => DcScratch {
+                mode,
+                window: self.window_bufs(self.cfg.tokens()),
+                stream: Stream {
+                    history: Vec::new(),
+                    head: 0,
+                    last_t: None,
+                    tok: Vec::new(),
+                    tu: Vec::new(),
+                    tc: Vec::new(),
+                    tm: Vec::new(),
+                },
+            },
+            StepMode::Stream => DcScratch {
+                mode,
+                window: empty,
+                stream: self.new_stream(),
+            },
         }
     }
 
     pub fn forward(&self, ctx: &Context, s: &mut DcScratch, action: &mut [f32]) {
         match s.mode {
-            StepMode::Window => self.forward_window(ctx, s, action),
+            StepMode::Window => self.forward_window(Ops::Fast, ctx, &mut s.window, action),
             StepMode::Stream => self.forward_stream(ctx, &mut s.stream, action),
         }
     }
 
-    fn head(&self, row: &mut [f32], action: &mut [f32]) {
-        layer_norm(row, 1, &self.ln_f);
-        linear_row(row, &self.predict_action, action); // (A)
-        action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
+    /// The window form with the plain reference kernels: the oracle. Allocates.
+    pub fn forward_reference(&self, ctx: &Context, action: &mut [f32]) {
+        let mut w = self.window_bufs(self.cfg.tokens());
+        self.forward_window(Ops::Reference, ctx, &mut w, action)
     }
 
     /// The reference's form: the window left-padded to `K` steps, every token through every
     /// block (the last block only on the newest state token, which is all the head reads).
+    /// The convolutions read the LN_1 outputs of all rows, computed first; the rest runs
+    /// [`ROWS`] rows at a time.
     ///
     /// # Shapes
     /// `T = 3K - 1` tokens (the newest action placeholder is read by nothing) of `C` channels.
-    pub fn forward_window(&self, ctx: &Context, s: &mut DcScratch, action: &mut [f32]) {
-        let (h, k) = (self.hidden, self.context_len);
-        let t = 3 * k - 1;
-        self.embed.embed_padded(ctx, k, t, &mut s.x); // (T, C)
+    fn forward_window(&self, ops: Ops, ctx: &Context, s: &mut WindowBufs, action: &mut [f32]) {
+        let (c, k, w) = (self.cfg.hidden, self.cfg.context_len, self.cfg.window);
+        let t = self.cfg.tokens();
+        let WindowBufs { x, u, a, o, m } = s;
+        self.embed.embed_padded(ops, ctx, k, t, x); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
-            let q0 = if li == last { t - 1 } else { 0 };
-            let rows = t - q0;
-            layer_norm_to(&s.x, t, &blk.ln_1, &mut s.u); // (T, C)
-            for p in q0..t {
-                let conv = &blk.conv[p % 3];
-                let out = &mut s.o[(p - q0) * h..(p - q0 + 1) * h];
-                out.copy_from_slice(&conv.b);
-                for kk in 0..self.window {
-                    let Some(src) = (p + kk + 1).checked_sub(self.window) else {
-                        continue;
-                    };
-                    let (w, u) = (&conv.w[kk * h..(kk + 1) * h], &s.u[src * h..(src + 1) * h]);
-                    for ((o, &wv), &uv) in out.iter_mut().zip(w).zip(u) {
-                        *o += wv * uv;
-                    }
+            let q_from = if li == last { t - 1 } else { 0 };
+            ops.layer_norm_to(x, t, &blk.ln_1, u); // (T, C)
+            for r0 in (q_from..t).step_by(ROWS) {
+                let r1 = (r0 + ROWS).min(t);
+                for p in r0..r1 {
+                    let out = &mut o[(p - r0) * c..(p - r0 + 1) * c];
+                    let u = &*u;
+                    blk.conv[p % 3].apply(ops, out, |kk| {
+                        let src = (p + kk + 1).checked_sub(w)?;
+                        Some(&u[src * c..(src + 1) * c])
+                    });
                 }
+                let xr = &mut x[r0 * c..r1 * c];
+                add_assign(xr, &o[..(r1 - r0) * c]);
+                let bufs = RowBufs {
+                    u: &mut *a,
+                    m: &mut *m,
+                    o: &mut *o,
+                };
+                blk.mlp.add_to(ops, xr, r1 - r0, bufs);
             }
-            add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
-            layer_norm_to(&s.x[q0 * h..], rows, &blk.ln_2, &mut s.u);
-            linear(&s.u, rows, &blk.fc1, &mut s.m); // (rows, 4C)
-            activate(&mut s.m[..rows * 4 * h], crate::format::Activation::Gelu);
-            linear(&s.m, rows, &blk.fc2, &mut s.o); // (rows, C)
-            add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
         }
-        let (x, _) = s.x.split_at_mut(t * h);
-        self.head(&mut x[(t - 1) * h..], action);
+        self.head.act(ops, &mut x[(t - 1) * c..t * c], action);
     }
 
     /// One new token through every block, each layer's convolution reading its last `W - 1`
     /// LN_1 outputs; the token's final hidden state is left in `st.tok`.
     fn stream_token(&self, st: &mut Stream, slot: &Slot, kind: usize) {
-        let h = self.hidden;
-        let w1 = self.window - 1;
-        self.embed.embed(slot, kind, &mut st.tok);
-        layer_norm(&mut st.tok, 1, &self.embed.ln);
+        let (c, w1) = (self.cfg.hidden, self.cfg.window - 1);
+        let ops = Ops::Fast;
+        self.embed.embed(ops, slot, kind, &mut st.tok);
+        ops.layer_norm(&mut st.tok, 1, &self.embed.ln);
         for (l, blk) in self.blocks.iter().enumerate() {
-            layer_norm_to(&st.tok, 1, &blk.ln_1, &mut st.tu);
-            let conv = &blk.conv[kind];
-            st.tc.copy_from_slice(&conv.b);
-            let hist = &mut st.history[l * w1 * h..(l + 1) * w1 * h];
-            for kk in 0..self.window {
-                let u = if kk < w1 {
-                    let r = (st.head + kk) % w1;
-                    &hist[r * h..(r + 1) * h]
-                } else {
-                    &st.tu[..]
-                };
-                for ((o, &wv), &uv) in st.tc.iter_mut().zip(&conv.w[kk * h..(kk + 1) * h]).zip(u) {
-                    *o += wv * uv;
-                }
+            ops.layer_norm_to(&st.tok, 1, &blk.ln_1, &mut st.tu);
+            let hist = &mut st.history[l * w1 * c..(l + 1) * w1 * c];
+            {
+                let (hist, tu, head) = (&*hist, &st.tu, st.head);
+                blk.conv[kind].apply(ops, &mut st.tc, |kk| {
+                    Some(if kk < w1 {
+                        let r = (head + kk) % w1;
+                        &hist[r * c..(r + 1) * c]
+                    } else {
+                        &tu[..]
+                    })
+                });
             }
-            hist[st.head * h..(st.head + 1) * h].copy_from_slice(&st.tu); // replaces the oldest
+            hist[st.head * c..(st.head + 1) * c].copy_from_slice(&st.tu); // replaces the oldest
             add_assign(&mut st.tok, &st.tc);
-            layer_norm_to(&st.tok, 1, &blk.ln_2, &mut st.tu);
-            linear_row(&st.tu, &blk.fc1, &mut st.tm);
-            activate(&mut st.tm, crate::format::Activation::Gelu);
-            linear_row(&st.tm, &blk.fc2, &mut st.tc);
-            add_assign(&mut st.tok, &st.tc);
+            let bufs = RowBufs {
+                u: &mut st.tu,
+                m: &mut st.tm,
+                o: &mut st.tc,
+            };
+            blk.mlp.add_to(ops, &mut st.tok, 1, bufs);
         }
         st.head = (st.head + 1) % w1;
     }
@@ -289,6 +354,6 @@ impl Dc {
         self.stream_token(st, cur, 0);
         self.stream_token(st, cur, 1);
         st.last_t = Some(t);
-        self.head(&mut st.tok, action);
+        self.head.act(Ops::Fast, &mut st.tok, action);
     }
 }

@@ -23,57 +23,104 @@ use alloc::vec::Vec;
 use cedm_runtime::Context;
 
 use crate::Common;
-use crate::format::{Activation, LoadError, PolicyFile};
-use crate::kernels::{
-    Scan, activate, add_assign, layer_norm, layer_norm_to, linear, linear_row, mul_silu, scan,
-    silu_inplace, softplus_inplace,
+use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile};
+use crate::kernels::{Ops, Scan, add_assign};
+use crate::nn::{
+    ActionHead, DepthwiseConv, LayerNorm, Linear, Mlp, ROWS, RowBufs, TokenEmbedding, Vb,
 };
-use crate::nn::{DepthwiseConv, LayerNorm, Linear, TokenEmbedding, Vb};
+
+/// The sizes of a DMamba/CEDMamba, made once from the policy config (mamba-ssm's names in
+/// brackets).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct DmambaConfig {
+    pub state_dim: usize,
+    pub act_dim: usize,
+    /// 1 for return-to-go, `B` for a histogram row.
+    pub cond_dim: usize,
+    pub hidden: usize,
+    pub n_layer: usize,
+    /// The channel MLP's width.
+    pub n_inner: usize,
+    /// `E` inner channels (`d_inner = expand * C`).
+    pub e: usize,
+    /// `N` SSM state size (`d_state`).
+    pub n: usize,
+    /// `R` rank of the step projection (`dt_rank`).
+    pub r: usize,
+    /// The causal convolution's width (`d_conv`).
+    pub d_conv: usize,
+    pub context_len: usize,
+    pub max_ep_len: usize,
+}
+
+impl DmambaConfig {
+    pub fn new(c: &PolicyConfig) -> Result<DmambaConfig, LoadError> {
+        Ok(DmambaConfig {
+            state_dim: c.state_dim,
+            act_dim: c.act_dim,
+            cond_dim: crate::cond_dim(c),
+            hidden: c.hidden_size,
+            n_layer: c.n_layer,
+            n_inner: c.n_inner,
+            e: crate::required(c.d_inner, "d_inner")?,
+            n: crate::required(c.d_state, "d_state")?,
+            r: crate::required(c.dt_rank, "dt_rank")?,
+            d_conv: crate::required(c.d_conv, "d_conv")?,
+            context_len: c.context_len,
+            max_ep_len: c.max_ep_len,
+        })
+    }
+
+    /// Tokens in a window as the step computes it, `3K - 1` (the newest action is read by none).
+    pub fn tokens(&self) -> usize {
+        3 * self.context_len - 1
+    }
+
+    /// The width of `x_proj`'s output per token: `dt (R)`, `B (N)`, `C (N)`.
+    pub fn x_proj_width(&self) -> usize {
+        self.r + 2 * self.n
+    }
+}
 
 #[derive(Debug, Clone)]
 struct Block {
     norm_mamba: LayerNorm,
-    in_proj: Linear,     // (C, 2E), no bias
-    conv: DepthwiseConv, // (4, E)
+    x_in: Linear,        // (C, E): the x half of in_proj, no bias
+    z_in: Linear,        // (C, E): its gate half
+    conv: DepthwiseConv, // (d_conv, E)
     x_proj: Linear,      // (E, R + 2N), no bias
     dt_proj: Linear,     // (R, E)
     a_t: Vec<f32>,       // (N, E) = -exp(A_log), transposed so the scan runs over channels
     d: Vec<f32>,         // (E)
     out_proj: Linear,    // (E, C), no bias
-    ln_2: LayerNorm,
-    fc1: Linear, // (C, inner)
-    fc2: Linear, // (inner, C)
+    mlp: Mlp,            // ln_2, (C, inner), GELU, (inner, C)
 }
 
 /// An immutable DMamba/CEDMamba.
 #[derive(Debug)]
 pub struct Dmamba {
     common: Common,
-    hidden: usize,
-    inner: usize,
-    e: usize,
-    n: usize,
-    r: usize,
-    context_len: usize,
+    cfg: DmambaConfig,
     embed: TokenEmbedding,
     blocks: Vec<Block>,
-    ln_f: LayerNorm,
-    predict_action: Linear,
+    head: ActionHead,
 }
 
-/// Per-episode buffers of a [`Dmamba`], sized for `3K` tokens.
+/// Per-episode buffers of a [`Dmamba`]: the residual stream of the window and [`ROWS`] rows of
+/// every intermediate, the scan's state carried from one row chunk to the next.
 #[derive(Debug)]
 pub struct DmambaScratch {
-    x: Vec<f32>,     // (T, C)
-    u: Vec<f32>,     // (T, C)
-    xz: Vec<f32>,    // (T, 2E)
-    xc: Vec<f32>,    // (T, E)
-    xdbl: Vec<f32>,  // (T, R + 2N)
-    delta: Vec<f32>, // (T, E)
-    y: Vec<f32>,     // (T, E)
-    h: Vec<f32>,     // (N, E)
-    m: Vec<f32>,     // (T, inner)
-    o: Vec<f32>,     // (T, C)
+    x: Vec<f32>,     // (T, C) residual stream
+    u: Vec<f32>,     // (ROWS, C)
+    xh: Vec<f32>,    // (d_conv - 1 + ROWS, E): the conv's past rows, then the chunk's x half
+    z: Vec<f32>,     // (ROWS, E)
+    xc: Vec<f32>,    // (ROWS, E)
+    xdbl: Vec<f32>,  // (ROWS, R + 2N)
+    delta: Vec<f32>, // (ROWS, E)
+    y: Vec<f32>,     // (ROWS, E)
+    state: Vec<f32>, // (N, E)
+    m: Vec<f32>,     // (ROWS, inner)
+    o: Vec<f32>,     // (ROWS, C)
 }
 
 impl DmambaScratch {
@@ -82,12 +129,13 @@ impl DmambaScratch {
         [
             &self.x,
             &self.u,
-            &self.xz,
+            &self.xh,
+            &self.z,
             &self.xc,
             &self.xdbl,
             &self.delta,
             &self.y,
-            &self.h,
+            &self.state,
             &self.m,
             &self.o,
         ]
@@ -99,58 +147,49 @@ impl DmambaScratch {
 
 impl Dmamba {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dmamba, LoadError> {
-        let c = &common.config;
-        let (h, s, a) = (c.hidden_size, c.state_dim, c.act_dim);
-        let cond = if c.arch.is_histogram() {
-            c.n_bins.unwrap_or(1)
-        } else {
-            1
-        };
-        let (e, n, r, dconv) = (
-            c.d_inner.unwrap_or(2 * h),
-            c.d_state.unwrap_or(16),
-            c.dt_rank.unwrap_or(h.div_ceil(16)),
-            c.d_conv.unwrap_or(4),
-        );
+        let cfg = DmambaConfig::new(&common.config)?;
+        let (c, e, n, r) = (cfg.hidden, cfg.e, cfg.n, cfg.r);
         let vb = Vb::root(file);
         let tf = vb.pp("transformer");
-        let tf = tf.vb();
-        let mut blocks = Vec::with_capacity(c.n_layer);
-        for i in 0..c.n_layer {
-            let scope = tf.pp(&alloc::format!("h.{i}"));
-            let b = scope.vb();
-            let mm = b.pp("mamba");
-            let m = mm.vb();
+        let mut blocks = Vec::with_capacity(cfg.n_layer);
+        for i in 0..cfg.n_layer {
+            let b = tf.pp(&alloc::format!("h.{i}"));
+            let m = b.pp("mamba");
             let a_log = m.get("A_log", &[e, n])?;
+            let in_proj = m.linear_no_bias("in_proj", c, 2 * e)?;
             blocks.push(Block {
-                norm_mamba: b.layer_norm("norm_mamba", h)?,
-                in_proj: m.linear_no_bias("in_proj", h, 2 * e)?,
-                conv: m.depthwise_conv("conv1d", e, dconv)?,
-                x_proj: m.linear_no_bias("x_proj", e, r + 2 * n)?,
+                norm_mamba: b.layer_norm("norm_mamba", c)?,
+                x_in: in_proj.columns(0, e),
+                z_in: in_proj.columns(e, 2 * e),
+                conv: m.depthwise_conv("conv1d", e, cfg.d_conv)?,
+                x_proj: m.linear_no_bias("x_proj", e, cfg.x_proj_width())?,
                 dt_proj: m.linear("dt_proj", r, e)?,
                 a_t: (0..n * e)
                     .map(|i| -libm::expf(a_log[(i % e) * n + i / e]))
                     .collect(),
                 d: m.get("D", &[e])?,
-                out_proj: m.linear_no_bias("out_proj", e, h)?,
-                ln_2: b.layer_norm("ln_2", h)?,
-                fc1: b.linear("mlp_channels.0", h, c.n_inner)?,
-                fc2: b.linear("mlp_channels.2", c.n_inner, h)?,
+                out_proj: m.linear_no_bias("out_proj", e, c)?,
+                mlp: Mlp {
+                    ln: b.layer_norm("ln_2", c)?,
+                    fc1: b.linear("mlp_channels.0", c, cfg.n_inner)?,
+                    fc2: b.linear("mlp_channels.2", cfg.n_inner, c)?,
+                    act: Activation::Gelu,
+                },
             });
         }
-        let pa = vb.pp("predict_action");
         Ok(Dmamba {
-            embed: TokenEmbedding::load(&vb, h, cond, s, a, c.max_ep_len)?,
-            ln_f: tf.layer_norm("ln_f", h)?,
-            predict_action: pa.vb().linear("0", h, a)?,
-            hidden: h,
-            inner: c.n_inner,
-            e,
-            n,
-            r,
-            context_len: c.context_len,
+            embed: TokenEmbedding::load(
+                &vb,
+                c,
+                cfg.cond_dim,
+                cfg.state_dim,
+                cfg.act_dim,
+                cfg.max_ep_len,
+            )?,
+            head: ActionHead::load(&vb, &tf, c, cfg.act_dim)?,
             blocks,
             common,
+            cfg,
         })
     }
 
@@ -158,96 +197,125 @@ impl Dmamba {
         &self.common
     }
 
+    pub fn config(&self) -> &DmambaConfig {
+        &self.cfg
+    }
+
     pub fn scratch(&self) -> DmambaScratch {
-        let t = 3 * self.context_len;
-        let (h, e) = (self.hidden, self.e);
+        let cfg = &self.cfg;
+        let (c, e) = (cfg.hidden, cfg.e);
         DmambaScratch {
-            x: vec![0.0; t * h],
-            u: vec![0.0; t * h],
-            xz: vec![0.0; t * 2 * e],
-            xc: vec![0.0; t * e],
-            xdbl: vec![0.0; t * (self.r + 2 * self.n)],
-            delta: vec![0.0; t * e],
-            y: vec![0.0; t * e],
-            h: vec![0.0; e * self.n],
-            m: vec![0.0; t * self.inner],
-            o: vec![0.0; t * h],
+            x: vec![0.0; cfg.tokens() * c],
+            u: vec![0.0; ROWS * c],
+            xh: vec![0.0; (cfg.d_conv - 1 + ROWS) * e],
+            z: vec![0.0; ROWS * e],
+            xc: vec![0.0; ROWS * e],
+            xdbl: vec![0.0; ROWS * cfg.x_proj_width()],
+            delta: vec![0.0; ROWS * e],
+            y: vec![0.0; ROWS * e],
+            state: vec![0.0; cfg.n * e],
+            m: vec![0.0; ROWS * cfg.n_inner],
+            o: vec![0.0; ROWS * c],
         }
     }
 
     /// The action for the newest step: the padded window from a zero state, as the reference.
+    pub fn forward(&self, ctx: &Context, s: &mut DmambaScratch, action: &mut [f32]) {
+        self.forward_with(Ops::Fast, ctx, s, action)
+    }
+
+    /// [`Dmamba::forward`] with the plain reference kernels: the oracle. Allocates.
+    pub fn forward_reference(&self, ctx: &Context, action: &mut [f32]) {
+        let mut s = self.scratch();
+        self.forward_with(Ops::Reference, ctx, &mut s, action)
+    }
+
+    /// Every block runs the window's rows in order, [`ROWS`] at a time: the convolution is
+    /// causal (the chunk's x half follows the last `d_conv - 1` rows of the one before) and the
+    /// scan carries its state from chunk to chunk, so each row sees exactly what the
+    /// whole-window form gives it.
     ///
     /// # Shapes
     /// `T = 3K - 1` tokens of `C` channels; `E` inner channels, `N` state size.
-    pub fn forward(&self, ctx: &Context, s: &mut DmambaScratch, action: &mut [f32]) {
-        let (h, k, e, n) = (self.hidden, self.context_len, self.e, self.n);
-        let t = 3 * k - 1;
-        self.embed.embed_padded(ctx, k, t, &mut s.x); // (T, C)
+    fn forward_with(&self, ops: Ops, ctx: &Context, s: &mut DmambaScratch, action: &mut [f32]) {
+        let cfg = &self.cfg;
+        let (c, e, n, r) = (cfg.hidden, cfg.e, cfg.n, cfg.r);
+        let (t, rn, w1) = (cfg.tokens(), cfg.x_proj_width(), cfg.d_conv - 1);
+        let DmambaScratch {
+            x,
+            u,
+            xh,
+            z,
+            xc,
+            xdbl,
+            delta,
+            y,
+            state,
+            m,
+            o,
+        } = s;
+        self.embed.embed_padded(ops, ctx, cfg.context_len, t, x); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
-            let q0 = if li == last { t - 1 } else { 0 };
-            let rows = t - q0;
-            layer_norm_to(&s.x, t, &blk.norm_mamba, &mut s.u);
-            linear(&s.u, t, &blk.in_proj, &mut s.xz); // (T, 2E)
-            // causal depthwise conv over tokens on the x half, then SiLU
-            let width = blk.conv.width;
-            for p in 0..t {
-                let out = &mut s.xc[p * e..(p + 1) * e];
-                out.copy_from_slice(&blk.conv.b);
-                for kk in 0..width {
-                    let Some(src) = (p + kk + 1).checked_sub(width) else {
-                        continue;
-                    };
-                    let (w, x) = (
-                        &blk.conv.w[kk * e..(kk + 1) * e],
-                        &s.xz[src * 2 * e..src * 2 * e + e],
-                    );
-                    for ((o, &wv), &xv) in out.iter_mut().zip(w).zip(x) {
-                        *o += wv * xv;
-                    }
+            // the last block only needs the newest state token's row past its scan
+            let q_from = if li == last { t - 1 } else { 0 };
+            state.fill(0.0); // the reference's zero SSM state
+            xh[..w1 * e].fill(0.0); // and the conv's zero rows before the first token
+            for r0 in (0..t).step_by(ROWS) {
+                let r1 = (r0 + ROWS).min(t);
+                let rows = r1 - r0;
+                ops.layer_norm_to(&x[r0 * c..], rows, &blk.norm_mamba, u); // (rows, C)
+                ops.linear(u, rows, &blk.x_in, &mut xh[w1 * e..]); // (rows, E)
+                // causal depthwise conv over tokens on the x half, then SiLU
+                for i in 0..rows {
+                    let out = &mut xc[i * e..(i + 1) * e];
+                    let xh = &*xh;
+                    blk.conv
+                        .apply(ops, out, |kk| Some(&xh[(i + kk) * e..(i + kk + 1) * e]));
+                    ops.silu(out);
                 }
-                silu_inplace(out);
+                ops.linear(xc, rows, &blk.x_proj, xdbl); // (rows, R + 2N)
+                for i in 0..rows {
+                    let dt = &xdbl[i * rn..i * rn + r];
+                    ops.linear(dt, 1, &blk.dt_proj, &mut delta[i * e..(i + 1) * e]);
+                }
+                ops.softplus(&mut delta[..rows * e]);
+                ops.scan(Scan {
+                    t: rows,
+                    e,
+                    n,
+                    delta,
+                    x: xc,
+                    bc: &xdbl[r..],
+                    stride: rn,
+                    a_t: &blk.a_t,
+                    d: &blk.d,
+                    h: state,
+                    y,
+                });
+                xh.copy_within(rows * e..(rows + w1) * e, 0); // the next chunk's past rows
+                if r1 <= q_from {
+                    continue;
+                }
+                // gate and project only the rows the next stage needs
+                let q0 = r0.max(q_from);
+                let qr = r1 - q0;
+                ops.linear(&u[(q0 - r0) * c..], qr, &blk.z_in, z); // (qr, E)
+                let yq = &mut y[(q0 - r0) * e..rows * e];
+                for (yp, zp) in yq.chunks_exact_mut(e).zip(z.chunks_exact(e)) {
+                    ops.mul_silu(yp, zp);
+                }
+                ops.linear(yq, qr, &blk.out_proj, o); // (qr, C)
+                let xr = &mut x[q0 * c..r1 * c];
+                add_assign(xr, &o[..qr * c]);
+                let bufs = RowBufs {
+                    u: &mut *u,
+                    m: &mut *m,
+                    o: &mut *o,
+                };
+                blk.mlp.add_to(ops, xr, qr, bufs);
             }
-            linear(&s.xc, t, &blk.x_proj, &mut s.xdbl); // (T, R + 2N)
-            let rn = self.r + 2 * n;
-            for p in 0..t {
-                linear_row(
-                    &s.xdbl[p * rn..p * rn + self.r],
-                    &blk.dt_proj,
-                    &mut s.delta[p * e..(p + 1) * e],
-                );
-            }
-            softplus_inplace(&mut s.delta[..t * e]);
-            // the selective scan from a zero state
-            scan(Scan {
-                t,
-                e,
-                n,
-                delta: &s.delta,
-                x: &s.xc,
-                bc: &s.xdbl[self.r..],
-                stride: rn,
-                a_t: &blk.a_t,
-                d: &blk.d,
-                h: &mut s.h,
-                y: &mut s.y,
-            });
-            // gate and project only the rows the next stage needs
-            for p in q0..t {
-                let z = &s.xz[p * 2 * e + e..(p + 1) * 2 * e];
-                mul_silu(&mut s.y[p * e..(p + 1) * e], z);
-            }
-            linear(&s.y[q0 * e..], rows, &blk.out_proj, &mut s.o); // (rows, C)
-            add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
-            layer_norm_to(&s.x[q0 * h..], rows, &blk.ln_2, &mut s.u);
-            linear(&s.u, rows, &blk.fc1, &mut s.m); // (rows, inner)
-            activate(&mut s.m[..rows * self.inner], Activation::Gelu);
-            linear(&s.m, rows, &blk.fc2, &mut s.o); // (rows, C)
-            add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
         }
-        let row = &mut s.x[(t - 1) * h..t * h];
-        layer_norm(row, 1, &self.ln_f);
-        linear_row(row, &self.predict_action, action); // (A)
-        action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
+        self.head.act(ops, &mut x[(t - 1) * c..t * c], action);
     }
 }

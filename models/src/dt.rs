@@ -11,6 +11,12 @@
 //! padding or future tokens: the fast path runs the `3n - 1` real tokens up to the newest state
 //! token and nothing else (the newest action token is a placeholder nothing reads), and in the
 //! last block only the newest state token's row is computed past the key/value projection.
+//!
+//! Attention is causal, so a block can run its rows in order, [`ROWS`] at a time: a row's
+//! output needs only the keys and values of the rows up to it, which are computed first. The
+//! per-episode scratch is then the residual stream and the keys and values, `(T, C)` and
+//! `(T, 2C)`, plus a few rows of everything else.
+//!
 //! [`Dt::forward_reference`] keeps the literal padded, masked form as the oracle.
 
 use alloc::vec;
@@ -18,15 +24,12 @@ use alloc::vec::Vec;
 
 use cedm_runtime::{Context, Slot};
 
-use crate::format::{Activation, LoadError, PolicyFile};
-use crate::kernels::{
-    activate, add_assign, axpy, dot, layer_norm, layer_norm_to, linear, linear_ref, linear_row,
-    softmax,
-};
-use crate::nn::{LayerNorm, Linear, TokenEmbedding, Vb};
+use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile};
+use crate::kernels::{Ops, add_assign};
+use crate::nn::{ActionHead, LayerNorm, Linear, Mlp, ROWS, RowBufs, TokenEmbedding, Vb};
 use crate::{Common, StepMode};
 
-/// Dimensions of a DT/CEDT.
+/// The sizes of a DT/CEDT, made once from the policy config.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DtConfig {
     pub state_dim: usize,
@@ -36,20 +39,44 @@ pub struct DtConfig {
     pub hidden: usize,
     pub n_layer: usize,
     pub n_head: usize,
+    /// The width of one head, `C / heads`.
+    pub head_dim: usize,
     pub n_inner: usize,
     pub context_len: usize,
     pub max_ep_len: usize,
     pub activation: Activation,
 }
 
+impl DtConfig {
+    pub fn new(c: &PolicyConfig) -> DtConfig {
+        DtConfig {
+            state_dim: c.state_dim,
+            act_dim: c.act_dim,
+            cond_dim: crate::cond_dim(c),
+            hidden: c.hidden_size,
+            n_layer: c.n_layer,
+            n_head: c.n_head,
+            head_dim: c.hidden_size / c.n_head,
+            n_inner: c.n_inner,
+            context_len: c.context_len,
+            max_ep_len: c.max_ep_len,
+            activation: c.activation,
+        }
+    }
+
+    /// Tokens in a full window, `3K`.
+    pub fn tokens(&self) -> usize {
+        3 * self.context_len
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Block {
     ln_1: LayerNorm,
-    c_attn: Linear, // (C, 3C)
+    q: Linear,      // (C, C): the query columns of `c_attn`
+    kv: Linear,     // (C, 2C): its key and value columns
     c_proj: Linear, // (C, C)
-    ln_2: LayerNorm,
-    c_fc: Linear,    // (C, inner)
-    c_proj2: Linear, // (inner, C)
+    mlp: Mlp,       // ln_2, c_fc (C, inner), c_proj (inner, C)
 }
 
 /// An immutable DT/CEDT.
@@ -59,41 +86,23 @@ pub struct Dt {
     cfg: DtConfig,
     embed: TokenEmbedding,
     blocks: Vec<Block>,
-    ln_f: LayerNorm,
-    predict_action: Linear, // (C, A)
+    head: ActionHead,
 }
 
-/// The scratch buffers a block works in, borrowed apart from the per-block caches.
-struct Parts<'s> {
-    x: &'s mut [f32],
-    a: &'s mut [f32],
-    scores: &'s mut [f32],
-    o: &'s mut [f32],
-    m: &'s mut [f32],
-}
-
-fn s_parts<'s>(
-    x: &'s mut [f32],
-    a: &'s mut [f32],
-    scores: &'s mut [f32],
-    o: &'s mut [f32],
-    m: &'s mut [f32],
-) -> Parts<'s> {
-    Parts { x, a, scores, o, m }
-}
-
-/// Per-episode buffers of a [`Dt`], sized for `3K` tokens.
+/// Per-episode buffers of a [`Dt`].
 #[derive(Debug)]
 pub struct DtScratch {
     mode: StepMode,
     x: Vec<f32>,      // (T, C) residual stream
-    a: Vec<f32>,      // (T, C) normed input / attention output
-    qkv: Vec<f32>,    // (L, T, 3C): per block, the query/key/value rows of the window's tokens
-    emb: Vec<f32>,    // (T, C): the embedded (post embed_ln) tokens of the window
+    kv0: Vec<f32>,    // (T, 2C) the first block's keys | values; kept across steps in Stream
+    kv: Vec<f32>,     // (T, 2C) the other blocks' (all blocks' in Window)
+    a: Vec<f32>,      // (ROWS, C) normed rows
+    q: Vec<f32>,      // (ROWS, C)
+    att: Vec<f32>,    // (ROWS, C) attention output
+    o: Vec<f32>,      // (ROWS, C) projections
+    m: Vec<f32>,      // (ROWS, inner)
     scores: Vec<f32>, // (T)
-    o: Vec<f32>,      // (T, C)
-    m: Vec<f32>,      // (T, inner)
-    /// The step and window length the caches were last computed for.
+    /// The step and window length `kv0` was last computed for.
     valid: Option<(u32, usize)>,
 }
 
@@ -102,12 +111,14 @@ impl DtScratch {
     pub fn heap_bytes(&self) -> usize {
         [
             &self.x,
+            &self.kv0,
+            &self.kv,
             &self.a,
-            &self.qkv,
-            &self.emb,
-            &self.scores,
+            &self.q,
+            &self.att,
             &self.o,
             &self.m,
+            &self.scores,
         ]
         .iter()
         .map(|v| v.capacity() * size_of::<f32>())
@@ -115,53 +126,47 @@ impl DtScratch {
     }
 }
 
+/// The row buffers a block borrows from the scratch.
+struct Rows<'s> {
+    a: &'s mut [f32],
+    q: &'s mut [f32],
+    att: &'s mut [f32],
+    o: &'s mut [f32],
+    m: &'s mut [f32],
+    scores: &'s mut [f32],
+}
+
 impl Dt {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dt, LoadError> {
-        let c = &common.config;
-        let cfg = DtConfig {
-            state_dim: c.state_dim,
-            act_dim: c.act_dim,
-            cond_dim: if c.arch.is_histogram() {
-                c.n_bins.unwrap_or(1)
-            } else {
-                1
-            },
-            hidden: c.hidden_size,
-            n_layer: c.n_layer,
-            n_head: c.n_head,
-            n_inner: c.n_inner,
-            context_len: c.context_len,
-            max_ep_len: c.max_ep_len,
-            activation: c.activation,
-        };
-        let (h, s, a) = (cfg.hidden, cfg.state_dim, cfg.act_dim);
+        let cfg = DtConfig::new(&common.config);
+        let (c, s, a) = (cfg.hidden, cfg.state_dim, cfg.act_dim);
         let vb = Vb::root(file);
         let tf = vb.pp("transformer");
-        let tf = tf.vb();
         // present in every reference checkpoint though inference never reads them
-        tf.get("wte.weight", &[1, h])?;
-        vb.linear("predict_state", h, s)?;
-        vb.linear("predict_return", h, 1)?;
+        tf.get("wte.weight", &[1, c])?;
+        vb.linear("predict_state", c, s)?;
+        vb.linear("predict_return", c, 1)?;
         let mut blocks = Vec::with_capacity(cfg.n_layer);
         for i in 0..cfg.n_layer {
-            let scope = tf.pp(&alloc::format!("h.{i}"));
-            let b = scope.vb();
-            let attn = b.pp("attn");
-            let mlp = b.pp("mlp");
+            let b = tf.pp(&alloc::format!("h.{i}"));
+            let (attn, mlp) = (b.pp("attn"), b.pp("mlp"));
+            let c_attn = attn.conv1d_hf("c_attn", c, 3 * c)?;
             blocks.push(Block {
-                ln_1: b.layer_norm("ln_1", h)?,
-                c_attn: attn.vb().conv1d_hf("c_attn", h, 3 * h)?,
-                c_proj: attn.vb().conv1d_hf("c_proj", h, h)?,
-                ln_2: b.layer_norm("ln_2", h)?,
-                c_fc: mlp.vb().conv1d_hf("c_fc", h, cfg.n_inner)?,
-                c_proj2: mlp.vb().conv1d_hf("c_proj", cfg.n_inner, h)?,
+                ln_1: b.layer_norm("ln_1", c)?,
+                q: c_attn.columns(0, c),
+                kv: c_attn.columns(c, 3 * c),
+                c_proj: attn.conv1d_hf("c_proj", c, c)?,
+                mlp: Mlp {
+                    ln: b.layer_norm("ln_2", c)?,
+                    fc1: mlp.conv1d_hf("c_fc", c, cfg.n_inner)?,
+                    fc2: mlp.conv1d_hf("c_proj", cfg.n_inner, c)?,
+                    act: cfg.activation,
+                },
             });
         }
-        let pa = vb.pp("predict_action");
         Ok(Dt {
-            embed: TokenEmbedding::load(&vb, h, cfg.cond_dim, s, a, cfg.max_ep_len)?,
-            ln_f: tf.layer_norm("ln_f", h)?,
-            predict_action: pa.vb().linear("0", h, a)?,
+            embed: TokenEmbedding::load(&vb, c, cfg.cond_dim, s, a, cfg.max_ep_len)?,
+            head: ActionHead::load(&vb, &tf, c, a)?,
             blocks,
             common,
             cfg,
@@ -177,191 +182,231 @@ impl Dt {
     }
 
     pub fn scratch(&self, mode: StepMode) -> DtScratch {
-        let t = 3 * self.cfg.context_len;
-        let h = self.cfg.hidden;
+        let (t, c) = (self.cfg.tokens(), self.cfg.hidden);
         DtScratch {
             mode,
             valid: None,
-            emb: vec![0.0; t * h],
-            x: vec![0.0; t * h],
-            a: vec![0.0; t * h],
-            qkv: vec![0.0; self.cfg.n_layer * t * 3 * h],
+            x: vec![0.0; t * c],
+            kv0: vec![
+                0.0;
+                if mode == StepMode::Stream {
+                    t * 2 * c
+                } else {
+                    0
+                }
+            ],
+            kv: vec![0.0; t * 2 * c],
+            a: vec![0.0; ROWS * c],
+            q: vec![0.0; ROWS * c],
+            att: vec![0.0; ROWS * c],
+            o: vec![0.0; ROWS * c],
+            m: vec![0.0; ROWS * self.cfg.n_inner],
             scores: vec![0.0; t],
-            o: vec![0.0; t * h],
-            m: vec![0.0; t * self.cfg.n_inner],
         }
     }
 
     /// The action `(A)` for the newest step of `ctx`.
     ///
-    /// In [`StepMode::Stream`] the scratch keeps, across steps, what is exactly reusable: while
-    /// the window still grows (the first `K` steps) no earlier token's hidden state changes, so
-    /// only the three new tokens go through the blocks, attending to cached keys and values;
-    /// once it slides, every token loses the dropped step from its attention, so only the
-    /// embeddings and the first block's query/key/value rows are reused.
+    /// In [`StepMode::Stream`] the scratch keeps the first block's keys and values across
+    /// steps: they depend on nothing but their own token, so only the three new tokens' are
+    /// computed, whether the window grows or slides. Every later block sees its inputs change
+    /// when the window slides (each token loses the dropped step from its attention) and runs
+    /// every row.
     ///
     /// # Shapes
     /// `n = ctx.len()` real steps give `T = 3n - 1` tokens of `C` channels; the output is the
     /// newest state token's action, `(A)`.
     pub fn forward(&self, ctx: &Context, s: &mut DtScratch, action: &mut [f32]) {
-        let c = &self.cfg;
-        let (h, big_t) = (c.hidden, 3 * c.context_len);
-        let n = ctx.len();
+        let cfg = &self.cfg;
+        let (c, n) = (cfg.hidden, ctx.len());
         let Some(cur) = ctx.current() else { return };
         let t = 3 * n - 1;
         let step = cur.timestep;
-        // rows [new..t) are new; earlier rows are cached (and shifted by a step when sliding)
-        let (new, growing) = match (s.mode, s.valid) {
-            (StepMode::Stream, Some((pt, pn))) if step > 0 && pt == step - 1 && pn + 1 == n => {
-                (t - 3, true)
+        let stream = s.mode == StepMode::Stream;
+        // the first block's key/value rows [0, kv_new) are still exact from the last step
+        let follows = stream && step > 0 && s.valid.is_some_and(|(pt, _)| pt == step - 1);
+        let kv_new = match s.valid {
+            Some((_, pn)) if follows && pn + 1 == n => t - 3, // growing: rows keep their places
+            Some((_, pn)) if follows && pn == n && n == cfg.context_len => {
+                s.kv0.copy_within(3 * 2 * c..t * 2 * c, 0); // sliding: one step older
+                t - 3
             }
-            (StepMode::Stream, Some((pt, pn)))
-                if step > 0 && pt == step - 1 && pn == n && n == c.context_len =>
-            {
-                s.emb.copy_within(3 * h..t * h, 0);
-                s.qkv.copy_within(9 * h..t * 3 * h, 0); // the first block's rows
-                (t - 3, false)
-            }
-            _ => (0, false),
+            _ => 0,
         };
+        let DtScratch {
+            x,
+            kv0,
+            kv,
+            a,
+            q,
+            att,
+            o,
+            m,
+            scores,
+            ..
+        } = s;
         for (i, slot) in ctx.steps().enumerate() {
             for kind in 0..3 {
                 let row = 3 * i + kind;
-                if (new..t).contains(&row) {
-                    let e = &mut s.emb[row * h..(row + 1) * h];
-                    self.embed.embed(slot, kind, e); // (C)
-                    layer_norm(e, 1, &self.embed.ln);
+                if row < t {
+                    self.embed
+                        .embed(Ops::Fast, slot, kind, &mut x[row * c..(row + 1) * c]);
                 }
             }
         }
-        s.x[..t * h].copy_from_slice(&s.emb[..t * h]); // (T, C)
+        Ops::Fast.layer_norm(x, t, &self.embed.ln); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
-            // growing: only new rows, all blocks; sliding: the first block reuses its q/k/v
-            let kv0 = if growing || li == 0 { new } else { 0 };
-            // the last block only needs the newest state token's row past its keys and values
-            let q0 = if li == last {
-                t - 1
-            } else if growing {
-                new
+            let (keys, kv_from) = if li == 0 && stream {
+                (&mut *kv0, kv_new)
             } else {
-                0
+                (&mut *kv, 0)
             };
-            let qkv = &mut s.qkv[li * big_t * 3 * h..(li + 1) * big_t * 3 * h];
-            self.block(
-                blk,
-                t,
-                kv0,
-                q0,
-                qkv,
-                s_parts(&mut s.x, &mut s.a, &mut s.scores, &mut s.o, &mut s.m),
-            );
+            // the last block only needs the newest state token's row past its keys and values
+            let q_from = if li == last { t - 1 } else { 0 };
+            let rows = Rows {
+                a,
+                q,
+                att,
+                o,
+                m,
+                scores,
+            };
+            self.block(Ops::Fast, blk, t, kv_from, q_from, x, keys, rows);
         }
         s.valid = Some((step, n));
-        let row = &mut s.x[(t - 1) * h..t * h];
-        layer_norm(row, 1, &self.ln_f);
-        linear_row(row, &self.predict_action, action); // (A)
-        action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
+        self.head
+            .act(Ops::Fast, &mut s.x[(t - 1) * c..t * c], action);
     }
 
-    /// One GPT-2 block over `t` tokens: query/key/value rows computed from `kv0` on (earlier
-    /// rows are in `qkv` already), outputs computed for rows `q0..t`.
-    fn block(&self, blk: &Block, t: usize, kv0: usize, q0: usize, qkv: &mut [f32], s: Parts<'_>) {
-        let c = &self.cfg;
-        let (h, nh) = (c.hidden, c.n_head);
-        let d = h / nh;
+    /// One GPT-2 block over `t` tokens of `x (T, C)`, in place, in row chunks: keys and values
+    /// computed from row `kv_from` on (earlier rows are in `kv (T, 2C)` already), outputs for
+    /// rows `q_from..t`.
+    #[allow(clippy::too_many_arguments)]
+    fn block(
+        &self,
+        ops: Ops,
+        blk: &Block,
+        t: usize,
+        kv_from: usize,
+        q_from: usize,
+        x: &mut [f32],
+        kv: &mut [f32],
+        b: Rows<'_>,
+    ) {
+        let cfg = &self.cfg;
+        let (c, d) = (cfg.hidden, cfg.head_dim);
         let scale = libm::sqrt(d as f64) as f32;
-        let rows = t - q0;
-        layer_norm_to(&s.x[kv0 * h..], t - kv0, &blk.ln_1, s.a);
-        linear(s.a, t - kv0, &blk.c_attn, &mut qkv[kv0 * 3 * h..]); // (T, 3C)
-        for i in q0..t {
-            for head in 0..nh {
-                let q = &qkv[i * 3 * h + head * d..][..d];
-                let sc = &mut s.scores[..=i];
-                for (j, w) in sc.iter_mut().enumerate() {
-                    let k = &qkv[j * 3 * h + h + head * d..][..d];
-                    *w = dot(q, k) / scale;
-                }
-                softmax(sc);
-                let out = &mut s.a[(i - q0) * h + head * d..][..d];
-                out.fill(0.0);
-                for (j, &p) in sc.iter().enumerate() {
-                    axpy(out, p, &qkv[j * 3 * h + 2 * h + head * d..][..d]);
+        for r0 in (kv_from.min(q_from)..t).step_by(ROWS) {
+            let r1 = (r0 + ROWS).min(t);
+            ops.layer_norm_to(&x[r0 * c..], r1 - r0, &blk.ln_1, b.a); // (rows, C)
+            if r1 > kv_from {
+                let k0 = r0.max(kv_from);
+                ops.linear(
+                    &b.a[(k0 - r0) * c..],
+                    r1 - k0,
+                    &blk.kv,
+                    &mut kv[k0 * 2 * c..],
+                );
+            }
+            if r1 <= q_from {
+                continue;
+            }
+            let q0 = r0.max(q_from);
+            let rows = r1 - q0;
+            ops.linear(&b.a[(q0 - r0) * c..], rows, &blk.q, b.q); // (rows, C)
+            for i in q0..r1 {
+                for head in 0..cfg.n_head {
+                    let qi = &b.q[(i - q0) * c + head * d..][..d];
+                    let sc = &mut b.scores[..=i];
+                    for (j, w) in sc.iter_mut().enumerate() {
+                        *w = ops.dot(qi, &kv[j * 2 * c + head * d..][..d]) / scale;
+                    }
+                    ops.softmax(sc);
+                    let out = &mut b.att[(i - q0) * c + head * d..][..d];
+                    out.fill(0.0);
+                    for (j, &p) in sc.iter().enumerate() {
+                        ops.axpy(out, p, &kv[j * 2 * c + c + head * d..][..d]);
+                    }
                 }
             }
+            ops.linear(b.att, rows, &blk.c_proj, b.o); // (rows, C)
+            let xr = &mut x[q0 * c..r1 * c];
+            add_assign(xr, &b.o[..rows * c]);
+            let bufs = RowBufs {
+                u: &mut *b.a,
+                m: &mut *b.m,
+                o: &mut *b.o,
+            };
+            blk.mlp.add_to(ops, xr, rows, bufs);
         }
-        linear(s.a, rows, &blk.c_proj, s.o); // (rows, C)
-        add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
-        layer_norm_to(&s.x[q0 * h..], rows, &blk.ln_2, s.a);
-        linear(s.a, rows, &blk.c_fc, s.m); // (rows, inner)
-        activate(&mut s.m[..rows * c.n_inner], c.activation);
-        linear(s.m, rows, &blk.c_proj2, s.o); // (rows, C)
-        add_assign(&mut s.x[q0 * h..t * h], &s.o[..rows * h]);
     }
 
     /// The reference's literal forward: the window left-padded to `K` steps (zeros, timestep 0),
     /// all `3K` tokens, causal mask `-1e4` and padding mask `(1 - m) * -1e4`, plain kernels.
     /// Allocates; the oracle for [`Dt::forward`].
     pub fn forward_reference(&self, ctx: &Context, action: &mut [f32]) {
-        let c = &self.cfg;
-        let (h, k) = (c.hidden, c.context_len);
+        let ops = Ops::Reference;
+        let cfg = &self.cfg;
+        let (c, k) = (cfg.hidden, cfg.context_len);
         let n = ctx.len();
         let t = 3 * k;
         let pad = Slot::ZERO;
         let slots: Vec<(&Slot, bool)> = core::iter::repeat_n((&pad, false), k - n)
             .chain(ctx.steps().map(|s| (s, true)))
             .collect();
-        let mut x = vec![0.0f32; t * h];
+        let mut x = vec![0.0f32; t * c];
         let mut mask = vec![0.0f32; t];
         for (i, (slot, real)) in slots.iter().enumerate() {
             for kind in 0..3 {
                 let row = 3 * i + kind;
-                self.embed.embed(slot, kind, &mut x[row * h..(row + 1) * h]);
+                self.embed
+                    .embed(ops, slot, kind, &mut x[row * c..(row + 1) * c]);
                 mask[row] = if *real { 1.0 } else { 0.0 };
             }
         }
-        layer_norm(&mut x, t, &self.embed.ln);
-        let (nh, d) = (c.n_head, h / c.n_head);
+        ops.layer_norm(&mut x, t, &self.embed.ln);
+        let (nh, d) = (cfg.n_head, cfg.head_dim);
         let scale = libm::sqrt(d as f64) as f32;
         for blk in &self.blocks {
             let mut a = x.clone();
-            layer_norm(&mut a, t, &blk.ln_1);
-            let mut qkv = vec![0.0f32; t * 3 * h];
-            linear_ref(&a, t, &blk.c_attn, &mut qkv);
-            let mut att = vec![0.0f32; t * h];
+            ops.layer_norm(&mut a, t, &blk.ln_1);
+            let mut q = vec![0.0f32; t * c];
+            let mut kv = vec![0.0f32; t * 2 * c];
+            ops.linear(&a, t, &blk.q, &mut q);
+            ops.linear(&a, t, &blk.kv, &mut kv);
+            let mut att = vec![0.0f32; t * c];
             for head in 0..nh {
                 for i in 0..t {
                     let mut w: Vec<f32> = (0..t)
                         .map(|j| {
-                            let q = &qkv[i * 3 * h + head * d..][..d];
-                            let kk = &qkv[j * 3 * h + h + head * d..][..d];
-                            let s = q.iter().zip(kk).map(|(a, b)| a * b).sum::<f32>() / scale;
+                            let qi = &q[i * c + head * d..][..d];
+                            let kj = &kv[j * 2 * c + head * d..][..d];
+                            let s = qi.iter().zip(kj).map(|(a, b)| a * b).sum::<f32>() / scale;
                             let causal = if j <= i { s } else { -10000.0 };
                             causal + (1.0 - mask[j]) * -10000.0
                         })
                         .collect();
-                    softmax(&mut w);
+                    ops.softmax(&mut w);
                     for (j, p) in w.iter().enumerate() {
                         for e in 0..d {
-                            att[i * h + head * d + e] += p * qkv[j * 3 * h + 2 * h + head * d + e];
+                            att[i * c + head * d + e] += p * kv[j * 2 * c + c + head * d + e];
                         }
                     }
                 }
             }
-            let mut o = vec![0.0f32; t * h];
-            linear_ref(&att, t, &blk.c_proj, &mut o);
+            let mut o = vec![0.0f32; t * c];
+            ops.linear(&att, t, &blk.c_proj, &mut o);
             add_assign(&mut x, &o);
             let mut a2 = x.clone();
-            layer_norm(&mut a2, t, &blk.ln_2);
-            let mut m = vec![0.0f32; t * c.n_inner];
-            linear_ref(&a2, t, &blk.c_fc, &mut m);
-            activate(&mut m, c.activation);
-            linear_ref(&m, t, &blk.c_proj2, &mut o);
+            ops.layer_norm(&mut a2, t, &blk.mlp.ln);
+            let mut m = vec![0.0f32; t * cfg.n_inner];
+            ops.linear(&a2, t, &blk.mlp.fc1, &mut m);
+            ops.activate(&mut m, cfg.activation);
+            ops.linear(&m, t, &blk.mlp.fc2, &mut o);
             add_assign(&mut x, &o);
         }
-        layer_norm(&mut x, t, &self.ln_f);
         let row = 3 * (k - 1) + 1;
-        linear_ref(&x[row * h..(row + 1) * h], 1, &self.predict_action, action);
-        action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
+        self.head.act(ops, &mut x[row * c..(row + 1) * c], action);
     }
 }

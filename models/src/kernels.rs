@@ -32,6 +32,114 @@ macro_rules! dispatch {
     };
 }
 
+/// Which kernels a forward pass runs: the fast ones (dispatched on [`cpu::path`]) or the plain
+/// `*_ref` loops, the oracle. One forward pass written once serves both, so
+/// `Model::predict_reference` runs no fast kernel.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ops {
+    Fast,
+    Reference,
+}
+
+impl Ops {
+    #[inline]
+    pub fn linear(self, x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
+        match self {
+            Ops::Fast => linear(x, rows, l, out),
+            Ops::Reference => linear_ref(x, rows, l, out),
+        }
+    }
+
+    /// LayerNorm of `rows` rows of `x` into `out`.
+    #[inline]
+    pub fn layer_norm_to(self, x: &[f32], rows: usize, ln: &LayerNorm, out: &mut [f32]) {
+        let c = ln.w.len();
+        out[..rows * c].copy_from_slice(&x[..rows * c]);
+        self.layer_norm(out, rows, ln);
+    }
+
+    #[inline]
+    pub fn layer_norm(self, x: &mut [f32], rows: usize, ln: &LayerNorm) {
+        match self {
+            Ops::Fast => layer_norm(x, rows, ln),
+            Ops::Reference => layer_norm_ref(x, rows, ln),
+        }
+    }
+
+    #[inline]
+    pub fn activate(self, x: &mut [f32], act: Activation) {
+        match self {
+            Ops::Fast => activate(x, act),
+            Ops::Reference => activate_ref(x, act),
+        }
+    }
+
+    #[inline]
+    pub fn softmax(self, row: &mut [f32]) {
+        match self {
+            Ops::Fast => softmax(row),
+            Ops::Reference => softmax_ref(row),
+        }
+    }
+
+    #[inline]
+    pub fn dot(self, a: &[f32], b: &[f32]) -> f32 {
+        match self {
+            Ops::Fast => dot(a, b),
+            Ops::Reference => a.iter().zip(b).map(|(x, y)| x * y).sum(),
+        }
+    }
+
+    #[inline]
+    pub fn axpy(self, y: &mut [f32], alpha: f32, x: &[f32]) {
+        match self {
+            Ops::Fast => axpy(y, alpha, x),
+            Ops::Reference => y.iter_mut().zip(x).for_each(|(o, &v)| *o += alpha * v),
+        }
+    }
+
+    #[inline]
+    pub fn mul_add(self, y: &mut [f32], w: &[f32], u: &[f32]) {
+        match self {
+            Ops::Fast => mul_add(y, w, u),
+            Ops::Reference => mul_add_ref(y, w, u),
+        }
+    }
+
+    #[inline]
+    pub fn silu(self, x: &mut [f32]) {
+        match self {
+            Ops::Fast => silu_inplace(x),
+            Ops::Reference => x.iter_mut().for_each(|v| *v = silu(*v)),
+        }
+    }
+
+    #[inline]
+    pub fn softplus(self, x: &mut [f32]) {
+        match self {
+            Ops::Fast => softplus_inplace(x),
+            Ops::Reference => x.iter_mut().for_each(|v| *v = softplus(*v)),
+        }
+    }
+
+    /// `y *= silu(z)`.
+    #[inline]
+    pub fn mul_silu(self, y: &mut [f32], z: &[f32]) {
+        match self {
+            Ops::Fast => mul_silu(y, z),
+            Ops::Reference => y.iter_mut().zip(z).for_each(|(a, &b)| *a *= silu(b)),
+        }
+    }
+
+    #[inline]
+    pub fn scan(self, s: Scan<'_>) {
+        match self {
+            Ops::Fast => scan(s),
+            Ops::Reference => scan_ref(s),
+        }
+    }
+}
+
 /// Reference `out (R, N) = x (R, K) W (K, N) + b`, one dot product per output.
 pub fn linear_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     let (k, n) = (l.n_in, l.n_out);
@@ -251,6 +359,23 @@ pub fn axpy_on(path: Path, y: &mut [f32], alpha: f32, x: &[f32]) {
     dispatch!(path, m => m::axpy(y, alpha, x), y.iter_mut().zip(x).for_each(|(o, &v)| *o += alpha * v))
 }
 
+/// `y += w * u` elementwise: one tap of a depthwise convolution.
+#[inline]
+pub fn mul_add(y: &mut [f32], w: &[f32], u: &[f32]) {
+    mul_add_on(cpu::path(), y, w, u)
+}
+
+pub fn mul_add_on(path: Path, y: &mut [f32], w: &[f32], u: &[f32]) {
+    dispatch!(path, m => m::mul_add(y, w, u), mul_add_ref(y, w, u))
+}
+
+/// Reference [`mul_add`].
+pub fn mul_add_ref(y: &mut [f32], w: &[f32], u: &[f32]) {
+    for ((o, &wv), &uv) in y.iter_mut().zip(w).zip(u) {
+        *o += wv * uv;
+    }
+}
+
 /// `x + y` elementwise into `x`.
 pub fn add_assign(x: &mut [f32], y: &[f32]) {
     for (a, b) in x.iter_mut().zip(y) {
@@ -269,13 +394,15 @@ pub struct Scan<'a> {
     /// per token, `B (N)` then `C (N)` at `bc[p * stride..]`
     pub bc: &'a [f32],
     pub stride: usize,
-    pub a_t: &'a [f32],   // (N, E) = -exp(A_log) transposed
-    pub d: &'a [f32],     // (E)
-    pub h: &'a mut [f32], // (N, E) state, zeroed first
+    pub a_t: &'a [f32], // (N, E) = -exp(A_log) transposed
+    pub d: &'a [f32],   // (E)
+    /// `(N, E)`: the state before the first token on entry (zero for a fresh window), after the
+    /// last on return, so a window can be scanned in pieces.
+    pub h: &'a mut [f32],
     pub y: &'a mut [f32], // (T, E)
 }
 
-/// Reference selective scan from a zero state: `h_l = exp(delta_l A) h_{l-1} + delta_l B_l x_l`,
+/// Reference selective scan from the state in `h`: `h_l = exp(delta_l A) h_{l-1} + delta_l B_l x_l`,
 /// `y_l = C_l h_l + D x_l`, one channel and one state at a time.
 pub fn scan_ref(s: Scan<'_>) {
     let Scan {
@@ -291,7 +418,6 @@ pub fn scan_ref(s: Scan<'_>) {
         h,
         y,
     } = s;
-    h[..n * e].fill(0.0);
     for p in 0..t {
         let (bv, cv) = (&bc[p * stride..][..n], &bc[p * stride + n..][..n]);
         for ch in 0..e {
@@ -362,7 +488,11 @@ mod tests {
         a.iter()
             .zip(b)
             .map(|(p, q)| (p - q).abs())
-            .fold(0.0, f32::max)
+            // f32::max drops a NaN: count one as an infinite difference
+            .fold(
+                0.0,
+                |m, d| if d.is_nan() { f32::INFINITY } else { m.max(d) },
+            )
     }
 
     /// Every path this CPU has; the test names them so a failure says which.
@@ -445,6 +575,11 @@ mod tests {
                 axpy_on(Path::Portable, &mut a, 0.3, &x);
                 axpy_on(path, &mut b, 0.3, &x);
                 assert!(max_diff(&a, &b) < 1e-5, "{path:?} axpy {n}");
+                let w = rand_vec(&mut s, n, 1.0);
+                let (mut a, mut b) = (y.clone(), y.clone());
+                mul_add_ref(&mut a, &w, &x);
+                mul_add_on(path, &mut b, &w, &x);
+                assert!(max_diff(&a, &b) < 1e-5, "{path:?} mul_add {n}");
             }
             for act in [Activation::Relu, Activation::Gelu, Activation::GeluNew] {
                 // -10..10 in fine steps, then a ragged tail

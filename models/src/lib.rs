@@ -5,8 +5,12 @@
 //! [`cedm_runtime::Policy`] can step it with no allocation after construction.
 //!
 //! `no_std` with `alloc`: weights and scratch are allocated once, at load; loading from a path is
-//! behind the `std` feature. Axis names in shape comments: `K` steps, `T` tokens, `C` channels,
-//! `S` state dim, `A` action dim, `B` bins.
+//! behind the `std` feature.
+//!
+//! One axis vocabulary, in shape comments and in variable names alike: `K` steps (`k`), `T`
+//! tokens (`t`), `C` channels of the residual stream (`c`), `S` state dim, `A` action dim, `B`
+//! bins; DMamba adds `E` inner channels (`e`), `N` SSM state size (`n`), `R` the rank of its
+//! step projection (`r`). Configs are `cfg`; an SSM state is `state`, never `h`.
 #![cfg_attr(not(feature = "std"), no_std)]
 
 extern crate alloc;
@@ -26,6 +30,24 @@ use alloc::vec::Vec;
 use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec};
 
 pub use format::{Arch, HeldOutCfg, LoadError, PolicyConfig, PolicyFile, TensorInfo};
+
+/// The width of the conditioning token: the bin count for the histogram kinds, 1 for a return.
+pub(crate) fn cond_dim(c: &PolicyConfig) -> usize {
+    if c.arch.is_histogram() {
+        c.n_bins.unwrap_or(1)
+    } else {
+        1
+    }
+}
+
+/// A field this architecture needs; [`PolicyFile::common`] has checked it is there, so this
+/// error only names it should a caller skip that check.
+pub(crate) fn required(v: Option<usize>, field: &'static str) -> Result<usize, LoadError> {
+    v.ok_or(LoadError::Config {
+        field,
+        problem: alloc::string::String::from("missing for this architecture"),
+    })
+}
 
 /// Conditioning data stored in the policy file.
 #[derive(Debug, Clone)]
@@ -98,8 +120,8 @@ pub enum StepMode {
     /// The whole K-step window every step, as the references do.
     Window,
     /// Reuse what is exactly reusable from the last step: DC computes only the new tokens;
-    /// DT reuses cached keys and values (all blocks while the window grows, the first block's
-    /// once it slides); DMamba has nothing reusable and runs the window.
+    /// DT reuses its first block's keys and values (they depend on their own token only);
+    /// DMamba has nothing reusable and runs the window.
     Stream,
 }
 
@@ -179,7 +201,7 @@ impl Model {
         match self {
             Model::Dt(m) => Scratch::Dt(m.scratch(mode)),
             Model::Dc(m) => Scratch::Dc(m.scratch(mode)),
-            Model::Dmamba(m) => Scratch::Dmamba(m.scratch()),
+            Model::Dmamba(m) => Scratch::Dmamba(m.scratch()), // one mode: the window
         }
     }
 
@@ -198,14 +220,8 @@ impl Model {
     pub fn predict_reference(&self, ctx: &Context, action: &mut [f32]) {
         match self {
             Model::Dt(m) => m.forward_reference(ctx, action),
-            Model::Dc(m) => {
-                let mut s = m.scratch(StepMode::Window);
-                m.forward_window(ctx, &mut s, action)
-            }
-            Model::Dmamba(m) => {
-                let mut s = m.scratch();
-                m.forward(ctx, &mut s, action)
-            }
+            Model::Dc(m) => m.forward_reference(ctx, action),
+            Model::Dmamba(m) => m.forward_reference(ctx, action),
         }
     }
 }

@@ -8,37 +8,30 @@ use alloc::format;
 use alloc::string::String;
 use alloc::vec::Vec;
 
-use crate::format::{LoadError, PolicyFile};
+use crate::format::{Activation, LoadError, PolicyFile};
+use crate::kernels::{Ops, add_assign};
 
-/// Tensor lookup under a dotted prefix, as `VarBuilder::pp` in candle.
-#[derive(Debug, Clone, Copy)]
+/// Tensor lookup under a dotted prefix, as `VarBuilder::pp` in candle: one `pp` per nesting
+/// level, e.g. `vb.pp("transformer").pp("h.0").pp("attn")`.
+#[derive(Debug, Clone)]
 pub struct Vb<'f, 'a> {
-    file: &'f PolicyFile<'a>,
-    prefix: &'f str,
-}
-
-/// An owned prefix for nested scopes.
-#[derive(Debug)]
-pub struct Scope<'f, 'a> {
     file: &'f PolicyFile<'a>,
     prefix: String,
 }
 
 impl<'f, 'a> Vb<'f, 'a> {
     pub fn root(file: &'f PolicyFile<'a>) -> Self {
-        Vb { file, prefix: "" }
+        Vb {
+            file,
+            prefix: String::new(),
+        }
     }
 
     /// The scope `prefix.name`.
-    pub fn pp(&self, name: &str) -> Scope<'f, 'a> {
-        let prefix = if self.prefix.is_empty() {
-            String::from(name)
-        } else {
-            format!("{}.{name}", self.prefix)
-        };
-        Scope {
+    pub fn pp(&self, name: &str) -> Vb<'f, 'a> {
+        Vb {
             file: self.file,
-            prefix,
+            prefix: self.full(name),
         }
     }
 
@@ -57,17 +50,27 @@ impl<'f, 'a> Vb<'f, 'a> {
 
     /// `nn.Linear(n_in, n_out)`: weight `[out, in]`, transposed here to `[in, out]`.
     pub fn linear(&self, name: &str, n_in: usize, n_out: usize) -> Result<Linear, LoadError> {
-        let s = self.pp(name);
-        let v = s.vb();
+        let v = self.pp(name);
         let w = v.get("weight", &[n_out, n_in])?;
         let b = v.get("bias", &[n_out])?;
         Ok(Linear::new(transpose(&w, n_out, n_in), b, n_in, n_out))
     }
 
+    /// `nn.Linear(n_in, n_out, bias=False)`; the bias is kept as zeros so one kernel serves.
+    pub fn linear_no_bias(
+        &self,
+        name: &str,
+        n_in: usize,
+        n_out: usize,
+    ) -> Result<Linear, LoadError> {
+        let w = self.pp(name).get("weight", &[n_out, n_in])?;
+        let wt = transpose(&w, n_out, n_in);
+        Ok(Linear::new(wt, alloc::vec![0.0; n_out], n_in, n_out))
+    }
+
     /// HF `Conv1D(nf=n_out, nx=n_in)`: weight stored `[in, out]`, kept as is.
     pub fn conv1d_hf(&self, name: &str, n_in: usize, n_out: usize) -> Result<Linear, LoadError> {
-        let s = self.pp(name);
-        let v = s.vb();
+        let v = self.pp(name);
         Ok(Linear::new(
             v.get("weight", &[n_in, n_out])?,
             v.get("bias", &[n_out])?,
@@ -78,22 +81,28 @@ impl<'f, 'a> Vb<'f, 'a> {
 
     /// `nn.LayerNorm(c)` with eps 1e-5.
     pub fn layer_norm(&self, name: &str, c: usize) -> Result<LayerNorm, LoadError> {
-        let s = self.pp(name);
-        let v = s.vb();
+        let v = self.pp(name);
         Ok(LayerNorm {
             w: v.get("weight", &[c])?,
             b: v.get("bias", &[c])?,
             eps: 1e-5,
         })
     }
-}
 
-impl<'f, 'a> Scope<'f, 'a> {
-    pub fn vb(&self) -> Vb<'_, 'a> {
-        Vb {
-            file: self.file,
-            prefix: &self.prefix,
-        }
+    /// `nn.Conv1d(c, c, width, groups=c)`: weight `[C, 1, W]`, kept as `[W, C]`.
+    pub fn depthwise_conv(
+        &self,
+        name: &str,
+        c: usize,
+        width: usize,
+    ) -> Result<DepthwiseConv, LoadError> {
+        let v = self.pp(name);
+        let w = v.get("weight", &[c, 1, width])?;
+        Ok(DepthwiseConv {
+            w: transpose(&w, c, width),
+            b: v.get("bias", &[c])?,
+            width,
+        })
     }
 }
 
@@ -138,6 +147,19 @@ impl Linear {
     }
 }
 
+impl Linear {
+    /// Output columns `from..to` as a layer of their own (the query and key/value parts of a
+    /// fused `c_attn`): each output is computed exactly as in the whole layer.
+    pub fn columns(&self, from: usize, to: usize) -> Linear {
+        let n = to - from;
+        let mut w = Vec::with_capacity(self.n_in * n);
+        for row in self.w.chunks_exact(self.n_out) {
+            w.extend_from_slice(&row[from..to]);
+        }
+        Linear::new(w, self.b[from..to].to_vec(), self.n_in, n)
+    }
+}
+
 /// LayerNorm over the last axis: `(x - mean) / sqrt(var + eps) * w + b`, biased variance.
 #[derive(Debug, Clone)]
 pub struct LayerNorm {
@@ -155,22 +177,87 @@ pub struct DepthwiseConv {
     pub width: usize,
 }
 
-impl<'f, 'a> Vb<'f, 'a> {
-    pub fn depthwise_conv(
-        &self,
-        name: &str,
+impl DepthwiseConv {
+    /// One output row of the causal convolution: `out = b + sum_k w[k] * input(k)` over the `W`
+    /// taps, oldest first; `input(k)` is the row tap `k` reads, `None` for the zero rows
+    /// before the first token.
+    pub fn apply<'u>(&self, ops: Ops, out: &mut [f32], input: impl Fn(usize) -> Option<&'u [f32]>) {
+        let c = self.b.len();
+        out[..c].copy_from_slice(&self.b);
+        for k in 0..self.width {
+            if let Some(u) = input(k) {
+                ops.mul_add(&mut out[..c], &self.w[k * c..(k + 1) * c], &u[..c]);
+            }
+        }
+    }
+}
+
+/// Rows per pass through the row-wise layers (norms, projections, MLPs): the per-episode
+/// scratch holds this many rows of each intermediate rather than the whole window. A multiple
+/// of the SIMD kernels' four-row tile; no row's result depends on it.
+pub const ROWS: usize = 8;
+
+/// A block's channel MLP with its pre-norm: `x += W_2 act(W_1 LN(x) + b_1) + b_2`.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    pub ln: LayerNorm,
+    pub fc1: Linear, // (C, inner)
+    pub fc2: Linear, // (inner, C)
+    pub act: Activation,
+}
+
+impl Mlp {
+    /// The residual MLP on each of `rows` rows of `x (rows, C)`, [`ROWS`] rows at a time through
+    /// `u (ROWS, C)`, `m (ROWS, inner)` and `o (ROWS, C)`.
+    pub fn add_to(&self, ops: Ops, x: &mut [f32], rows: usize, buf: RowBufs<'_>) {
+        let (c, inner) = (self.fc2.n_out, self.fc1.n_out);
+        let RowBufs { u, m, o } = buf;
+        for r0 in (0..rows).step_by(ROWS) {
+            let r = (rows - r0).min(ROWS);
+            let xr = &mut x[r0 * c..(r0 + r) * c];
+            ops.layer_norm_to(xr, r, &self.ln, u);
+            ops.linear(u, r, &self.fc1, m); // (r, inner)
+            ops.activate(&mut m[..r * inner], self.act);
+            ops.linear(m, r, &self.fc2, o); // (r, C)
+            add_assign(xr, &o[..r * c]);
+        }
+    }
+}
+
+/// The row buffers an [`Mlp`] works in: `u (ROWS, C)`, `m (ROWS, inner)`, `o (ROWS, C)`.
+#[derive(Debug)]
+pub struct RowBufs<'s> {
+    pub u: &'s mut [f32],
+    pub m: &'s mut [f32],
+    pub o: &'s mut [f32],
+}
+
+/// The output head every architecture shares: `tanh(W LN_f(h) + b)` of the newest state token.
+#[derive(Debug, Clone)]
+pub struct ActionHead {
+    pub ln_f: LayerNorm,
+    pub linear: Linear, // (C, A)
+}
+
+impl ActionHead {
+    /// `transformer.ln_f` (under `backbone`) and `predict_action.0` (under the root).
+    pub fn load(
+        root: &Vb<'_, '_>,
+        backbone: &Vb<'_, '_>,
         c: usize,
-        width: usize,
-    ) -> Result<DepthwiseConv, LoadError> {
-        let s = self.pp(name);
-        let v = s.vb();
-        let w = v.get("weight", &[c, 1, width])?;
-        let wt = transpose(&w, c, width);
-        Ok(DepthwiseConv {
-            w: wt,
-            b: v.get("bias", &[c])?,
-            width,
+        a: usize,
+    ) -> Result<Self, LoadError> {
+        Ok(ActionHead {
+            ln_f: backbone.layer_norm("ln_f", c)?,
+            linear: root.pp("predict_action").linear("0", c, a)?,
         })
+    }
+
+    /// The action `(A)` from the final hidden row `(C)`, which is normed in place.
+    pub fn act(&self, ops: Ops, row: &mut [f32], action: &mut [f32]) {
+        ops.layer_norm(row, 1, &self.ln_f);
+        ops.linear(row, 1, &self.linear, action); // (A)
+        action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
     }
 }
 
@@ -209,49 +296,35 @@ impl TokenEmbedding {
     /// 0), the first `rows` tokens embedded and normed into `out (rows, C)`.
     pub fn embed_padded(
         &self,
+        ops: Ops,
         ctx: &cedm_runtime::Context,
         k: usize,
         rows: usize,
         out: &mut [f32],
     ) {
-        let h = self.hidden;
+        let c = self.hidden;
         let pads = core::iter::repeat_n(&cedm_runtime::Slot::ZERO, k - ctx.len());
         for (i, slot) in pads.chain(ctx.steps()).enumerate() {
             for kind in 0..3 {
                 let row = 3 * i + kind;
                 if row < rows {
-                    self.embed(slot, kind, &mut out[row * h..(row + 1) * h]);
+                    self.embed(ops, slot, kind, &mut out[row * c..(row + 1) * c]);
                 }
             }
         }
-        crate::kernels::layer_norm(out, rows, &self.ln);
+        ops.layer_norm(out, rows, &self.ln);
     }
 
     /// Token `kind` (0 conditioning, 1 state, 2 action) of `slot`, before the LayerNorm.
-    pub fn embed(&self, slot: &cedm_runtime::Slot, kind: usize, out: &mut [f32]) {
-        let h = self.hidden;
+    pub fn embed(&self, ops: Ops, slot: &cedm_runtime::Slot, kind: usize, out: &mut [f32]) {
+        let c = self.hidden;
         let (x, lin): (&[f32], &Linear) = match kind {
             0 => (&slot.cond[..self.ret.n_in], &self.ret),
             1 => (&slot.state[..self.state.n_in], &self.state),
             _ => (&slot.action[..self.action.n_in], &self.action),
         };
-        crate::kernels::linear_row(x, lin, &mut out[..h]);
+        ops.linear(x, 1, lin, &mut out[..c]);
         let ts = slot.timestep as usize;
-        crate::kernels::add_assign(&mut out[..h], &self.timestep[ts * h..(ts + 1) * h]);
-    }
-}
-
-impl<'f, 'a> Vb<'f, 'a> {
-    /// `nn.Linear(n_in, n_out, bias=False)`; the bias is kept as zeros so one kernel serves.
-    pub fn linear_no_bias(
-        &self,
-        name: &str,
-        n_in: usize,
-        n_out: usize,
-    ) -> Result<Linear, LoadError> {
-        let s = self.pp(name);
-        let w = s.vb().get("weight", &[n_out, n_in])?;
-        let wt = transpose(&w, n_out, n_in);
-        Ok(Linear::new(wt, alloc::vec![0.0; n_out], n_in, n_out))
+        add_assign(&mut out[..c], &self.timestep[ts * c..(ts + 1) * c]);
     }
 }

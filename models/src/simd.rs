@@ -286,6 +286,31 @@ macro_rules! kernels {
             }
         }
 
+        /// `y += w * u` elementwise (one fused multiply-add per element): a convolution tap.
+        ///
+        /// # Safety
+        /// The CPU supports this module's target features.
+        #[target_feature(enable = $feat)]
+        pub unsafe fn mul_add(y: &mut [f32], w: &[f32], u: &[f32]) {
+            let n = y.len().min(w.len()).min(u.len());
+            let (mut yc, mut wc, mut uc) = (
+                y[..n].chunks_exact_mut(L),
+                w[..n].chunks_exact(L),
+                u[..n].chunks_exact(L),
+            );
+            for ((a, b), c) in (&mut yc).zip(&mut wc).zip(&mut uc) {
+                stv(a, fma(ldv(b), ldv(c), ldv(a)));
+            }
+            let rest = yc
+                .into_remainder()
+                .iter_mut()
+                .zip(wc.remainder())
+                .zip(uc.remainder());
+            for ((a, &b), &c) in rest {
+                *a = b.mul_add(c, *a);
+            }
+        }
+
         /// Softmax of one row in place.
         ///
         /// # Safety
@@ -467,7 +492,7 @@ macro_rules! kernels {
             }
         }
 
-        /// DMamba's selective scan from a zero state, vectorised over channels:
+        /// DMamba's selective scan from the state in `h`, vectorised over channels:
         /// `h_l = exp(delta_l A) h_{l-1} + delta_l B_l x_l`, `y_l = C_l h_l + D x_l`.
         /// `a_t` and `h` are `(N, E)`; `bc` holds, per token, `B (N)` then `C (N)` at
         /// `bc[p * stride..]`.
@@ -490,7 +515,6 @@ macro_rules! kernels {
                 y,
             } = s;
             let ev = e / L * L;
-            h[..n * e].fill(0.0);
             for p in 0..t {
                 let (bv, cv) = (&bc[p * stride..][..n], &bc[p * stride + n..][..n]);
                 let (dp, xp) = (&delta[p * e..(p + 1) * e], &x[p * e..(p + 1) * e]);

@@ -98,7 +98,19 @@ fn dc_stream_recovers_when_it_missed_steps() {
     let mut fresh = model.scratch_with(StepMode::Stream);
     let mut a_stream = vec![0.0f32; model.spec().act_dim];
     let mut a_window = vec![0.0f32; model.spec().act_dim];
+    let mut a_reference = vec![0.0f32; model.spec().act_dim];
     model.predict(window.context(), &mut fresh, &mut a_stream);
-    model.predict_reference(window.context(), &mut a_window);
-    assert!(max_diff(&a_stream, &a_window).0 <= 1e-6);
+    model.predict(
+        window.context(),
+        &mut model.scratch_with(StepMode::Window),
+        &mut a_window,
+    );
+    model.predict_reference(window.context(), &mut a_reference);
+    assert_eq!(
+        a_stream, a_window,
+        "the rebuilt stream is the window, exactly"
+    );
+    // the plain reference kernels round differently (measured 1.1e-6)
+    let worst = max_diff(&a_stream, &a_reference).0;
+    assert!(worst <= 4e-6, "{worst:e}");
 }
