@@ -1,6 +1,9 @@
-//! `make bench`: the latency of one policy step (K = 20, context full; windowed and streaming,
-//! from f32 and f16 files), of each kernel at the shapes a step uses on every kernel path the
-//! CPU has, and of one MuJoCo env step. Policies come from the golden files (`make golden`).
+//! `make bench`: the latency of one policy step (context full; windowed and streaming, from f32
+//! and f16 files; K = 20 for every kind, and K = 50 and 64 from `target/golden/k50`, `k64`), of
+//! each kernel at the shapes a step uses on every kernel path the CPU has, and of one MuJoCo env
+//! step. Policies come from the golden files (`make golden`; `make bench` adds the long ones).
+//! K = 100 is past the runtime's capacity (`cedm_runtime::K_MAX` = 64, which keeps the context
+//! ring and the per-episode state fixed and small), so 64 is the longest context measured.
 
 use std::hint::black_box;
 
@@ -28,15 +31,30 @@ fn policy_step(c: &mut Criterion) {
         ("dmamba_hopper", "f32", StepMode::Window),
         ("dmamba_hopper", "f16", StepMode::Window),
         ("cedmamba_halfcheetah", "f32", StepMode::Window),
+        ("cedmamba_halfcheetah", "f16", StepMode::Window),
     ];
-    for (stem, dtype, mode) in cases {
+    // longer contexts: every kind at K = 50 and 64, f32 and f16, each step mode it has
+    let mut long = Vec::new();
+    for k in ["k50", "k64"] {
+        for stem in ["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"] {
+            for dtype in ["f32", "f16"] {
+                long.push((format!("{k}/{stem}_hopper"), dtype, StepMode::Window));
+                if !stem.ends_with("mamba") {
+                    long.push((format!("{k}/{stem}_hopper"), dtype, StepMode::Stream));
+                }
+            }
+        }
+    }
+    let k20 = cases.iter().map(|&(s, d, m)| (String::from(s), d, m));
+    for (stem, dtype, mode) in k20.chain(long) {
         let model = Model::from_bytes(&golden_bytes(&format!("{stem}.{dtype}.policy.safetensors")))
             .expect("policy");
+        let k = model.config().context_len;
         let s = model.spec().state_dim;
         let mut policy = model.policy_with(mode);
         let obs: Vec<f32> = (0..s).map(|i| (i as f32 * 0.3).sin()).collect();
-        // fill the window so every step runs the full K = 20 steps
-        for _ in 0..25 {
+        // fill the window so every step runs the full K steps
+        for _ in 0..k + 5 {
             policy.step(&obs, 1.0).expect("step");
         }
         let mode_name = if mode == StepMode::Window {
@@ -44,17 +62,21 @@ fn policy_step(c: &mut Criterion) {
         } else {
             "stream"
         };
-        g.bench_function(format!("{stem}/{mode_name}/cpu_f32_from_{dtype}"), |b| {
-            b.iter(|| {
-                if policy.t() >= 250 {
-                    policy.reset();
-                    for _ in 0..25 {
-                        policy.step(&obs, 1.0).expect("step");
+        let name = stem.rsplit('/').next().unwrap_or(&stem);
+        g.bench_function(
+            format!("{name}/k{k}/{mode_name}/cpu_f32_from_{dtype}"),
+            |b| {
+                b.iter(|| {
+                    if policy.t() >= 250 {
+                        policy.reset();
+                        for _ in 0..k + 5 {
+                            policy.step(&obs, 1.0).expect("step");
+                        }
                     }
-                }
-                black_box(policy.step(black_box(&obs), 1.0).expect("step")[0])
-            })
-        });
+                    black_box(policy.step(black_box(&obs), 1.0).expect("step")[0])
+                })
+            },
+        );
     }
     g.finish();
 }

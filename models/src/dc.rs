@@ -107,10 +107,11 @@ struct Stream {
     history: Vec<f32>, // (L, W - 1, C) ring, oldest at `head`
     head: usize,
     last_t: Option<u32>,
-    tok: Vec<f32>, // (C)
-    tu: Vec<f32>,  // (C)
-    tc: Vec<f32>,  // (C)
-    tm: Vec<f32>,  // (inner)
+    // up to 3 new tokens at a time
+    tok: Vec<f32>, // (3, C)
+    tu: Vec<f32>,  // (3, C)
+    tc: Vec<f32>,  // (3, C)
+    tm: Vec<f32>,  // (3, inner)
 }
 
 impl DcScratch {
@@ -168,10 +169,9 @@ impl Dc {
         };
         // the stream state after K - 1 padding steps, from the window's zero rows
         let mut st = dc.new_stream();
+        let pad = [(&Slot::ZERO, 0), (&Slot::ZERO, 1), (&Slot::ZERO, 2)];
         for _ in 0..cfg.context_len - 1 {
-            for kind in 0..3 {
-                dc.stream_token(&mut st, &Slot::ZERO, kind);
-            }
+            dc.stream_tokens(&mut st, &pad);
         }
         let w1 = w - 1;
         for layer in 0..cfg.n_layer {
@@ -198,10 +198,10 @@ impl Dc {
             history: vec![0.0; self.cfg.n_layer * (self.cfg.window - 1) * c],
             head: 0,
             last_t: None,
-            tok: vec![0.0; c],
-            tu: vec![0.0; c],
-            tc: vec![0.0; c],
-            tm: vec![0.0; self.cfg.n_inner],
+            tok: vec![0.0; 3 * c],
+            tu: vec![0.0; 3 * c],
+            tc: vec![0.0; 3 * c],
+            tm: vec![0.0; 3 * self.cfg.n_inner],
         }
     }
 
@@ -298,37 +298,49 @@ impl Dc {
         self.head.act(ops, &mut x[(t - 1) * c..t * c], action);
     }
 
-    /// One new token through every block, each layer's convolution reading its last `W - 1`
-    /// LN_1 outputs; the token's final hidden state is left in `st.tok`.
-    fn stream_token(&self, st: &mut Stream, slot: &Slot, kind: usize) {
+    /// New tokens (up to 3, oldest first) through every block together, each layer's
+    /// convolution reading its last `W - 1` LN_1 outputs and the batch's earlier tokens; the
+    /// newest token's final hidden state is left in the last row used of `st.tok`. Batching
+    /// the three tokens of a step lets each weight matrix be read once per step, not thrice.
+    fn stream_tokens(&self, st: &mut Stream, tokens: &[(&Slot, usize)]) {
         let (c, w1) = (self.cfg.hidden, self.cfg.window - 1);
+        let nt = tokens.len();
+        debug_assert!((1..=3).contains(&nt));
         let ops = Ops::Fast;
-        self.embed.embed(ops, slot, kind, &mut st.tok);
-        ops.layer_norm(&mut st.tok, 1, &self.embed.ln);
+        for (j, &(slot, kind)) in tokens.iter().enumerate() {
+            self.embed
+                .embed(ops, slot, kind, &mut st.tok[j * c..(j + 1) * c]);
+        }
+        ops.layer_norm(&mut st.tok, nt, &self.embed.ln);
         for (l, blk) in self.blocks.iter().enumerate() {
-            ops.layer_norm_to(&st.tok, 1, &blk.ln_1, &mut st.tu);
+            ops.layer_norm_to(&st.tok, nt, &blk.ln_1, &mut st.tu); // (nt, C)
             let hist = &mut st.history[l * w1 * c..(l + 1) * w1 * c];
-            {
+            for (j, &(_, kind)) in tokens.iter().enumerate() {
+                // token j's taps: the last W of (history oldest first, then batch tokens 0..=j)
                 let (hist, tu, head) = (&*hist, &st.tu, st.head);
-                blk.conv[kind].apply(ops, &mut st.tc, |kk| {
-                    Some(if kk < w1 {
-                        let r = (head + kk) % w1;
+                blk.conv[kind].apply(ops, &mut st.tc[j * c..(j + 1) * c], |kk| {
+                    Some(if j + kk < w1 {
+                        let r = (head + j + kk) % w1;
                         &hist[r * c..(r + 1) * c]
                     } else {
-                        &tu[..]
+                        let b = j + kk - w1;
+                        &tu[b * c..(b + 1) * c]
                     })
                 });
             }
-            hist[st.head * c..(st.head + 1) * c].copy_from_slice(&st.tu); // replaces the oldest
-            add_assign(&mut st.tok, &st.tc);
+            for j in 0..nt {
+                let r = (st.head + j) % w1; // replaces the oldest
+                hist[r * c..(r + 1) * c].copy_from_slice(&st.tu[j * c..(j + 1) * c]);
+            }
+            add_assign(&mut st.tok[..nt * c], &st.tc[..nt * c]);
             let bufs = RowBufs {
                 u: &mut st.tu,
                 m: &mut st.tm,
                 o: &mut st.tc,
             };
-            blk.mlp.add_to(ops, &mut st.tok, 1, bufs);
+            blk.mlp.add_to(ops, &mut st.tok, nt, bufs);
         }
-        st.head = (st.head + 1) % w1;
+        st.head = (st.head + nt) % w1;
     }
 
     /// The streaming step: only the tokens that are new since the last step.
@@ -336,24 +348,29 @@ impl Dc {
         let Some(cur) = ctx.current() else { return };
         let t = cur.timestep;
         let n = ctx.len();
-        if t > 0 && st.last_t == Some(t - 1) && n >= 2 {
-            if let Some(prev) = ctx.steps().nth(n - 2) {
-                self.stream_token(st, prev, 2); // the previous action, now known
+        let c = self.cfg.hidden;
+        let prev = (n >= 2).then(|| ctx.steps().nth(n - 2)).flatten();
+        let newest = match prev {
+            // the previous action, now known, then this step's return and state
+            Some(prev) if t > 0 && st.last_t == Some(t - 1) => {
+                self.stream_tokens(st, &[(prev, 2), (cur, 0), (cur, 1)]);
+                2
             }
-        } else {
-            // a new episode, or a context the stream has not followed: restart from the padding
-            // state and replay the window (exact: the window is longer than the receptive field)
-            st.history.copy_from_slice(&self.pad_history);
-            st.head = 0;
-            for slot in ctx.steps().take(n - 1) {
-                for kind in 0..3 {
-                    self.stream_token(st, slot, kind);
+            _ => {
+                // a new episode, or a context the stream has not followed: restart from the
+                // padding state and replay the window (exact: the window is longer than the
+                // receptive field)
+                st.history.copy_from_slice(&self.pad_history);
+                st.head = 0;
+                for slot in ctx.steps().take(n - 1) {
+                    self.stream_tokens(st, &[(slot, 0), (slot, 1), (slot, 2)]);
                 }
+                self.stream_tokens(st, &[(cur, 0), (cur, 1)]);
+                1
             }
-        }
-        self.stream_token(st, cur, 0);
-        self.stream_token(st, cur, 1);
+        };
         st.last_t = Some(t);
-        self.head.act(Ops::Fast, &mut st.tok, action);
+        self.head
+            .act(Ops::Fast, &mut st.tok[newest * c..(newest + 1) * c], action);
     }
 }

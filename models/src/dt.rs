@@ -25,7 +25,7 @@ use alloc::vec::Vec;
 use cedm_runtime::{Context, Slot};
 
 use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile};
-use crate::kernels::{Ops, add_assign};
+use crate::kernels::{Attend, Ops, add_assign};
 use crate::nn::{ActionHead, LayerNorm, Linear, Mlp, ROWS, RowBufs, TokenEmbedding, Vb};
 use crate::{Common, StepMode};
 
@@ -317,17 +317,18 @@ impl Dt {
             ops.linear(&b.a[(q0 - r0) * c..], rows, &blk.q, b.q); // (rows, C)
             for i in q0..r1 {
                 for head in 0..cfg.n_head {
-                    let qi = &b.q[(i - q0) * c + head * d..][..d];
-                    let sc = &mut b.scores[..=i];
-                    for (j, w) in sc.iter_mut().enumerate() {
-                        *w = ops.dot(qi, &kv[j * 2 * c + head * d..][..d]) / scale;
-                    }
-                    ops.softmax(sc);
-                    let out = &mut b.att[(i - q0) * c + head * d..][..d];
-                    out.fill(0.0);
-                    for (j, &p) in sc.iter().enumerate() {
-                        ops.axpy(out, p, &kv[j * 2 * c + c + head * d..][..d]);
-                    }
+                    ops.attend(Attend {
+                        q: &b.q[(i - q0) * c + head * d..][..d],
+                        kv,
+                        stride: 2 * c,
+                        k_off: head * d,
+                        v_off: c + head * d,
+                        d,
+                        n: i + 1, // causal: the keys up to row i
+                        scale,
+                        scores: b.scores,
+                        out: &mut b.att[(i - q0) * c + head * d..][..d],
+                    });
                 }
             }
             ops.linear(b.att, rows, &blk.c_proj, b.o); // (rows, C)

@@ -132,6 +132,14 @@ impl Ops {
     }
 
     #[inline]
+    pub fn attend(self, a: Attend<'_>) {
+        match self {
+            Ops::Fast => attend(a),
+            Ops::Reference => attend_ref(a),
+        }
+    }
+
+    #[inline]
     pub fn scan(self, s: Scan<'_>) {
         match self {
             Ops::Fast => scan(s),
@@ -373,6 +381,89 @@ pub fn mul_add_on(path: Path, y: &mut [f32], w: &[f32], u: &[f32]) {
 pub fn mul_add_ref(y: &mut [f32], w: &[f32], u: &[f32]) {
     for ((o, &wv), &uv) in y.iter_mut().zip(w).zip(u) {
         *o += wv * uv;
+    }
+}
+
+/// One query row's attention over the first `n` key/value rows of `kv`: `scores_j = q . k_j /
+/// scale`, a softmax, then `out = sum_j p_j v_j`. Row `j`'s key starts at `kv[j * stride + k_off]`
+/// and its value at `kv[j * stride + v_off]`, both `d` wide; `scores` holds at least `n`.
+#[derive(Debug)]
+pub struct Attend<'a> {
+    pub q: &'a [f32],
+    pub kv: &'a [f32],
+    pub stride: usize,
+    pub k_off: usize,
+    pub v_off: usize,
+    pub d: usize,
+    pub n: usize,
+    pub scale: f32,
+    pub scores: &'a mut [f32],
+    pub out: &'a mut [f32],
+}
+
+/// Reference [`attend`]: one plain dot product per key, the reference softmax, one plain
+/// weighted sum per value.
+pub fn attend_ref(a: Attend<'_>) {
+    let Attend {
+        q,
+        kv,
+        stride,
+        k_off,
+        v_off,
+        d,
+        n,
+        scale,
+        scores,
+        out,
+    } = a;
+    let sc = &mut scores[..n];
+    for (j, w) in sc.iter_mut().enumerate() {
+        let k = &kv[j * stride + k_off..][..d];
+        *w = q[..d].iter().zip(k).map(|(x, y)| x * y).sum::<f32>() / scale;
+    }
+    softmax_ref(sc);
+    let out = &mut out[..d];
+    out.fill(0.0);
+    for (j, &p) in sc.iter().enumerate() {
+        let v = &kv[j * stride + v_off..][..d];
+        out.iter_mut().zip(v).for_each(|(o, &x)| *o += p * x);
+    }
+}
+
+/// [`Attend`]: DT's attention for one row and head, in one call (one dispatch per row, not
+/// one per key).
+#[inline]
+pub fn attend(a: Attend<'_>) {
+    attend_on(cpu::path(), a)
+}
+
+pub fn attend_on(path: Path, a: Attend<'_>) {
+    dispatch!(path, m => m::attend(a), attend_portable(a))
+}
+
+/// The portable [`attend`]: the dispatched kernels' portable bodies.
+fn attend_portable(a: Attend<'_>) {
+    let Attend {
+        q,
+        kv,
+        stride,
+        k_off,
+        v_off,
+        d,
+        n,
+        scale,
+        scores,
+        out,
+    } = a;
+    let sc = &mut scores[..n];
+    for (j, w) in sc.iter_mut().enumerate() {
+        *w = dot_on(Path::Portable, &q[..d], &kv[j * stride + k_off..][..d]) / scale;
+    }
+    softmax_on(Path::Portable, sc);
+    let out = &mut out[..d];
+    out.fill(0.0);
+    for (j, &p) in sc.iter().enumerate() {
+        axpy_on(Path::Portable, out, p, &kv[j * stride + v_off..][..d]);
     }
 }
 
@@ -633,6 +724,35 @@ mod tests {
                 assert!((a - r).abs() <= 5e-7, "{path:?} erf({x}): {a} vs {r}");
             }
             assert_eq!(f(0, -1e4), f(0, -87.3), "{path:?}: exp clamps below");
+        }
+    }
+
+    #[test]
+    fn attend_matches_reference_on_every_path() {
+        let mut s = 5u64;
+        for path in paths() {
+            for &(n, d, stride) in &[(1, 128, 256), (59, 128, 256), (17, 33, 70), (5, 7, 14)] {
+                let q = rand_vec(&mut s, d, 1.0);
+                let kv = rand_vec(&mut s, n * stride, 1.0);
+                let (mut s1, mut s2) = (vec![0.0; n], vec![0.0; n]);
+                let (mut o1, mut o2) = (vec![0.0; d], vec![0.0; d]);
+                let op = |scores, out| Attend {
+                    q: &q,
+                    kv: &kv,
+                    stride,
+                    k_off: 0,
+                    v_off: stride - d,
+                    d,
+                    n,
+                    scale: (d as f32).sqrt(),
+                    scores,
+                    out,
+                };
+                attend_ref(op(&mut s1, &mut o1));
+                attend_on(path, op(&mut s2, &mut o2));
+                let worst = max_diff(&o1, &o2);
+                assert!(worst < 1e-5, "{path:?} attend n {n} d {d}: {worst}");
+            }
         }
     }
 

@@ -286,6 +286,40 @@ macro_rules! kernels {
             }
         }
 
+        /// One query row's attention (see `kernels::Attend`): the dot products, softmax and
+        /// weighted sum of this module, in one call.
+        ///
+        /// # Safety
+        /// The CPU supports this module's target features.
+        #[target_feature(enable = $feat)]
+        pub unsafe fn attend(a: crate::kernels::Attend<'_>) {
+            let crate::kernels::Attend {
+                q,
+                kv,
+                stride,
+                k_off,
+                v_off,
+                d,
+                n,
+                scale,
+                scores,
+                out,
+            } = a;
+            let sc = &mut scores[..n];
+            // SAFETY: the callees need this function's target features, which it has.
+            unsafe {
+                for (j, w) in sc.iter_mut().enumerate() {
+                    *w = dot(&q[..d], &kv[j * stride + k_off..][..d]) / scale;
+                }
+                softmax(sc);
+                let out = &mut out[..d];
+                out.fill(0.0);
+                for (j, &p) in sc.iter().enumerate() {
+                    axpy(out, p, &kv[j * stride + v_off..][..d]);
+                }
+            }
+        }
+
         /// `y += w * u` elementwise (one fused multiply-add per element): a convolution tap.
         ///
         /// # Safety
