@@ -550,7 +550,15 @@ mod tests {
     #[test]
     fn fast_linear_matches_reference() {
         let mut s = 7u64;
-        for &(rows, k, n) in &[(1, 3, 5), (4, 8, 8), (7, 17, 33), (59, 128, 384)] {
+        for &(rows, k, n) in &[
+            (1, 3, 5),
+            (4, 8, 8),
+            (5, 9, 40),
+            (6, 16, 64),
+            (7, 17, 33),
+            (8, 128, 512),
+            (59, 128, 384),
+        ] {
             let l = Linear::new(
                 (0..k * n).map(|_| lcg(&mut s)).collect(),
                 (0..n).map(|_| lcg(&mut s)).collect(),
@@ -610,6 +618,7 @@ mod tests {
             (5, 7, 31),
             (6, 13, 65),
             (7, 17, 97),
+            (8, 128, 512),
             (9, 3, 16),
         ];
         for path in paths() {

@@ -500,6 +500,26 @@ macro_rules! kernels {
             let (xp, wp, op) = (x.as_ptr(), l.packed.as_ptr(), out.as_mut_ptr());
             let mut r = 0;
             while r < rows {
+                if MR_TALL > MR && rows - r > MR {
+                    let mt = (rows - r).min(MR_TALL);
+                    for p in 0..panels {
+                        let ncols = n - p * NR;
+                        // SAFETY: rows r..r+mt of x and out and panel p are in bounds (asserted
+                        // above); the CPU supports the features (the caller's contract).
+                        unsafe {
+                            let (xr, w, o) =
+                                (xp.add(r * k), wp.add(p * ps), op.add(r * n + p * NR));
+                            match mt {
+                                5 => micro::<5, 1>(xr, k, k, w, ps, o, n, ncols),
+                                6 => micro::<6, 1>(xr, k, k, w, ps, o, n, ncols),
+                                7 => micro::<7, 1>(xr, k, k, w, ps, o, n, ncols),
+                                _ => micro::<8, 1>(xr, k, k, w, ps, o, n, ncols),
+                            }
+                        }
+                    }
+                    r += mt;
+                    continue;
+                }
                 let mr = (rows - r).min(MR);
                 let mut p = 0;
                 while p < panels {
@@ -612,6 +632,9 @@ pub mod avx512 {
     const L: usize = 16;
     const MR: usize = 4;
     const NP: usize = 2;
+    /// Five to eight rows go through one panel at a time (up to 16 accumulators), so a panel
+    /// is read once for eight rows rather than twice.
+    const MR_TALL: usize = 8;
 
     #[inline]
     #[target_feature(enable = "avx512f")]
@@ -733,6 +756,8 @@ pub mod avx2 {
     const L: usize = 8;
     const MR: usize = 3;
     const NP: usize = 1;
+    /// No taller tile: 3 rows of 4 vectors already hold 12 of the 16 registers.
+    const MR_TALL: usize = MR;
 
     #[inline]
     #[target_feature(enable = "avx2,fma")]
