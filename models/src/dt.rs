@@ -227,7 +227,8 @@ impl Dt {
         let follows = stream && step > 0 && s.valid.is_some_and(|(pt, _)| pt == step - 1);
         let kv_new = match s.valid {
             Some((_, pn)) if follows && pn + 1 == n => t - 3, // growing: rows keep their places
-            Some((_, pn)) if follows && pn == n && n == cfg.context_len => {
+            // (a one-step window keeps nothing when it slides)
+            Some((_, pn)) if follows && pn == n && n == cfg.context_len && n >= 2 => {
                 s.kv0.copy_within(3 * 2 * c..t * 2 * c, 0); // sliding: one step older
                 t - 3
             }

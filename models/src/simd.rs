@@ -406,7 +406,9 @@ macro_rules! kernels {
                 }
                 let tail: f32 = row[cv..].iter().map(|v| (v - mean) * (v - mean)).sum();
                 let var = (hsum(q) + tail) / c as f32;
-                let inv = 1.0 / libm::sqrtf(var + ln.eps);
+                // std's sqrt, VEX-encoded here: libm's is an inline-asm legacy-SSE `sqrtss`,
+                // and mixing it into AVX-512 code stalled every row (3/4 of this kernel's time)
+                let inv = 1.0 / (var + ln.eps).sqrt();
                 let iv = splat(inv);
                 let (w, b) = (&ln.w[..c], &ln.b[..c]);
                 for ((ch, wc), bc) in row[..cv]
