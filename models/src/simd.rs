@@ -313,9 +313,26 @@ macro_rules! kernels {
                 }
                 softmax(sc);
                 let out = &mut out[..d];
-                out.fill(0.0);
-                for (j, &p) in sc.iter().enumerate() {
-                    axpy(out, p, &kv[j * stride + v_off..][..d]);
+                if d <= 8 * L && d % L == 0 {
+                    // the weighted sum in registers: the same fma per element, key by key, as
+                    // axpy, without a load and store of `out` per key
+                    let nv = d / L;
+                    let mut acc = [splat(0.0); 8];
+                    for (j, &p) in sc.iter().enumerate() {
+                        let v = &kv[j * stride + v_off..][..d];
+                        let pv = splat(p);
+                        for (i, a) in acc[..nv].iter_mut().enumerate() {
+                            *a = fma(pv, ldv(&v[i * L..]), *a);
+                        }
+                    }
+                    for (i, a) in acc[..nv].iter().enumerate() {
+                        stv(&mut out[i * L..], *a);
+                    }
+                } else {
+                    out.fill(0.0);
+                    for (j, &p) in sc.iter().enumerate() {
+                        axpy(out, p, &kv[j * stride + v_off..][..d]);
+                    }
                 }
             }
         }
