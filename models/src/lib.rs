@@ -138,6 +138,7 @@ impl Model {
     /// Parse and check a policy file held in memory (flash, `include_bytes!`, a read file).
     pub fn from_bytes(bytes: &[u8]) -> Result<Model, LoadError> {
         let file = PolicyFile::parse(bytes)?;
+        check_sizes(&file, bytes.len())?;
         let common = file.common()?;
         match common.config.arch {
             Arch::Dt | Arch::Cedt => Ok(Model::Dt(dt::Dt::new(common, &file)?)),
@@ -177,6 +178,11 @@ impl Model {
     /// Scratch for a chosen step mode.
     pub fn scratch_with(&self, mode: StepMode) -> Scratch {
         match self {
+            // A one-step window slides its only step out at every step, so the stream step has
+            // nothing to reuse, and `Dt::forward`'s sliding shift (`copy_within(3 * h..t * h)`)
+            // assumes K >= 2: with K = 1 it panicked from the second step on (found by
+            // tests/tests/fuzz_policy.rs). The window step is the same computation there.
+            Model::Dt(m) if m.config().context_len < 2 => Scratch::Dt(m.scratch(StepMode::Window)),
             Model::Dt(m) => Scratch::Dt(m.scratch(mode)),
             Model::Dc(m) => Scratch::Dc(m.scratch(mode)),
             Model::Dmamba(m) => Scratch::Dmamba(m.scratch()),
@@ -208,6 +214,54 @@ impl Model {
             }
         }
     }
+}
+
+/// Refuse config sizes that no tensor of the file can back, before any of them sizes an
+/// allocation or enters an index sum.
+///
+/// Each architecture checks every tensor's shape against the config, but it computes some sizes
+/// from the config first: `Vec::with_capacity(n_layer)`, DMamba's `dt_rank + 2 * d_state`, the
+/// scratch of `n_layer * t * h`. A field of `u64::MAX` then panicked with "capacity overflow" or
+/// an arithmetic overflow, or aborted the process on a failed allocation, instead of being
+/// refused (found by `tests/tests/fuzz_policy.rs`). A real dimension is one of a stored tensor's,
+/// so it is at most the file's length; each layer stores at least one tensor, so `n_layer` is at
+/// most the number of tensors. The shape checks that follow stay what refuses a file whose sizes
+/// are merely inconsistent.
+fn check_sizes(file: &PolicyFile<'_>, len: usize) -> Result<(), LoadError> {
+    let c = &file.config;
+    let tensors = file.tensors().len();
+    if c.n_layer > tensors {
+        return Err(LoadError::Config {
+            field: "n_layer",
+            problem: alloc::format!(
+                "{} layers, but the file holds only {tensors} tensors",
+                c.n_layer
+            ),
+        });
+    }
+    let fields = [
+        ("hidden_size", Some(c.hidden_size)),
+        ("n_head", Some(c.n_head)),
+        ("n_inner", Some(c.n_inner)),
+        ("max_ep_len", Some(c.max_ep_len)),
+        ("conv_window", c.conv_window),
+        ("d_inner", c.d_inner),
+        ("d_state", c.d_state),
+        ("d_conv", c.d_conv),
+        ("dt_rank", c.dt_rank),
+        ("target_len", c.target_len),
+    ];
+    for (field, v) in fields {
+        if let Some(v) = v.filter(|&v| v > len) {
+            return Err(LoadError::Config {
+                field,
+                problem: alloc::format!(
+                    "{v} is larger than any tensor of this {len}-byte file could be"
+                ),
+            });
+        }
+    }
+    Ok(())
 }
 
 impl SequenceModel for Model {
