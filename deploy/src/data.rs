@@ -31,10 +31,14 @@ fn training(task: Task, seed: u64, iterations: usize, cache: &Path) -> Result<Ve
         task.name()
     ));
     if let Ok(bytes) = std::fs::read(&file) {
-        match datagen::snapshots_from_bytes(&bytes) {
+        match datagen::snapshots_for_task(task, &bytes) {
             Ok(s) if s.len() == iterations => return Ok(s),
-            _ => eprintln!(
+            Ok(_) => eprintln!(
                 "note: {} is not a complete training run; training again",
+                file.display()
+            ),
+            Err(e) => eprintln!(
+                "note: {} is not a usable training run ({e}); training again",
                 file.display()
             ),
         }

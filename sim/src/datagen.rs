@@ -406,6 +406,27 @@ pub fn snapshots_to_bytes(task: Task, seed: u64, snaps: &[Snapshot]) -> Result<V
     })
 }
 
+/// Read the snapshots of a cached ARS run for `task`, refusing a run of other dimensions (a
+/// Walker2d run saved under a Hopper name, or any `w` of the wrong shape, once panicked with an
+/// index out of bounds in [`LinearPolicy::act`] when its first episode ran).
+pub fn snapshots_for_task(task: Task, bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
+    let snaps = snapshots_from_bytes(bytes)?;
+    let sp = Locomotion::new(task).map_err(|e| format!("{e}"))?.spec();
+    if let Some(p) = snaps.first().map(|s| &s.policy)
+        && (p.obs_dim, p.act_dim) != (sp.obs_dim, sp.act_dim)
+    {
+        return Err(format!(
+            "its policies map {}-dim observations to {} actions; {} has {} and {}",
+            p.obs_dim,
+            p.act_dim,
+            task.name(),
+            sp.obs_dim,
+            sp.act_dim
+        ));
+    }
+    Ok(snaps)
+}
+
 /// Read snapshots written by [`snapshots_to_bytes`].
 pub fn snapshots_from_bytes(bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
     let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| format!("{e}"))?;
@@ -446,6 +467,11 @@ pub fn snapshots_from_bytes(bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
         return Err(format!(
             "'{k}' holds {got} values where w [{i}, {a}, {s}] needs {need}"
         ));
+    }
+    for (k, v) in [("w", &w), ("mu", &mu), ("sigma", &sd), ("eval_return", &ev)] {
+        if let Some(j) = v.iter().position(|x| !x.is_finite()) {
+            return Err(format!("'{k}' holds NaN or Inf at flat index {j}"));
+        }
     }
     Ok((0..i)
         .map(|k| Snapshot {
