@@ -9,12 +9,14 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers lint fmt clean
+.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers lint fmt clean fuzz soak
 
 help:
 	@echo "make run    - set up, build, and run the bundled policy"
 	@echo "make test   - set up, then every test (Rust, no_std build, exporter)"
 	@echo "make bench  - criterion benches (step latency)"
+	@echo "make fuzz   - bounded fuzz run of the loaders and binning (FUZZ_CASES=N, default 20000)"
+	@echo "make soak   - a policy stepped 1M times: memory and latency over time (STEPS=N, POLICY=FILE)"
 	@echo "make data   - D4RL-style datasets for every env and level (slow)"
 	@echo "make zoo    - retrain the bundled policies from make data (hours on CPU), remake their cards"
 	@echo "make lint   - cargo fmt --check and clippy -D warnings"
@@ -105,3 +107,22 @@ fmt:
 clean:
 	$(CARGO) clean
 	rm -rf nostd-check/target
+
+# bounded fuzzing on stable (proptest; docs/reliability.md): the policy loader, the data loaders
+# of sim/ and deploy/, binning and metrics, FUZZ_CASES cases per target (a quarter for those
+# that start a process per case), new random cases each run (FUZZ_SEED=S replays one); a few
+# minutes on 2 cores. The seeds are tests/fuzz-corpus/ (scripts/make_fuzz_corpus.py).
+FUZZ_CASES ?= 20000
+FUZZ_TESTS := --test fuzz_policy --test fuzz_binning --test fuzz_data --test fuzz_files
+fuzz: setup
+	@mkdir -p target
+	@set -o pipefail; FUZZ_CASES=$(FUZZ_CASES) $(CARGO) test -p cedm-tests -p cedm-deploy $(FUZZ_TESTS) \
+	    -- --nocapture 2>&1 | tee target/fuzz.log | grep -E '^fuzz |^test result|panicked|FAILED|minimal input'
+	@awk '/^fuzz .* executions/ {n += $$3; t += 1} END {print "make fuzz: " n " executions over " t " targets (FUZZ_CASES=$(FUZZ_CASES); log in target/fuzz.log)"}' target/fuzz.log
+
+# a policy stepped a million times closed loop in MuJoCo (bench/src/bin/soak.rs): RSS and step
+# latency per window, non-zero exit on RSS growth or p50 drift beyond the bounds it prints.
+# STEPS=N shortens it, POLICY=FILE soaks another policy. Not part of `make test`.
+soak: setup
+	$(CARGO) build --release -p cedm-bench --bin soak
+	target/release/soak --policy $(or $(POLICY),zoo/hopper-medium/dt.safetensors) --steps $(or $(STEPS),1000000)
