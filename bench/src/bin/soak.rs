@@ -272,7 +272,8 @@ fn soak(args: &Args) -> Result<bool, String> {
         _ => println!("memory: /proc/self/status has no VmRSS here; not checked"),
     }
     let drift = last.p50_us / first.p50_us;
-    let drifted = !(drift <= args.max_p50_drift);
+    // a NaN ratio (a window with no step) counts as drift
+    let drifted = drift.is_nan() || drift > args.max_p50_drift;
     ok &= !drifted;
     println!(
         "latency: p50 {:.2} us in window 1, {:.2} us in window {}: x{drift:.3} ({}; bound x{}); p99 {:.2} -> {:.2} us",
