@@ -1,1 +1,2 @@
 //! Criterion benches live in `benches/`; `make bench` runs them.
+#![forbid(unsafe_code)]

@@ -8,6 +8,9 @@
 //! behind the `std` feature. Axis names in shape comments: `K` steps, `T` tokens, `C` channels,
 //! `S` state dim, `A` action dim, `B` bins.
 #![cfg_attr(not(feature = "std"), no_std)]
+// unsafe only in the SIMD kernels and their dispatch (`kernels`, `simd`), each block with a
+// SAFETY comment; anywhere else it is an error
+#![deny(unsafe_code)]
 
 extern crate alloc;
 
@@ -16,9 +19,11 @@ pub mod dc;
 pub mod dmamba;
 pub mod dt;
 pub mod format;
+#[allow(unsafe_code)]
 pub mod kernels;
 pub mod nn;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
+#[allow(unsafe_code)]
 pub mod simd;
 
 use alloc::vec::Vec;

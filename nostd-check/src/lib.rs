@@ -93,5 +93,7 @@ fn libm_free_sin(x: f32) -> f32 {
 
 /// The prebuilt `core`/`alloc` were compiled for unwinding and name this symbol; with
 /// `panic = "abort"` nothing ever calls it.
+// SAFETY: no other symbol of the link is named `rust_eh_personality` (this crate is the only
+// Rust staticlib in the C driver), and the function, never called, does nothing.
 #[unsafe(no_mangle)]
 pub extern "C" fn rust_eh_personality() {}

@@ -13,6 +13,7 @@
 //! Axis names used in shape comments across the workspace: `K` context steps, `T` tokens
 //! (`3K` for the (conditioning, state, action) layout), `C` channels (hidden size), `S` state
 //! dim, `A` action dim, `B` histogram bins.
+#![forbid(unsafe_code)]
 #![cfg_attr(not(feature = "std"), no_std)]
 
 pub mod binning;

@@ -6,6 +6,9 @@
 //!
 //! The project's own MJCF files (`sim/assets/`) are compiled into the binary.
 
+// the one unsafe call (the MuJoCo version check) is allowed where it is; any other is an error
+#![deny(unsafe_code)]
+
 pub mod ars;
 pub mod datagen;
 mod env;
@@ -19,6 +22,7 @@ pub use locomotion::{Locomotion, Task};
 pub const MUJOCO_VERSION: i32 = mujoco_rs::mujoco_c::mjVERSION_HEADER as i32;
 
 /// Check that the linked MuJoCo library is 3.17.0 (mujoco-rs would panic on another).
+#[allow(unsafe_code)]
 pub fn check_mujoco() -> Result<(), SimError> {
     // SAFETY: mj_version only reads a constant of the loaded library.
     let found = unsafe { mujoco_rs::mujoco_c::mj_version() };

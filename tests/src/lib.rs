@@ -4,6 +4,8 @@
 //! `target/golden/`, or the folder named by `CEDM_GOLDEN_DIR`. A test that finds none fails
 //! with that instruction rather than passing vacuously.
 
+#![forbid(unsafe_code)]
+
 pub mod fuzz;
 
 use std::collections::HashMap;

@@ -23,6 +23,8 @@
 //!
 //! Exit status: 0 when neither bound is exceeded, 1 when one is, 2 on a usage or load error.
 
+#![forbid(unsafe_code)]
+
 use std::process::ExitCode;
 use std::time::Instant;
 
