@@ -6,7 +6,7 @@
 //! `cedm rollout` and `cedm datagen` are run twice in deploy/tests/determinism.rs.
 
 use cedm_models::{Model, StepMode};
-use cedm_runtime::{SequenceModel, StepError};
+use cedm_runtime::StepError;
 use cedm_sim::{Env, Locomotion, Task};
 use cedm_tests::golden_bytes;
 
