@@ -117,7 +117,7 @@ FUZZ_TESTS := --test fuzz_policy --test fuzz_binning --test fuzz_data --test fuz
 fuzz: setup
 	@mkdir -p target
 	@set -o pipefail; FUZZ_CASES=$(FUZZ_CASES) $(CARGO) test -p cedm-tests -p cedm-deploy $(FUZZ_TESTS) \
-	    -- --nocapture 2>&1 | tee target/fuzz.log | grep -E '^fuzz |^test result|panicked|FAILED|minimal input'
+	    -- --nocapture 2>&1 | tee target/fuzz.log | grep --line-buffered -E '^fuzz |^test result|panicked|FAILED|minimal input'
 	@awk '/^fuzz .* executions/ {n += $$3; t += 1} END {print "make fuzz: " n " executions over " t " targets (FUZZ_CASES=$(FUZZ_CASES); log in target/fuzz.log)"}' target/fuzz.log
 
 # a policy stepped a million times closed loop in MuJoCo (bench/src/bin/soak.rs): RSS and step
