@@ -6,14 +6,12 @@
 //! deliberately null / misaligned / short-length ones, which the functions must refuse without
 //! reading them), so each meets the function's safety contract.
 
-use std::collections::HashMap;
 use std::ffi::c_char;
 use std::ptr;
 
 use cedm_models::Model;
 use cedm_runtime::{Feed, SequenceModel, replay};
-use safetensors::SafeTensors;
-use safetensors::tensor::{Dtype, TensorView};
+use cedm_tensorfile::{File, Writer};
 
 use super::*;
 
@@ -83,14 +81,11 @@ fn feed(p: &Owned, action: &[f32]) -> c_int {
 
 /// (observations, actions, rewards, steps) of the bundled trajectory.
 fn trajectory() -> (Vec<f32>, Vec<f32>, Vec<f32>, usize) {
-    let st = SafeTensors::deserialize(TRAJ).expect("trajectory parses");
+    let st = File::parse(TRAJ).expect("trajectory parses");
     let f = |name: &str| -> Vec<f32> {
         let t = st.tensor(name).expect("tensor present");
-        assert_eq!(t.dtype(), Dtype::F32);
-        t.data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect()
+        assert_eq!(t.dtype(), cedm_tensorfile::Dtype::F32);
+        t.to_f32().expect("f32")
     };
     let r = f("rewards");
     let n = r.len();
@@ -100,9 +95,9 @@ fn trajectory() -> (Vec<f32>, Vec<f32>, Vec<f32>, usize) {
 /// The demo DT turned into a CEDT (histogram-conditioned, 4 bins, a 2-row target), to check the
 /// histogram paths without golden files.
 fn histogram_policy_bytes() -> Vec<u8> {
-    let (_, meta) = SafeTensors::read_metadata(DEMO).expect("parses");
-    let mut md: HashMap<String, String> = meta.metadata().clone().unwrap_or_default();
-    let mut cfg: serde_json::Value = serde_json::from_str(&md["config"]).expect("config JSON");
+    let mut w = Writer::from_file(&File::parse(DEMO).expect("parses"));
+    let mut cfg: serde_json::Value =
+        serde_json::from_str(&w.metadata["config"]).expect("config JSON");
     let hidden = cfg["hidden_size"].as_u64().expect("hidden_size") as usize;
     cfg["arch"] = "cedt".into();
     cfg["conditioning"] = "histogram".into();
@@ -110,53 +105,19 @@ fn histogram_policy_bytes() -> Vec<u8> {
     cfg["feature_index"] = 5.into();
     cfg["hist_mode"] = "cdt".into();
     cfg["target_len"] = 2.into();
-    md.insert("config".into(), cfg.to_string());
-    let st = SafeTensors::deserialize(DEMO).expect("parses");
-    let f32s = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let f64s = |v: &[f64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let mut tensors: Vec<(String, Dtype, Vec<usize>, Vec<u8>)> = st
-        .tensors()
-        .into_iter()
-        .filter(|(n, _)| n != "embed_return.weight")
-        .map(|(n, t)| (n, t.dtype(), t.shape().to_vec(), t.data().to_vec()))
-        .collect();
-    let w: Vec<f32> = (0..hidden * 4)
+    let embed: Vec<f32> = (0..hidden * 4)
         .map(|i| ((i % 7) as f32 - 3.0) * 0.01)
         .collect();
-    tensors.push((
-        "embed_return.weight".into(),
-        Dtype::F32,
-        vec![hidden, 4],
-        f32s(&w),
-    ));
-    tensors.push((
-        "cedm.bin_edges".into(),
-        Dtype::F64,
-        vec![5],
-        f64s(&[-1.0, -0.5, 0.0, 0.5, 1.0]),
-    ));
-    tensors.push((
-        "cedm.target_rows".into(),
-        Dtype::F32,
-        vec![2, 4],
-        f32s(&[0.25, 0.25, 0.25, 0.25, 1.0, 2.0, 0.0, 0.0]),
-    ));
-    tensors.push((
-        "cedm.target_hist".into(),
-        Dtype::F64,
-        vec![4],
-        f64s(&[0.25; 4]),
-    ));
-    let views: Vec<(String, TensorView<'_>)> = tensors
-        .iter()
-        .map(|(n, d, s, b)| {
-            (
-                n.clone(),
-                TensorView::new(*d, s.clone(), b).expect("consistent view"),
-            )
-        })
-        .collect();
-    safetensors::serialize(views, Some(md)).expect("serialises")
+    w.meta("config", cfg)
+        .f32("embed_return.weight", &[hidden, 4], &embed)
+        .f64("cedm.bin_edges", &[5], &[-1.0, -0.5, 0.0, 0.5, 1.0])
+        .f32(
+            "cedm.target_rows",
+            &[2, 4],
+            &[0.25, 0.25, 0.25, 0.25, 1.0, 2.0, 0.0, 0.0],
+        )
+        .f64("cedm.target_hist", &[4], &[0.25; 4]);
+    w.to_bytes().expect("serialises")
 }
 
 #[test]

@@ -186,12 +186,10 @@ pub fn info_cmd(
     json: bool,
 ) -> Result<()> {
     let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-    let (_, md) = safetensors::SafeTensors::read_metadata(&bytes)
+    let md = cedm_tensorfile::read_metadata(&bytes)
         .with_context(|| format!("{} is not a readable safetensors dataset", file.display()))?;
     let meta: serde_json::Value = md
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("dataset"))
+        .get("dataset")
         .and_then(|s| serde_json::from_str(s).ok())
         .unwrap_or(serde_json::Value::Null);
     if let (Some(given), Some(recorded)) = (env.as_deref(), meta["env"].as_str())

@@ -569,13 +569,7 @@ pub fn read_episodes(path: &Path, s: usize, a: usize) -> Result<Episodes> {
             path.display()
         );
     }
-    let meta = std::fs::read(path)
-        .ok()
-        .and_then(|b| {
-            let (_, m) = safetensors::SafeTensors::read_metadata(&b).ok()?;
-            m.metadata().as_ref()?.get("dataset").cloned()
-        })
-        .unwrap_or_default();
+    let meta = crate::files::metadata(path, "dataset").unwrap_or_default();
     let is_heldout_file =
         meta.contains("\"level\": \"heldout\"") || meta.contains("\"level\":\"heldout\"");
     let f = |v: Array| v.data.into_iter().map(|x| x as f32).collect::<Vec<f32>>();

@@ -4,7 +4,7 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{Context as _, Result, bail};
-use safetensors::{Dtype, SafeTensors};
+use cedm_tensorfile::File;
 
 /// A float tensor of any float dtype, widened to f64, with its shape.
 pub struct Array {
@@ -12,35 +12,26 @@ pub struct Array {
     pub shape: Vec<usize>,
 }
 
-/// Every tensor of a safetensors file as f64 (floats and integers).
+/// Every numeric tensor of a safetensors file as f64 (floats, u8 and bool; others are skipped).
 pub fn read_arrays(path: &Path) -> Result<HashMap<String, Array>> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let st = SafeTensors::deserialize(&bytes)
+    let st = File::parse(&bytes)
         .with_context(|| format!("{} is not a readable safetensors file", path.display()))?;
-    let mut out = HashMap::new();
-    for (name, t) in st.tensors() {
-        let b = t.data();
-        let data: Vec<f64> = match t.dtype() {
-            Dtype::F64 => b
-                .chunks_exact(8)
-                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or_default()))
-                .collect(),
-            Dtype::F32 => b
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes(c.try_into().unwrap_or_default()) as f64)
-                .collect(),
-            Dtype::U8 | Dtype::BOOL => b.iter().map(|&v| v as f64).collect(),
-            _ => continue,
-        };
-        out.insert(
-            name,
-            Array {
-                data,
-                shape: t.shape().to_vec(),
-            },
-        );
-    }
-    Ok(out)
+    Ok(st
+        .tensors()
+        .into_iter()
+        .filter_map(|(name, t)| {
+            let data = t.to_f64()?;
+            let shape = t.shape().to_vec();
+            Some((name, Array { data, shape }))
+        })
+        .collect())
+}
+
+/// The `__metadata__` entry `key` of a safetensors file (`None` when the file or key is absent).
+pub fn metadata(path: &Path, key: &str) -> Option<String> {
+    let bytes = std::fs::read(path).ok()?;
+    cedm_tensorfile::read_metadata(&bytes).ok()?.remove(key)
 }
 
 /// Take `name` with `cols` columns (or a vector when `cols` is None) from a file's arrays.

@@ -424,11 +424,7 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
         .filter(|t| !t.name.starts_with("cedm."))
         .map(|t| t.shape.iter().product::<usize>())
         .sum();
-    let raw_config: serde_json::Value = {
-        let (_, meta) = safetensors::SafeTensors::read_metadata(&bytes)?;
-        let md = meta.metadata().clone().unwrap_or_default();
-        serde_json::from_str(md.get("config").map(String::as_str).unwrap_or("{}"))?
-    };
+    let raw_config: serde_json::Value = serde_json::from_str(file.meta("config").unwrap_or("{}"))?;
     if json {
         let t: Vec<_> = tensors
             .iter()

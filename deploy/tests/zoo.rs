@@ -265,7 +265,6 @@ fn a_velocity_target_and_the_plot() {
 /// for a file holding that episode alone.
 #[test]
 fn eace_is_its_definition_over_replayed_actions() {
-    use safetensors::{Dtype, tensor::TensorView};
     let p = path("zoo/hopper-medium-replay/cedt.safetensors");
     let bytes =
         std::fs::read(path("zoo/hopper-medium-replay/heldout.safetensors")).expect("heldout");
@@ -276,29 +275,18 @@ fn eace_is_its_definition_over_replayed_actions() {
         .expect("an episode")
         + 1;
     let (s, act) = (a["observations"].1[1], a["actions"].1[1]);
-    let le = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let obs = le(&a["observations"].0[..end * s]);
-    let acts = le(&a["actions"].0[..end * act]);
-    let rews = le(&a["rewards"].0[..end]);
     let mut flags = vec![0u8; end];
     flags[end - 1] = 1;
-    let zeros = vec![0u8; end];
-    let view =
-        |d: Dtype, shape: Vec<usize>, b: &'static [u8]| TensorView::new(d, shape, b).expect("view");
-    let leak = |v: Vec<u8>| -> &'static [u8] { Box::leak(v.into_boxed_slice()) };
-    let (obs, acts, rews, flags, zeros) =
-        (leak(obs), leak(acts), leak(rews), leak(flags), leak(zeros));
     let dir = std::env::temp_dir().join(format!("cedm-eace-test-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     let file = dir.join("episode.safetensors");
-    let tensors = vec![
-        ("observations", view(Dtype::F32, vec![end, s], obs)),
-        ("actions", view(Dtype::F32, vec![end, act], acts)),
-        ("rewards", view(Dtype::F32, vec![end], rews)),
-        ("timeouts", view(Dtype::U8, vec![end], flags)),
-        ("terminals", view(Dtype::U8, vec![end], zeros)),
-    ];
-    safetensors::serialize_to_file(tensors, None, &file).expect("write");
+    let mut w = cedm_tensorfile::Writer::new();
+    w.f32("observations", &[end, s], &a["observations"].0[..end * s])
+        .f32("actions", &[end, act], &a["actions"].0[..end * act])
+        .f32("rewards", &[end], &a["rewards"].0[..end])
+        .u8("timeouts", &[end], &flags)
+        .u8("terminals", &[end], &vec![0u8; end]);
+    std::fs::write(&file, w.to_bytes().expect("serialises")).expect("write");
     let f_ = file.display().to_string();
     // the CEDT's own target is held-out episode 0 (the best), so replay conditions on it too
     let (ok, out, err) = cedm(&[

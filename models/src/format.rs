@@ -6,10 +6,8 @@
 use alloc::format;
 use alloc::string::{String, ToString};
 use alloc::vec::Vec;
-use core::fmt;
-
 use cedm_runtime::{BINS_MAX, Bins, Spec};
-use safetensors::{Dtype, SafeTensors};
+use cedm_tensorfile::{Dtype, File, Tensor};
 use serde::Deserialize;
 
 use crate::{Common, CondData, HeldOut, Measure};
@@ -151,96 +149,48 @@ pub struct PolicyConfig {
 }
 
 /// Why a policy file was refused.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum LoadError {
-    Io {
-        path: String,
-        message: String,
-    },
+    #[error("cannot read policy {path}: {message}")]
+    Io { path: String, message: String },
     /// Not a safetensors file, or a truncated one.
-    Safetensors {
-        message: String,
-    },
+    #[error(
+        "not a readable safetensors policy ({message}); the file may be truncated or not a \
+         policy: {HINT}"
+    )]
+    Safetensors { message: String },
     /// `__metadata__` or one of its keys is missing.
-    Metadata {
-        key: &'static str,
-    },
-    Version {
-        found: String,
-    },
+    #[error("the policy has no __metadata__ key '{key}': {HINT}")]
+    Metadata { key: &'static str },
+    #[error(
+        "policy format version {found:?}, but this runtime reads version {FORMAT_VERSION:?}: {HINT}"
+    )]
+    Version { found: String },
+    #[error("policy config field '{field}': {problem}: {HINT}")]
     Config {
         field: &'static str,
         problem: String,
     },
-    MissingTensor {
-        name: String,
-    },
+    #[error("the policy has no tensor '{name}': {HINT}")]
+    MissingTensor { name: String },
+    #[error("tensor '{name}' has shape {found:?} but the config implies {expected:?}: {HINT}")]
     Shape {
         name: String,
         expected: Vec<usize>,
         found: Vec<usize>,
     },
+    #[error("tensor '{name}' is stored as {found}; allowed: {allowed}: {HINT}")]
     Dtype {
         name: String,
         found: String,
         allowed: &'static str,
     },
-    NonFinite {
-        name: String,
-        index: usize,
-    },
+    #[error(
+        "tensor '{name}' holds NaN or Inf at flat index {index}; the checkpoint is broken \
+         (re-train, or export an earlier checkpoint)"
+    )]
+    NonFinite { name: String, index: usize },
 }
-
-impl fmt::Display for LoadError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            LoadError::Io { path, message } => write!(f, "cannot read policy {path}: {message}"),
-            LoadError::Safetensors { message } => write!(
-                f,
-                "not a readable safetensors policy ({message}); the file may be truncated or not a \
-                 policy: {HINT}"
-            ),
-            LoadError::Metadata { key } => {
-                write!(f, "the policy has no __metadata__ key '{key}': {HINT}")
-            }
-            LoadError::Version { found } => write!(
-                f,
-                "policy format version {found:?}, but this runtime reads version {FORMAT_VERSION:?}: {HINT}"
-            ),
-            LoadError::Config { field, problem } => {
-                write!(f, "policy config field '{field}': {problem}: {HINT}")
-            }
-            LoadError::MissingTensor { name } => {
-                write!(f, "the policy has no tensor '{name}': {HINT}")
-            }
-            LoadError::Shape {
-                name,
-                expected,
-                found,
-            } => write!(
-                f,
-                "tensor '{name}' has shape {found:?} but the config implies {expected:?}: {HINT}"
-            ),
-            LoadError::Dtype {
-                name,
-                found,
-                allowed,
-            } => {
-                write!(
-                    f,
-                    "tensor '{name}' is stored as {found}; allowed: {allowed}: {HINT}"
-                )
-            }
-            LoadError::NonFinite { name, index } => write!(
-                f,
-                "tensor '{name}' holds NaN or Inf at flat index {index}; the checkpoint is broken \
-                 (re-train, or export an earlier checkpoint)"
-            ),
-        }
-    }
-}
-
-impl core::error::Error for LoadError {}
 
 /// Name, dtype and shape of one stored tensor (for `cedm inspect`).
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -253,7 +203,7 @@ pub struct TensorInfo {
 /// A parsed policy file: its tensors, borrowed from the bytes, and its config.
 #[derive(Debug)]
 pub struct PolicyFile<'a> {
-    st: SafeTensors<'a>,
+    st: File<'a>,
     pub config: PolicyConfig,
 }
 
@@ -266,30 +216,30 @@ fn cfg_err(field: &'static str, problem: impl ToString) -> LoadError {
 
 impl<'a> PolicyFile<'a> {
     pub fn parse(bytes: &'a [u8]) -> Result<Self, LoadError> {
-        let st_err = |e: safetensors::SafeTensorError| LoadError::Safetensors {
+        let st = File::parse(bytes).map_err(|e| LoadError::Safetensors {
             message: format!("{e}"),
-        };
-        let (_, meta) = SafeTensors::read_metadata(bytes).map_err(st_err)?;
-        let md = meta.metadata().as_ref().ok_or(LoadError::Metadata {
-            key: "format_version",
         })?;
-        let version = md.get("format_version").ok_or(LoadError::Metadata {
+        let version = st.meta("format_version").ok_or(LoadError::Metadata {
             key: "format_version",
         })?;
         if version != FORMAT_VERSION {
             return Err(LoadError::Version {
-                found: version.clone(),
+                found: version.to_string(),
             });
         }
-        let json = md
-            .get("config")
+        let json = st
+            .meta("config")
             .ok_or(LoadError::Metadata { key: "config" })?;
         let config: PolicyConfig =
             serde_json::from_str(json).map_err(|e| cfg_err("config", format!("{e}")))?;
-        let st = SafeTensors::deserialize(bytes).map_err(st_err)?;
         let file = PolicyFile { st, config };
         file.check_config()?;
         Ok(file)
+    }
+
+    /// The `__metadata__` entry `key` (the raw JSON config is `config`).
+    pub fn meta(&self, key: &str) -> Option<&str> {
+        self.st.meta(key)
     }
 
     fn check_config(&self) -> Result<(), LoadError> {
@@ -388,8 +338,7 @@ impl<'a> PolicyFile<'a> {
 
     /// Every stored tensor, sorted by name.
     pub fn tensors(&self) -> Vec<TensorInfo> {
-        let mut v: Vec<TensorInfo> = self
-            .st
+        self.st
             .tensors()
             .into_iter()
             .map(|(name, t)| TensorInfo {
@@ -397,19 +346,19 @@ impl<'a> PolicyFile<'a> {
                 dtype: format!("{:?}", t.dtype()),
                 shape: t.shape().to_vec(),
             })
-            .collect();
-        v.sort_by(|a, b| a.name.cmp(&b.name));
-        v
+            .collect()
     }
 
-    fn view(
-        &self,
-        name: &str,
-        shape: &[usize],
-    ) -> Result<safetensors::tensor::TensorView<'a>, LoadError> {
-        let t = self.st.tensor(name).map_err(|_| LoadError::MissingTensor {
-            name: name.to_string(),
-        })?;
+    fn tensor(&self, name: &str) -> Result<Tensor<'a>, LoadError> {
+        self.st
+            .tensor(name)
+            .ok_or_else(|| LoadError::MissingTensor {
+                name: name.to_string(),
+            })
+    }
+
+    fn view(&self, name: &str, shape: &[usize]) -> Result<Tensor<'a>, LoadError> {
+        let t = self.tensor(name)?;
         if t.shape() != shape {
             return Err(LoadError::Shape {
                 name: name.to_string(),
@@ -423,28 +372,11 @@ impl<'a> PolicyFile<'a> {
     /// A tensor as float32, converted once from f32, f16 or bf16, and checked finite.
     pub fn f32(&self, name: &str, shape: &[usize]) -> Result<Vec<f32>, LoadError> {
         let t = self.view(name, shape)?;
-        let b = t.data();
-        let v: Vec<f32> = match t.dtype() {
-            Dtype::F32 => b
-                .chunks_exact(4)
-                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                .collect(),
-            Dtype::F16 => b
-                .chunks_exact(2)
-                .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            Dtype::BF16 => b
-                .chunks_exact(2)
-                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
-                .collect(),
-            d => {
-                return Err(LoadError::Dtype {
-                    name: name.to_string(),
-                    found: format!("{d:?}"),
-                    allowed: "F32, F16, BF16",
-                });
-            }
-        };
+        let v = t.to_f32().ok_or_else(|| LoadError::Dtype {
+            name: name.to_string(),
+            found: format!("{:?}", t.dtype()),
+            allowed: "F32, F16, BF16",
+        })?;
         check_finite(name, v.iter().map(|x| x.is_finite()))?;
         Ok(v)
     }
@@ -452,27 +384,22 @@ impl<'a> PolicyFile<'a> {
     /// A float64 tensor (bin edges, target histogram), checked finite.
     pub fn f64(&self, name: &str, shape: &[usize]) -> Result<Vec<f64>, LoadError> {
         let t = self.view(name, shape)?;
-        if t.dtype() != Dtype::F64 {
-            return Err(LoadError::Dtype {
-                name: name.to_string(),
-                found: format!("{:?}", t.dtype()),
-                allowed: "F64",
-            });
+        let v = match t.dtype() {
+            Dtype::F64 => t.to_f64(),
+            _ => None,
         }
-        let v: Vec<f64> = t
-            .data()
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes([c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]]))
-            .collect();
+        .ok_or_else(|| LoadError::Dtype {
+            name: name.to_string(),
+            found: format!("{:?}", t.dtype()),
+            allowed: "F64",
+        })?;
         check_finite(name, v.iter().map(|x| x.is_finite()))?;
         Ok(v)
     }
 
     /// The leading dimension of a 2-D tensor (the target length of `cedm.target_rows`).
     pub fn rows_of(&self, name: &str) -> Result<usize, LoadError> {
-        let t = self.st.tensor(name).map_err(|_| LoadError::MissingTensor {
-            name: name.to_string(),
-        })?;
+        let t = self.tensor(name)?;
         t.shape().first().copied().ok_or(LoadError::Shape {
             name: name.to_string(),
             expected: Vec::from([0, 0]),
@@ -530,7 +457,7 @@ impl<'a> PolicyFile<'a> {
     }
 
     fn has(&self, name: &str) -> bool {
-        self.st.tensor(name).is_ok()
+        self.st.has(name)
     }
 
     /// The feature, bins, target histogram and held-out targets, when the file carries them.

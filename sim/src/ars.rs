@@ -303,8 +303,8 @@ pub fn train(
             }
         });
         let mut eps = Vec::with_capacity(jobs.len());
-        for r in results {
-            eps.push(r.unwrap_or(Err(SimError::EpisodeOver))?);
+        for (job, r) in results.into_iter().enumerate() {
+            eps.push(r.unwrap_or(Err(SimError::MissingRollout { job }))?);
         }
         let shifted = |e: &Episode| e.ret - cfg.shift * e.steps as f64;
         let mut order: Vec<usize> = (0..cfg.directions).collect();

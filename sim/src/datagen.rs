@@ -17,12 +17,10 @@
 //! `[-1, 1]` clip. Episodes end at a fall (`terminals`) or at 1000 steps (`timeouts`); only
 //! complete episodes are collected, then the arrays are cut to the requested size, as D4RL did.
 
-use std::collections::HashMap;
-
+use cedm_tensorfile::{File, Writer};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use rand_distr::{Distribution, Normal};
-use safetensors::tensor::{Dtype, TensorView};
 
 use crate::ars::{Episode, LinearPolicy, Snapshot, rollout};
 use crate::env::{Env, SimError};
@@ -80,12 +78,17 @@ pub fn d4rl_medium_return(task: Task) -> f64 {
     lo + normalised / 100.0 * (hi - lo)
 }
 
+fn behaviour_noise() -> Result<Normal<f64>, SimError> {
+    Normal::new(0.0, BEHAVIOUR_NOISE).map_err(|e| SimError::Noise {
+        std: BEHAVIOUR_NOISE,
+        message: format!("{e}"),
+    })
+}
+
 /// Mean return of `policy` acting with the behaviour noise, over `episodes` fixed seeds.
 pub fn noisy_return(task: Task, policy: &LinearPolicy, episodes: u64) -> Result<f64, SimError> {
     let mut env = Locomotion::new(task)?;
-    let noise = Normal::new(0.0, BEHAVIOUR_NOISE).map_err(|e| SimError::Model {
-        message: format!("{e}"),
-    })?;
+    let noise = behaviour_noise()?;
     let mut rng = StdRng::seed_from_u64(0x0E7A_1000);
     let mut total = 0.0;
     for ep in 0..episodes {
@@ -122,9 +125,7 @@ pub fn pick_levels(task: Task, snapshots: &[Snapshot]) -> Result<(usize, usize, 
         }
     }
     let Some((expert, expert_return)) = best else {
-        return Err(SimError::Model {
-            message: "no snapshots".into(),
-        });
+        return Err(SimError::NoSnapshots);
     };
     let target = d4rl_medium_return(task).min(0.5 * expert_return);
     let medium = (0..=expert)
@@ -236,43 +237,23 @@ impl Dataset {
     /// entry `dataset` holding a JSON object (one key, so the bytes are reproducible).
     pub fn to_bytes(&self, meta: &serde_json::Value) -> Result<Vec<u8>, SimError> {
         let n = self.len();
-        let f32b = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-        let f64b = |v: &[f64]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-        let cols: Vec<(&str, Dtype, Vec<usize>, Vec<u8>)> = vec![
-            (
-                "observations",
-                Dtype::F32,
-                vec![n, self.obs_dim],
-                f32b(&self.observations),
-            ),
-            (
-                "actions",
-                Dtype::F32,
-                vec![n, self.act_dim],
-                f32b(&self.actions),
-            ),
-            ("rewards", Dtype::F32, vec![n], f32b(&self.rewards)),
-            (
+        let mut w = Writer::new();
+        w.f32("observations", &[n, self.obs_dim], &self.observations)
+            .f32("actions", &[n, self.act_dim], &self.actions)
+            .f32("rewards", &[n], &self.rewards)
+            .f32(
                 "next_observations",
-                Dtype::F32,
-                vec![n, self.obs_dim],
-                f32b(&self.next_observations),
-            ),
-            ("terminals", Dtype::U8, vec![n], self.terminals.clone()),
-            ("timeouts", Dtype::U8, vec![n], self.timeouts.clone()),
-            ("infos/qpos", Dtype::F64, vec![n, self.nq], f64b(&self.qpos)),
-            ("infos/qvel", Dtype::F64, vec![n, self.nv], f64b(&self.qvel)),
-        ];
-        let views: Result<Vec<(String, TensorView<'_>)>, _> = cols
-            .iter()
-            .map(|(k, d, s, b)| TensorView::new(*d, s.clone(), b).map(|v| (k.to_string(), v)))
-            .collect();
-        let views = views.map_err(|e| SimError::Model {
-            message: format!("dataset tensor: {e}"),
-        })?;
-        let md = HashMap::from([("dataset".to_string(), meta.to_string())]);
-        safetensors::serialize(views, Some(md)).map_err(|e| SimError::Model {
-            message: format!("dataset: {e}"),
+                &[n, self.obs_dim],
+                &self.next_observations,
+            )
+            .u8("terminals", &[n], &self.terminals)
+            .u8("timeouts", &[n], &self.timeouts)
+            .f64("infos/qpos", &[n, self.nq], &self.qpos)
+            .f64("infos/qvel", &[n, self.nv], &self.qvel)
+            .meta("dataset", meta);
+        w.to_bytes().map_err(|e| SimError::Write {
+            what: "dataset",
+            message: format!("{e}"),
         })
     }
 }
@@ -305,9 +286,7 @@ pub fn sample(
     let mut env = Locomotion::new(task)?;
     let mut ds = Dataset::new(&env);
     let mut rng = StdRng::seed_from_u64(seed ^ 0xBE4A_0000);
-    let noise = Normal::new(0.0, BEHAVIOUR_NOISE).map_err(|e| SimError::Model {
-        message: format!("{e}"),
-    })?;
+    let noise = behaviour_noise()?;
     let mut ep = 0u64;
     while ds.len() < n {
         let e = rollout(
@@ -371,52 +350,34 @@ pub fn default_iterations(task: Task) -> usize {
 /// Serialise a training run's snapshots (the cache `cedm datagen` reuses).
 pub fn snapshots_to_bytes(task: Task, seed: u64, snaps: &[Snapshot]) -> Result<Vec<u8>, SimError> {
     let Some(first) = snaps.first() else {
-        return Err(SimError::Model {
-            message: "no snapshots".into(),
-        });
+        return Err(SimError::NoSnapshots);
     };
     let (a, s, i) = (first.policy.act_dim, first.policy.obs_dim, snaps.len());
-    let f64b =
-        |it: &mut dyn Iterator<Item = f64>| it.flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
-    let w = f64b(&mut snaps.iter().flat_map(|p| p.policy.w.iter().copied()));
-    let mu = f64b(&mut snaps.iter().flat_map(|p| p.policy.mu.iter().copied()));
-    let sd = f64b(&mut snaps.iter().flat_map(|p| p.policy.sigma.iter().copied()));
-    let ev = f64b(&mut snaps.iter().map(|p| p.eval_return));
-    let st = f64b(&mut snaps.iter().map(|p| p.env_steps as f64));
-    let cols = [
-        ("w", vec![i, a, s], &w),
-        ("mu", vec![i, s], &mu),
-        ("sigma", vec![i, s], &sd),
-        ("eval_return", vec![i], &ev),
-        ("env_steps", vec![i], &st),
-    ];
-    let views: Result<Vec<_>, _> = cols
-        .iter()
-        .map(|(k, shape, b)| {
-            TensorView::new(Dtype::F64, shape.clone(), b).map(|v| (k.to_string(), v))
-        })
-        .collect();
-    let views = views.map_err(|e| SimError::Model {
-        message: format!("{e}"),
-    })?;
+    let cat = |f: fn(&Snapshot) -> &[f64]| snaps.iter().flat_map(f).copied().collect::<Vec<_>>();
+    let each = |f: fn(&Snapshot) -> f64| snaps.iter().map(f).collect::<Vec<_>>();
     let meta = serde_json::json!({"env": task.name(), "seed": seed, "iterations": i, "generator": GENERATOR, "algorithm": "ARS V2-t"});
-    let md = HashMap::from([("ars".to_string(), meta.to_string())]);
-    safetensors::serialize(views, Some(md)).map_err(|e| SimError::Model {
+    let mut w = Writer::new();
+    w.f64("w", &[i, a, s], &cat(|p| &p.policy.w))
+        .f64("mu", &[i, s], &cat(|p| &p.policy.mu))
+        .f64("sigma", &[i, s], &cat(|p| &p.policy.sigma))
+        .f64("eval_return", &[i], &each(|p| p.eval_return))
+        .f64("env_steps", &[i], &each(|p| p.env_steps as f64))
+        .meta("ars", meta);
+    w.to_bytes().map_err(|e| SimError::Write {
+        what: "ARS snapshots",
         message: format!("{e}"),
     })
 }
 
 /// Read snapshots written by [`snapshots_to_bytes`].
 pub fn snapshots_from_bytes(bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
-    let st = safetensors::SafeTensors::deserialize(bytes).map_err(|e| format!("{e}"))?;
+    let st = File::parse(bytes).map_err(|e| format!("{e}"))?;
     let get = |k: &str| -> Result<(Vec<f64>, Vec<usize>), String> {
-        let t = st.tensor(k).map_err(|_| format!("no tensor {k}"))?;
-        let v = t
-            .data()
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])))
-            .collect();
-        Ok((v, t.shape().to_vec()))
+        let t = st.tensor(k).ok_or_else(|| format!("no tensor {k}"))?;
+        match t.dtype() {
+            cedm_tensorfile::Dtype::F64 => Ok((t.to_f64().unwrap_or_default(), t.shape().to_vec())),
+            _ => Err("its tensors are not all float64".into()),
+        }
     };
     let (w, ws) = get("w")?;
     let (mu, _) = get("mu")?;
@@ -426,15 +387,6 @@ pub fn snapshots_from_bytes(bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
     let [i, a, s] = ws[..] else {
         return Err("w is not [I, A, S]".into());
     };
-    let dtype_ok = ["w", "mu", "sigma", "eval_return", "env_steps"]
-        .iter()
-        .all(|k| {
-            st.tensor(k)
-                .is_ok_and(|t| t.dtype() == safetensors::Dtype::F64)
-        });
-    if !dtype_ok {
-        return Err("its tensors are not all float64".into());
-    }
     let want = [
         (w.len(), i * a * s, "w"),
         (mu.len(), i * s, "mu"),

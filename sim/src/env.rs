@@ -1,7 +1,5 @@
 //! The environment interface shared by the three tasks.
 
-use std::fmt;
-
 /// Fixed facts of a task.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EnvSpec {
@@ -38,83 +36,48 @@ pub struct Step<'a> {
     pub info: StepInfo,
 }
 
-/// Why the simulator refused a request.
-#[derive(Debug, Clone, PartialEq)]
+/// Why the simulator (or the data generation on top of it) refused a request.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum SimError {
     /// The linked MuJoCo is not 3.17.0.
-    MujocoVersion {
-        found: i32,
-    },
+    #[error(
+        "the linked MuJoCo library reports version {found}, but cedm needs 3.17.0 ({ver}); \
+         run `make setup`, which installs it from the mujoco==3.17.0 wheel into \
+         .mujoco-installed-by-make-setup/lib",
+        ver = crate::MUJOCO_VERSION
+    )]
+    MujocoVersion { found: i32 },
     /// The bundled MJCF failed to compile (a build defect).
-    Model {
-        message: String,
-    },
-    ActionLength {
-        expected: usize,
-        found: usize,
-    },
-    NonFinite {
-        what: &'static str,
-        index: usize,
-    },
+    #[error("the bundled MJCF did not compile: {message}")]
+    Mjcf { message: String },
+    #[error("action has {found} values, the task has {expected} actuators")]
+    ActionLength { expected: usize, found: usize },
+    #[error("{what}[{index}] is NaN or infinite; the step was refused and the state is unchanged")]
+    NonFinite { what: &'static str, index: usize },
+    #[error("{what} has {found} values, the model has {expected}")]
     StateLength {
         what: &'static str,
         expected: usize,
         found: usize,
     },
     /// A step after termination or truncation.
+    #[error("the episode has terminated or been truncated; call reset() before stepping again")]
     EpisodeOver,
-    UnknownEnv {
-        name: String,
-    },
+    #[error("unknown env '{name}'; choose halfcheetah, hopper or walker2d")]
+    UnknownEnv { name: String },
+    /// The Gaussian behaviour noise could not be built from its standard deviation.
+    #[error("behaviour noise with std {std}: {message}")]
+    Noise { std: f64, message: String },
+    /// An ARS run to pick levels from or to save holds no snapshot.
+    #[error("the ARS run has no snapshots; train it for at least one iteration")]
+    NoSnapshots,
+    /// A parallel rollout worker ended without its episode.
+    #[error("parallel rollout {job} returned no episode")]
+    MissingRollout { job: usize },
+    /// A dataset or ARS run could not be written as safetensors.
+    #[error("writing the {what} as safetensors: {message}")]
+    Write { what: &'static str, message: String },
 }
-
-impl fmt::Display for SimError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match self {
-            SimError::MujocoVersion { found } => write!(
-                f,
-                "the linked MuJoCo library reports version {found}, but cedm needs 3.17.0 ({}); \
-                 run `make setup`, which installs it from the mujoco==3.17.0 wheel into .mujoco-installed-by-make-setup/lib",
-                crate::MUJOCO_VERSION
-            ),
-            SimError::Model { message } => write!(f, "the bundled MJCF did not compile: {message}"),
-            SimError::ActionLength { expected, found } => {
-                write!(
-                    f,
-                    "action has {found} values, the task has {expected} actuators"
-                )
-            }
-            SimError::NonFinite { what, index } => {
-                write!(
-                    f,
-                    "{what}[{index}] is NaN or infinite; the step was refused and the state is unchanged"
-                )
-            }
-            SimError::StateLength {
-                what,
-                expected,
-                found,
-            } => {
-                write!(f, "{what} has {found} values, the model has {expected}")
-            }
-            SimError::EpisodeOver => {
-                write!(
-                    f,
-                    "the episode has terminated or been truncated; call reset() before stepping again"
-                )
-            }
-            SimError::UnknownEnv { name } => {
-                write!(
-                    f,
-                    "unknown env '{name}'; choose halfcheetah, hopper or walker2d"
-                )
-            }
-        }
-    }
-}
-
-impl std::error::Error for SimError {}
 
 /// A task: reset it, then step it until it terminates or is truncated.
 pub trait Env {

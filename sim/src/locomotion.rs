@@ -125,7 +125,7 @@ impl Locomotion {
     /// total mass where it has one; after this the model is never changed again.
     pub fn new(task: Task) -> Result<Locomotion, SimError> {
         crate::check_mujoco()?;
-        let mut model = MjModel::from_xml_string(task.mjcf()).map_err(|e| SimError::Model {
+        let mut model = MjModel::from_xml_string(task.mjcf()).map_err(|e| SimError::Mjcf {
             message: format!("{e}"),
         })?;
         if let Some(total) = task.total_mass() {

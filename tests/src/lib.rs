@@ -7,8 +7,6 @@
 use std::collections::HashMap;
 use std::path::PathBuf;
 
-use safetensors::{Dtype, SafeTensors};
-
 /// The folder of golden files.
 pub fn golden_dir() -> PathBuf {
     match std::env::var_os("CEDM_GOLDEN_DIR") {
@@ -31,29 +29,34 @@ pub fn golden_bytes(name: &str) -> Vec<u8> {
 /// A 1- or 2-D tensor as (flat f32 values, shape).
 pub type Array = (Vec<f32>, Vec<usize>);
 
-/// Every float tensor of a safetensors file as float32.
+/// Every numeric tensor of a safetensors file (floats, u8, bool) as float32.
 pub fn read_arrays(bytes: &[u8]) -> HashMap<String, Array> {
-    let st = SafeTensors::deserialize(bytes).expect("golden file parses");
+    let st = cedm_tensorfile::File::parse(bytes).expect("golden file parses");
     st.tensors()
         .into_iter()
         .filter_map(|(name, t)| {
-            let v: Vec<f32> = match t.dtype() {
-                Dtype::F32 => t
-                    .data()
-                    .chunks_exact(4)
-                    .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-                    .collect(),
-                Dtype::F64 => t
-                    .data()
-                    .chunks_exact(8)
-                    .map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes")) as f32)
-                    .collect(),
-                Dtype::U8 => t.data().iter().map(|&b| b as f32).collect(),
-                _ => return None,
-            };
+            let v = t.to_f64()?.into_iter().map(|x| x as f32).collect();
             Some((name, (v, t.shape().to_vec())))
         })
         .collect()
+}
+
+/// Every tensor of a safetensors file (floats, u8, bool) as float64, exactly.
+pub fn read_arrays_f64(bytes: &[u8]) -> HashMap<String, (Vec<f64>, Vec<usize>)> {
+    let st = cedm_tensorfile::File::parse(bytes).expect("golden file parses");
+    st.tensors()
+        .into_iter()
+        .filter_map(|(name, t)| Some((name, (t.to_f64()?, t.shape().to_vec()))))
+        .collect()
+}
+
+/// A policy file rebuilt after `edit` changed its metadata or tensors (for the bad-file tests).
+pub fn rebuild(bytes: &[u8], edit: impl FnOnce(&mut cedm_tensorfile::Writer)) -> Vec<u8> {
+    let mut w = cedm_tensorfile::Writer::from_file(
+        &cedm_tensorfile::File::parse(bytes).expect("the file to rebuild parses"),
+    );
+    edit(&mut w);
+    w.to_bytes().expect("the rebuilt file serialises")
 }
 
 /// Largest absolute difference and where it first occurs, as `(max, index, a, b)`.

@@ -1,24 +1,17 @@
 //! cedm-sim against Gymnasium v4 (MuJoCo 3.17) step for step, and its own guarantees: reset
 //! noise, determinism, truncation, errors.
 
-use cedm_sim::{Env, Locomotion, SimError, Task, score};
-use cedm_tests::{golden_bytes, max_diff};
-use safetensors::{Dtype, SafeTensors};
+use std::collections::HashMap;
 
-fn f64s(st: &SafeTensors<'_>, name: &str) -> (Vec<f64>, Vec<usize>) {
-    let t = st
-        .tensor(name)
-        .unwrap_or_else(|_| panic!("golden has no {name}"));
-    let v = match t.dtype() {
-        Dtype::F64 => t
-            .data()
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().expect("8")))
-            .collect(),
-        Dtype::U8 => t.data().iter().map(|&b| b as f64).collect(),
-        d => panic!("{name}: unexpected {d:?}"),
-    };
-    (v, t.shape().to_vec())
+use cedm_sim::{Env, Locomotion, SimError, Task, score};
+use cedm_tests::{golden_bytes, max_diff, read_arrays_f64};
+
+type Arrays = HashMap<String, (Vec<f64>, Vec<usize>)>;
+
+fn f64s(st: &Arrays, name: &str) -> (Vec<f64>, Vec<usize>) {
+    st.get(name)
+        .cloned()
+        .unwrap_or_else(|| panic!("golden has no numeric tensor {name}"))
 }
 
 /// One Gymnasium reference recording (exporter/cedm_export/simref.py).
@@ -39,7 +32,7 @@ struct Recording {
 impl Recording {
     fn load(task: Task, case: &str) -> Recording {
         let bytes = golden_bytes(&format!("sim_{}_{case}.safetensors", task.name()));
-        let st = SafeTensors::deserialize(&bytes).expect("parses");
+        let st = read_arrays_f64(&bytes);
         let (actions, ashape) = f64s(&st, "actions");
         Recording {
             qpos: f64s(&st, "qpos").0,
@@ -160,7 +153,7 @@ fn re_synced_step_parity_with_gymnasium_v4() {
 fn compiled_model_constants_equal_gymnasium_v4() {
     for task in Task::ALL {
         let bytes = golden_bytes(&format!("sim_{}_model.safetensors", task.name()));
-        let st = SafeTensors::deserialize(&bytes).expect("parses");
+        let st = read_arrays_f64(&bytes);
         let m = Locomotion::new(task).expect("env").model();
         let s = m.stat();
         let ours: [(&str, Vec<f64>); 15] = [
