@@ -8,8 +8,6 @@
 //! * a value is clipped to `[min, max]` in float32, then compared in float64: bin `i` takes
 //!   `edges[i] <= x < edges[i+1]`, and the last bin is closed (`np.histogram`).
 
-use core::fmt;
-
 use crate::BINS_MAX;
 
 /// Equal-width bins over a feature's range.
@@ -22,36 +20,24 @@ pub struct Bins {
 }
 
 /// Why a set of bins was refused.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, thiserror::Error)]
 pub enum BinsError {
     /// Zero bins, or more than [`BINS_MAX`].
+    #[error("{n} bins requested; use 1..={BINS_MAX}")]
     Count { n: usize },
     /// An edge is NaN or infinite.
+    #[error("bin edge {index} is NaN or infinite")]
     NonFinite { index: usize },
     /// Edges are not strictly increasing (a constant feature gives an empty range).
+    #[error(
+        "bin edges are not strictly increasing at edge {index}; a feature that is \
+         constant over the dataset cannot be binned (choose another --feature-index)"
+    )]
     NotIncreasing { index: usize },
     /// The output buffer has the wrong length.
+    #[error("output buffer holds {found} values, {expected} needed")]
     OutputLength { expected: usize, found: usize },
 }
-
-impl fmt::Display for BinsError {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        match *self {
-            BinsError::Count { n } => write!(f, "{n} bins requested; use 1..={BINS_MAX}"),
-            BinsError::NonFinite { index } => write!(f, "bin edge {index} is NaN or infinite"),
-            BinsError::NotIncreasing { index } => write!(
-                f,
-                "bin edges are not strictly increasing at edge {index}; a feature that is \
-                 constant over the dataset cannot be binned (choose another --feature-index)"
-            ),
-            BinsError::OutputLength { expected, found } => {
-                write!(f, "output buffer holds {found} values, {expected} needed")
-            }
-        }
-    }
-}
-
-impl core::error::Error for BinsError {}
 
 /// How the target's distribution-to-go rows are formed.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
