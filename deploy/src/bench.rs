@@ -52,7 +52,9 @@ static GLOBAL: Counting = Counting;
 /// How each step is computed (see `cedm_models::StepMode`).
 #[derive(Clone, Copy, Debug, ValueEnum)]
 pub enum ModeArg {
+    /// The whole K-step window every step, as the references do.
     Window,
+    /// Reuse what is exactly reusable from the last step (DC's new tokens, DT's cached keys).
     Stream,
 }
 
@@ -61,24 +63,30 @@ pub enum ModeArg {
 pub enum KernelsArg {
     /// The widest the CPU supports.
     Auto,
+    /// Plain Rust, any CPU.
     Portable,
+    /// AVX2 + FMA.
     Avx2,
+    /// AVX-512F.
     Avx512,
 }
 
 /// The arguments of `cedm bench`.
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
+    /// The policy .safetensors.
     #[arg(long)]
     pub policy: std::path::PathBuf,
     /// Timed steps.
     #[arg(long, default_value_t = 2000)]
     pub steps: usize,
+    /// How each step is computed.
     #[arg(long, value_enum, default_value_t = ModeArg::Window)]
     pub mode: ModeArg,
     /// The core to pin to (default: the first of the inherited affinity mask).
     #[arg(long)]
     pub core: Option<usize>,
+    /// Which kernels run (one the CPU lacks is refused).
     #[arg(long, value_enum, default_value_t = KernelsArg::Auto)]
     pub kernels: KernelsArg,
     /// Untimed steps first (caches, branch predictors, CPU clocks).

@@ -9,6 +9,7 @@ use cedm_sim::datagen::{self, Dataset, Level};
 use cedm_sim::{Env, Task, score};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::args::{EnvArg, LevelArg};
 use crate::emit;
 use crate::files::{read_arrays, take};
 
@@ -61,22 +62,55 @@ fn training(task: Task, seed: u64, iterations: usize, cache: &Path) -> Result<Ve
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn datagen_cmd(
-    env: &str,
-    level: &str,
+/// `cedm datagen`.
+#[derive(clap::Args, Debug)]
+pub struct DatagenArgs {
+    /// The task the behaviour policies are trained in.
+    #[arg(long, value_enum)]
+    env: EnvArg,
+    /// The dataset level, as D4RL builds it (`sim/src/datagen.rs`).
+    #[arg(long, value_enum)]
+    level: LevelArg,
+    /// Transitions to keep (default 1M as D4RL; medium-replay keeps every training rollout).
+    #[arg(long)]
     transitions: Option<usize>,
+    /// Seed of the ARS training and of the rollouts.
+    #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// ARS iterations (default per env: hopper 300, halfcheetah 150, walker2d 400).
+    #[arg(long)]
     iterations: Option<usize>,
-    cache: &Path,
-    out: &Path,
+    /// Where trained ARS runs are kept and reused.
+    #[arg(long, default_value = "data/ars")]
+    cache: PathBuf,
+    /// The dataset .safetensors to write (D4RL keys).
+    #[arg(long)]
+    out: PathBuf,
+    /// Overwrite --out if it exists.
+    #[arg(long)]
     force: bool,
-) -> Result<()> {
-    let task = Task::from_name(env)?;
-    let Some(level) = Level::from_name(level) else {
-        bail!(
-            "unknown level '{level}'; choose random, medium, medium-replay, expert or medium-expert"
-        )
-    };
+}
+
+/// `cedm data info`.
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    /// The dataset .safetensors (D4RL keys).
+    file: PathBuf,
+    /// The env, when the file does not say (imported D4RL files).
+    #[arg(long, value_enum)]
+    env: Option<EnvArg>,
+    /// Observation index of the feature (default: the env's x-velocity).
+    #[arg(long)]
+    feature_index: Option<usize>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
+    let (task, level, seed) = (a.env.task(), a.level.level(), a.seed);
+    let (cache, out) = (a.cache.as_path(), a.out.as_path());
+    let (transitions, iterations, force) = (a.transitions, a.iterations, a.force);
     // refused now, not after the training: an existing or unwritable --out, an unwritable --cache
     crate::files::check_writable(out, force)?;
     if level != Level::Random {
@@ -179,12 +213,9 @@ pub fn datagen_cmd(
     Ok(())
 }
 
-pub fn info_cmd(
-    file: &PathBuf,
-    env: Option<String>,
-    feature_index: Option<usize>,
-    json: bool,
-) -> Result<()> {
+pub fn info_cmd(a: &InfoArgs) -> Result<()> {
+    let (file, feature_index, json) = (&a.file, a.feature_index, a.json);
+    let env = a.env.map(|e| e.name().to_string());
     let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
     let md = cedm_tensorfile::read_metadata(&bytes)
         .with_context(|| format!("{} is not a readable safetensors dataset", file.display()))?;

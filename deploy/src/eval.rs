@@ -16,6 +16,7 @@ use cedm_sim::{Locomotion, Task, score};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use crate::args::{ClosedLoopArgs, count};
 use crate::emit;
 use crate::files::{Array, read_arrays};
 use crate::sim::EpisodeEnd;
@@ -354,7 +355,8 @@ pub fn rollouts(
         .collect()
 }
 
-fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+/// Mean and population standard deviation (numpy's `std`, ddof 0), as D4RL reports returns.
+pub(crate) fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
     let n = v.clone().count().max(1) as f64;
     let m = v.clone().sum::<f64>() / n;
     let var = v.map(|x| (x - m).powi(2)).sum::<f64>() / n;
@@ -388,11 +390,72 @@ pub struct Report {
     pub eace: Option<serde_json::Value>,
 }
 
+/// `cedm eval`.
+#[derive(clap::Args, Debug)]
+pub struct EvalArgs {
+    #[command(flatten)]
+    common: ClosedLoopArgs,
+    /// Episodes per target (CDT evaluates 20).
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// best, heldout:I (0-4 best, 5-9 median), a recorded episode FILE, or velocity:MEAN[:STD].
+    #[arg(long, default_value = "best")]
+    target: TargetArg,
+    /// Also measure EACE, teacher-forced over this dataset's held-out episodes (for example
+    /// the zoo's heldout.safetensors).
+    #[arg(long)]
+    eace_dataset: Option<PathBuf>,
+    /// Threads the episodes are spread over (default: every available core; the result does
+    /// not depend on it).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Write the paper's Figure 2 for this run (histograms and returns) as SVG.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Overwrite --plot if it exists.
+    #[arg(long)]
+    force: bool,
+}
+
+pub fn eval_cmd(a: &EvalArgs) -> Result<()> {
+    if let Some(p) = &a.plot {
+        crate::files::check_writable(p, a.force)?;
+    }
+    let model = crate::load_model(&a.common.policy)?;
+    let task = a.common.task(&model)?;
+    let threads = a
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if threads == 0 {
+        bail!("--threads 0: use at least one thread");
+    }
+    let json = a.common.json;
+    let report = evaluate(
+        &model,
+        &a.common.policy,
+        task,
+        &a.target,
+        a.episodes,
+        a.common.seed,
+        threads,
+        a.eace_dataset.as_deref(),
+        !json,
+    )?;
+    print_report(&report, json)?;
+    if let Some(p) = &a.plot {
+        crate::plot::figure2(&report, p)?;
+        if !json {
+            eprintln!("wrote {}", p.display());
+        }
+    }
+    Ok(())
+}
+
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     model: &Model,
     policy_path: &Path,
-    env: Option<&str>,
+    task: Task,
     target_arg: &TargetArg,
     episodes: usize,
     seed: u64,
@@ -406,9 +469,6 @@ pub fn evaluate(
     if episodes > 100_000 {
         bail!("--episodes {episodes} is more than 100000; evaluate fewer, in several runs");
     }
-    let env_name = env.unwrap_or(model.config().env.as_str());
-    let task = Task::from_name(env_name)?;
-    crate::sim::check_env(model, task, env.is_some())?;
     let m = measure_of(model)?;
     let target = resolve_target(model, target_arg, seed)?;
     let results = rollouts(model, task, &target, episodes, seed, threads, progress)?;
@@ -480,11 +540,10 @@ pub fn print_report(r: &Report, json: bool) -> Result<()> {
             e.seed, e.length, e.end, e.ret, e.normalized, e.w1
         )?;
     }
-    let n = r.episodes.len();
     writeln!(
         o,
-        "{n} {}: return {:.1} ± {:.1}, D4RL-normalised {:.1} ± {:.1}",
-        if n == 1 { "episode" } else { "episodes" },
+        "{}: return {:.1} ± {:.1}, D4RL-normalised {:.1} ± {:.1} (mean ± std)",
+        count(r.episodes.len(), "episode"),
         r.return_mean,
         r.return_std,
         r.normalized_mean,
@@ -506,7 +565,10 @@ pub fn print_report(r: &Report, json: bool) -> Result<()> {
             "EACE {:.4} over {} teacher-forced steps of {} (mean action error {:.4})",
             e["eace"].as_f64().unwrap_or(f64::NAN),
             e["steps"],
-            e["episodes"],
+            count(
+                e["episodes"].as_u64().unwrap_or_default() as usize,
+                "episode"
+            ),
             e["mean_error"].as_f64().unwrap_or(f64::NAN)
         )?;
     }

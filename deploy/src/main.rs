@@ -1,5 +1,6 @@
 //! `cedm`: inspect, replay and run CEDM policies.
 
+mod args;
 mod bench;
 mod data;
 mod eval;
@@ -20,8 +21,10 @@ use cedm_models::{CondData, Model, PolicyFile};
 use cedm_runtime::{Feed, SequenceModel, replay};
 use clap::{Parser, Subcommand, ValueEnum};
 
-/// Deploy offline-RL sequence-model policies (DT, DC, DMamba and their CEDM variants) exported
-/// by `python -m cedm_export`.
+use crate::args::EnvArg;
+
+/// Deploy offline-RL sequence-model policies (DT, DC, DMamba and their CEDM variants: CEDT,
+/// CEDC, CEDMamba) exported by `python -m cedm_export`.
 #[derive(Parser, Debug)]
 #[command(name = "cedm", version, about)]
 struct Cli {
@@ -33,17 +36,25 @@ struct Cli {
 enum Cmd {
     /// Print a policy's config and a summary of its tensors.
     Inspect {
-        /// The policy .safetensors.
-        policy: PathBuf,
+        /// The policy .safetensors (also accepted as the first argument).
+        #[arg(long = "policy", value_name = "POLICY")]
+        policy_flag: Option<PathBuf>,
+        /// The policy .safetensors, as in `cedm inspect FILE`.
+        #[arg(
+            value_name = "POLICY",
+            required_unless_present = "policy_flag",
+            conflicts_with = "policy_flag"
+        )]
+        policy: Option<PathBuf>,
         /// Print JSON instead of text.
         #[arg(long)]
         json: bool,
     },
     /// Step a MuJoCo task from a given state through given actions (open loop).
     Sim {
-        /// halfcheetah, hopper or walker2d.
-        #[arg(long)]
-        env: String,
+        /// The task.
+        #[arg(long, value_enum)]
+        env: EnvArg,
         /// A .safetensors with qpos [nq] and qvel [nv] (f64 or f32).
         #[arg(long)]
         init_state: PathBuf,
@@ -54,63 +65,16 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Run a policy closed loop in its MuJoCo task and report returns and D4RL scores.
-    Rollout {
-        #[arg(long)]
-        policy: PathBuf,
-        /// The task; defaults to the env the policy was exported for.
-        #[arg(long)]
-        env: Option<String>,
-        #[arg(long, default_value_t = 3)]
-        episodes: usize,
-        /// Seed of the first episode's reset noise; episode i uses seed + i.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// Run a policy in another env than its own (dims must still match).
-        #[arg(long)]
-        force_env: bool,
-        #[arg(long)]
-        json: bool,
-    },
+    /// Run a policy closed loop in its MuJoCo task and report returns and D4RL scores
+    /// (mean ± std over the episodes).
+    Rollout(sim::RolloutArgs),
     /// Evaluate a policy closed loop against a target: returns, D4RL scores, W1 / KL / TV of the
     /// x-velocity histogram, optionally EACE and the Figure 2 plot.
-    Eval {
-        #[arg(long)]
-        policy: PathBuf,
-        /// The task; defaults to the env the policy was exported for.
-        #[arg(long)]
-        env: Option<String>,
-        /// Run a policy in another env than its own (dims must still match).
-        #[arg(long)]
-        force_env: bool,
-        /// Episodes per target (CDT evaluates 20).
-        #[arg(long, default_value_t = 20)]
-        episodes: usize,
-        /// Seed of the first episode's reset noise; episode i uses seed + i.
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// best, heldout:I (0-4 best, 5-9 median), a recorded episode FILE, or velocity:MEAN[:STD].
-        #[arg(long, default_value = "best")]
-        target: eval::TargetArg,
-        /// Also measure EACE, teacher-forced over this dataset's held-out episodes (for example
-        /// the zoo's heldout.safetensors).
-        #[arg(long)]
-        eace_dataset: Option<PathBuf>,
-        /// Threads the episodes are spread over (the result does not depend on it).
-        #[arg(long)]
-        threads: Option<usize>,
-        /// Write the paper's Figure 2 for this run (histograms and returns) as SVG.
-        #[arg(long)]
-        plot: Option<PathBuf>,
-        /// Overwrite --plot if it exists.
-        #[arg(long)]
-        force: bool,
-        #[arg(long)]
-        json: bool,
-    },
+    Eval(eval::EvalArgs),
     /// Expected Agent Calibration Error (the paper's appendix D.1: alpha 10, delta 0.1, 10
     /// bins), teacher-forced over a dataset's recorded episodes.
     Eace {
+        /// The policy .safetensors.
         #[arg(long)]
         policy: PathBuf,
         /// A dataset with the D4RL keys (the zoo's heldout.safetensors, or the training dataset).
@@ -119,6 +83,7 @@ enum Cmd {
         /// The policy's held-out episodes (default) or every episode of the file.
         #[arg(long, value_enum, default_value_t = eval::EpisodeSet::Heldout)]
         episodes: eval::EpisodeSet,
+        /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
     },
@@ -134,33 +99,12 @@ enum Cmd {
         /// Bin width.
         #[arg(long, default_value_t = 1.0)]
         width: f64,
+        /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
     },
     /// Generate a D4RL-style dataset from ARS behaviour policies trained here.
-    Datagen {
-        #[arg(long)]
-        env: String,
-        /// random, medium, medium-replay, expert or medium-expert.
-        #[arg(long)]
-        level: String,
-        /// Transitions to keep (default 1M as D4RL; medium-replay keeps every training rollout).
-        #[arg(long)]
-        transitions: Option<usize>,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
-        /// ARS iterations (default per env: hopper 300, halfcheetah 150, walker2d 400).
-        #[arg(long)]
-        iterations: Option<usize>,
-        /// Where trained ARS runs are kept and reused.
-        #[arg(long, default_value = "data/ars")]
-        cache: PathBuf,
-        #[arg(long)]
-        out: PathBuf,
-        /// Overwrite --out if it exists.
-        #[arg(long)]
-        force: bool,
-    },
+    Datagen(data::DatagenArgs),
     /// Datasets: `cedm data info FILE`.
     Data {
         #[command(subcommand)]
@@ -170,15 +114,19 @@ enum Cmd {
     Bench(bench::BenchArgs),
     /// Time environment steps (for the Gymnasium comparison in bench/sim_vs_gym.py).
     BenchSim {
-        #[arg(long)]
-        env: String,
+        /// The task.
+        #[arg(long, value_enum)]
+        env: EnvArg,
+        /// Environment steps to time (the env is reset whenever an episode ends).
         #[arg(long, default_value_t = 20_000)]
         steps: usize,
+        /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
     },
     /// Run a policy over a recorded episode and print the actions it predicts at every step.
     Replay {
+        /// The policy .safetensors.
         #[arg(long)]
         policy: PathBuf,
         /// A trajectory .safetensors with observations [T,S], actions [T,A], rewards [T].
@@ -202,22 +150,14 @@ enum Cmd {
 #[derive(Subcommand, Debug)]
 enum DataCmd {
     /// Episodes, returns (raw and D4RL-normalised), the best episode, the feature's histogram.
-    Info {
-        file: PathBuf,
-        /// The env, when the file does not say (imported D4RL files).
-        #[arg(long)]
-        env: Option<String>,
-        /// Observation index of the feature (default: the env's x-velocity).
-        #[arg(long)]
-        feature_index: Option<usize>,
-        #[arg(long)]
-        json: bool,
-    },
+    Info(data::InfoArgs),
 }
 
 #[derive(Clone, Copy, Debug, ValueEnum)]
 enum FeedArg {
+    /// The recorded actions (teacher forcing).
     Recorded,
+    /// The policy's own actions.
     Own,
 }
 
@@ -233,7 +173,14 @@ fn main() -> ExitCode {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.cmd {
-        Cmd::Inspect { policy, json } => inspect(&policy, json),
+        Cmd::Inspect {
+            policy_flag,
+            policy,
+            json,
+        } => match policy_flag.or(policy) {
+            Some(p) => inspect(&p, json),
+            None => bail!("give the policy: cedm inspect --policy FILE"),
+        },
         Cmd::Run(a) => run::run_cmd(&a),
         Cmd::Serve(a) => serve::serve_cmd(&a),
         Cmd::Replay {
@@ -247,86 +194,14 @@ fn run(cli: Cli) -> Result<()> {
             init_state,
             actions,
             json,
-        } => sim::sim_cmd(&env, &init_state, &actions, json),
+        } => sim::sim_cmd(env, &init_state, &actions, json),
         Cmd::Bench(args) => bench::bench_cmd(&args),
-        Cmd::BenchSim { env, steps, json } => sim::bench_sim(&env, steps, json),
-        Cmd::Datagen {
-            env,
-            level,
-            transitions,
-            seed,
-            iterations,
-            cache,
-            out,
-            force,
-        } => data::datagen_cmd(
-            &env,
-            &level,
-            transitions,
-            seed,
-            iterations,
-            &cache,
-            &out,
-            force,
-        ),
+        Cmd::BenchSim { env, steps, json } => sim::bench_sim(env, steps, json),
+        Cmd::Datagen(a) => data::datagen_cmd(&a),
         Cmd::Data {
-            cmd:
-                DataCmd::Info {
-                    file,
-                    env,
-                    feature_index,
-                    json,
-                },
-        } => data::info_cmd(&file, env, feature_index, json),
-        Cmd::Eval {
-            policy,
-            env,
-            force_env,
-            episodes,
-            seed,
-            target,
-            eace_dataset,
-            threads,
-            plot,
-            force,
-            json,
-        } => {
-            if let Some(p) = &plot {
-                files::check_writable(p, force)?;
-            }
-            let model = load_model(&policy)?;
-            if env.as_deref().is_some_and(|e| e != model.config().env) && !force_env {
-                bail!(
-                    "the policy was made for {}, not {}; pass --force-env to run it there anyway",
-                    model.config().env,
-                    env.as_deref().unwrap_or_default()
-                );
-            }
-            let threads = threads
-                .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-            if threads == 0 {
-                bail!("--threads 0: use at least one thread");
-            }
-            let report = eval::evaluate(
-                &model,
-                &policy,
-                env.as_deref(),
-                &target,
-                episodes,
-                seed,
-                threads,
-                eace_dataset.as_deref(),
-                !json,
-            )?;
-            eval::print_report(&report, json)?;
-            if let Some(p) = &plot {
-                plot::figure2(&report, p)?;
-                if !json {
-                    eprintln!("wrote {}", p.display());
-                }
-            }
-            Ok(())
-        }
+            cmd: DataCmd::Info(a),
+        } => data::info_cmd(&a),
+        Cmd::Eval(a) => eval::eval_cmd(&a),
         Cmd::Metrics { p, q, width, json } => metrics_cmd(&p, &q, width, json),
         Cmd::Eace {
             policy,
@@ -340,35 +215,15 @@ fn run(cli: Cli) -> Result<()> {
                 return emit(&serde_json::to_string_pretty(&r.to_json())?);
             }
             emit(&format!(
-                "EACE {:.4} over {} teacher-forced steps of {} {} of {} (alpha 10, delta 0.1, 10 bins); mean action error {:.4}",
+                "EACE {:.4} over {} teacher-forced steps of {} of {} (alpha 10, delta 0.1, 10 bins); mean action error {:.4}",
                 r.eace.value(),
                 r.eace.steps(),
-                r.episodes,
-                if r.episodes == 1 {
-                    "episode"
-                } else {
-                    "episodes"
-                },
+                args::count(r.episodes, "episode"),
                 dataset.display(),
                 r.eace.mean_error()
             ))
         }
-        Cmd::Rollout {
-            policy,
-            env,
-            episodes,
-            seed,
-            force_env,
-            json,
-        } => {
-            if episodes == 0 || episodes > 100_000 {
-                bail!("--episodes {episodes}: give 1 to 100000 episodes");
-            }
-            let model = load_model(&policy)?;
-            let env = env.unwrap_or_else(|| model.config().env.clone());
-            sim::check_env(&model, cedm_sim::Task::from_name(&env)?, force_env)?;
-            sim::rollout_cmd(&model, &env, episodes, seed, json)
-        }
+        Cmd::Rollout(a) => sim::rollout_cmd(&a),
     }
 }
 
@@ -408,7 +263,7 @@ fn metrics_cmd(p: &[f64], q: &[f64], width: f64, json: bool) -> Result<()> {
     ))
 }
 
-fn load_model(path: &Path) -> Result<Model> {
+pub(crate) fn load_model(path: &Path) -> Result<Model> {
     Model::from_path(path).with_context(|| format!("loading policy {}", path.display()))
 }
 
@@ -437,7 +292,7 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
     writeln!(o, "policy {}", path.display())?;
     writeln!(
         o,
-        "  {} on {}: S={} A={} hidden={} layers={} heads={} inner={} K={} max_ep_len={} activation={:?}",
+        "  {} on {}: S={} A={} hidden={} layers={} heads={} inner={} K={} max_ep_len={} activation={}",
         cfg.arch.name(),
         cfg.env,
         cfg.state_dim,
@@ -448,7 +303,7 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
         cfg.n_inner,
         cfg.context_len,
         cfg.max_ep_len,
-        cfg.activation
+        cfg.activation.name()
     )?;
     if let Some(w) = cfg.conv_window {
         writeln!(o, "  convolution window {w} (exact streaming step)")?;
@@ -473,12 +328,13 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
             ..
         } => writeln!(
             o,
-            "  conditioning: {n_bins}-bin histogram of obs[{}] over [{:.4}, {:.4}], mode {:?}, target episode {:?} ({} rows)",
+            "  conditioning: {n_bins}-bin histogram of obs[{}] over [{:.4}, {:.4}], mode {}, target {} ({} rows)",
             cfg.feature_index.unwrap_or_default(),
             edges[0],
             edges[*n_bins],
-            cfg.hist_mode,
-            cfg.target_episode,
+            cfg.hist_mode.map_or("cdt (default)", |m| m.name()),
+            cfg.target_episode
+                .map_or("not recorded".to_string(), |e| format!("episode {e}")),
             rows.len() / n_bins
         ),
     }?;
@@ -525,9 +381,20 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
             )?;
         }
     }
-    writeln!(o, "  {} tensors, {params} model parameters", tensors.len())?;
+    writeln!(
+        o,
+        "  {}, {params} model parameters",
+        args::count(tensors.len(), "tensor")
+    )?;
     for t in &tensors {
-        writeln!(o, "    {:<40} {:<5} {:?}", t.name, t.dtype, t.shape)?;
+        let shape: Vec<String> = t.shape.iter().map(usize::to_string).collect();
+        writeln!(
+            o,
+            "    {:<40} {:<5} [{}]",
+            t.name,
+            t.dtype,
+            shape.join(", ")
+        )?;
     }
     emit(&o)
 }

@@ -7,16 +7,16 @@
 //! as missed and the ticks it overran are skipped rather than run back to back.
 
 use std::fmt::Write as _;
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context as _, Result, bail};
 use cedm_models::{Model, PolicyFile};
 use cedm_runtime::{Policy, StepError};
-use cedm_sim::{Env, Locomotion, Task, score};
+use cedm_sim::{Env, Locomotion};
 use clap::{Args, ValueEnum};
 use serde::Serialize;
 
+use crate::args::{ClosedLoopArgs, count};
 use crate::emit;
 
 /// The largest values the flags accept: beyond them a run is a typo, not a plan.
@@ -30,19 +30,11 @@ const SPIN: Duration = Duration::from_micros(500);
 
 #[derive(Args, Debug)]
 pub struct RunArgs {
-    #[arg(long)]
-    policy: PathBuf,
-    /// The task; defaults to the env the policy was exported for.
-    #[arg(long)]
-    env: Option<String>,
-    /// Run a policy in another env than its own (dims must still match).
-    #[arg(long)]
-    force_env: bool,
+    #[command(flatten)]
+    common: ClosedLoopArgs,
+    /// Episodes to run.
     #[arg(long, default_value_t = 1)]
     episodes: usize,
-    /// Seed of the first episode's reset noise; episode i uses seed + i.
-    #[arg(long, default_value_t = 0)]
-    seed: u64,
     /// Pace the steps at the control rate (the env's control period unless --hz).
     #[arg(long)]
     realtime: bool,
@@ -62,8 +54,6 @@ pub struct RunArgs {
     /// Testing: make every Nth observation NaN before the policy sees it.
     #[arg(long, hide = true)]
     inject_nan_every: Option<usize>,
-    #[arg(long)]
-    json: bool,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
@@ -100,14 +90,11 @@ impl Faults {
     }
 }
 
+/// An episode of `cedm run`: what `cedm rollout` reports, and the faults and missed deadlines.
 #[derive(Serialize)]
 struct Episode {
-    seed: u64,
-    steps: usize,
-    episode_return: f64,
-    normalized_score: f64,
-    /// terminated, truncated, target_exhausted, max_ep_len or faults.
-    end: &'static str,
+    #[serde(flatten)]
+    episode: crate::sim::Episode,
     faults: Faults,
     missed_deadlines: usize,
 }
@@ -236,14 +223,12 @@ fn wait_until(deadline: Instant) {
 
 pub fn run_cmd(a: &RunArgs) -> Result<()> {
     validate(a)?;
-    let bytes =
-        std::fs::read(&a.policy).with_context(|| format!("reading {}", a.policy.display()))?;
-    let model = Model::from_bytes(&bytes)
-        .with_context(|| format!("loading policy {}", a.policy.display()))?;
+    let path = &a.common.policy;
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let model =
+        Model::from_bytes(&bytes).with_context(|| format!("loading policy {}", path.display()))?;
     let file = PolicyFile::parse(&bytes)?;
-    let env = a.env.clone().unwrap_or_else(|| model.config().env.clone());
-    let task = Task::from_name(&env)?;
-    crate::sim::check_env(&model, task, a.force_env)?;
+    let task = a.common.task(&model)?;
     let mut e = Locomotion::new(task)?;
     let sp = e.spec();
     let hz = a.hz.unwrap_or(1.0 / sp.dt);
@@ -268,12 +253,12 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
     // one uncounted step first, so the first measured one does not pay for page faults
     obs32
         .iter_mut()
-        .zip(e.reset(a.seed))
+        .zip(e.reset(a.common.seed))
         .for_each(|(o, &v)| *o = v as f32);
     let _ = policy.step(&obs32, 0.0);
 
     for i in 0..a.episodes as u64 {
-        let seed = a.seed + i;
+        let seed = a.common.seed + i;
         policy.reset();
         let obs = e.reset(seed);
         obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
@@ -371,11 +356,7 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
         };
         total_steps += steps;
         episodes.push(Episode {
-            seed,
-            steps,
-            episode_return: ret,
-            normalized_score: score::normalized_score(task.name(), ret).unwrap_or(f64::NAN),
-            end,
+            episode: crate::sim::Episode::new(task, seed, steps, ret, end),
             faults,
             missed_deadlines: missed,
         });
@@ -393,7 +374,11 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
         safe_action: a.safe_action,
         max_faults: a.max_faults,
         steps: total_steps,
-        return_mean: episodes.iter().map(|e| e.episode_return).sum::<f64>() / episodes.len() as f64,
+        return_mean: episodes
+            .iter()
+            .map(|e| e.episode.episode_return)
+            .sum::<f64>()
+            / episodes.len() as f64,
         missed_deadlines: episodes.iter().map(|e| e.missed_deadlines).sum(),
         episodes,
         step_latency: Stats::of(&mut latency_ns),
@@ -405,7 +390,7 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
         episode_state_bytes,
         scratch_bytes,
     };
-    print_report(&report, a.json)
+    print_report(&report, a.common.json)
 }
 
 fn print_report(r: &Report, json: bool) -> Result<()> {
@@ -417,10 +402,10 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
         writeln!(
             o,
             "episode seed {:>3}: {:>4} steps ({}), return {:>9.2}, faults {}, missed deadlines {}",
-            ep.seed,
-            ep.steps,
-            ep.end,
-            ep.episode_return,
+            ep.episode.seed,
+            ep.episode.steps,
+            ep.episode.end,
+            ep.episode.episode_return,
             ep.faults.total(),
             ep.missed_deadlines
         )?;
@@ -428,8 +413,8 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
     let l = &r.step_latency;
     writeln!(
         o,
-        "{} episodes of {} ({}), {} steps{}",
-        r.episodes.len(),
+        "{} of {} ({}), {} steps{}",
+        count(r.episodes.len(), "episode"),
         r.env,
         r.policy_arch,
         r.steps,
@@ -454,13 +439,16 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
     let f = &r.faults;
     writeln!(
         o,
-        "faults {} (observation {}, over budget {}, model output {}, simulator warning {}), safe action {:?}",
+        "faults {} (observation {}, over budget {}, model output {}, simulator warning {}), safe action {}",
         f.total(),
         f.observation,
         f.over_budget,
         f.model_output,
         f.simulator_warning,
-        r.safe_action
+        match r.safe_action {
+            SafeAction::Hold => "hold",
+            SafeAction::Zero => "zero",
+        }
     )?;
     let kib = |v: Option<u64>| v.map_or("n/a".to_string(), |v| format!("{v} KiB"));
     writeln!(

@@ -28,6 +28,7 @@ const MAX_PEERS: usize = 256;
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
+    /// The policy .safetensors.
     #[arg(long)]
     policy: PathBuf,
     /// Serve one client on stdin/stdout (length-prefixed messages); exits at end of input.

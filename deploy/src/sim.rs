@@ -9,8 +9,20 @@ use cedm_runtime::{SequenceModel, StepError};
 use cedm_sim::{Env, Locomotion, Task, score};
 use serde::Serialize;
 
+use crate::args::{ClosedLoopArgs, EnvArg, count};
 use crate::emit;
+use crate::eval::mean_std;
 use crate::files::{read_arrays, take};
+
+/// `cedm rollout`.
+#[derive(clap::Args, Debug)]
+pub struct RolloutArgs {
+    #[command(flatten)]
+    pub common: ClosedLoopArgs,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: usize,
+}
 
 #[derive(Serialize)]
 struct SimOut {
@@ -20,8 +32,9 @@ struct SimOut {
     x_velocity: Vec<f64>,
 }
 
-pub fn sim_cmd(env: &str, init: &Path, actions: &Path, json: bool) -> Result<()> {
-    let task = Task::from_name(env)?;
+pub fn sim_cmd(env: EnvArg, init: &Path, actions: &Path, json: bool) -> Result<()> {
+    let task = env.task();
+    let env = task.name();
     let mut e = Locomotion::new(task)?;
     let sp = e.spec();
     let mut st = read_arrays(init)?;
@@ -70,41 +83,57 @@ pub fn sim_cmd(env: &str, init: &Path, actions: &Path, json: bool) -> Result<()>
     emit(&o)
 }
 
-#[derive(Serialize)]
-struct Episode {
-    seed: u64,
-    steps: usize,
-    episode_return: f64,
-    normalized_score: f64,
-    terminated: bool,
-    /// Why the episode ended: terminated, truncated, target_exhausted or max_ep_len.
-    end: &'static str,
+/// One closed-loop episode, as `cedm rollout` and `cedm run` report it.
+#[derive(Serialize, Debug, Clone)]
+pub struct Episode {
+    pub seed: u64,
+    pub steps: usize,
+    pub episode_return: f64,
+    pub normalized_score: f64,
+    /// Why the episode ended: terminated, truncated, target_exhausted or max_ep_len (and, in
+    /// `cedm run`, faults).
+    pub end: &'static str,
 }
 
-/// A policy and a task must agree in dims; in name too unless the user forced another env.
-pub fn check_env(model: &Model, task: Task, forced: bool) -> Result<()> {
+impl Episode {
+    pub fn new(task: Task, seed: u64, steps: usize, ret: f64, end: &'static str) -> Episode {
+        Episode {
+            seed,
+            steps,
+            episode_return: ret,
+            normalized_score: score::normalized_score(task.name(), ret).unwrap_or(f64::NAN),
+            end,
+        }
+    }
+}
+
+/// The task a policy runs in: `env`, or the env the policy was exported for. The policy and the
+/// task must agree in dims (nothing runs across them); in name too, unless `force_env`.
+pub fn check_env(model: &Model, env: Option<EnvArg>, force_env: bool) -> Result<Task> {
+    let own = model.config().env.as_str();
+    let task = match env {
+        Some(e) => e.task(),
+        None => Task::from_name(own)?,
+    };
     let spec = model.spec();
-    let e = Locomotion::new(task)?;
-    let sp = e.spec();
+    let sp = Locomotion::new(task)?.spec();
     if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
         bail!(
-            "the policy acts on {}-dim observations with {} actions, {} has {} and {}; choose --env {}",
+            "the policy acts on {}-dim observations with {} actions, {} has {} and {}; choose --env {own}",
             spec.state_dim,
             spec.act_dim,
             task.name(),
             sp.obs_dim,
             sp.act_dim,
-            model.config().env
         );
     }
-    if model.config().env != task.name() && !forced {
+    if own != task.name() && !force_env {
         bail!(
-            "the policy was made for {}, not {}; pass --force-env to run it there anyway",
-            model.config().env,
+            "the policy was made for {own}, not {}; pass --force-env to run it there anyway",
             task.name()
         );
     }
-    Ok(())
+    Ok(task)
 }
 
 /// How a closed-loop episode ended.
@@ -168,44 +197,33 @@ pub fn closed_loop<M: SequenceModel>(
     Ok(EpisodeEnd { steps, ret, end })
 }
 
-pub fn rollout_cmd(model: &Model, env: &str, episodes: usize, seed: u64, json: bool) -> Result<()> {
-    let task = Task::from_name(env)?;
-    let mut e = Locomotion::new(task)?;
-    let sp = e.spec();
-    let spec = model.spec();
-    if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
-        bail!(
-            "the policy acts on {}-dim observations with {} actions, {env} has {} and {}; choose --env {}",
-            spec.state_dim,
-            spec.act_dim,
-            sp.obs_dim,
-            sp.act_dim,
-            model.config().env
-        );
+pub fn rollout_cmd(a: &RolloutArgs) -> Result<()> {
+    let episodes = a.episodes;
+    if episodes == 0 || episodes > 100_000 {
+        bail!("--episodes {episodes}: give 1 to 100000 episodes");
     }
+    let model = crate::load_model(&a.common.policy)?;
+    let task = a.common.task(&model)?;
+    let seed = a.common.seed;
+    let mut e = Locomotion::new(task)?;
     let mut policy = model.policy();
     let mut results = Vec::with_capacity(episodes);
     for i in 0..episodes as u64 {
         policy.reset();
         let EpisodeEnd { steps, ret, end } = closed_loop(&mut policy, &mut e, seed + i, |_, _| {})?;
-        results.push(Episode {
-            seed: seed + i,
-            steps,
-            episode_return: ret,
-            normalized_score: score::normalized_score(task.name(), ret).unwrap_or(f64::NAN),
-            terminated: end == "terminated",
-            end,
-        });
+        results.push(Episode::new(task, seed + i, steps, ret, end));
     }
-    let mean =
-        |f: fn(&Episode) -> f64| results.iter().map(f).sum::<f64>() / results.len().max(1) as f64;
-    if json {
+    let (rm, rs) = mean_std(results.iter().map(|e| e.episode_return));
+    let (nm, ns) = mean_std(results.iter().map(|e| e.normalized_score));
+    if a.common.json {
         let out = serde_json::json!({
             "env": task.name(),
             "policy_arch": model.config().arch.name(),
             "episodes": results,
-            "return_mean": mean(|e| e.episode_return),
-            "normalized_mean": mean(|e| e.normalized_score),
+            "return_mean": rm,
+            "return_std": rs,
+            "normalized_mean": nm,
+            "normalized_std": ns,
         });
         return emit(&serde_json::to_string_pretty(&out)?);
     }
@@ -219,11 +237,9 @@ pub fn rollout_cmd(model: &Model, env: &str, episodes: usize, seed: u64, json: b
     }
     writeln!(
         o,
-        "{} episodes of {}: mean return {:.2}, mean D4RL-normalised score {:.2}",
-        results.len(),
+        "{} of {}: return {rm:.2} ± {rs:.2}, D4RL-normalised score {nm:.2} ± {ns:.2} (mean ± std)",
+        count(results.len(), "episode"),
         task.name(),
-        mean(|e| e.episode_return),
-        mean(|e| e.normalized_score)
     )?;
     emit(&o)
 }
@@ -234,8 +250,8 @@ pub fn bench_action(t: usize, i: usize) -> f64 {
     1.2 * (0.05 * t as f64 + 0.7 * i as f64).sin()
 }
 
-pub fn bench_sim(env: &str, steps: usize, json: bool) -> Result<()> {
-    let task = Task::from_name(env)?;
+pub fn bench_sim(env: EnvArg, steps: usize, json: bool) -> Result<()> {
+    let task = env.task();
     let mut e = Locomotion::new(task)?;
     let a = e.spec().act_dim;
     let mut act = vec![0.0f64; a];

@@ -86,7 +86,7 @@ fn bad_inputs_get_clear_errors_not_panics() {
     for (args, needle) in [
         (
             vec!["sim", "--env", "ant", "--init-state", &f, "--actions", &f],
-            "unknown env",
+            "invalid value 'ant' for '--env <ENV>'",
         ),
         (
             vec![
@@ -137,12 +137,30 @@ fn rollout_runs_a_policy_closed_loop_and_reports_d4rl_scores() {
     let v: serde_json::Value = serde_json::from_str(&out).expect("json");
     let eps = v["episodes"].as_array().expect("episodes");
     assert_eq!(eps.len(), 2);
+    let rets: Vec<f64> = eps
+        .iter()
+        .map(|e| e["episode_return"].as_f64().expect("return"))
+        .collect();
+    let mean = (rets[0] + rets[1]) / 2.0;
+    let std = ((rets[0] - mean).powi(2) + (rets[1] - mean).powi(2)) / 2.0;
+    assert!((v["return_mean"].as_f64().expect("mean") - mean).abs() < 1e-9);
+    assert!((v["return_std"].as_f64().expect("std") - std.sqrt()).abs() < 1e-9);
     for e in eps {
         let ret = e["episode_return"].as_f64().expect("return");
         let norm = e["normalized_score"].as_f64().expect("score");
         assert!((norm - 100.0 * (ret + 20.272305) / (3234.3 + 20.272305)).abs() < 1e-9);
         assert!(e["steps"].as_u64().expect("steps") >= 1);
     }
+}
+
+/// The text summary: a count that agrees with its noun, and the return's spread.
+#[test]
+fn rollout_text_says_mean_and_std() {
+    let p = g("dt_hopper.f16.policy.safetensors");
+    let (ok, out, err) = cedm(&["rollout", "--policy", &p, "--episodes", "1"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("1 episode of hopper: return "), "{out}");
+    assert!(out.contains(" ± 0.00, D4RL-normalised score "), "{out}");
 }
 
 #[test]
@@ -163,6 +181,19 @@ fn inspect_handles_all_six_kinds() {
         assert!(v["parameters"].as_u64().is_some_and(|n| n > 10_000));
         let (ok, out, _) = cedm(&["inspect", &p]);
         assert!(ok && out.contains(&format!("{arch} on")), "{out}");
+        // words, not Rust's Debug forms (`Relu`, `Some(Cdt)`, `[128, 11]` stays a shape)
+        assert!(
+            ["activation=relu\n", "activation=gelu\n"]
+                .iter()
+                .any(|a| out.contains(a)),
+            "{out}"
+        );
+        for debug in ["Some(", "None", "Relu", "Cdt"] {
+            assert!(!out.contains(debug), "{stem}: {debug} in {out}");
+        }
+        let (ok, flag_out, err) = cedm(&["inspect", "--policy", &p]);
+        assert!(ok, "{err}");
+        assert_eq!(flag_out, out, "--policy and the positional path agree");
     }
 }
 
@@ -180,6 +211,7 @@ fn zoo(rel: &str) -> String {
 fn wrong_inputs_are_refused_with_the_fix() {
     let held = zoo("hopper-medium-replay/heldout.safetensors");
     let demo = zoo("dt-hopper-demo.f16.safetensors");
+    let cheetah = g("dt_halfcheetah.f32.policy.safetensors");
     let tmp = std::env::temp_dir().join(format!("cedm-cli-wrong-{}", std::process::id()));
     std::fs::create_dir_all(&tmp).expect("tmp");
     let cache = tmp.join("ars").display().to_string();
@@ -196,9 +228,42 @@ fn wrong_inputs_are_refused_with_the_fix() {
             vec!["data", "info", &held, "--env", "walker2d"],
             "made for hopper",
         ),
+        // the env check, one place for rollout, eval and run: the dims first (no flag helps),
+        // then the name (--force-env overrides it)
         (
             vec!["rollout", "--policy", &demo, "--env", "walker2d"],
-            "acts on 11-dim",
+            "the policy acts on 11-dim observations with 3 actions, walker2d has 17 and 6; choose --env hopper",
+        ),
+        (
+            vec![
+                "eval",
+                "--policy",
+                &demo,
+                "--env",
+                "walker2d",
+                "--force-env",
+            ],
+            "the policy acts on 11-dim observations",
+        ),
+        (
+            vec!["run", "--policy", &demo, "--env", "halfcheetah"],
+            "the policy acts on 11-dim observations",
+        ),
+        (
+            vec!["rollout", "--policy", &cheetah, "--env", "walker2d"],
+            "the policy was made for halfcheetah, not walker2d; pass --force-env",
+        ),
+        (
+            vec!["eval", "--policy", &cheetah, "--env", "walker2d"],
+            "the policy was made for halfcheetah, not walker2d; pass --force-env",
+        ),
+        (
+            vec!["run", "--policy", &cheetah, "--env", "walker2d"],
+            "the policy was made for halfcheetah, not walker2d; pass --force-env",
+        ),
+        (
+            vec!["rollout", "--policy", &demo, "--env", "ant"],
+            "[possible values: halfcheetah, hopper, walker2d]",
         ),
         (
             vec![

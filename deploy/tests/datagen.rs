@@ -174,11 +174,11 @@ fn datagen_refuses_bad_requests_without_overwriting() {
             vec![
                 "datagen", "--env", "hopper", "--level", "superb", "--out", "y",
             ],
-            "unknown level",
+            "[possible values: random, medium, medium-replay, expert, medium-expert]",
         ),
         (
             vec!["datagen", "--env", "ant", "--level", "random", "--out", "y"],
-            "unknown env",
+            "[possible values: halfcheetah, hopper, walker2d]",
         ),
         (vec!["data", "info", o], "not a readable safetensors"),
     ] {

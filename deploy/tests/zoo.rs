@@ -212,7 +212,11 @@ fn targets_are_checked_and_explained() {
         "--episodes",
         "1",
     ]);
-    assert!(!ok && err.contains("made for hopper"), "{err}");
+    // both the name and the dims differ: the dims, which --force-env cannot help, are named
+    assert!(
+        !ok && err.contains("acts on 11-dim observations") && err.contains("choose --env hopper"),
+        "{err}"
+    );
     // a whole dataset is not one target
     let held = path("zoo/hopper-medium-replay/heldout.safetensors");
     let (ok, _, err) = cedm(&["eval", "--policy", &p, "--episodes", "1", "--target", &held]);

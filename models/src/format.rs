@@ -65,6 +65,17 @@ pub enum Activation {
     GeluNew,
 }
 
+impl Activation {
+    /// The name in the policy config (and the exporter's `--activation`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Activation::Relu => "relu",
+            Activation::Gelu => "gelu",
+            Activation::GeluNew => "gelu_new",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum ConditioningKind {
@@ -72,11 +83,31 @@ pub enum ConditioningKind {
     Histogram,
 }
 
+impl ConditioningKind {
+    /// The name in the policy config.
+    pub fn name(self) -> &'static str {
+        match self {
+            ConditioningKind::ReturnToGo => "return_to_go",
+            ConditioningKind::Histogram => "histogram",
+        }
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum HistModeCfg {
     Cdt,
     Normalized,
+}
+
+impl HistModeCfg {
+    /// The name in the policy config (and the exporter's `--hist-mode`).
+    pub fn name(self) -> &'static str {
+        match self {
+            HistModeCfg::Cdt => "cdt",
+            HistModeCfg::Normalized => "normalized",
+        }
+    }
 }
 
 /// Where a policy came from.
@@ -299,7 +330,11 @@ impl<'a> PolicyFile<'a> {
         if want_hist != is_hist {
             return Err(cfg_err(
                 "conditioning",
-                format!("{:?} does not fit arch {}", c.conditioning, c.arch.name()),
+                format!(
+                    "{} does not fit arch {}",
+                    c.conditioning.name(),
+                    c.arch.name()
+                ),
             ));
         }
         if is_hist {

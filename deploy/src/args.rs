@@ -1,0 +1,98 @@
+//! Command-line values and flags shared by several subcommands, so that the same thing has the
+//! same flag, the same choices and the same help everywhere.
+
+use std::path::PathBuf;
+
+use anyhow::Result;
+use cedm_models::Model;
+use cedm_sim::Task;
+use cedm_sim::datagen::Level;
+use clap::{Args, ValueEnum};
+
+/// A MuJoCo task, by the names Gymnasium, D4RL and `python -m cedm_export --env` use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum EnvArg {
+    #[value(name = "halfcheetah")]
+    HalfCheetah,
+    #[value(name = "hopper")]
+    Hopper,
+    #[value(name = "walker2d")]
+    Walker2d,
+}
+
+impl EnvArg {
+    pub fn task(self) -> Task {
+        match self {
+            EnvArg::HalfCheetah => Task::HalfCheetah,
+            EnvArg::Hopper => Task::Hopper,
+            EnvArg::Walker2d => Task::Walker2d,
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        self.task().name()
+    }
+}
+
+/// A dataset level, as D4RL names them.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LevelArg {
+    #[value(name = "random")]
+    Random,
+    #[value(name = "medium")]
+    Medium,
+    #[value(name = "medium-replay")]
+    MediumReplay,
+    #[value(name = "expert")]
+    Expert,
+    #[value(name = "medium-expert")]
+    MediumExpert,
+}
+
+impl LevelArg {
+    pub fn level(self) -> Level {
+        match self {
+            LevelArg::Random => Level::Random,
+            LevelArg::Medium => Level::Medium,
+            LevelArg::MediumReplay => Level::MediumReplay,
+            LevelArg::Expert => Level::Expert,
+            LevelArg::MediumExpert => Level::MediumExpert,
+        }
+    }
+}
+
+/// The policy and the task of a closed loop (`rollout`, `eval`, `run`).
+#[derive(Args, Debug, Clone)]
+pub struct ClosedLoopArgs {
+    /// The policy .safetensors (written by `python -m cedm_export export` or `train`).
+    #[arg(long)]
+    pub policy: PathBuf,
+    /// The task; defaults to the env the policy was exported for.
+    #[arg(long, value_enum)]
+    pub env: Option<EnvArg>,
+    /// Run a policy in another env than its own (dims must still match).
+    #[arg(long)]
+    pub force_env: bool,
+    /// Seed of the first episode's reset noise; episode i uses seed + i.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+impl ClosedLoopArgs {
+    /// The task to run `model` in: `--env`, or the policy's own, checked against the policy.
+    pub fn task(&self, model: &Model) -> Result<Task> {
+        crate::sim::check_env(model, self.env, self.force_env)
+    }
+}
+
+/// `n` and its noun, singular for one: "1 episode", "3 episodes".
+pub fn count(n: usize, noun: &str) -> String {
+    if n == 1 {
+        format!("1 {noun}")
+    } else {
+        format!("{n} {noun}s")
+    }
+}
