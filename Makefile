@@ -28,8 +28,8 @@ build: setup
 # remade when the exporter or the venv changes (not on every run: `setup` is phony)
 $(GOLDEN)/.stamp: .venv/.cedm-setup $(wildcard exporter/cedm_export/*.py)
 	@mkdir -p $(GOLDEN)
-	@for k in $(GOLDEN_KINDS); do $(PY) -m cedm_export golden --arch $$k --out-dir $(GOLDEN) --seed 3 --force || exit 1; done
-	@$(PY) -W ignore::DeprecationWarning -m cedm_export simref --out-dir $(GOLDEN)
+	@for k in $(GOLDEN_KINDS); do $(PY) -m cedm_export golden --arch $$k --out $(GOLDEN) --seed 3 --force || exit 1; done
+	@$(PY) -W ignore::DeprecationWarning -m cedm_export simref --out $(GOLDEN) --force
 	@touch $@
 
 .venv/.cedm-setup: exporter/requirements.txt exporter/pyproject.toml

@@ -1,4 +1,11 @@
-"""python -m cedm_export {export,golden} ..."""
+"""python -m cedm_export {export,golden,simref,dataset,train} ...
+
+export: a reference checkpoint + its dataset -> one policy .safetensors.
+golden: random-weight reference models and their expected actions, for the Rust parity tests.
+simref: Gymnasium v4 reference trajectories, for the cedm-sim parity tests.
+dataset: import a D4RL .hdf5 file or a Minari dataset folder.
+train: train a policy with the paper's recipe, checkpointed and resumable, then export it.
+"""
 
 import argparse
 import sys
@@ -6,84 +13,99 @@ import sys
 from .envs import ENVS
 from .errors import CedmError
 
+ARCHS = ["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"]
+DEFAULTS = argparse.ArgumentDefaultsHelpFormatter
+
+
+class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown after each flag's help, and the description's lines kept as written."""
+
 
 def main(argv=None):
-    p = argparse.ArgumentParser(prog="python -m cedm_export", description=__doc__)
-    sub = p.add_subparsers(dest="cmd", required=True)
+    p = argparse.ArgumentParser(prog="python -m cedm_export", description=__doc__, formatter_class=_Help)
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train}")
 
-    e = sub.add_parser("export", help="a reference checkpoint + its dataset -> one policy .safetensors")
-    e.add_argument("--arch", required=True, choices=["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"])
+    e = sub.add_parser("export", help="a reference checkpoint + its dataset -> one policy .safetensors",
+                       formatter_class=DEFAULTS)
+    e.add_argument("--arch", required=True, choices=ARCHS, help="architecture of the checkpoint")
     e.add_argument("--checkpoint", required=True, help="torch state_dict (plain, or under state_dict/model_state)")
     e.add_argument("--dataset", required=True, help="the training dataset (.safetensors, D4RL keys)")
-    e.add_argument("--env", required=True, choices=sorted(ENVS))
-    e.add_argument("--out", required=True)
+    e.add_argument("--env", required=True, choices=sorted(ENVS), help="the env the policy was trained in")
+    e.add_argument("--out", required=True, help="the policy .safetensors to write")
     e.add_argument("--target-return", type=float, help="DT: initial return (default: kzl's first target per env)")
     e.add_argument("--return-scale", type=float, help="DT: return scale (default 1000)")
-    e.add_argument("--context-len", type=int, default=20)
-    e.add_argument("--n-bins", type=int, default=30)
+    e.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
+    e.add_argument("--n-bins", type=int, default=30, help="CE kinds: histogram bins")
     e.add_argument("--feature-index", type=int, help="observation index binned (default: the env's x-velocity)")
     e.add_argument("--target", default="best", help="'best' (highest-return episode) or an episode index")
-    e.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
-    e.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"])
+    e.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"],
+                   help="distribution-to-go rows: CDT's reference form, or normalised")
+    e.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"], help="stored weight type")
     e.add_argument("--n-head", type=int, default=1, help="DT attention heads (not recoverable from shapes)")
-    e.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"])
+    e.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"], help="the MLPs' activation")
     e.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
-    g = sub.add_parser("golden", help="random-weight reference model + expected actions for parity tests")
-    g.add_argument("--arch", required=True, choices=["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"])
-    g.add_argument("--env", default="hopper", choices=sorted(ENVS))
-    g.add_argument("--out-dir", required=True)
-    g.add_argument("--steps", type=int, default=240)
-    g.add_argument("--seed", type=int, default=0)
-    g.add_argument("--hidden", type=int, default=128)
-    g.add_argument("--layers", type=int, default=3)
-    g.add_argument("--heads", type=int, default=1)
-    g.add_argument("--context-len", type=int, default=20)
-    g.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"])
-    g.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
-    g.add_argument("--force", action="store_true", help="overwrite this kind's files in --out-dir if they exist")
+    g = sub.add_parser("golden", help="random-weight reference model + expected actions for parity tests",
+                       formatter_class=DEFAULTS)
+    g.add_argument("--arch", required=True, choices=ARCHS, help="architecture of the reference model")
+    g.add_argument("--env", default="hopper", choices=sorted(ENVS), help="the env whose dims the model takes")
+    g.add_argument("--out", "--out-dir", dest="out", required=True,
+                   help="folder for this kind's files (ARCH_ENV.{f32,f16,bf16}.policy, .golden, .trajectory, ...)")
+    g.add_argument("--steps", type=int, default=240, help="steps of the recorded trajectory")
+    g.add_argument("--seed", type=int, default=0, help="seed of the weights and the synthetic dataset")
+    g.add_argument("--hidden", type=int, default=128, help="hidden size")
+    g.add_argument("--layers", type=int, default=3, help="blocks")
+    g.add_argument("--heads", type=int, default=1, help="DT attention heads")
+    g.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
+    g.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"], help="the MLPs' activation")
+    g.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"],
+                   help="CE kinds: distribution-to-go rows, CDT's reference form or normalised")
+    g.add_argument("--force", action="store_true", help="overwrite this kind's files in --out if they exist")
 
-    r = sub.add_parser("simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests")
-    r.add_argument("--out-dir", required=True)
-    r.add_argument("--seed", type=int, default=0)
+    r = sub.add_parser("simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests",
+                       formatter_class=DEFAULTS)
+    r.add_argument("--out", "--out-dir", dest="out", required=True, help="folder for the sim_*.safetensors files")
+    r.add_argument("--seed", type=int, default=0, help="seed of the first case's reset and actions")
+    r.add_argument("--force", action="store_true", help="overwrite the sim_*.safetensors files in --out if they exist")
 
-    d = sub.add_parser("dataset", help="import a D4RL .hdf5 file or a Minari dataset folder")
+    d = sub.add_parser("dataset", help="import a D4RL .hdf5 file or a Minari dataset folder", formatter_class=DEFAULTS)
     d.add_argument("--d4rl", help="a D4RL .hdf5 file")
     d.add_argument("--minari", help="a Minari dataset folder (with data/main_data.hdf5)")
     d.add_argument("--env", choices=sorted(ENVS), help="record the env (for `cedm data info`)")
-    d.add_argument("--out", required=True)
+    d.add_argument("--out", required=True, help="the dataset .safetensors to write (D4RL keys)")
     d.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
     t = sub.add_parser("train", help="train a policy with the paper's recipe, checkpointed and resumable, then export it",
-                       formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    t.add_argument("--arch", required=True, choices=["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"])
+                       formatter_class=DEFAULTS)
+    t.add_argument("--arch", required=True, choices=ARCHS, help="architecture to train")
     t.add_argument("--dataset", required=True, help="training dataset (.safetensors, D4RL keys; `cedm datagen`)")
-    t.add_argument("--env", required=True, choices=sorted(ENVS))
+    t.add_argument("--env", required=True, choices=sorted(ENVS), help="the dataset's env")
     t.add_argument("--out-dir", required=True, help="run folder: checkpoint.pt, log.jsonl, heldout.safetensors, summary.json")
     t.add_argument("--export", help="policy file written at the end (default: OUT_DIR/policy.safetensors)")
     t.add_argument("--dtype", default="f16", choices=["f32", "f16", "bf16"], help="stored weight type of the export")
     t.add_argument("--steps", type=int, default=100_000, help="gradient steps (10 iterations of 10,000)")
-    t.add_argument("--batch-size", type=int, default=64)
-    t.add_argument("--lr", type=float, default=1e-4)
-    t.add_argument("--weight-decay", type=float, default=1e-4)
+    t.add_argument("--batch-size", type=int, default=64, help="sequences per gradient step")
+    t.add_argument("--lr", type=float, default=1e-4, help="AdamW learning rate")
+    t.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
     t.add_argument("--warmup", type=int, default=10_000, help="linear warm-up steps")
     t.add_argument("--clip", type=float, default=0.25, help="gradient-norm clip")
-    t.add_argument("--dropout", type=float, default=0.1)
-    t.add_argument("--hidden", type=int, default=128)
-    t.add_argument("--layers", type=int, default=3)
-    t.add_argument("--heads", type=int, default=1)
-    t.add_argument("--context-len", type=int, default=20)
-    t.add_argument("--n-bins", type=int, default=30)
+    t.add_argument("--dropout", type=float, default=0.1, help="dropout probability")
+    t.add_argument("--hidden", type=int, default=128, help="hidden size")
+    t.add_argument("--layers", type=int, default=3, help="blocks")
+    t.add_argument("--heads", type=int, default=1, help="DT attention heads")
+    t.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
+    t.add_argument("--n-bins", type=int, default=30, help="CE kinds: histogram bins")
     t.add_argument("--conv-window", type=int, default=6, help="DC's window")
-    t.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"])
+    t.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"],
+                   help="CE kinds: distribution-to-go rows, CDT's reference form or normalised")
     t.add_argument("--sampling", default="length", choices=["length", "uniform"],
                    help="trajectory sampling: by length (kzl DT, DC, DMamba) or uniform (CDT)")
-    t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"])
+    t.add_argument("--seed", type=int, default=0, help="seed of the weights, the sampling and dropout")
+    t.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where torch trains")
     t.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     t.add_argument("--amp", default="auto", choices=["auto", "bf16", "off"], help="bf16 autocast (auto: on CPU)")
-    t.add_argument("--checkpoint-every", type=int, default=1000)
-    t.add_argument("--log-every", type=int, default=100)
+    t.add_argument("--checkpoint-every", type=int, default=1000, help="steps between checkpoints")
+    t.add_argument("--log-every", type=int, default=100, help="steps between log lines")
     t.add_argument("--resume", action="store_true", help="continue the run in --out-dir from its checkpoint")
     t.add_argument("--force", action="store_true", help="overwrite --export if it exists")
 
@@ -142,9 +164,9 @@ def run(a):
     elif a.cmd == "golden":
         from .golden import make_golden
 
-        stem = make_golden(a.arch, a.env, a.out_dir, a.steps, a.seed, a.hidden, a.layers, a.heads, a.context_len,
+        stem = make_golden(a.arch, a.env, a.out, a.steps, a.seed, a.hidden, a.layers, a.heads, a.context_len,
                            a.activation, hist_mode=a.hist_mode, force=a.force)
-        print(f"wrote {a.out_dir}/{stem}.*")
+        print(f"wrote {a.out}/{stem}.*")
     elif a.cmd == "dataset":
         from .dataset import import_dataset
 
@@ -153,8 +175,8 @@ def run(a):
     elif a.cmd == "simref":
         from .simref import make_simref
 
-        make_simref(a.out_dir, a.seed)
-        print(f"wrote {a.out_dir}/sim_*.safetensors")
+        make_simref(a.out, a.seed, force=a.force)
+        print(f"wrote {a.out}/sim_*.safetensors")
     return 0
 
 

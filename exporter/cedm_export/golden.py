@@ -98,7 +98,7 @@ def make_golden(arch, env, out_dir, steps=240, seed=0, hidden=128, layers=3, hea
     existing = sorted(out_dir.glob(f"{stem}.*"))
     if existing and not force:
         raise CedmError(f"{existing[0]} exists (and {len(existing) - 1} more of {stem}); pass --force to overwrite "
-                        "them or choose another --out-dir")
+                        "them or choose another --out")
     data = synthetic_dataset(env, seed, ep_len=max(steps + 20, 300))
     ds_path = out_dir / f"{stem}.dataset.safetensors"
     save_dataset(ds_path, data["observations"], data["actions"], data["rewards"], data["terminals"],

@@ -6,6 +6,8 @@ from pathlib import Path
 import numpy as np
 from safetensors.numpy import save_file
 
+from .errors import CedmError
+
 GYM_IDS = {"halfcheetah": "HalfCheetah-v4", "hopper": "Hopper-v4", "walker2d": "Walker2d-v4"}
 
 def balancing(rng, t, a, env):
@@ -76,9 +78,13 @@ def record(env_name, case, seed):
                 x_velocity=np.array(xv, np.float64), qpos_before=np.array(qposs), qvel_before=np.array(qvels))
 
 
-def make_simref(out_dir, seed=0):
+def make_simref(out_dir, seed=0, force=False):
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    existing = sorted(out_dir.glob("sim_*.safetensors"))
+    if existing and not force:
+        raise CedmError(f"{existing[0]} exists (and {len(existing) - 1} more sim_* files); pass --force to overwrite "
+                        "them or choose another --out")
     for env_name in GYM_IDS:
         save_file({k: np.ascontiguousarray(v) for k, v in model_constants(env_name).items()},
                   str(out_dir / f"sim_{env_name}_model.safetensors"),

@@ -103,3 +103,28 @@ def test_export_into_a_path_that_cannot_be_a_folder(files):
     code, err = run("export", "--arch", "dt", "--checkpoint", str(ckpt), "--dataset", str(ds), "--env", "hopper",
                     "--out", str(ds / "p.safetensors"))  # ds is a file
     assert code == 2 and err.startswith("error:") and "Traceback" not in err, err
+
+
+def test_help_lists_every_subcommand_and_shows_defaults():
+    r = subprocess.run([sys.executable, "-m", "cedm_export", "--help"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    for cmd in ("export", "golden", "simref", "dataset", "train"):
+        assert cmd in r.stdout, cmd
+    for cmd, default in (("export", "(default: 20)"), ("golden", "(default: 240)"), ("train", "(default: 64)")):
+        r = subprocess.run([sys.executable, "-m", "cedm_export", cmd, "--help"], capture_output=True, text=True)
+        assert r.returncode == 0 and default in " ".join(r.stdout.split()), (cmd, r.stdout)
+
+
+def test_golden_takes_out_as_export_does(tmp_path):
+    code, err = run("golden", "--arch", "dt", "--env", "hopper", "--out", str(tmp_path), "--steps", "5",
+                    "--hidden", "16", "--layers", "1")
+    assert code == 0, err
+    assert (tmp_path / "dt_hopper.f32.policy.safetensors").exists()
+
+
+def test_simref_does_not_overwrite_without_force(tmp_path):
+    mine = tmp_path / "sim_hopper_model.safetensors"
+    mine.write_bytes(b"the user's file")
+    code, err = run("simref", "--out", str(tmp_path))
+    assert code == 2 and "--force" in err and "Traceback" not in err, err
+    assert mine.read_bytes() == b"the user's file"
