@@ -22,7 +22,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-
 from cedm_export.data import save_dataset, synthetic_dataset
 from cedm_export.envs import env_info
 from cedm_export.export import export
@@ -84,8 +83,12 @@ def main():
     ds = work / "dataset.safetensors"
     save_dataset(ds, data["observations"], data["actions"], data["rewards"], data["terminals"], data["timeouts"])
     g = torch.Generator().manual_seed(0)
-    inputs = (torch.randn((1, K, S), generator=g), torch.randn((1, K, A), generator=g),
-              torch.randn((1, K, 1), generator=g), torch.arange(100, 100 + K).reshape(1, K))
+    inputs = (
+        torch.randn((1, K, S), generator=g),
+        torch.randn((1, K, A), generator=g),
+        torch.randn((1, K, 1), generator=g),
+        torch.arange(100, 100 + K).reshape(1, K),
+    )
     rows = []
     for arch, mode in KINDS:
         model = build_model(arch, env, 128, 3, 1, K, "relu", 30).eval()
@@ -94,43 +97,63 @@ def main():
         torch.save(model.state_dict(), ckpt)
         policy = work / f"{arch}.f32.policy.safetensors"
         if not policy.exists():
-            export(arch, ckpt, ds, env, policy, dtype="f32", n_head=1, activation="relu", context_len=K,
-                   overwrite=True)
+            export(arch, ckpt, ds, env, policy, dtype="f32", n_head=1, activation="relu", context_len=K, overwrite=True)
         step = Step(model, arch).eval()
         peers = {}
         if mode == "window":
+
             def eager(step=step):
                 with torch.inference_mode():
                     step(*inputs)
+
             peers["pytorch"] = eager
             try:
                 with torch.inference_mode():
                     ts = torch.jit.trace(step, inputs, check_trace=False)
                     ts = torch.jit.freeze(ts.eval())
+
                 def script(ts=ts):
                     with torch.inference_mode():
                         ts(*inputs)
+
                 peers["torchscript"] = script
             except Exception as e:  # noqa: BLE001 - a peer that cannot run is reported, not fatal
                 print(f"{arch}: torchscript failed: {e}", file=sys.stderr)
             try:
                 onnx_path = work / f"{arch}.onnx"
                 with torch.no_grad():
-                    torch.onnx.export(step, inputs, str(onnx_path), dynamo=False, opset_version=17,
-                                      input_names=["s", "a", "c", "t"])
+                    torch.onnx.export(
+                        step, inputs, str(onnx_path), dynamo=False, opset_version=17, input_names=["s", "a", "c", "t"]
+                    )
                 so = ort.SessionOptions()
                 so.intra_op_num_threads, so.inter_op_num_threads = 1, 1
                 so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
                 sess = ort.InferenceSession(str(onnx_path), so, providers=["CPUExecutionProvider"])
-                feed = {n: v.numpy() for n, v in zip(["s", "a", "c", "t"], inputs)}
+                feed = {n: v.numpy() for n, v in zip(["s", "a", "c", "t"], inputs, strict=True)}
                 peers["onnxruntime"] = lambda sess=sess, feed=feed: sess.run(None, feed)
             except Exception as e:  # noqa: BLE001
                 print(f"{arch}: onnxruntime failed: {e}", file=sys.stderr)
         lat = {name: [] for name in ["cedm", *peers]}
         for _ in range(args.rounds):
-            out = subprocess.run(["taskset", "-c", str(args.core), args.cedm, "bench", "--policy", str(policy),
-                                  "--mode", mode, "--steps", str(args.steps), "--json"],
-                                 check=True, capture_output=True, text=True).stdout
+            out = subprocess.run(
+                [
+                    "taskset",
+                    "-c",
+                    str(args.core),
+                    args.cedm,
+                    "bench",
+                    "--policy",
+                    str(policy),
+                    "--mode",
+                    mode,
+                    "--steps",
+                    str(args.steps),
+                    "--json",
+                ],
+                check=True,
+                capture_output=True,
+                text=True,
+            ).stdout
             res = json.loads(out)
             lat["cedm"].append(res)
             for name, fn in peers.items():
@@ -138,8 +161,13 @@ def main():
                 lat[name].append(time_calls(fn, args.steps))
         c50 = float(np.median([r["p50_us"] for r in lat["cedm"]]))
         c99 = float(np.median([r["p99_us"] for r in lat["cedm"]]))
-        row = dict(kind=arch, mode=mode, kernels=lat["cedm"][0]["kernels"],
-                   allocs=lat["cedm"][0]["allocations_per_step"], cedm=(c50, c99))
+        row = dict(
+            kind=arch,
+            mode=mode,
+            kernels=lat["cedm"][0]["kernels"],
+            allocs=lat["cedm"][0]["allocations_per_step"],
+            cedm=(c50, c99),
+        )
         for name in peers:
             allv = np.concatenate(lat[name])
             row[name] = (float(np.percentile(allv, 50)), float(np.percentile(allv, 99)))
@@ -185,10 +213,15 @@ def render(rows, args):
         cells = []
         for p in peers:
             cells.append(f"{fmt(r[p][0])} / {fmt(r[p][1])}" if p in r else "–")
-        ratio = lambda p: f"{r[p][0] / c50:.2f}x" if p in r else "–"  # noqa: E731
-        lines.append(f"| {r['kind']} | {r['mode']} | {fmt(c50)} / {fmt(c99)} ({r['kernels']}, "
-                     f"{r['allocs']:g} alloc/step) | {' | '.join(cells)} | {ratio('pytorch')} | "
-                     f"{ratio('onnxruntime')} |")
+
+        def ratio(p, r=r, c50=c50):
+            return f"{r[p][0] / c50:.2f}x" if p in r else "–"
+
+        lines.append(
+            f"| {r['kind']} | {r['mode']} | {fmt(c50)} / {fmt(c99)} ({r['kernels']}, "
+            f"{r['allocs']:g} alloc/step) | {' | '.join(cells)} | {ratio('pytorch')} | "
+            f"{ratio('onnxruntime')} |"
+        )
     lines.append("")
     return "\n".join(lines) + "\n"
 

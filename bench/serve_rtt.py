@@ -65,11 +65,20 @@ def main():
     finally:
         p.kill()
         p.wait()
-    bare = json.loads(subprocess.run([a.cedm, "run", "--policy", a.policy, "--episodes", "20", "--json"],
-                                     capture_output=True, text=True, check=True).stdout)["step_latency"]
+    bare = json.loads(
+        subprocess.run(
+            [a.cedm, "run", "--policy", a.policy, "--episodes", "20", "--json"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+    )["step_latency"]
     out["bare_step (cedm run)"] = {k: bare[k] for k in ("p50_us", "p99_us", "p999_us", "max_us")}
     for k, v in out.items():
-        print(f"{k:22s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  p99.9 {v['p999_us']:8.1f} us  max {v['max_us']:8.1f} us")
+        print(
+            f"{k:22s} p50 {v['p50_us']:8.1f} us  p99 {v['p99_us']:8.1f} us  "
+            f"p99.9 {v['p999_us']:8.1f} us  max {v['max_us']:8.1f} us"
+        )
 
 
 if __name__ == "__main__":

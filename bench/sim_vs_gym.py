@@ -36,8 +36,12 @@ def gym_steps_per_s(env_name, steps):
 
 
 def cedm_steps_per_s(cedm, env_name, steps):
-    r = subprocess.run([cedm, "bench-sim", "--env", env_name, "--steps", str(steps), "--json"], check=True,
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [cedm, "bench-sim", "--env", env_name, "--steps", str(steps), "--json"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     return json.loads(r.stdout)["steps_per_s"]
 
 

@@ -8,5 +8,8 @@ print("| env | level | transitions | episodes | normalised return mean | min | m
 print("|---|---|---|---|---|---|---|---|")
 for r in rows:
     m = r.get("metadata", {})
-    print(f"| {r['env']} | {m.get('level', '?')} | {r['transitions']:,} | {r['episodes']:,} | {r['normalized_mean']:.1f} | "
-          f"{r['normalized_min']:.1f} | {r['normalized_max']:.1f} | {r['seconds']:.0f} |")
+    print(
+        f"| {r['env']} | {m.get('level', '?')} | {r['transitions']:,} | {r['episodes']:,} | "
+        f"{r['normalized_mean']:.1f} | "
+        f"{r['normalized_min']:.1f} | {r['normalized_max']:.1f} | {r['seconds']:.0f} |"
+    )

@@ -31,8 +31,17 @@ def cpu_model():
 
 
 def run_eval(cedm, policy, episodes, seed, eace=None):
-    cmd = [cedm, "eval", "--policy", str(policy.relative_to(ROOT)), "--episodes", str(episodes), "--seed", str(seed),
-           "--json"]
+    cmd = [
+        cedm,
+        "eval",
+        "--policy",
+        str(policy.relative_to(ROOT)),
+        "--episodes",
+        str(episodes),
+        "--seed",
+        str(seed),
+        "--json",
+    ]
     if eace:
         cmd += ["--eace-dataset", str(eace.relative_to(ROOT))]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
@@ -71,26 +80,58 @@ def main(argv=None):
         meta = dataset_meta(summary["dataset"])
         rec = summary["recipe"]
         cards[key] = dict(
-            policy=str(pol.relative_to(ROOT)), arch=summary["arch"], env=summary["env"], dataset=summary["dataset"],
-            dataset_seed=meta.get("seed"), dataset_generator=meta.get("generator"),
-            dataset_level=meta.get("level"), training_steps=summary["steps"], recipe_steps=100_000,
-            seed=summary["seed"], device=summary["device"], threads=summary["threads"],
-            bf16_autocast=summary["bf16_autocast"], wall_seconds=summary["wall_seconds"],
-            final_loss=summary["final_loss"], cpu=cpu_model(),
-            train_command=(f"python -m cedm_export train --arch {summary['arch']} --dataset {summary['dataset']} "
-                           f"--env {summary['env']} --out-dir runs/{pol.parent.name}/{pol.stem} --steps {summary['steps']} "
-                           f"--seed {summary['seed']} --threads 1 --export {pol.relative_to(ROOT)}"),
-            lr=rec["lr"], warmup=rec["warmup"], batch_size=rec["batch_size"],
-            eval=dict(command=full_cmd, episodes=FULL["episodes"], return_mean=full["return_mean"],
-                      return_std=full["return_std"], normalized_mean=full["normalized_mean"],
-                      normalized_std=full["normalized_std"], w1=full["metrics"]["w1"], kl=full["metrics"]["kl"],
-                      tv=full["metrics"]["tv"], eace=full["eace"]["eace"], mean_length=sum(e["length"] for e in full["episodes"]) / len(full["episodes"]),
-                      step_p50_us=full["latency_us"]["p50"], target_return=full["target"]["return"]),
-            check=dict(command=check_cmd, episodes=CHECK["episodes"], seed=CHECK["seed"],
-                       normalized_mean=check["normalized_mean"], w1=check["metrics"]["w1"]),
+            policy=str(pol.relative_to(ROOT)),
+            arch=summary["arch"],
+            env=summary["env"],
+            dataset=summary["dataset"],
+            dataset_seed=meta.get("seed"),
+            dataset_generator=meta.get("generator"),
+            dataset_level=meta.get("level"),
+            training_steps=summary["steps"],
+            recipe_steps=100_000,
+            seed=summary["seed"],
+            device=summary["device"],
+            threads=summary["threads"],
+            bf16_autocast=summary["bf16_autocast"],
+            wall_seconds=summary["wall_seconds"],
+            final_loss=summary["final_loss"],
+            cpu=cpu_model(),
+            train_command=(
+                f"python -m cedm_export train --arch {summary['arch']} --dataset {summary['dataset']} "
+                f"--env {summary['env']} --out-dir runs/{pol.parent.name}/{pol.stem} --steps {summary['steps']} "
+                f"--seed {summary['seed']} --threads 1 --export {pol.relative_to(ROOT)}"
+            ),
+            lr=rec["lr"],
+            warmup=rec["warmup"],
+            batch_size=rec["batch_size"],
+            eval=dict(
+                command=full_cmd,
+                episodes=FULL["episodes"],
+                return_mean=full["return_mean"],
+                return_std=full["return_std"],
+                normalized_mean=full["normalized_mean"],
+                normalized_std=full["normalized_std"],
+                w1=full["metrics"]["w1"],
+                kl=full["metrics"]["kl"],
+                tv=full["metrics"]["tv"],
+                eace=full["eace"]["eace"],
+                mean_length=sum(e["length"] for e in full["episodes"]) / len(full["episodes"]),
+                step_p50_us=full["latency_us"]["p50"],
+                target_return=full["target"]["return"],
+            ),
+            check=dict(
+                command=check_cmd,
+                episodes=CHECK["episodes"],
+                seed=CHECK["seed"],
+                normalized_mean=check["normalized_mean"],
+                w1=check["metrics"]["w1"],
+            ),
         )
-        print(f"{key}: normalised {full['normalized_mean']:.1f} ± {full['normalized_std']:.1f}, "
-              f"W1 {full['metrics']['w1']:.3f}, EACE {full['eace']['eace']:.3f}", file=sys.stderr)
+        print(
+            f"{key}: normalised {full['normalized_mean']:.1f} ± {full['normalized_std']:.1f}, "
+            f"W1 {full['metrics']['w1']:.3f}, EACE {full['eace']['eace']:.3f}",
+            file=sys.stderr,
+        )
     cards_path.write_text(json.dumps(cards, indent=1, sort_keys=True) + "\n")
     (ZOO / "README.md").write_text(readme(cards))
 
@@ -118,23 +159,31 @@ def readme(cards):
         "| policy | dataset (seed) | steps | wall (s) | device | normalised | W1 | KL | TV | EACE |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for key, c in sorted(cards.items()):
+    for _key, c in sorted(cards.items()):
         e = c["eval"]
         lines.append(
-            f"| `{c['policy']}` | {c['env']}-{c['dataset_level'] or '?'} ({c['dataset_seed']}) | {c['training_steps']:,} / "
+            f"| `{c['policy']}` | {c['env']}-{c['dataset_level'] or '?'} ({c['dataset_seed']}) | "
+            f"{c['training_steps']:,} / "
             f"{c['recipe_steps']:,} | {c['wall_seconds']:.0f} | {c['device']}, {c['threads']} thread | "
             f"{e['normalized_mean']:.1f} ± {e['normalized_std']:.1f} | {e['w1']:.3f} | {e['kl']:.3f} | {e['tv']:.3f} | "
-            f"{e['eace']:.3f} |")
-    required = [f"hopper-medium-replay/{k}" for k in ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")] + \
-        ["hopper-medium/dt", "hopper-medium/cedt"]
+            f"{e['eace']:.3f} |"
+        )
+    required = [f"hopper-medium-replay/{k}" for k in ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")] + [
+        "hopper-medium/dt",
+        "hopper-medium/cedt",
+    ]
     missing = [k for k in required if k not in cards]
     if missing:
-        lines += ["", "Not trained yet (their runs resume with `make zoo`): " + ", ".join(f"`{k}`" for k in missing) + "."]
+        lines += [
+            "",
+            "Not trained yet (their runs resume with `make zoo`): " + ", ".join(f"`{k}`" for k in missing) + ".",
+        ]
     cpus = sorted({c["cpu"] for c in cards.values()})
     lines += [
         "",
         f"Measured on {', '.join(cpus)} (2 cores, shared with other training runs, so wall times are",
-        "loaded figures; step latency belongs to `cedm bench`). Each policy's training command, final loss and check run are in",
+        "loaded figures; step latency belongs to `cedm bench`). Each policy's training command, final loss and "
+        "check run are in",
         "`cards.json`; `deploy/tests/zoo.rs` repeats each check run (5 episodes, seeds 100-104) and requires",
         "the normalised return within 5 points and W1 within 0.1 of it (on the machine that made the cards the",
         "rollouts are bit-identical; the margin is for other CPUs, whose float rounding may differ).",

@@ -34,8 +34,7 @@ def main():
     a = ap.parse_args()
 
     ref = json.loads(
-        run([a.cedm, "replay", "--policy", a.policy, "--trajectory", a.trajectory,
-             "--feed", "recorded", "--json"])
+        run([a.cedm, "replay", "--policy", a.policy, "--trajectory", a.trajectory, "--feed", "recorded", "--json"])
     )
     want = np.array(ref["actions"], dtype=np.float64).astype(np.float32)
     failed = False
@@ -44,8 +43,7 @@ def main():
         steps = [int(r[0]) for r in rows]
         got = np.array([[float(v) for v in r[1:]] for r in rows], dtype=np.float64).astype(np.float32)
         if steps != list(range(len(rows))) or got.shape != want.shape:
-            print(f"capi: {exe}: {got.shape} actions (steps {steps[:3]}...), "
-                  f"cedm replay gave {want.shape}")
+            print(f"capi: {exe}: {got.shape} actions (steps {steps[:3]}...), cedm replay gave {want.shape}")
             failed = True
             continue
         diff = np.abs(got.astype(np.float64) - want.astype(np.float64))
@@ -53,8 +51,10 @@ def main():
         t, i = np.unravel_index(int(diff.argmax()), diff.shape)
         ok = worst <= BOUND
         where = "" if ok else f" at step {t}, action {i}: {float(got[t, i])} vs {float(want[t, i])}"
-        print(f"capi: {exe}: {got.shape[0]} steps x {got.shape[1]}, max |C - cedm replay| = "
-              f"{worst:.3g} (bound {BOUND:g}){where} -> {'ok' if ok else 'FAILED'}")
+        print(
+            f"capi: {exe}: {got.shape[0]} steps x {got.shape[1]}, max |C - cedm replay| = "
+            f"{worst:.3g} (bound {BOUND:g}){where} -> {'ok' if ok else 'FAILED'}"
+        )
         failed |= not ok
     sys.exit(1 if failed else 0)
 

@@ -14,7 +14,6 @@ import time
 
 import gymnasium as gym
 import numpy as np
-
 from cedm_export.client import Client, ServerError
 
 

@@ -25,8 +25,9 @@ def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m cedm_export", description=__doc__, formatter_class=_Help)
     sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train}")
 
-    e = sub.add_parser("export", help="a reference checkpoint + its dataset -> one policy .safetensors",
-                       formatter_class=DEFAULTS)
+    e = sub.add_parser(
+        "export", help="a reference checkpoint + its dataset -> one policy .safetensors", formatter_class=DEFAULTS
+    )
     e.add_argument("--arch", required=True, choices=ARCHS, help="architecture of the checkpoint")
     e.add_argument("--checkpoint", required=True, help="torch state_dict (plain, or under state_dict/model_state)")
     e.add_argument("--dataset", required=True, help="the training dataset (.safetensors, D4RL keys)")
@@ -38,19 +39,29 @@ def main(argv=None):
     e.add_argument("--n-bins", type=int, default=30, help="CE kinds: histogram bins")
     e.add_argument("--feature-index", type=int, help="observation index binned (default: the env's x-velocity)")
     e.add_argument("--target", default="best", help="'best' (highest-return episode) or an episode index")
-    e.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"],
-                   help="distribution-to-go rows: CDT's reference form, or normalised")
+    e.add_argument(
+        "--hist-mode",
+        default="cdt",
+        choices=["cdt", "normalized"],
+        help="distribution-to-go rows: CDT's reference form, or normalised",
+    )
     e.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"], help="stored weight type")
     e.add_argument("--n-head", type=int, default=1, help="DT attention heads (not recoverable from shapes)")
     e.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"], help="the MLPs' activation")
     e.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
-    g = sub.add_parser("golden", help="random-weight reference model + expected actions for parity tests",
-                       formatter_class=DEFAULTS)
+    g = sub.add_parser(
+        "golden", help="random-weight reference model + expected actions for parity tests", formatter_class=DEFAULTS
+    )
     g.add_argument("--arch", required=True, choices=ARCHS, help="architecture of the reference model")
     g.add_argument("--env", default="hopper", choices=sorted(ENVS), help="the env whose dims the model takes")
-    g.add_argument("--out", "--out-dir", dest="out", required=True,
-                   help="folder for this kind's files (ARCH_ENV.{f32,f16,bf16}.policy, .golden, .trajectory, ...)")
+    g.add_argument(
+        "--out",
+        "--out-dir",
+        dest="out",
+        required=True,
+        help="folder for this kind's files (ARCH_ENV.{f32,f16,bf16}.policy, .golden, .trajectory, ...)",
+    )
     g.add_argument("--steps", type=int, default=240, help="steps of the recorded trajectory")
     g.add_argument("--seed", type=int, default=0, help="seed of the weights and the synthetic dataset")
     g.add_argument("--hidden", type=int, default=128, help="hidden size")
@@ -58,12 +69,17 @@ def main(argv=None):
     g.add_argument("--heads", type=int, default=1, help="DT attention heads")
     g.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
     g.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"], help="the MLPs' activation")
-    g.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"],
-                   help="CE kinds: distribution-to-go rows, CDT's reference form or normalised")
+    g.add_argument(
+        "--hist-mode",
+        default="cdt",
+        choices=["cdt", "normalized"],
+        help="CE kinds: distribution-to-go rows, CDT's reference form or normalised",
+    )
     g.add_argument("--force", action="store_true", help="overwrite this kind's files in --out if they exist")
 
-    r = sub.add_parser("simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests",
-                       formatter_class=DEFAULTS)
+    r = sub.add_parser(
+        "simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests", formatter_class=DEFAULTS
+    )
     r.add_argument("--out", "--out-dir", dest="out", required=True, help="folder for the sim_*.safetensors files")
     r.add_argument("--seed", type=int, default=0, help="seed of the first case's reset and actions")
     r.add_argument("--force", action="store_true", help="overwrite the sim_*.safetensors files in --out if they exist")
@@ -75,12 +91,17 @@ def main(argv=None):
     d.add_argument("--out", required=True, help="the dataset .safetensors to write (D4RL keys)")
     d.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
-    t = sub.add_parser("train", help="train a policy with the paper's recipe, checkpointed and resumable, then export it",
-                       formatter_class=DEFAULTS)
+    t = sub.add_parser(
+        "train",
+        help="train a policy with the paper's recipe, checkpointed and resumable, then export it",
+        formatter_class=DEFAULTS,
+    )
     t.add_argument("--arch", required=True, choices=ARCHS, help="architecture to train")
     t.add_argument("--dataset", required=True, help="training dataset (.safetensors, D4RL keys; `cedm datagen`)")
     t.add_argument("--env", required=True, choices=sorted(ENVS), help="the dataset's env")
-    t.add_argument("--out-dir", required=True, help="run folder: checkpoint.pt, log.jsonl, heldout.safetensors, summary.json")
+    t.add_argument(
+        "--out-dir", required=True, help="run folder: checkpoint.pt, log.jsonl, heldout.safetensors, summary.json"
+    )
     t.add_argument("--export", help="policy file written at the end (default: OUT_DIR/policy.safetensors)")
     t.add_argument("--dtype", default="f16", choices=["f32", "f16", "bf16"], help="stored weight type of the export")
     t.add_argument("--steps", type=int, default=100_000, help="gradient steps (10 iterations of 10,000)")
@@ -96,10 +117,18 @@ def main(argv=None):
     t.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
     t.add_argument("--n-bins", type=int, default=30, help="CE kinds: histogram bins")
     t.add_argument("--conv-window", type=int, default=6, help="DC's window")
-    t.add_argument("--hist-mode", default="cdt", choices=["cdt", "normalized"],
-                   help="CE kinds: distribution-to-go rows, CDT's reference form or normalised")
-    t.add_argument("--sampling", default="length", choices=["length", "uniform"],
-                   help="trajectory sampling: by length (kzl DT, DC, DMamba) or uniform (CDT)")
+    t.add_argument(
+        "--hist-mode",
+        default="cdt",
+        choices=["cdt", "normalized"],
+        help="CE kinds: distribution-to-go rows, CDT's reference form or normalised",
+    )
+    t.add_argument(
+        "--sampling",
+        default="length",
+        choices=["length", "uniform"],
+        help="trajectory sampling: by length (kzl DT, DC, DMamba) or uniform (CDT)",
+    )
     t.add_argument("--seed", type=int, default=0, help="seed of the weights, the sampling and dropout")
     t.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where torch trains")
     t.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
@@ -146,26 +175,84 @@ def run(a):
         from .train import train
 
         out = a.export or str(Path(a.out_dir) / "policy.safetensors")
-        s = train(a.arch, a.dataset, a.env, a.out_dir, seed=a.seed, device=a.device, threads=a.threads,
-                  checkpoint_every=a.checkpoint_every, log_every=a.log_every, resume=a.resume, export_out=out,
-                  dtype=a.dtype, force=a.force or a.resume, hist_mode=a.hist_mode, amp=a.amp, steps=a.steps,
-                  batch_size=a.batch_size, lr=a.lr, weight_decay=a.weight_decay, warmup=a.warmup, clip=a.clip,
-                  dropout=a.dropout, hidden=a.hidden, layers=a.layers, heads=a.heads, context_len=a.context_len,
-                  n_bins=a.n_bins, conv_window=a.conv_window, sampling=a.sampling)
-        print(f"trained {a.arch} {s['steps']} steps in {s['wall_seconds']} s (final loss {s['final_loss']:.4f}); wrote {out}")
+        s = train(
+            a.arch,
+            a.dataset,
+            a.env,
+            a.out_dir,
+            seed=a.seed,
+            device=a.device,
+            threads=a.threads,
+            checkpoint_every=a.checkpoint_every,
+            log_every=a.log_every,
+            resume=a.resume,
+            export_out=out,
+            dtype=a.dtype,
+            force=a.force or a.resume,
+            hist_mode=a.hist_mode,
+            amp=a.amp,
+            steps=a.steps,
+            batch_size=a.batch_size,
+            lr=a.lr,
+            weight_decay=a.weight_decay,
+            warmup=a.warmup,
+            clip=a.clip,
+            dropout=a.dropout,
+            hidden=a.hidden,
+            layers=a.layers,
+            heads=a.heads,
+            context_len=a.context_len,
+            n_bins=a.n_bins,
+            conv_window=a.conv_window,
+            sampling=a.sampling,
+        )
+        print(
+            f"trained {a.arch} {s['steps']} steps in {s['wall_seconds']} s "
+            f"(final loss {s['final_loss']:.4f}); wrote {out}"
+        )
         return 0
     if a.cmd == "export":
         from .export import export
 
-        cfg = export(a.arch, a.checkpoint, a.dataset, a.env, a.out, a.target_return, a.return_scale, a.context_len,
-                     a.n_bins, a.feature_index, a.target, a.hist_mode, a.dtype, a.n_head, a.activation, a.force)
-        print(f"wrote {a.out}: {cfg['arch']} {cfg['env']} S={cfg['state_dim']} A={cfg['act_dim']} "
-              f"H={cfg['hidden_size']} L={cfg['n_layer']} K={cfg['context_len']} ({a.dtype})")
+        cfg = export(
+            a.arch,
+            a.checkpoint,
+            a.dataset,
+            a.env,
+            a.out,
+            a.target_return,
+            a.return_scale,
+            a.context_len,
+            a.n_bins,
+            a.feature_index,
+            a.target,
+            a.hist_mode,
+            a.dtype,
+            a.n_head,
+            a.activation,
+            a.force,
+        )
+        print(
+            f"wrote {a.out}: {cfg['arch']} {cfg['env']} S={cfg['state_dim']} A={cfg['act_dim']} "
+            f"H={cfg['hidden_size']} L={cfg['n_layer']} K={cfg['context_len']} ({a.dtype})"
+        )
     elif a.cmd == "golden":
         from .golden import make_golden
 
-        stem = make_golden(a.arch, a.env, a.out, a.steps, a.seed, a.hidden, a.layers, a.heads, a.context_len,
-                           a.activation, hist_mode=a.hist_mode, force=a.force)
+        stem = make_golden(
+            a.arch,
+            a.env,
+            a.out,
+            a.steps,
+            a.seed,
+            a.hidden,
+            a.layers,
+            a.heads,
+            a.context_len,
+            a.activation,
+            hist_mode=a.hist_mode,
+            force=a.force,
+        )
         print(f"wrote {a.out}/{stem}.*")
     elif a.cmd == "dataset":
         from .dataset import import_dataset

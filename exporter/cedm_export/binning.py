@@ -5,6 +5,7 @@ float32 ones (NEP 50), so the float64 form is written out here rather than left 
 """
 
 import numpy as np
+
 from .errors import CedmError
 
 
@@ -51,8 +52,7 @@ def dist_to_go_rows(modality, edges, mode="cdt", gamma=1.0):
             counts = counts + one_hot(modality[t], edges)
             rows[t] = counts / counts.sum()
         return rows
-    raise CedmError(
-            f"unknown --hist-mode {mode!r}; use cdt or normalized")
+    raise CedmError(f"unknown --hist-mode {mode!r}; use cdt or normalized")
 
 
 def target_histogram(modality, edges):

@@ -121,7 +121,7 @@ class Client:
 
     # transports -----------------------------------------------------------------------------
     @classmethod
-    def stdio(cls, argv: list[str], timeout: float = 10.0) -> "Client":
+    def stdio(cls, argv: list[str], timeout: float = 10.0) -> Client:
         proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
 
         def close():
@@ -137,7 +137,7 @@ class Client:
         return c
 
     @classmethod
-    def unix(cls, path: str, timeout: float = 10.0) -> "Client":
+    def unix(cls, path: str, timeout: float = 10.0) -> Client:
         s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         s.settimeout(timeout)
         s.connect(str(path))
@@ -147,7 +147,7 @@ class Client:
         return c
 
     @classmethod
-    def udp(cls, port: int, host: str = "127.0.0.1", timeout: float = 2.0) -> "Client":
+    def udp(cls, port: int, host: str = "127.0.0.1", timeout: float = 2.0) -> Client:
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.settimeout(timeout)
         s.bind(("127.0.0.1", 0))

@@ -2,6 +2,7 @@
 
 import numpy as np
 from safetensors.numpy import load_file, save_file
+
 from .errors import CedmError
 
 REQUIRED = {"observations": 2, "actions": 2, "rewards": 1, "terminals": 1, "timeouts": 1}
@@ -13,19 +14,17 @@ def load_dataset(path):
     except Exception as e:  # safetensors raises several types for a bad file
         raise CedmError(
             f"cannot read dataset {path}: {e}. Expected a .safetensors file with the D4RL keys "
-                         f"{', '.join(REQUIRED)} (make one with `cedm datagen` or `python -m cedm_export dataset`).")
+            f"{', '.join(REQUIRED)} (make one with `cedm datagen` or `python -m cedm_export dataset`)."
+        ) from e
     for k, nd in REQUIRED.items():
         if k not in d:
-            raise CedmError(
-            f"dataset {path} has no '{k}' tensor; it needs {', '.join(REQUIRED)}")
+            raise CedmError(f"dataset {path} has no '{k}' tensor; it needs {', '.join(REQUIRED)}")
         if d[k].ndim != nd:
-            raise CedmError(
-            f"dataset {path}: '{k}' has {d[k].ndim} dims, expected {nd}")
+            raise CedmError(f"dataset {path}: '{k}' has {d[k].ndim} dims, expected {nd}")
     n = d["observations"].shape[0]
     for k in REQUIRED:
         if d[k].shape[0] != n:
-            raise CedmError(
-            f"dataset {path}: '{k}' has {d[k].shape[0]} rows but observations has {n}")
+            raise CedmError(f"dataset {path}: '{k}' has {d[k].shape[0]} rows but observations has {n}")
     return d
 
 

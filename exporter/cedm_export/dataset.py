@@ -7,12 +7,12 @@ from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import save_file
+
 from .errors import CedmError
 
 
 def fail(msg):
-    raise CedmError(
-            f"{msg}")
+    raise CedmError(f"{msg}")
 
 
 def _h5():
@@ -119,6 +119,9 @@ def import_dataset(out_path, d4rl=None, minari=None, env=None, overwrite=False):
     arrays, meta = from_d4rl(d4rl) if d4rl else from_minari(minari)
     if env:
         meta["env"] = env
-    save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(out_path),
-              metadata={"dataset": json.dumps(meta, sort_keys=True)})
+    save_file(
+        {k: np.ascontiguousarray(v) for k, v in arrays.items()},
+        str(out_path),
+        metadata={"dataset": json.dumps(meta, sort_keys=True)},
+    )
     return len(arrays["rewards"]), meta

@@ -37,8 +37,9 @@ class Block(nn.Module):
         self.ln_1 = nn.LayerNorm(hidden)
         self.conv = Convolution(hidden, window)
         self.ln_2 = nn.LayerNorm(hidden)
-        self.mlp = nn.Sequential(nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden),
-                                 nn.Dropout(dropout))
+        self.mlp = nn.Sequential(
+            nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout)
+        )
 
     def forward(self, x):
         x = x + self.conv(self.ln_1(x))
@@ -96,8 +97,18 @@ class SequenceBase(nn.Module):
 
 
 class DecisionConvFormer(SequenceBase):
-    def __init__(self, state_dim, act_dim, hidden_size=128, n_layer=3, window=6, max_length=20, max_ep_len=1000,
-                 cond_dim=1, dropout=0.0):
+    def __init__(
+        self,
+        state_dim,
+        act_dim,
+        hidden_size=128,
+        n_layer=3,
+        window=6,
+        max_length=20,
+        max_ep_len=1000,
+        cond_dim=1,
+        dropout=0.0,
+    ):
         super().__init__()
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size
         self.max_length, self.cond_dim = max_length, cond_dim

@@ -47,7 +47,7 @@ def selective_scan(x, delta, A, B, C, D, mode="sequential"):
     xs, ds, Bs, Cs = (v.unbind(1) for v in f)
     h = torch.zeros(b, e, A.shape[1], device=x.device)
     ys = []
-    for x_t, d_t, B_t, C_t in zip(xs, ds, Bs, Cs):
+    for x_t, d_t, B_t, C_t in zip(xs, ds, Bs, Cs, strict=True):
         dA = torch.exp(d_t[:, :, None] * A)
         dBx = d_t[:, :, None] * B_t[:, None, :] * x_t[:, :, None]
         h = dA * h + dBx
@@ -91,8 +91,9 @@ class Block(nn.Module):
         self.norm_mamba = nn.LayerNorm(hidden)
         self.mamba = Mamba(hidden)
         self.ln_2 = nn.LayerNorm(hidden)
-        self.mlp_channels = nn.Sequential(nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden),
-                                          nn.Dropout(dropout))
+        self.mlp_channels = nn.Sequential(
+            nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout)
+        )
 
     def forward(self, x):
         x = x + self.mamba(self.norm_mamba(x))
@@ -114,8 +115,9 @@ class Backbone(nn.Module):
 
 
 class DecisionMamba(SequenceBase):
-    def __init__(self, state_dim, act_dim, hidden_size=128, n_layer=3, max_length=20, max_ep_len=1000, cond_dim=1,
-                 dropout=0.0):
+    def __init__(
+        self, state_dim, act_dim, hidden_size=128, n_layer=3, max_length=20, max_ep_len=1000, cond_dim=1, dropout=0.0
+    ):
         super().__init__()
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size
         self.max_length, self.cond_dim = max_length, cond_dim

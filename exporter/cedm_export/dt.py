@@ -121,13 +121,26 @@ class DecisionTransformer(nn.Module):
     """DT (cond_dim = 1, return-to-go) or CEDT (cond_dim = number of bins). `dropout` is GPT-2's
     embd/attn/resid pdrop (0.1 in training); it is a no-op in eval()."""
 
-    def __init__(self, state_dim, act_dim, hidden_size=128, n_layer=3, n_head=1, n_inner=None,
-                 activation="relu", max_length=20, max_ep_len=1000, cond_dim=1, dropout=0.0):
+    def __init__(
+        self,
+        state_dim,
+        act_dim,
+        hidden_size=128,
+        n_layer=3,
+        n_head=1,
+        n_inner=None,
+        activation="relu",
+        max_length=20,
+        max_ep_len=1000,
+        cond_dim=1,
+        dropout=0.0,
+    ):
         super().__init__()
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size
         self.max_length, self.cond_dim = max_length, cond_dim
-        self.transformer = GPT2Model(hidden_size, n_layer, n_head, n_inner or 4 * hidden_size, activation,
-                                     dropout=dropout)
+        self.transformer = GPT2Model(
+            hidden_size, n_layer, n_head, n_inner or 4 * hidden_size, activation, dropout=dropout
+        )
         self.embed_timestep = nn.Embedding(max_ep_len, hidden_size)
         self.embed_return = nn.Linear(cond_dim, hidden_size)
         self.embed_state = nn.Linear(state_dim, hidden_size)
@@ -173,14 +186,42 @@ def expected_keys(n_layer):
     keys = ["transformer.wte.weight"]
     for i in range(n_layer):
         p = f"transformer.h.{i}."
-        keys += [p + n for n in ("ln_1.weight", "ln_1.bias", "attn.c_attn.weight", "attn.c_attn.bias",
-                                 "attn.c_proj.weight", "attn.c_proj.bias", "ln_2.weight", "ln_2.bias",
-                                 "mlp.c_fc.weight", "mlp.c_fc.bias", "mlp.c_proj.weight", "mlp.c_proj.bias")]
-    keys += ["transformer.ln_f.weight", "transformer.ln_f.bias", "embed_timestep.weight",
-             "embed_return.weight", "embed_return.bias", "embed_state.weight", "embed_state.bias",
-             "embed_action.weight", "embed_action.bias", "embed_ln.weight", "embed_ln.bias",
-             "predict_state.weight", "predict_state.bias", "predict_action.0.weight", "predict_action.0.bias",
-             "predict_return.weight", "predict_return.bias"]
+        keys += [
+            p + n
+            for n in (
+                "ln_1.weight",
+                "ln_1.bias",
+                "attn.c_attn.weight",
+                "attn.c_attn.bias",
+                "attn.c_proj.weight",
+                "attn.c_proj.bias",
+                "ln_2.weight",
+                "ln_2.bias",
+                "mlp.c_fc.weight",
+                "mlp.c_fc.bias",
+                "mlp.c_proj.weight",
+                "mlp.c_proj.bias",
+            )
+        ]
+    keys += [
+        "transformer.ln_f.weight",
+        "transformer.ln_f.bias",
+        "embed_timestep.weight",
+        "embed_return.weight",
+        "embed_return.bias",
+        "embed_state.weight",
+        "embed_state.bias",
+        "embed_action.weight",
+        "embed_action.bias",
+        "embed_ln.weight",
+        "embed_ln.bias",
+        "predict_state.weight",
+        "predict_state.bias",
+        "predict_action.0.weight",
+        "predict_action.0.bias",
+        "predict_return.weight",
+        "predict_return.bias",
+    ]
     return keys
 
 

@@ -43,7 +43,10 @@ def load_checkpoint(path):
 
 def shape_of(sd, name, path):
     if name not in sd:
-        fail(f"checkpoint {path} has no tensor '{name}'; is it a checkpoint in its reference's layout (kzl/decision-transformer, generalized_dt, Decision-ConvFormer or decision-mamba)?")
+        fail(
+            f"checkpoint {path} has no tensor '{name}'; is it a checkpoint in its reference's layout "
+            "(kzl/decision-transformer, generalized_dt, Decision-ConvFormer or decision-mamba)?"
+        )
     return tuple(sd[name].shape)
 
 
@@ -53,11 +56,19 @@ HISTOGRAM_ARCHS = ("cedt", "cedc", "cedmamba")
 
 def embed_shapes(h, s, a, c, t_ep):
     return {
-        "embed_timestep.weight": (t_ep, h), "embed_return.weight": (h, c), "embed_return.bias": (h,),
-        "embed_state.weight": (h, s), "embed_state.bias": (h,), "embed_action.weight": (h, a),
-        "embed_action.bias": (h,), "embed_ln.weight": (h,), "embed_ln.bias": (h,),
-        "predict_action.0.weight": (a, h), "predict_action.0.bias": (a,),
-        "transformer.ln_f.weight": (h,), "transformer.ln_f.bias": (h,),
+        "embed_timestep.weight": (t_ep, h),
+        "embed_return.weight": (h, c),
+        "embed_return.bias": (h,),
+        "embed_state.weight": (h, s),
+        "embed_state.bias": (h,),
+        "embed_action.weight": (h, a),
+        "embed_action.bias": (h,),
+        "embed_ln.weight": (h,),
+        "embed_ln.bias": (h,),
+        "predict_action.0.weight": (a, h),
+        "predict_action.0.bias": (a,),
+        "transformer.ln_f.weight": (h,),
+        "transformer.ln_f.bias": (h,),
     }
 
 
@@ -72,33 +83,65 @@ def family_shapes(family, sd, path):
     while f"transformer.h.{n_layer}.{first}" in sd:
         n_layer += 1
     if n_layer == 0:
-        fail(f"checkpoint {path} has no transformer.h.0.{first}: not a {family.upper()} checkpoint in the reference layout")
+        fail(
+            f"checkpoint {path} has no transformer.h.0.{first}: "
+            f"not a {family.upper()} checkpoint in the reference layout"
+        )
     dims = dict(hidden_size=h, state_dim=s, act_dim=a, cond_dim=c, max_ep_len=t_ep, n_layer=n_layer)
     want = embed_shapes(h, s, a, c, t_ep)
     if family == "dt":
         _, inner = shape_of(sd, "transformer.h.0.mlp.c_fc.weight", path)
         dims["n_inner"] = inner
-        want.update({"transformer.wte.weight": (1, h), "predict_state.weight": (s, h), "predict_state.bias": (s,),
-                     "predict_return.weight": (1, h), "predict_return.bias": (1,)})
+        want.update(
+            {
+                "transformer.wte.weight": (1, h),
+                "predict_state.weight": (s, h),
+                "predict_state.bias": (s,),
+                "predict_return.weight": (1, h),
+                "predict_return.bias": (1,),
+            }
+        )
         for i in range(n_layer):
             p = f"transformer.h.{i}."
-            want.update({
-                p + "ln_1.weight": (h,), p + "ln_1.bias": (h,), p + "attn.c_attn.weight": (h, 3 * h),
-                p + "attn.c_attn.bias": (3 * h,), p + "attn.c_proj.weight": (h, h), p + "attn.c_proj.bias": (h,),
-                p + "ln_2.weight": (h,), p + "ln_2.bias": (h,), p + "mlp.c_fc.weight": (h, inner),
-                p + "mlp.c_fc.bias": (inner,), p + "mlp.c_proj.weight": (inner, h), p + "mlp.c_proj.bias": (h,),
-            })
+            want.update(
+                {
+                    p + "ln_1.weight": (h,),
+                    p + "ln_1.bias": (h,),
+                    p + "attn.c_attn.weight": (h, 3 * h),
+                    p + "attn.c_attn.bias": (3 * h,),
+                    p + "attn.c_proj.weight": (h, h),
+                    p + "attn.c_proj.bias": (h,),
+                    p + "ln_2.weight": (h,),
+                    p + "ln_2.bias": (h,),
+                    p + "mlp.c_fc.weight": (h, inner),
+                    p + "mlp.c_fc.bias": (inner,),
+                    p + "mlp.c_proj.weight": (inner, h),
+                    p + "mlp.c_proj.bias": (h,),
+                }
+            )
         assert set(want) == set(expected_keys(n_layer))
     elif family == "dc":
         _, _, w = shape_of(sd, "transformer.h.0.conv.rtg_conv1d.weight", path)
         if "transformer.h.0.conv.act_conv1d.weight" not in sd:
-            fail(f"checkpoint {path} has no act_conv1d: remove_act_embs checkpoints (2 tokens per step) are not supported")
+            fail(
+                f"checkpoint {path} has no act_conv1d: "
+                "remove_act_embs checkpoints (2 tokens per step) are not supported"
+            )
         dims.update(n_inner=4 * h, conv_window=w)
         for i in range(n_layer):
             p = f"transformer.h.{i}."
-            want.update({p + "ln_1.weight": (h,), p + "ln_1.bias": (h,), p + "ln_2.weight": (h,), p + "ln_2.bias": (h,),
-                         p + "mlp.0.weight": (4 * h, h), p + "mlp.0.bias": (4 * h,), p + "mlp.2.weight": (h, 4 * h),
-                         p + "mlp.2.bias": (h,)})
+            want.update(
+                {
+                    p + "ln_1.weight": (h,),
+                    p + "ln_1.bias": (h,),
+                    p + "ln_2.weight": (h,),
+                    p + "ln_2.bias": (h,),
+                    p + "mlp.0.weight": (4 * h, h),
+                    p + "mlp.0.bias": (4 * h,),
+                    p + "mlp.2.weight": (h, 4 * h),
+                    p + "mlp.2.bias": (h,),
+                }
+            )
             for m in ("rtg", "obs", "act"):
                 want.update({p + f"conv.{m}_conv1d.weight": (h, 1, w), p + f"conv.{m}_conv1d.bias": (h,)})
     else:
@@ -110,14 +153,27 @@ def family_shapes(family, sd, path):
         dims.update(n_inner=inner, d_inner=e, d_state=n, d_conv=d_conv, dt_rank=r)
         for i in range(n_layer):
             p = f"transformer.h.{i}."
-            want.update({
-                p + "norm_mamba.weight": (h,), p + "norm_mamba.bias": (h,), p + "mamba.A_log": (e, n),
-                p + "mamba.D": (e,), p + "mamba.in_proj.weight": (2 * e, h), p + "mamba.conv1d.weight": (e, 1, d_conv),
-                p + "mamba.conv1d.bias": (e,), p + "mamba.x_proj.weight": (r + 2 * n, e),
-                p + "mamba.dt_proj.weight": (e, r), p + "mamba.dt_proj.bias": (e,), p + "mamba.out_proj.weight": (h, e),
-                p + "ln_2.weight": (h,), p + "ln_2.bias": (h,), p + "mlp_channels.0.weight": (inner, h),
-                p + "mlp_channels.0.bias": (inner,), p + "mlp_channels.2.weight": (h, inner), p + "mlp_channels.2.bias": (h,),
-            })
+            want.update(
+                {
+                    p + "norm_mamba.weight": (h,),
+                    p + "norm_mamba.bias": (h,),
+                    p + "mamba.A_log": (e, n),
+                    p + "mamba.D": (e,),
+                    p + "mamba.in_proj.weight": (2 * e, h),
+                    p + "mamba.conv1d.weight": (e, 1, d_conv),
+                    p + "mamba.conv1d.bias": (e,),
+                    p + "mamba.x_proj.weight": (r + 2 * n, e),
+                    p + "mamba.dt_proj.weight": (e, r),
+                    p + "mamba.dt_proj.bias": (e,),
+                    p + "mamba.out_proj.weight": (h, e),
+                    p + "ln_2.weight": (h,),
+                    p + "ln_2.bias": (h,),
+                    p + "mlp_channels.0.weight": (inner, h),
+                    p + "mlp_channels.0.bias": (inner,),
+                    p + "mlp_channels.2.weight": (h, inner),
+                    p + "mlp_channels.2.bias": (h,),
+                }
+            )
     return dims, want
 
 
@@ -130,8 +186,10 @@ def checked_dims(family, sd, path):
             fail(f"checkpoint {path}: tensor '{k}' has shape {list(got)}, expected {list(shp)} for hidden size {h}")
     extra = sorted(set(sd) - set(want))
     if extra:
-        fail(f"checkpoint {path} has tensors a {family.upper()} does not: {', '.join(extra[:5])}; "
-             "HF transformers' DecisionTransformerModel uses other names (encoder.*, wpe) and is not this layout")
+        fail(
+            f"checkpoint {path} has tensors a {family.upper()} does not: {', '.join(extra[:5])}; "
+            "HF transformers' DecisionTransformerModel uses other names (encoder.*, wpe) and is not this layout"
+        )
     for k, v in sd.items():
         if not torch.isfinite(v.float()).all():
             fail(f"checkpoint {path}: tensor '{k}' holds NaN or Inf; re-train or pick an earlier checkpoint")
@@ -153,8 +211,12 @@ def dataset_env(path):
 def git_commit():
     try:
         here = Path(__file__).resolve().parent
-        return subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                              timeout=5).stdout.strip() or "unknown"
+        return (
+            subprocess.run(
+                ["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5
+            ).stdout.strip()
+            or "unknown"
+        )
     except Exception:
         return "unknown"
 
@@ -169,9 +231,26 @@ def normalisation(d):
     return obs.mean(axis=0), obs.std(axis=0) + 1e-6, eps
 
 
-def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale=None, context_len=20,
-           n_bins=30, feature_index=None, target="best", hist_mode="cdt", dtype="f32", n_head=1,
-           activation="relu", overwrite=False, state_dict=None, training=None):
+def export(
+    arch,
+    checkpoint,
+    dataset,
+    env,
+    out,
+    target_return=None,
+    return_scale=None,
+    context_len=20,
+    n_bins=30,
+    feature_index=None,
+    target="best",
+    hist_mode="cdt",
+    dtype="f32",
+    n_head=1,
+    activation="relu",
+    overwrite=False,
+    state_dict=None,
+    training=None,
+):
     """Write one policy file. `state_dict` replaces reading `checkpoint` (training exports its
     model directly); `training` (steps, seed, device, held-out episodes ...) joins the provenance.
     Every kind carries the target's histogram and bin edges, so every kind is measured alike; the
@@ -198,24 +277,40 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
     if dims["hidden_size"] % n_head:
         fail(f"hidden size {dims['hidden_size']} is not divisible by --n-head {n_head}")
     if (dims["state_dim"], dims["act_dim"]) != (info["state_dim"], info["act_dim"]):
-        fail(f"checkpoint has state/action dims {dims['state_dim']}/{dims['act_dim']} but {env} has "
-             f"{info['state_dim']}/{info['act_dim']}; check --env")
+        fail(
+            f"checkpoint has state/action dims {dims['state_dim']}/{dims['act_dim']} but {env} has "
+            f"{info['state_dim']}/{info['act_dim']}; check --env"
+        )
     d = load_dataset(dataset)
     meta_env = dataset_env(dataset)
     if meta_env is not None and meta_env != env:
         fail(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env} or the right dataset")
     if d["observations"].shape[1] != dims["state_dim"] or d["actions"].shape[1] != dims["act_dim"]:
-        fail(f"dataset {dataset} has observation/action dims {d['observations'].shape[1]}/{d['actions'].shape[1]}, "
-             f"the checkpoint {dims['state_dim']}/{dims['act_dim']}")
+        fail(
+            f"dataset {dataset} has observation/action dims {d['observations'].shape[1]}/{d['actions'].shape[1]}, "
+            f"the checkpoint {dims['state_dim']}/{dims['act_dim']}"
+        )
     mean, std, eps = normalisation(d)
 
     config = dict(
-        arch=arch, state_dim=dims["state_dim"], act_dim=dims["act_dim"], hidden_size=dims["hidden_size"],
-        n_layer=dims["n_layer"], n_head=n_head, n_inner=dims["n_inner"], context_len=context_len,
-        max_ep_len=dims["max_ep_len"], activation=activation, env=env,
+        arch=arch,
+        state_dim=dims["state_dim"],
+        act_dim=dims["act_dim"],
+        hidden_size=dims["hidden_size"],
+        n_layer=dims["n_layer"],
+        n_head=n_head,
+        n_inner=dims["n_inner"],
+        context_len=context_len,
+        max_ep_len=dims["max_ep_len"],
+        activation=activation,
+        env=env,
         **{k: dims[k] for k in ("conv_window", "d_inner", "d_state", "d_conv", "dt_rank") if k in dims},
-        provenance=dict(dataset=str(dataset), checkpoint=str(checkpoint), exporter_commit=git_commit(),
-                        **({"training": training} if training else {})),
+        provenance=dict(
+            dataset=str(dataset),
+            checkpoint=str(checkpoint),
+            exporter_commit=git_commit(),
+            **({"training": training} if training else {}),
+        ),
     )
     tensors = {k: v.detach().to(DTYPES[dtype]).contiguous() for k, v in sd.items()}
     tensors["cedm.state_mean"] = torch.from_numpy(mean.astype(np.float32))
@@ -248,15 +343,26 @@ def export(arch, checkpoint, dataset, env, out, target_return=None, return_scale
         for j, i in enumerate(held):
             hf[j, : len(feats[i])] = feats[i]
         tensors["cedm.heldout_features"] = torch.from_numpy(hf)
-        config["heldout"] = [dict(episode=int(i), rank="best" if j < len(training["heldout_best"]) else "median",
-                                  ret=float(returns[i]), len=int(len(feats[i]))) for j, i in enumerate(held)]
+        config["heldout"] = [
+            dict(
+                episode=int(i),
+                rank="best" if j < len(training["heldout_best"]) else "median",
+                ret=float(returns[i]),
+                len=int(len(feats[i])),
+            )
+            for j, i in enumerate(held)
+        ]
     if arch not in HISTOGRAM_ARCHS:
         if dims["cond_dim"] != 1:
-            fail(f"embed_return takes {dims['cond_dim']} inputs: this is a histogram-conditioned checkpoint, "
-                 f"use --arch ce{arch}")
-        config.update(conditioning="return_to_go",
-                      target_return=float(target_return if target_return is not None else info["target_return"]),
-                      return_scale=float(return_scale if return_scale is not None else info["return_scale"]))
+            fail(
+                f"embed_return takes {dims['cond_dim']} inputs: this is a histogram-conditioned checkpoint, "
+                f"use --arch ce{arch}"
+            )
+        config.update(
+            conditioning="return_to_go",
+            target_return=float(target_return if target_return is not None else info["target_return"]),
+            return_scale=float(return_scale if return_scale is not None else info["return_scale"]),
+        )
     else:
         if dims["cond_dim"] != n_bins:
             fail(f"embed_return takes {dims['cond_dim']} inputs but --n-bins is {n_bins}")
@@ -285,8 +391,10 @@ def check_config(c):
     if c["n_layer"] < 1 or c["n_inner"] < 1:
         fail("policy config field 'n_layer': n_layer and n_inner must be positive")
     if not (1 <= c["state_dim"] <= S_MAX and 1 <= c["act_dim"] <= A_MAX and 1 <= c["context_len"] <= K_MAX):
-        fail(f"policy config field 'state_dim': state {c['state_dim']} / action {c['act_dim']} / context "
-             f"{c['context_len']} exceed this runtime's capacities ({S_MAX} / {A_MAX} / {K_MAX})")
+        fail(
+            f"policy config field 'state_dim': state {c['state_dim']} / action {c['act_dim']} / context "
+            f"{c['context_len']} exceed this runtime's capacities ({S_MAX} / {A_MAX} / {K_MAX})"
+        )
     if c.get("conv_window") is not None and c["conv_window"] < 2:
         fail(f"policy config field 'conv_window': {c['conv_window']} is below 2 (a window of 1 mixes no tokens)")
     if c.get("n_bins") is not None and not 1 <= c["n_bins"] <= BINS_MAX:

@@ -24,7 +24,8 @@ SOURCE = r"""
 #include <math.h>
 #include <string.h>
 /* Vectorised over the E channels (contiguous in x, delta, y). At = A transposed (N, E); the saved
-   H is (b, L, N, E); exp(d A) is recomputed in backward rather than stored. h_l = exp(d_l A) h_{l-1} + d_l B_l x_l;  y_l = C_l . h_l + D x_l. */
+   H is (b, L, N, E); exp(d A) is recomputed in backward rather than stored.
+   h_l = exp(d_l A) h_{l-1} + d_l B_l x_l;  y_l = C_l . h_l + D x_l. */
 void scan_fwd(int b, int L, int E, int N, const float* restrict x, const float* restrict d,
               const float* restrict At, const float* restrict B, const float* restrict C,
               const float* restrict D, float* restrict y, float* restrict H) {
@@ -113,8 +114,7 @@ def _load():
             src.write_text(SOURCE)
             tmp = so.with_name(so.name + f".{os.getpid()}.tmp")
             cc = os.environ.get("CC", "cc")
-            subprocess.run([cc, *flags, "-o", str(tmp), str(src), "-lm"],
-                           check=True, capture_output=True, timeout=120)
+            subprocess.run([cc, *flags, "-o", str(tmp), str(src), "-lm"], check=True, capture_output=True, timeout=120)
             os.replace(tmp, so)
         lib = ctypes.CDLL(str(so))
     except (OSError, subprocess.SubprocessError):
@@ -164,8 +164,27 @@ class _Scan(torch.autograd.Function):
         gx, gd = torch.empty_like(x), torch.empty_like(delta)
         gAt, gB, gC, gD = torch.zeros_like(At), torch.zeros_like(B), torch.zeros_like(C), torch.zeros_like(D)
         dh = torch.empty(N, E)
-        _lib.scan_bwd(b, L, E, N, _p(x), _p(delta), _p(At), _p(B), _p(C), _p(D), _p(H), _p(gy),
-                      _p(gx), _p(gd), _p(gAt), _p(gB), _p(gC), _p(gD), _p(dh))
+        _lib.scan_bwd(
+            b,
+            L,
+            E,
+            N,
+            _p(x),
+            _p(delta),
+            _p(At),
+            _p(B),
+            _p(C),
+            _p(D),
+            _p(H),
+            _p(gy),
+            _p(gx),
+            _p(gd),
+            _p(gAt),
+            _p(gB),
+            _p(gC),
+            _p(gD),
+            _p(dh),
+        )
         return gx, gd, gAt.t(), gB, gC, gD
 
 

@@ -26,7 +26,9 @@ def randomise(model, seed):
             elif name.endswith("mamba.D"):
                 p.copy_(1.0 + 0.2 * torch.randn(p.shape, generator=g))
             elif name.endswith("dt_proj.bias"):
-                p.copy_(torch.log(torch.expm1(torch.rand(p.shape, generator=g) * 0.09 + 0.01)))  # softplus^-1 of U(.01,.1)
+                p.copy_(
+                    torch.log(torch.expm1(torch.rand(p.shape, generator=g) * 0.09 + 0.01))
+                )  # softplus^-1 of U(.01,.1)
             elif p.dim() == 3:  # depthwise conv (C, 1, W)
                 p.copy_(torch.randn(p.shape, generator=g) / math.sqrt(p.shape[-1]))
             elif p.dim() == 1 and ("ln" in owner or owner in ("embed_ln", "norm_mamba")):
@@ -72,8 +74,12 @@ def rollout(model, obs, act, rew, mean, std, cond_rows, target, scale, feed):
     out = np.zeros((T, A), np.float32)
     for t in range(T):
         actions = torch.cat([actions, torch.zeros((1, A))], dim=0)
-        a = model.get_action((states.to(dtype=torch.float32) - mean_t) / std_t, actions, conds.reshape(-1, conds.shape[-1])
-                             if cond_rows is not None else conds.reshape(-1, 1), timesteps)
+        a = model.get_action(
+            (states.to(dtype=torch.float32) - mean_t) / std_t,
+            actions,
+            conds.reshape(-1, conds.shape[-1]) if cond_rows is not None else conds.reshape(-1, 1),
+            timesteps,
+        )
         out[t] = a.numpy()
         actions[-1] = torch.from_numpy(act[t]) if feed == "recorded" else a
         if t + 1 == T:
@@ -89,29 +95,55 @@ def rollout(model, obs, act, rew, mean, std, cond_rows, target, scale, feed):
     return out
 
 
-def make_golden(arch, env, out_dir, steps=240, seed=0, hidden=128, layers=3, heads=1, context_len=20,
-                activation="relu", n_bins=30, hist_mode="cdt", dtypes=("f32", "f16", "bf16"), force=False):
+def make_golden(
+    arch,
+    env,
+    out_dir,
+    steps=240,
+    seed=0,
+    hidden=128,
+    layers=3,
+    heads=1,
+    context_len=20,
+    activation="relu",
+    n_bins=30,
+    hist_mode="cdt",
+    dtypes=("f32", "f16", "bf16"),
+    force=False,
+):
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
     stem = f"{arch}_{env}" + (f"_{hist_mode}" if arch.startswith("ce") and hist_mode != "cdt" else "")
     existing = sorted(out_dir.glob(f"{stem}.*"))
     if existing and not force:
-        raise CedmError(f"{existing[0]} exists (and {len(existing) - 1} more of {stem}); pass --force to overwrite "
-                        "them or choose another --out")
+        raise CedmError(
+            f"{existing[0]} exists (and {len(existing) - 1} more of {stem}); pass --force to overwrite "
+            "them or choose another --out"
+        )
     data = synthetic_dataset(env, seed, ep_len=max(steps + 20, 300))
     ds_path = out_dir / f"{stem}.dataset.safetensors"
-    save_dataset(ds_path, data["observations"], data["actions"], data["rewards"], data["terminals"],
-                 data["timeouts"])
+    save_dataset(ds_path, data["observations"], data["actions"], data["rewards"], data["terminals"], data["timeouts"])
     model = build_model(arch, env, hidden, layers, heads, context_len, activation, n_bins).eval()
     randomise(model, seed)
     ckpt = out_dir / f"{stem}.pt"
     torch.save(model.state_dict(), ckpt)
     configs = {}
     for dt in dtypes:
-        configs[dt] = export(arch, ckpt, ds_path, env, out_dir / f"{stem}.{dt}.policy.safetensors", dtype=dt,
-                             n_head=heads, activation=activation, context_len=context_len, n_bins=n_bins,
-                             hist_mode=hist_mode, overwrite=True)
+        configs[dt] = export(
+            arch,
+            ckpt,
+            ds_path,
+            env,
+            out_dir / f"{stem}.{dt}.policy.safetensors",
+            dtype=dt,
+            n_head=heads,
+            activation=activation,
+            context_len=context_len,
+            n_bins=n_bins,
+            hist_mode=hist_mode,
+            overwrite=True,
+        )
     cfg = configs[dtypes[0]]
     # the recorded sequence: a dataset episode (the target itself for CEDT, whose rows bound its length)
     eps = episodes(data)
@@ -124,10 +156,14 @@ def make_golden(arch, env, out_dir, steps=240, seed=0, hidden=128, layers=3, hea
     target, scale = cfg.get("target_return", 0.0), cfg.get("return_scale", 1.0)
     golden = dict(observations=obs, actions=act, rewards=rew)
     for feed in ("recorded", "own"):
-        golden[f"expected_{feed}"] = rollout(model, obs, act, rew, pol["cedm.state_mean"], pol["cedm.state_std"],
-                                             rows, target, scale, feed)
-    save_np(golden, str(out_dir / f"{stem}.golden.safetensors"),
-            metadata={"arch": arch, "env": env, "steps": str(steps), "seed": str(seed)})
+        golden[f"expected_{feed}"] = rollout(
+            model, obs, act, rew, pol["cedm.state_mean"], pol["cedm.state_std"], rows, target, scale, feed
+        )
+    save_np(
+        golden,
+        str(out_dir / f"{stem}.golden.safetensors"),
+        metadata={"arch": arch, "env": env, "steps": str(steps), "seed": str(seed)},
+    )
     # a trajectory file for `cedm replay`
     save_np(dict(observations=obs, actions=act, rewards=rew), str(out_dir / f"{stem}.trajectory.safetensors"))
     return stem

@@ -10,6 +10,7 @@ from .errors import CedmError
 
 GYM_IDS = {"halfcheetah": "HalfCheetah-v4", "hopper": "Hopper-v4", "walker2d": "Walker2d-v4"}
 
+
 def balancing(rng, t, a, env):
     """A PD controller towards the standing pose, plus noise: keeps Hopper and Walker2d up for
     1000 steps, so that the long case exercises contacts over a whole episode. For HalfCheetah
@@ -36,8 +37,18 @@ CASES = {
 
 # Gymnasium's compiled model: the mass-derived fields that the compiler and mj_setConst
 # compute, and the statistics (meaninertia scales the constraint solver's convergence test).
-MODEL_FIELDS = ["body_mass", "body_inertia", "body_ipos", "body_iquat", "body_subtreemass",
-                "body_invweight0", "dof_invweight0", "dof_M0", "actuator_acc0", "actuator_length0"]
+MODEL_FIELDS = [
+    "body_mass",
+    "body_inertia",
+    "body_ipos",
+    "body_iquat",
+    "body_subtreemass",
+    "body_invweight0",
+    "dof_invweight0",
+    "dof_M0",
+    "actuator_acc0",
+    "actuator_length0",
+]
 MODEL_STATS = ["meanmass", "meaninertia", "meansize", "extent", "center"]
 
 
@@ -73,9 +84,17 @@ def record(env_name, case, seed):
         xv.append(info["x_velocity"])
         if term:
             break
-    return dict(qpos=qpos0, qvel=qvel0, actions=np.array(acts), observations=np.array(obs),
-                rewards=np.array(rews, np.float64), terminated=np.array(terms, np.uint8),
-                x_velocity=np.array(xv, np.float64), qpos_before=np.array(qposs), qvel_before=np.array(qvels))
+    return dict(
+        qpos=qpos0,
+        qvel=qvel0,
+        actions=np.array(acts),
+        observations=np.array(obs),
+        rewards=np.array(rews, np.float64),
+        terminated=np.array(terms, np.uint8),
+        x_velocity=np.array(xv, np.float64),
+        qpos_before=np.array(qposs),
+        qvel_before=np.array(qvels),
+    )
 
 
 def make_simref(out_dir, seed=0, force=False):
@@ -83,13 +102,20 @@ def make_simref(out_dir, seed=0, force=False):
     out_dir.mkdir(parents=True, exist_ok=True)
     existing = sorted(out_dir.glob("sim_*.safetensors"))
     if existing and not force:
-        raise CedmError(f"{existing[0]} exists (and {len(existing) - 1} more sim_* files); pass --force to overwrite "
-                        "them or choose another --out")
+        raise CedmError(
+            f"{existing[0]} exists (and {len(existing) - 1} more sim_* files); pass --force to overwrite "
+            "them or choose another --out"
+        )
     for env_name in GYM_IDS:
-        save_file({k: np.ascontiguousarray(v) for k, v in model_constants(env_name).items()},
-                  str(out_dir / f"sim_{env_name}_model.safetensors"),
-                  metadata={"env": env_name, "gymnasium_id": GYM_IDS[env_name]})
+        save_file(
+            {k: np.ascontiguousarray(v) for k, v in model_constants(env_name).items()},
+            str(out_dir / f"sim_{env_name}_model.safetensors"),
+            metadata={"env": env_name, "gymnasium_id": GYM_IDS[env_name]},
+        )
         for i, case in enumerate(CASES):
             d = record(env_name, case, seed + i)
-            save_file({k: np.ascontiguousarray(v) for k, v in d.items()}, str(out_dir / f"sim_{env_name}_{case}.safetensors"),
-                      metadata={"env": env_name, "case": case, "gymnasium_id": GYM_IDS[env_name]})
+            save_file(
+                {k: np.ascontiguousarray(v) for k, v in d.items()},
+                str(out_dir / f"sim_{env_name}_{case}.safetensors"),
+                metadata={"env": env_name, "case": case, "gymnasium_id": GYM_IDS[env_name]},
+            )

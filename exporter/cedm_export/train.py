@@ -41,9 +41,24 @@ class TrainError(CedmError):
 
 def recipe(arch):
     """The paper's defaults (tables 4-6): the same for every kind but the family's own sizes."""
-    return dict(steps=100_000, batch_size=64, lr=1e-4, weight_decay=1e-4, warmup=10_000, clip=0.25,
-                dropout=0.1, hidden=128, layers=3, heads=1, context_len=20, n_bins=30, activation="relu",
-                conv_window=6, gamma=1.0, sampling="length")
+    return dict(
+        steps=100_000,
+        batch_size=64,
+        lr=1e-4,
+        weight_decay=1e-4,
+        warmup=10_000,
+        clip=0.25,
+        dropout=0.1,
+        hidden=128,
+        layers=3,
+        heads=1,
+        context_len=20,
+        n_bins=30,
+        activation="relu",
+        conv_window=6,
+        gamma=1.0,
+        sampling="length",
+    )
 
 
 def targets(returns):
@@ -52,9 +67,11 @@ def targets(returns):
     order = np.argsort(returns, kind="stable")
     n = len(order)
     if n < 2 * N_HELD + 1:
-        raise TrainError(f"the dataset has {n} complete episodes; CDT's protocol holds {2 * N_HELD} out as "
-                         f"targets, so it needs at least {2 * N_HELD + 1}. Generate more with "
-                         "`cedm datagen --transitions N`")
+        raise TrainError(
+            f"the dataset has {n} complete episodes; CDT's protocol holds {2 * N_HELD} out as "
+            f"targets, so it needs at least {2 * N_HELD + 1}. Generate more with "
+            "`cedm datagen --transitions N`"
+        )
     best = [int(i) for i in order[::-1][:N_HELD]]
     mid = [int(i) for i in order[n // 2 - 2 : n // 2 + 3]]
     return best, mid
@@ -100,8 +117,9 @@ class Batches:
         self.actions = np.concatenate([d["actions"][s:e] for s, e in sel]).astype(np.float32)
         self.timesteps = np.concatenate([np.minimum(np.arange(e - s), 999) for s, e in sel]).astype(np.int64)
         if self.hist:
-            self.cond = np.concatenate([cdt_rows_fast(obs[s:e, feature_index], edges, cfg["hist_mode"])
-                                        for s, e in sel]).astype(np.float32)
+            self.cond = np.concatenate(
+                [cdt_rows_fast(obs[s:e, feature_index], edges, cfg["hist_mode"]) for s, e in sel]
+            ).astype(np.float32)
         else:
             rtg = []
             for s, e in sel:
@@ -124,8 +142,13 @@ class Batches:
         actions = np.where(valid[..., None], self.actions[g], -10.0).astype(np.float32)
         cond = np.where(valid[..., None], self.cond[g], 0.0).astype(np.float32)
         ts = np.where(valid, self.timesteps[g], 0)
-        return (torch.from_numpy(states), torch.from_numpy(actions), torch.from_numpy(cond), torch.from_numpy(ts),
-                torch.from_numpy(valid.astype(np.int64)))
+        return (
+            torch.from_numpy(states),
+            torch.from_numpy(actions),
+            torch.from_numpy(cond),
+            torch.from_numpy(ts),
+            torch.from_numpy(valid.astype(np.int64)),
+        )
 
 
 def build(arch, cfg, state_dim, act_dim):
@@ -137,8 +160,9 @@ def build(arch, cfg, state_dim, act_dim):
     family = arch[2:] if arch.startswith("ce") else arch
     h, L, K, p = cfg["hidden"], cfg["layers"], cfg["context_len"], cfg["dropout"]
     if family == "dt":
-        return DecisionTransformer(state_dim, act_dim, h, L, cfg["heads"], 4 * h, cfg["activation"], K, 1000,
-                                   cond_dim, dropout=p)
+        return DecisionTransformer(
+            state_dim, act_dim, h, L, cfg["heads"], 4 * h, cfg["activation"], K, 1000, cond_dim, dropout=p
+        )
     if family == "dc":
         return DecisionConvFormer(state_dim, act_dim, h, L, cfg["conv_window"], K, 1000, cond_dim, dropout=p)
     model = DecisionMamba(state_dim, act_dim, h, L, K, 1000, cond_dim, dropout=p)
@@ -180,9 +204,27 @@ def atomic_save(obj, path):
     os.replace(tmp, path)
 
 
-def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, checkpoint_every=1000,
-          log_every=100, resume=False, export_out=None, dtype="f16", force=False, hist_mode="cdt",
-          feature_index=None, progress=True, amp="auto", **overrides):
+def train(
+    arch,
+    dataset,
+    env,
+    run_dir,
+    *,
+    seed=0,
+    device="auto",
+    threads=None,
+    checkpoint_every=1000,
+    log_every=100,
+    resume=False,
+    export_out=None,
+    dtype="f16",
+    force=False,
+    hist_mode="cdt",
+    feature_index=None,
+    progress=True,
+    amp="auto",
+    **overrides,
+):
     """Train one policy in `run_dir` (checkpoint.pt, log.jsonl, heldout.safetensors) and export it to
     `export_out` if given. Returns the summary dict also written to run_dir/summary.json."""
     cfg = recipe(arch)
@@ -217,8 +259,10 @@ def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, c
         raise TrainError(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env}")
     s_dim, a_dim = d["observations"].shape[1], d["actions"].shape[1]
     if (s_dim, a_dim) != (info["state_dim"], info["act_dim"]):
-        raise TrainError(f"dataset {dataset} has observation/action dims {s_dim}/{a_dim}, but {env} has "
-                         f"{info['state_dim']}/{info['act_dim']}; check --env")
+        raise TrainError(
+            f"dataset {dataset} has observation/action dims {s_dim}/{a_dim}, but {env} has "
+            f"{info['state_dim']}/{info['act_dim']}; check --env"
+        )
     eps = episodes(d)
     returns = np.array([float(d["rewards"][s:e].astype(np.float64).sum()) for s, e in eps])
     best, mid = targets(returns)
@@ -244,16 +288,21 @@ def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, c
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         same = {k: v for k, v in ck["cfg"].items() if k != "steps"} == {k: v for k, v in cfg.items() if k != "steps"}
         if ck["arch"] != arch or not same or ck["dataset_episodes"] != len(eps) or ck["seed"] != seed:
-            raise TrainError(f"{ckpt_path} is from another run (arch, recipe or dataset differ); "
-                             "resume with the same arguments or choose another --out-dir")
+            raise TrainError(
+                f"{ckpt_path} is from another run (arch, recipe or dataset differ); "
+                "resume with the same arguments or choose another --out-dir"
+            )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
         sched.load_state_dict(ck["sched"])
         rng.bit_generator.state = ck["np_rng"]
         torch.set_rng_state(ck["torch_rng"])
         step, wall = ck["step"], ck["wall"]
-        keep = [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["step"] <= step] \
-            if log_path.exists() else []
+        keep = (
+            [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["step"] <= step]
+            if log_path.exists()
+            else []
+        )
         log_path.write_text("".join(ln + "\n" for ln in keep))
     elif log_path.exists():
         log_path.unlink()
@@ -261,9 +310,22 @@ def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, c
     write_heldout(run_dir / "heldout.safetensors", d, eps, best, mid, returns, env, dataset)
 
     def save_ckpt():
-        atomic_save(dict(arch=arch, cfg=cfg, step=step, wall=wall, model=model.state_dict(), opt=opt.state_dict(),
-                         sched=sched.state_dict(), np_rng=rng.bit_generator.state, torch_rng=torch.get_rng_state(),
-                         dataset_episodes=len(eps), seed=seed), ckpt_path)
+        atomic_save(
+            dict(
+                arch=arch,
+                cfg=cfg,
+                step=step,
+                wall=wall,
+                model=model.state_dict(),
+                opt=opt.state_dict(),
+                sched=sched.state_dict(),
+                np_rng=rng.bit_generator.state,
+                torch_rng=torch.get_rng_state(),
+                dataset_episodes=len(eps),
+                seed=seed,
+            ),
+            ckpt_path,
+        )
 
     bar = Progress(cfg["steps"], step, enabled=progress)
     model.train()
@@ -291,12 +353,15 @@ def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, c
             loss_acc += lv
             n_acc += 1
             if not math.isfinite(lv):
-                raise TrainError(f"the loss became {lv} at step {step}; lower --lr or check the dataset "
-                                 f"(the last good checkpoint is {ckpt_path})")
+                raise TrainError(
+                    f"the loss became {lv} at step {step}; lower --lr or check the dataset "
+                    f"(the last good checkpoint is {ckpt_path})"
+                )
             if step % log_every == 0 or step == cfg["steps"]:
                 now = time.perf_counter()
-                rec = dict(step=step, loss=loss_acc / n_acc, lr=sched.get_last_lr()[0],
-                           seconds_per_step=(now - t_log) / n_acc)
+                rec = dict(
+                    step=step, loss=loss_acc / n_acc, lr=sched.get_last_lr()[0], seconds_per_step=(now - t_log) / n_acc
+                )
                 log.write(json.dumps(rec) + "\n")
                 log.flush()
                 bar.update(step, rec["loss"])
@@ -304,10 +369,23 @@ def train(arch, dataset, env, run_dir, *, seed=0, device="auto", threads=None, c
             if step % checkpoint_every == 0 or step == cfg["steps"]:
                 save_ckpt()
     bar.close()
-    summary = dict(arch=arch, env=env, dataset=str(dataset), seed=seed, steps=step, device=device,
-                   threads=torch.get_num_threads(), bf16_autocast=use_bf16, wall_seconds=round(wall, 1),
-                   final_loss=last_loss(log_path), heldout_best=best, heldout_median=mid,
-                   target_episode=best[0], target_return=float(returns[best[0]]), recipe=cfg)
+    summary = dict(
+        arch=arch,
+        env=env,
+        dataset=str(dataset),
+        seed=seed,
+        steps=step,
+        device=device,
+        threads=torch.get_num_threads(),
+        bf16_autocast=use_bf16,
+        wall_seconds=round(wall, 1),
+        final_loss=last_loss(log_path),
+        heldout_best=best,
+        heldout_median=mid,
+        target_episode=best[0],
+        target_return=float(returns[best[0]]),
+        recipe=cfg,
+    )
     (run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     if export_out is not None:
         export_trained(arch, model, cfg, dataset, env, export_out, dtype, summary, fi, hist_mode)
@@ -318,12 +396,39 @@ def export_trained(arch, model, cfg, dataset, env, out, dtype, summary, feature_
     from .export import export
 
     sd = {k: v.detach().float().cpu() for k, v in model.state_dict().items()}
-    training = {k: summary[k] for k in ("steps", "seed", "device", "threads", "bf16_autocast", "wall_seconds",
-                                        "final_loss", "heldout_best", "heldout_median")}
-    return export(arch, None, dataset, env, out, target_return=summary["target_return"], context_len=cfg["context_len"],
-                  n_bins=cfg["n_bins"], feature_index=feature_index, target="best", hist_mode=hist_mode, dtype=dtype,
-                  n_head=cfg["heads"], activation=cfg["activation"], overwrite=True, state_dict=sd,
-                  training=training)
+    training = {
+        k: summary[k]
+        for k in (
+            "steps",
+            "seed",
+            "device",
+            "threads",
+            "bf16_autocast",
+            "wall_seconds",
+            "final_loss",
+            "heldout_best",
+            "heldout_median",
+        )
+    }
+    return export(
+        arch,
+        None,
+        dataset,
+        env,
+        out,
+        target_return=summary["target_return"],
+        context_len=cfg["context_len"],
+        n_bins=cfg["n_bins"],
+        feature_index=feature_index,
+        target="best",
+        hist_mode=hist_mode,
+        dtype=dtype,
+        n_head=cfg["heads"],
+        activation=cfg["activation"],
+        overwrite=True,
+        state_dict=sd,
+        training=training,
+    )
 
 
 def last_loss(log_path):
@@ -335,18 +440,44 @@ def write_heldout(path, d, eps, best, mid, returns, env, dataset):
     """The 10 held-out episodes as a dataset file of their own (D4RL keys, best first, then the
     median ones), for `cedm eval --target FILE` and `cedm eace --dataset`."""
     idx = best + mid
-    keys = [k for k in ("observations", "actions", "rewards", "terminals", "timeouts", "next_observations",
-                        "infos/qpos", "infos/qvel") if k in d]
-    cat = {k: np.concatenate([d[k][eps[i][0]:eps[i][1]] for i in idx]) for k in keys}
+    keys = [
+        k
+        for k in (
+            "observations",
+            "actions",
+            "rewards",
+            "terminals",
+            "timeouts",
+            "next_observations",
+            "infos/qpos",
+            "infos/qvel",
+        )
+        if k in d
+    ]
+    cat = {k: np.concatenate([d[k][eps[i][0] : eps[i][1]] for i in idx]) for k in keys}
     tout = cat["timeouts"].copy()
     ends = np.cumsum([eps[i][1] - eps[i][0] for i in idx]) - 1
     tout[ends] = np.where(cat["terminals"][ends] > 0, 0, 1)  # every episode ends on a flag
     extra = {k: cat[k] for k in keys if k not in ("observations", "actions", "rewards", "terminals", "timeouts")}
-    meta = dict(env=env, level="heldout", source=str(dataset), episodes=[int(i) for i in idx],
-                ranks=["best"] * len(best) + ["median"] * len(mid), returns=[float(returns[i]) for i in idx])
+    meta = dict(
+        env=env,
+        level="heldout",
+        source=str(dataset),
+        episodes=[int(i) for i in idx],
+        ranks=["best"] * len(best) + ["median"] * len(mid),
+        returns=[float(returns[i]) for i in idx],
+    )
     tmp = path.with_name(path.name + ".tmp")
-    save_dataset(tmp, cat["observations"], cat["actions"], cat["rewards"], cat["terminals"], tout, extra,
-                 metadata={"dataset": json.dumps(meta, sort_keys=True)})
+    save_dataset(
+        tmp,
+        cat["observations"],
+        cat["actions"],
+        cat["rewards"],
+        cat["terminals"],
+        tout,
+        extra,
+        metadata={"dataset": json.dumps(meta, sort_keys=True)},
+    )
     os.replace(tmp, path)
 
 

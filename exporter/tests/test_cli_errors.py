@@ -7,7 +7,6 @@ import subprocess
 import sys
 
 import pytest
-
 from cedm_export.data import save_dataset, synthetic_dataset
 
 
@@ -21,22 +20,45 @@ def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli")
     data = synthetic_dataset("hopper", seed=1, n_episodes=4, ep_len=40)
     ds = d / "d.safetensors"
-    save_dataset(ds, data["observations"], data["actions"], data["rewards"], data["terminals"], data["timeouts"],
-                 metadata={"dataset": json.dumps({"env": "hopper"})})
-    code, err = run("golden", "--arch", "dt", "--env", "hopper", "--out-dir", str(d / "g"), "--steps", "5",
-                    "--hidden", "16", "--layers", "1")
+    save_dataset(
+        ds,
+        data["observations"],
+        data["actions"],
+        data["rewards"],
+        data["terminals"],
+        data["timeouts"],
+        metadata={"dataset": json.dumps({"env": "hopper"})},
+    )
+    code, err = run(
+        "golden",
+        "--arch",
+        "dt",
+        "--env",
+        "hopper",
+        "--out-dir",
+        str(d / "g"),
+        "--steps",
+        "5",
+        "--hidden",
+        "16",
+        "--layers",
+        "1",
+    )
     assert code == 0, err
     return d, ds, d / "g" / "dt_hopper.pt"
 
 
-@pytest.mark.parametrize("extra, says", [
-    (["--n-head", "0"], "--n-head 0"),
-    (["--context-len", "0"], "--context-len 0"),
-    (["--context-len", "65"], "--context-len 65"),
-    (["--n-bins", "0"], "--n-bins 0"),
-    (["--target", "foo"], "--target 'foo'"),
-    (["--return-scale", "0"], "--return-scale"),
-])
+@pytest.mark.parametrize(
+    "extra, says",
+    [
+        (["--n-head", "0"], "--n-head 0"),
+        (["--context-len", "0"], "--context-len 0"),
+        (["--context-len", "65"], "--context-len 65"),
+        (["--n-bins", "0"], "--n-bins 0"),
+        (["--target", "foo"], "--target 'foo'"),
+        (["--return-scale", "0"], "--return-scale"),
+    ],
+)
 def test_export_flags_out_of_range(files, extra, says):
     d, ds, ckpt = files
     out = d / "never.safetensors"
@@ -46,8 +68,9 @@ def test_export_flags_out_of_range(files, extra, says):
         arch = "dt"
     else:
         ckpt_args = ["--checkpoint", str(ckpt)]
-    code, err = run("export", "--arch", arch, *ckpt_args, "--dataset", str(ds), "--env", "hopper", "--out", str(out),
-                    *extra)
+    code, err = run(
+        "export", "--arch", arch, *ckpt_args, "--dataset", str(ds), "--env", "hopper", "--out", str(out), *extra
+    )
     assert code == 2 and says in err and "Traceback" not in err, err
     assert not out.exists()
 
@@ -56,10 +79,28 @@ def test_export_refuses_a_dataset_of_another_env(files, tmp_path):
     _, _, ckpt = files
     data = synthetic_dataset("hopper", seed=2, n_episodes=3, ep_len=30)
     ds = tmp_path / "w.safetensors"
-    save_dataset(ds, data["observations"], data["actions"], data["rewards"], data["terminals"], data["timeouts"],
-                 metadata={"dataset": json.dumps({"env": "walker2d"})})
-    code, err = run("export", "--arch", "dt", "--checkpoint", str(ckpt), "--dataset", str(ds), "--env", "hopper",
-                    "--out", str(tmp_path / "p.safetensors"))
+    save_dataset(
+        ds,
+        data["observations"],
+        data["actions"],
+        data["rewards"],
+        data["terminals"],
+        data["timeouts"],
+        metadata={"dataset": json.dumps({"env": "walker2d"})},
+    )
+    code, err = run(
+        "export",
+        "--arch",
+        "dt",
+        "--checkpoint",
+        str(ckpt),
+        "--dataset",
+        str(ds),
+        "--env",
+        "hopper",
+        "--out",
+        str(tmp_path / "p.safetensors"),
+    )
     assert code == 2 and "made for walker2d" in err, err
 
 
@@ -69,16 +110,30 @@ def test_export_refuses_a_read_only_out(files, tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
-    code, err = run("export", "--arch", "dt", "--checkpoint", str(ckpt), "--dataset", str(ds), "--env", "hopper",
-                    "--out", str(ro / "p.safetensors"))
+    code, err = run(
+        "export",
+        "--arch",
+        "dt",
+        "--checkpoint",
+        str(ckpt),
+        "--dataset",
+        str(ds),
+        "--env",
+        "hopper",
+        "--out",
+        str(ro / "p.safetensors"),
+    )
     assert code == 2 and "cannot write" in err, err
 
 
-@pytest.mark.parametrize("extra, says", [
-    (["--steps", "0"], "--steps 0"),
-    (["--hidden", "0"], "--hidden 0"),
-    (["--heads", "3"], "not divisible"),
-])
+@pytest.mark.parametrize(
+    "extra, says",
+    [
+        (["--steps", "0"], "--steps 0"),
+        (["--hidden", "0"], "--hidden 0"),
+        (["--heads", "3"], "not divisible"),
+    ],
+)
 def test_golden_flags_out_of_range(tmp_path, extra, says):
     code, err = run("golden", "--arch", "dt", "--out-dir", str(tmp_path), *extra)
     assert code == 2 and says in err and "Traceback" not in err, err
@@ -93,15 +148,35 @@ def test_golden_does_not_overwrite_without_force(files):
 
 
 def test_a_missing_dataset_is_one_clean_line(tmp_path):
-    code, err = run("train", "--arch", "dt", "--dataset", str(tmp_path / "none.safetensors"), "--env", "hopper",
-                    "--out-dir", str(tmp_path / "r"))
+    code, err = run(
+        "train",
+        "--arch",
+        "dt",
+        "--dataset",
+        str(tmp_path / "none.safetensors"),
+        "--env",
+        "hopper",
+        "--out-dir",
+        str(tmp_path / "r"),
+    )
     assert code == 2 and err.startswith("error:") and "Traceback" not in err, err
 
 
 def test_export_into_a_path_that_cannot_be_a_folder(files):
     d, ds, ckpt = files
-    code, err = run("export", "--arch", "dt", "--checkpoint", str(ckpt), "--dataset", str(ds), "--env", "hopper",
-                    "--out", str(ds / "p.safetensors"))  # ds is a file
+    code, err = run(
+        "export",
+        "--arch",
+        "dt",
+        "--checkpoint",
+        str(ckpt),
+        "--dataset",
+        str(ds),
+        "--env",
+        "hopper",
+        "--out",
+        str(ds / "p.safetensors"),
+    )  # ds is a file
     assert code == 2 and err.startswith("error:") and "Traceback" not in err, err
 
 
@@ -116,8 +191,21 @@ def test_help_lists_every_subcommand_and_shows_defaults():
 
 
 def test_golden_takes_out_as_export_does(tmp_path):
-    code, err = run("golden", "--arch", "dt", "--env", "hopper", "--out", str(tmp_path), "--steps", "5",
-                    "--hidden", "16", "--layers", "1")
+    code, err = run(
+        "golden",
+        "--arch",
+        "dt",
+        "--env",
+        "hopper",
+        "--out",
+        str(tmp_path),
+        "--steps",
+        "5",
+        "--hidden",
+        "16",
+        "--layers",
+        "1",
+    )
     assert code == 0, err
     assert (tmp_path / "dt_hopper.f32.policy.safetensors").exists()
 

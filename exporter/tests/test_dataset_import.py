@@ -5,12 +5,11 @@ import json
 import h5py
 import numpy as np
 import pytest
-from safetensors import safe_open
-from safetensors.numpy import load_file
-
-from cedm_export.errors import CedmError
 from cedm_export.data import episodes
 from cedm_export.dataset import import_dataset
+from cedm_export.errors import CedmError
+from safetensors import safe_open
+from safetensors.numpy import load_file
 
 
 def d4rl_file(path, with_timeouts=True):
@@ -39,8 +38,16 @@ def test_d4rl_import_keeps_keys_and_episode_ends(tmp_path):
     out = tmp_path / "out.safetensors"
     import_dataset(out, d4rl=src, env="hopper")
     d = load_file(str(out))
-    assert set(d) == {"observations", "next_observations", "actions", "rewards", "terminals", "timeouts",
-                      "infos/qpos", "infos/qvel"}
+    assert set(d) == {
+        "observations",
+        "next_observations",
+        "actions",
+        "rewards",
+        "terminals",
+        "timeouts",
+        "infos/qpos",
+        "infos/qvel",
+    }
     assert d["observations"].shape == (n, 11) and d["terminals"].dtype == np.uint8
     with h5py.File(src) as f:
         np.testing.assert_array_equal(d["observations"], f["observations"][:])

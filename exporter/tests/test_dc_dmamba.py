@@ -11,25 +11,33 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
-from safetensors.numpy import save_file
-
 from cedm_export.data import save_dataset, synthetic_dataset
+from safetensors.numpy import save_file
 
 S, A, H, L, K = 11, 3, 32, 2, 20
 
 
 def rnd(g, *shape, scale=None):
     fan = shape[-1] if len(shape) > 1 else 1
-    return torch.randn(*shape, generator=g) * (scale if scale is not None else fan ** -0.5)
+    return torch.randn(*shape, generator=g) * (scale if scale is not None else fan**-0.5)
 
 
 def common_sd(g, cond=1):
-    sd = {"embed_timestep.weight": rnd(g, 1000, H, scale=1.0), "embed_return.weight": rnd(g, H, cond),
-          "embed_return.bias": rnd(g, H, scale=0.1), "embed_state.weight": rnd(g, H, S), "embed_state.bias": rnd(g, H, scale=0.1),
-          "embed_action.weight": rnd(g, H, A), "embed_action.bias": rnd(g, H, scale=0.1),
-          "embed_ln.weight": 1 + rnd(g, H, scale=0.1), "embed_ln.bias": rnd(g, H, scale=0.1),
-          "transformer.ln_f.weight": 1 + rnd(g, H, scale=0.1), "transformer.ln_f.bias": rnd(g, H, scale=0.1),
-          "predict_action.0.weight": rnd(g, A, H), "predict_action.0.bias": rnd(g, A, scale=0.1)}
+    sd = {
+        "embed_timestep.weight": rnd(g, 1000, H, scale=1.0),
+        "embed_return.weight": rnd(g, H, cond),
+        "embed_return.bias": rnd(g, H, scale=0.1),
+        "embed_state.weight": rnd(g, H, S),
+        "embed_state.bias": rnd(g, H, scale=0.1),
+        "embed_action.weight": rnd(g, H, A),
+        "embed_action.bias": rnd(g, H, scale=0.1),
+        "embed_ln.weight": 1 + rnd(g, H, scale=0.1),
+        "embed_ln.bias": rnd(g, H, scale=0.1),
+        "transformer.ln_f.weight": 1 + rnd(g, H, scale=0.1),
+        "transformer.ln_f.bias": rnd(g, H, scale=0.1),
+        "predict_action.0.weight": rnd(g, A, H),
+        "predict_action.0.bias": rnd(g, A, scale=0.1),
+    }
     return sd
 
 
@@ -72,23 +80,33 @@ def ln(sd, p, x):
 
 def tokens(sd, cond, states, actions, ts):
     te = sd["embed_timestep.weight"][ts]
-    lin = lambda n, x: F.linear(x, sd[n + ".weight"], sd[n + ".bias"])
-    x = torch.stack([lin("embed_return", cond) + te, lin("embed_state", states) + te, lin("embed_action", actions) + te], 1)
+
+    def lin(n, x):
+        return F.linear(x, sd[n + ".weight"], sd[n + ".bias"])
+
+    x = torch.stack(
+        [lin("embed_return", cond) + te, lin("embed_state", states) + te, lin("embed_action", actions) + te], 1
+    )
     return ln(sd, "embed_ln", x.reshape(-1, H))
 
 
 def dc_forward(sd, x):
-    T = x.shape[0]
     for i in range(L):
         p = f"transformer.h.{i}."
         u = ln(sd, p + "ln_1", x).T[None]  # (1, H, T)
         mix = torch.zeros_like(x)
         for m, name in enumerate(("rtg", "obs", "act")):
-            out = F.conv1d(F.pad(u, (5, 0)), sd[p + f"conv.{name}_conv1d.weight"], sd[p + f"conv.{name}_conv1d.bias"], groups=H)
+            out = F.conv1d(
+                F.pad(u, (5, 0)), sd[p + f"conv.{name}_conv1d.weight"], sd[p + f"conv.{name}_conv1d.bias"], groups=H
+            )
             mix[m::3] = out[0].T[m::3]
         x = x + mix
         y = ln(sd, p + "ln_2", x)
-        x = x + F.linear(F.gelu(F.linear(y, sd[p + "mlp.0.weight"], sd[p + "mlp.0.bias"])), sd[p + "mlp.2.weight"], sd[p + "mlp.2.bias"])
+        x = x + F.linear(
+            F.gelu(F.linear(y, sd[p + "mlp.0.weight"], sd[p + "mlp.0.bias"])),
+            sd[p + "mlp.2.weight"],
+            sd[p + "mlp.2.bias"],
+        )
     return x
 
 
@@ -100,12 +118,16 @@ def dmamba_forward(sd, x):
         xz = u @ sd[p + "mamba.in_proj.weight"].T
         E = xz.shape[1] // 2
         xs, z = xz[:, :E], xz[:, E:]
-        xs = F.silu(F.conv1d(xs.T[None], sd[p + "mamba.conv1d.weight"], sd[p + "mamba.conv1d.bias"], padding=3, groups=E)[0, :, :T].T)
+        xs = F.silu(
+            F.conv1d(xs.T[None], sd[p + "mamba.conv1d.weight"], sd[p + "mamba.conv1d.bias"], padding=3, groups=E)[
+                0, :, :T
+            ].T
+        )
         dbl = xs @ sd[p + "mamba.x_proj.weight"].T
         N = sd[p + "mamba.A_log"].shape[1]
         R = dbl.shape[1] - 2 * N
         delta = F.softplus(dbl[:, :R] @ sd[p + "mamba.dt_proj.weight"].T + sd[p + "mamba.dt_proj.bias"])
-        Bm, Cm = dbl[:, R:R + N], dbl[:, R + N:]
+        Bm, Cm = dbl[:, R : R + N], dbl[:, R + N :]
         Am = -torch.exp(sd[p + "mamba.A_log"])
         h = torch.zeros(E, N)
         ys = []
@@ -115,8 +137,11 @@ def dmamba_forward(sd, x):
         y = torch.stack(ys) * F.silu(z)
         x = x + y @ sd[p + "mamba.out_proj.weight"].T
         v = ln(sd, p + "ln_2", x)
-        x = x + F.linear(F.gelu(F.linear(v, sd[p + "mlp_channels.0.weight"], sd[p + "mlp_channels.0.bias"])),
-                         sd[p + "mlp_channels.2.weight"], sd[p + "mlp_channels.2.bias"])
+        x = x + F.linear(
+            F.gelu(F.linear(v, sd[p + "mlp_channels.0.weight"], sd[p + "mlp_channels.0.bias"])),
+            sd[p + "mlp_channels.2.weight"],
+            sd[p + "mlp_channels.2.bias"],
+        )
     return x
 
 
@@ -130,9 +155,9 @@ def own_actions(sd, backbone, obs, act, rew, mean, std, target=1800.0, scale=100
     for t in range(len(rew)):
         lo = max(0, t + 1 - K)
         pad = K - (t + 1 - lo)
-        s = torch.cat([torch.zeros(pad, S), states[lo:t + 1]])
+        s = torch.cat([torch.zeros(pad, S), states[lo : t + 1]])
         a = torch.cat([torch.zeros(pad, A), torch.from_numpy(act[lo:t]), torch.zeros(1, A)])
-        c = torch.cat([torch.zeros(pad, 1), torch.tensor(np.array(rtg[lo:t + 1]))[:, None]])
+        c = torch.cat([torch.zeros(pad, 1), torch.tensor(np.array(rtg[lo : t + 1]))[:, None]])
         ts = torch.cat([torch.zeros(pad, dtype=torch.long), torch.arange(lo, t + 1)])
         x = backbone(sd, tokens(sd, c, s, a, ts))
         x = ln(sd, "transformer.ln_f", x)
@@ -140,10 +165,13 @@ def own_actions(sd, backbone, obs, act, rew, mean, std, target=1800.0, scale=100
     return np.stack(out)
 
 
-@pytest.mark.parametrize("arch,make,backbone,wrap,tol", [
-    ("dc", dc_sd, dc_forward, None, 1e-5),
-    ("dmamba", dmamba_sd, dmamba_forward, "state_dict", 1e-4),
-])
+@pytest.mark.parametrize(
+    "arch,make,backbone,wrap,tol",
+    [
+        ("dc", dc_sd, dc_forward, None, 1e-5),
+        ("dmamba", dmamba_sd, dmamba_forward, "state_dict", 1e-4),
+    ],
+)
 def test_independent_checkpoint_replayed_by_rust(tmp_path, arch, make, backbone, wrap, tol):
     cedm = os.environ.get("CEDM_BIN")
     assert cedm, "set CEDM_BIN to the cedm binary (make test-py does)"
@@ -155,13 +183,36 @@ def test_independent_checkpoint_replayed_by_rust(tmp_path, arch, make, backbone,
     ds = tmp_path / "data.safetensors"
     save_dataset(ds, d["observations"], d["actions"], d["rewards"], d["terminals"], d["timeouts"])
     pol = tmp_path / "policy.safetensors"
-    subprocess.run([sys.executable, "-m", "cedm_export", "export", "--arch", arch, "--checkpoint", str(ckpt), "--dataset",
-                    str(ds), "--env", "hopper", "--out", str(pol), "--target-return", "1800"], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cedm_export",
+            "export",
+            "--arch",
+            arch,
+            "--checkpoint",
+            str(ckpt),
+            "--dataset",
+            str(ds),
+            "--env",
+            "hopper",
+            "--out",
+            str(pol),
+            "--target-return",
+            "1800",
+        ],
+        check=True,
+    )
     obs, act, rew = d["observations"][:225], d["actions"][:225], d["rewards"][:225]
     traj = tmp_path / "traj.safetensors"
     save_file(dict(observations=obs, actions=act, rewards=rew), str(traj))
-    r = subprocess.run([cedm, "replay", "--policy", str(pol), "--trajectory", str(traj), "--json"], check=True,
-                       capture_output=True, text=True)
+    r = subprocess.run(
+        [cedm, "replay", "--policy", str(pol), "--trajectory", str(traj), "--json"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     rust = np.array(json.loads(r.stdout)["actions"], np.float32)
     mean, std = d["observations"].mean(axis=0), d["observations"].std(axis=0) + 1e-6
     ref = own_actions(sd, backbone, obs, act, rew, mean, std)

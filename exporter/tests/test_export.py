@@ -5,14 +5,13 @@ import json
 import numpy as np
 import pytest
 import torch
-from safetensors import safe_open
-from safetensors.numpy import load_file
-
-from cedm_export.errors import CedmError
 from cedm_export.binning import dist_to_go_rows, edges_from_range
 from cedm_export.data import save_dataset, synthetic_dataset
 from cedm_export.dt import DecisionTransformer, expected_keys
+from cedm_export.errors import CedmError
 from cedm_export.export import export
+from safetensors import safe_open
+from safetensors.numpy import load_file
 
 
 @pytest.fixture

@@ -8,12 +8,10 @@ import subprocess
 import sys
 
 import numpy as np
-import pytest
 import torch
 import torch.nn as nn
-from safetensors.numpy import save_file
-
 from cedm_export.data import save_dataset, synthetic_dataset
+from safetensors.numpy import save_file
 
 
 class KzlStyleDT(nn.Module):
@@ -61,12 +59,13 @@ class KzlStyleDT(nn.Module):
     def act(self, cond, states, actions, timesteps, n_real):
         """One window (K steps, left-padded), the newest state token's action."""
         te = self.embed_timestep(timesteps)
-        tokens = torch.stack([self.embed_return(cond) + te, self.embed_state(states) + te,
-                              self.embed_action(actions) + te], dim=1).reshape(-1, self.h)
+        tokens = torch.stack(
+            [self.embed_return(cond) + te, self.embed_state(states) + te, self.embed_action(actions) + te], dim=1
+        ).reshape(-1, self.h)
         x = self.embed_ln(tokens)
         T = x.shape[0]
         real = torch.zeros(T, dtype=torch.bool)
-        real[T - 3 * n_real:] = True
+        real[T - 3 * n_real :] = True
         allowed = torch.tril(torch.ones(T, T, dtype=torch.bool)) & real[None, :]
         for b in self.transformer.h:
             y = b.ln_1(x)
@@ -111,14 +110,36 @@ def test_independent_checkpoint_exported_and_replayed_by_rust(tmp_path):
     ds = tmp_path / "data.safetensors"
     save_dataset(ds, d["observations"], d["actions"], d["rewards"], d["terminals"], d["timeouts"])
     pol = tmp_path / "policy.safetensors"
-    subprocess.run([sys.executable, "-m", "cedm_export", "export", "--arch", "dt", "--checkpoint", str(ckpt),
-                    "--dataset", str(ds), "--env", "hopper", "--out", str(pol), "--target-return", "1800"],
-                   check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cedm_export",
+            "export",
+            "--arch",
+            "dt",
+            "--checkpoint",
+            str(ckpt),
+            "--dataset",
+            str(ds),
+            "--env",
+            "hopper",
+            "--out",
+            str(pol),
+            "--target-return",
+            "1800",
+        ],
+        check=True,
+    )
     obs, act, rew = d["observations"][:230], d["actions"][:230], d["rewards"][:230]
     traj = tmp_path / "traj.safetensors"
     save_file(dict(observations=obs, actions=act, rewards=rew), str(traj))
-    r = subprocess.run([cedm, "replay", "--policy", str(pol), "--trajectory", str(traj), "--json"],
-                       check=True, capture_output=True, text=True)
+    r = subprocess.run(
+        [cedm, "replay", "--policy", str(pol), "--trajectory", str(traj), "--json"],
+        check=True,
+        capture_output=True,
+        text=True,
+    )
     rust = np.array(json.loads(r.stdout)["actions"], np.float32)
     mean = obs_all_mean = d["observations"].mean(axis=0)
     std = d["observations"].std(axis=0) + 1e-6
@@ -141,11 +162,36 @@ def test_replay_refuses_a_trajectory_of_the_wrong_env(tmp_path):
     ds = tmp_path / "data.safetensors"
     save_dataset(ds, d["observations"], d["actions"], d["rewards"], d["terminals"], d["timeouts"])
     pol = tmp_path / "p.safetensors"
-    subprocess.run([sys.executable, "-m", "cedm_export", "export", "--arch", "dt", "--checkpoint", str(ckpt),
-                    "--dataset", str(ds), "--env", "hopper", "--out", str(pol)], check=True)
+    subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cedm_export",
+            "export",
+            "--arch",
+            "dt",
+            "--checkpoint",
+            str(ckpt),
+            "--dataset",
+            str(ds),
+            "--env",
+            "hopper",
+            "--out",
+            str(pol),
+        ],
+        check=True,
+    )
     traj = tmp_path / "t.safetensors"
-    save_file(dict(observations=np.zeros((5, 17), np.float32), actions=np.zeros((5, 6), np.float32),
-                   rewards=np.zeros(5, np.float32)), str(traj))
-    r = subprocess.run([cedm, "replay", "--policy", str(pol), "--trajectory", str(traj)], capture_output=True, text=True)
+    save_file(
+        dict(
+            observations=np.zeros((5, 17), np.float32),
+            actions=np.zeros((5, 6), np.float32),
+            rewards=np.zeros(5, np.float32),
+        ),
+        str(traj),
+    )
+    r = subprocess.run(
+        [cedm, "replay", "--policy", str(pol), "--trajectory", str(traj)], capture_output=True, text=True
+    )
     assert r.returncode != 0
     assert "11-dim observations" in r.stderr and "panicked" not in r.stderr

@@ -13,15 +13,28 @@ pytestmark = pytest.mark.skipif(not CEDM, reason="CEDM_BIN (the built cedm binar
 
 
 def metrics(p, q, width):
-    r = subprocess.run([CEDM, "metrics", "--p", ",".join(repr(float(v)) for v in p), "--q", ",".join(repr(float(v)) for v in q), "--width",
-                        repr(float(width)), "--json"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            CEDM,
+            "metrics",
+            "--p",
+            ",".join(repr(float(v)) for v in p),
+            "--q",
+            ",".join(repr(float(v)) for v in q),
+            "--width",
+            repr(float(width)),
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
 
 def test_w1_tv_kl_match_scipy_and_numpy_on_random_histograms():
     rng = np.random.default_rng(0)
-    for trial in range(25):
+    for _ in range(25):
         n = int(rng.integers(2, 40))
         lo, width = rng.normal(0, 3), rng.uniform(0.01, 2)
         centres = lo + width * (np.arange(n) + 0.5)
@@ -45,8 +58,15 @@ def test_hand_computed_cases():
     assert same["w1"] == pytest.approx(0, abs=1e-15) and same["kl"] == pytest.approx(0, abs=1e-12)
 
 
-@pytest.mark.parametrize("args", [["--p", "1,2", "--q", "1"], ["--p", "1,-2", "--q", "1,1"], ["--p", "0,0", "--q", "1,1"],
-                                  ["--p", "1,1", "--q", "1,1", "--width", "0"]])
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["--p", "1,2", "--q", "1"],
+        ["--p", "1,-2", "--q", "1,1"],
+        ["--p", "0,0", "--q", "1,1"],
+        ["--p", "1,1", "--q", "1,1", "--width", "0"],
+    ],
+)
 def test_bad_histograms_are_refused(args):
     r = subprocess.run([CEDM, "metrics", *args], capture_output=True, text=True)
     assert r.returncode != 0 and "error:" in r.stderr and "panicked" not in r.stderr

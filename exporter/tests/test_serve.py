@@ -13,9 +13,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from safetensors.numpy import load_file
-
 from cedm_export import client as cl
+from safetensors.numpy import load_file
 
 ROOT = Path(__file__).resolve().parents[2]
 POLICY = ROOT / "zoo" / "dt-hopper-demo.f16.safetensors"
@@ -39,7 +38,10 @@ def traj():
 def replay(feed):
     out = subprocess.run(
         [BIN, "replay", "--policy", str(POLICY), "--trajectory", str(TRAJ), "--feed", feed, "--json"],
-        capture_output=True, text=True, timeout=60, check=True,
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
     )
     return f32(json.loads(out.stdout)["actions"])
 
@@ -154,12 +156,18 @@ def test_udp_serves_and_answers_bad_datagrams(traj):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    proc = subprocess.Popen([BIN, "serve", "--policy", str(POLICY), "--udp", f"127.0.0.1:{port}"], stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [BIN, "serve", "--policy", str(POLICY), "--udp", f"127.0.0.1:{port}"], stderr=subprocess.PIPE
+    )
     try:
         assert b"listening" in proc.stderr.readline()
         with cl.Client.udp(port) as c:
             assert c.hello().act_dim == 3
-            for bad, want in [(b"\x01", "short"), (cl.message(cl.HELLO, version=0), "version"), (b"\x01\x03\x00\x00" + b"\x00" * 20000, "too_long")]:
+            for bad, want in [
+                (b"\x01", "short"),
+                (cl.message(cl.HELLO, version=0), "version"),
+                (b"\x01\x03\x00\x00" + b"\x00" * 20000, "too_long"),
+            ]:
                 c.sock.sendto(bad, ("127.0.0.1", port))
                 assert error_code(c.sock.recvfrom(1 << 17)[0]) == want
             served = drive(c, traj)
@@ -188,7 +196,10 @@ def test_the_gymnasium_example_runs_an_episode():
     env = dict(os.environ, PYTHONPATH=str(ROOT / "exporter"))
     out = subprocess.run(
         [sys.executable, "-W", "ignore", str(example), "--cedm", BIN, "--policy", str(POLICY), "--episodes", "1"],
-        capture_output=True, text=True, timeout=120, env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
     )
     assert out.returncode == 0, out.stderr
     assert "serving dt: S=11 A=3" in out.stdout and "episode 0:" in out.stdout, out.stdout

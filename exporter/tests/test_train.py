@@ -9,13 +9,12 @@ import sys
 import numpy as np
 import pytest
 import torch
-from safetensors import safe_open
-from safetensors.numpy import load_file
-
 from cedm_export.binning import dist_to_go_rows, edges_from_range
 from cedm_export.data import save_dataset
 from cedm_export.dmamba import selective_scan
 from cedm_export.train import Batches, TrainError, cdt_rows_fast, recipe, targets, train
+from safetensors import safe_open
+from safetensors.numpy import load_file
 
 TINY = dict(hidden=16, layers=1, warmup=20, log_every=10, checkpoint_every=10, progress=False)
 
@@ -38,8 +37,15 @@ def dataset(path, n_episodes=16, seed=0):
         term.append(t)
         tout.append(u)
     cat = np.concatenate
-    save_dataset(path, cat(obs), cat(act), cat(rew), cat(term), cat(tout),
-                 metadata={"dataset": json.dumps({"env": "hopper", "level": "test"})})
+    save_dataset(
+        path,
+        cat(obs),
+        cat(act),
+        cat(rew),
+        cat(term),
+        cat(tout),
+        metadata={"dataset": json.dumps({"env": "hopper", "level": "test"})},
+    )
     return path
 
 
@@ -86,7 +92,7 @@ def test_cdt_targets_are_held_out(tmp_path, data):
     d = load_file(str(data))
     ends = np.nonzero(d["terminals"] | d["timeouts"])[0]
     starts = np.concatenate([[0], ends[:-1] + 1])
-    returns = np.array([d["rewards"][s : e + 1].sum() for s, e in zip(starts, ends)])
+    returns = np.array([d["rewards"][s : e + 1].sum() for s, e in zip(starts, ends, strict=True)])
     best, mid = targets(returns)
     order = list(np.argsort(returns))
     assert best == order[::-1][:5] and best[0] == int(np.argmax(returns))
@@ -156,7 +162,7 @@ def test_training_scans_equal_the_sequential_one_with_their_gradients(mode):
         y = selective_scan(*vs, m)
         (y * w).sum().backward()
         out[m] = [y] + [v.grad for v in vs]
-    for name, ref, got in zip(["y", "x", "delta", "A", "B", "C", "D"], out["sequential"], out[mode]):
+    for name, ref, got in zip(["y", "x", "delta", "A", "B", "C", "D"], out["sequential"], out[mode], strict=True):
         err = ((ref - got).abs().max() / ref.abs().max()).item()
         assert err <= 1e-5, (name, err)
 
@@ -174,13 +180,56 @@ def test_bad_training_inputs_are_refused(tmp_path, data):
 def test_cli_trains_and_the_runtime_loads_the_export(tmp_path, data):
     py = sys.executable
     out = tmp_path / "p.safetensors"
-    r = subprocess.run([py, "-m", "cedm_export", "train", "--arch", "cedmamba", "--dataset", str(data), "--env",
-                        "hopper", "--out-dir", str(tmp_path / "r"), "--steps", "10", "--hidden", "16", "--layers", "1",
-                        "--export", str(out), "--log-every", "5"], capture_output=True, text=True)
+    r = subprocess.run(
+        [
+            py,
+            "-m",
+            "cedm_export",
+            "train",
+            "--arch",
+            "cedmamba",
+            "--dataset",
+            str(data),
+            "--env",
+            "hopper",
+            "--out-dir",
+            str(tmp_path / "r"),
+            "--steps",
+            "10",
+            "--hidden",
+            "16",
+            "--layers",
+            "1",
+            "--export",
+            str(out),
+            "--log-every",
+            "5",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert r.returncode == 0, r.stderr
     assert out.exists()
-    again = subprocess.run([py, "-m", "cedm_export", "train", "--arch", "cedmamba", "--dataset", str(data), "--env",
-                            "hopper", "--out-dir", str(tmp_path / "r"), "--steps", "10"], capture_output=True, text=True)
+    again = subprocess.run(
+        [
+            py,
+            "-m",
+            "cedm_export",
+            "train",
+            "--arch",
+            "cedmamba",
+            "--dataset",
+            str(data),
+            "--env",
+            "hopper",
+            "--out-dir",
+            str(tmp_path / "r"),
+            "--steps",
+            "10",
+        ],
+        capture_output=True,
+        text=True,
+    )
     assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
     cedm = os.environ.get("CEDM_BIN")
     if cedm:
