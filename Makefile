@@ -12,12 +12,23 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
 .PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers lint fmt clean
 
 help:
-	@echo "make run    - set up, build, and run the bundled policy"
-	@echo "make test   - set up, then every test (Rust, no_std build, exporter)"
-	@echo "make bench  - criterion benches (step latency)"
-	@echo "make data   - D4RL-style datasets for every env and level (slow)"
-	@echo "make zoo    - retrain the bundled policies from make data (hours on CPU), remake their cards"
-	@echo "make lint   - cargo fmt --check and clippy -D warnings"
+	@echo "make run         - set up, build, and evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
+	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi"
+	@echo "make setup       - the Python venv (.venv) and the MuJoCo 3.17.0 library (idempotent)"
+	@echo "make build       - cargo build --release of the workspace"
+	@echo "make golden      - golden files for the parity tests into target/golden (remade when the exporter changes)"
+	@echo "make test-rust   - cargo test of the workspace (needs golden)"
+	@echo "make nostd       - build the no_std check crate and run its C driver"
+	@echo "make test-py     - the exporter's pytest suite against the release cedm binary"
+	@echo "make capi        - the C ABI: examples/c/replay.c against libcedm.so and libcedm.a"
+	@echo "make bench       - criterion benches (step latency)"
+	@echo "make bench-sim   - cedm-sim against Gymnasium, env steps per second"
+	@echo "make bench-peers - cedm bench vs PyTorch, TorchScript and ONNX Runtime on one core (CORE=1)"
+	@echo "make data        - D4RL-style datasets for every env and level (slow; TRANSITIONS=N)"
+	@echo "make zoo         - retrain the bundled policies from make data (hours on CPU), remake their cards"
+	@echo "make lint        - cargo fmt --check, clippy -D warnings (workspace and nostd-check), ruff check and ruff format --check"
+	@echo "make fmt         - cargo fmt (workspace and nostd-check) and ruff format"
+	@echo "make clean       - cargo clean, and nostd-check's target"
 
 setup:
 	@scripts/setup.sh
@@ -95,12 +106,20 @@ CORE ?= 1
 bench-peers: build
 	$(PY) bench/peers.py --core $(CORE)
 
-lint:
+# ruff is pinned in exporter/requirements.txt (installed by setup); its settings are in ruff.toml
+RUFF ?= $(PY) -m ruff
+lint: setup
 	$(CARGO) fmt --all --check
 	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	cd nostd-check && $(CARGO) fmt --check
+	cd nostd-check && $(CARGO) clippy --release -- -D warnings
+	$(RUFF) check .
+	$(RUFF) format --check .
 
-fmt:
+fmt: setup
 	$(CARGO) fmt --all
+	cd nostd-check && $(CARGO) fmt
+	$(RUFF) format .
 
 clean:
 	$(CARGO) clean

@@ -34,7 +34,10 @@ unsafe impl GlobalAlloc for Bump {
             if end > ARENA {
                 return core::ptr::null_mut();
             }
-            match self.next.compare_exchange(cur, end, Ordering::Relaxed, Ordering::Relaxed) {
+            match self
+                .next
+                .compare_exchange(cur, end, Ordering::Relaxed, Ordering::Relaxed)
+            {
                 // SAFETY: start..end lies inside the arena and is handed out once
                 Ok(_) => return unsafe { (self.heap.get() as *mut u8).add(start) },
                 Err(seen) => cur = seen,
@@ -45,7 +48,10 @@ unsafe impl GlobalAlloc for Bump {
 }
 
 #[global_allocator]
-static HEAP: Bump = Bump { heap: UnsafeCell::new([0; ARENA]), next: AtomicUsize::new(0) };
+static HEAP: Bump = Bump {
+    heap: UnsafeCell::new([0; ARENA]),
+    next: AtomicUsize::new(0),
+};
 
 #[panic_handler]
 fn panic(_: &core::panic::PanicInfo<'_>) -> ! {
@@ -60,7 +66,9 @@ fn panic(_: &core::panic::PanicInfo<'_>) -> ! {
 /// `out` must point to `cap` writable floats.
 #[unsafe(no_mangle)]
 pub unsafe extern "C" fn cedm_nostd_check(steps: u32, out: *mut f32, cap: u32) -> i32 {
-    let Ok(model) = Model::from_bytes(POLICY) else { return -1 };
+    let Ok(model) = Model::from_bytes(POLICY) else {
+        return -1;
+    };
     let spec = model.spec();
     let mut policy = model.policy();
     let mut obs = [0.0f32; cedm_runtime::S_MAX];
@@ -86,9 +94,14 @@ pub unsafe extern "C" fn cedm_nostd_check(steps: u32, out: *mut f32, cap: u32) -
 
 /// A bounded smooth test signal without libm (a parabola per half period).
 fn libm_free_sin(x: f32) -> f32 {
-    let p = x - 6.283_185 * ((x / 6.283_185) as i32 as f32);
-    let p = if p < 0.0 { p + 6.283_185 } else { p };
-    if p < 3.141_592 { 4.0 * p * (3.141_592 - p) / 9.869_6 } else { -4.0 * (p - 3.141_592) * (6.283_185 - p) / 9.869_6 }
+    use core::f32::consts::{PI, TAU};
+    let p = x - TAU * ((x / TAU) as i32 as f32);
+    let p = if p < 0.0 { p + TAU } else { p };
+    if p < PI {
+        4.0 * p * (PI - p) / (PI * PI)
+    } else {
+        -4.0 * (p - PI) * (TAU - p) / (PI * PI)
+    }
 }
 
 /// The prebuilt `core`/`alloc` were compiled for unwinding and name this symbol; with
