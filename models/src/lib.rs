@@ -136,6 +136,29 @@ impl Scratch {
 
 impl Model {
     /// Parse and check a policy file held in memory (flash, `include_bytes!`, a read file).
+    ///
+    /// ```
+    /// use cedm_models::{LoadError, Model};
+    /// use cedm_runtime::SequenceModel;
+    ///
+    /// // the bundled demo: a DT for Hopper (11-dim observations, 3 actions), f16 weights
+    /// let bytes = include_bytes!(concat!(
+    ///     env!("CARGO_MANIFEST_DIR"),
+    ///     "/../zoo/dt-hopper-demo.f16.safetensors"
+    /// ));
+    /// let model = Model::from_bytes(bytes)?;
+    /// let spec = model.spec();
+    /// assert_eq!((spec.state_dim, spec.act_dim), (11, 3));
+    ///
+    /// let mut policy = model.policy();
+    /// let action = policy.step(&[0.0; 11], 0.0).expect("a finite observation");
+    /// assert!(action.iter().all(|a| a.abs() <= 1.0)); // tanh output
+    ///
+    /// // a damaged file is refused with what is wrong, never a panic
+    /// let err = Model::from_bytes(&bytes[..bytes.len() / 2]).unwrap_err();
+    /// assert!(matches!(err, LoadError::Safetensors { .. }), "{err}");
+    /// # Ok::<(), LoadError>(())
+    /// ```
     pub fn from_bytes(bytes: &[u8]) -> Result<Model, LoadError> {
         let file = PolicyFile::parse(bytes)?;
         let common = file.common()?;

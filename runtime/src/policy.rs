@@ -79,6 +79,37 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
     }
 
     /// Forget the episode; the next `step` is step 0.
+    ///
+    /// ```
+    /// # use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec, StepError};
+    /// # /// A toy model: the action is the newest return-to-go token plus the newest state[0].
+    /// # struct Toy;
+    /// # impl SequenceModel for Toy {
+    /// #     type Scratch = ();
+    /// #     fn spec(&self) -> Spec {
+    /// #         Spec { state_dim: 2, act_dim: 1, context_len: 4, max_ep_len: 100 }
+    /// #     }
+    /// #     fn state_mean(&self) -> &[f32] { &[0.0, 0.0] }
+    /// #     fn state_std(&self) -> &[f32] { &[1.0, 1.0] }
+    /// #     fn conditioning(&self) -> Conditioning<'_> {
+    /// #         Conditioning::ReturnToGo { target: 100.0, scale: 100.0 }
+    /// #     }
+    /// #     fn predict(&self, ctx: &Context, _: &mut (), action: &mut [f32]) {
+    /// #         let newest = ctx.current().expect("a step");
+    /// #         action[0] = newest.cond[0] + newest.state[0];
+    /// #     }
+    /// # }
+    /// let model = Toy; // return-to-go 100 at scale 100; action = return-to-go + state[0]
+    /// let mut policy = Policy::new(&model, ());
+    /// let first = policy.step(&[0.25, 0.0], 0.0)?.to_vec();
+    /// policy.step(&[0.0, 0.0], 50.0)?;
+    /// assert_eq!((policy.t(), policy.return_to_go()), (2, Some(0.5)));
+    ///
+    /// policy.reset(); // a new episode: step 0 again, the return-to-go back to its target
+    /// assert_eq!((policy.t(), policy.return_to_go()), (0, Some(1.0)));
+    /// assert_eq!(policy.step(&[0.25, 0.0], 0.0)?, &first[..]);
+    /// # Ok::<(), StepError>(())
+    /// ```
     pub fn reset(&mut self) {
         self.ctx.clear();
         if let Some(r) = self.rtg.as_mut() {
@@ -163,6 +194,44 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
     /// On an input error nothing changes, so the caller may fix the input and step again. If the
     /// model's output is not finite the step is refused with [`StepError::ModelOutput`]; the
     /// episode should then be reset.
+    ///
+    /// ```
+    /// # use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec, StepError};
+    /// # /// A toy model: the action is the newest return-to-go token plus the newest state[0].
+    /// # struct Toy;
+    /// # impl SequenceModel for Toy {
+    /// #     type Scratch = ();
+    /// #     fn spec(&self) -> Spec {
+    /// #         Spec { state_dim: 2, act_dim: 1, context_len: 4, max_ep_len: 100 }
+    /// #     }
+    /// #     fn state_mean(&self) -> &[f32] { &[0.0, 0.0] }
+    /// #     fn state_std(&self) -> &[f32] { &[1.0, 1.0] }
+    /// #     fn conditioning(&self) -> Conditioning<'_> {
+    /// #         Conditioning::ReturnToGo { target: 100.0, scale: 100.0 }
+    /// #     }
+    /// #     fn predict(&self, ctx: &Context, _: &mut (), action: &mut [f32]) {
+    /// #         let newest = ctx.current().expect("a step");
+    /// #         action[0] = newest.cond[0] + newest.state[0];
+    /// #     }
+    /// # }
+    /// let model = Toy; // return-to-go 100 at scale 100; action = return-to-go + state[0]
+    /// let mut policy = Policy::new(&model, ());
+    /// // step 0: the return-to-go token is 100 / 100 = 1
+    /// assert_eq!(policy.step(&[0.25, 0.0], 0.0)?, &[1.25]);
+    /// // step 1: the reward of step 0 (50) brings it down to 0.5
+    /// assert_eq!(policy.step(&[0.0, 0.0], 50.0)?, &[0.5]);
+    /// // a wrong observation is refused and the episode is unchanged
+    /// assert_eq!(
+    ///     policy.step(&[0.0], 0.0),
+    ///     Err(StepError::ObservationLength { expected: 2, found: 1 })
+    /// );
+    /// assert!(matches!(
+    ///     policy.step(&[f32::NAN, 0.0], 0.0),
+    ///     Err(StepError::NonFinite { index: 0, .. })
+    /// ));
+    /// assert_eq!(policy.t(), 2);
+    /// # Ok::<(), StepError>(())
+    /// ```
     pub fn step(&mut self, observation: &[f32], last_reward: f64) -> Result<&[f32], StepError> {
         let Spec {
             state_dim,
