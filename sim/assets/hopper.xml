@@ -1,5 +1,6 @@
 <!-- cedm's Hopper for MuJoCo 3.x: local coordinates, physics of Gymnasium Hopper-v4 (D4RL's
-     hopper-v2). Parameters from envs.md §3.2; checked against the compiled Gymnasium model by
+     hopper-v2). Parameters from Gymnasium's gymnasium/envs/mujoco/assets/hopper.xml (the model
+     hopper_v4.py loads); checked against the compiled Gymnasium model by
      exporter/tests/test_mjcf.py. Lengths are written as the float values Gymnasium's local
      model compiles to, so trajectories agree step for step. -->
 <mujoco model="cedm-hopper">

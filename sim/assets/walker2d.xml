@@ -1,5 +1,6 @@
 <!-- cedm's Walker2d for MuJoCo 3.x: local coordinates, physics of Gymnasium Walker2d-v4 (D4RL's
-     walker2d-v2), v4 foot frictions (right 0.9, left 1.9). Parameters from envs.md §3.3; checked
+     walker2d-v2), v4 foot frictions (right 0.9, left 1.9). Parameters from Gymnasium's
+     gymnasium/envs/mujoco/assets/walker2d.xml (the model walker2d_v4.py loads); checked
      against the compiled Gymnasium model by exporter/tests/test_mjcf.py. -->
 <mujoco model="cedm-walker2d">
   <compiler angle="degree" inertiafromgeom="true"/>

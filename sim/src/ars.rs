@@ -22,7 +22,9 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::env::{Env, SimError};
 use crate::locomotion::{Locomotion, Task};
 
-/// ARS hyperparameters (the paper's table as rl-baselines3-zoo records it, envs.md §8.2).
+/// ARS hyperparameters: Mania, Guy and Recht 2018, "Simple random search provides a competitive
+/// approach to reinforcement learning" (arXiv:1803.07055), the paper's table as
+/// rl-baselines3-zoo's `hyperparams/ars.yml` records it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArsConfig {
     pub step_size: f64,

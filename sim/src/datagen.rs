@@ -1,4 +1,6 @@
-//! D4RL-style offline datasets made here (envs.md §6-7): behaviour policies trained by ARS, then
+//! D4RL-style offline datasets made here, following the dataset descriptions of D4RL (Fu et al.
+//! 2020, "D4RL: Datasets for Deep Data-Driven Reinforcement Learning", arXiv:2004.07219, and
+//! its `d4rl` repository): behaviour policies trained by ARS, then
 //! `random`, `medium`, `medium-replay`, `expert` and `medium-expert` levels built the way D4RL
 //! built its own.
 //!

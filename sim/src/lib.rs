@@ -1,8 +1,9 @@
 //! cedm-sim: the D4RL locomotion tasks (HalfCheetah, Hopper, Walker2d) on MuJoCo 3.17 through
 //! mujoco-rs, behaving as Gymnasium v4 defines them (which is D4RL's gym v2 with the same
 //! defaults): observation layout, reward, strict health checks, the healthy bonus on the
-//! terminating step, truncation at 1000 steps, v4 reset noise. See `envs.md` facts restated in
-//! the docs of [`Task`].
+//! terminating step, truncation at 1000 steps, v4 reset noise. The sources are Gymnasium's
+//! `gymnasium/envs/mujoco/{half_cheetah,hopper,walker2d}_v4.py` and their `assets/*.xml`; the
+//! facts are restated in the docs of [`Task`].
 //!
 //! The project's own MJCF files (`sim/assets/`) are compiled into the binary.
 
