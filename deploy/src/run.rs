@@ -18,6 +18,7 @@ use serde::Serialize;
 
 use crate::args::{ClosedLoopArgs, count};
 use crate::emit;
+use crate::sim::{action_to_f64, obs_to_f32};
 
 /// The largest values the flags accept: beyond them a run is a typo, not a plan.
 const MAX_EPISODES: usize = 100_000;
@@ -251,17 +252,14 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
     let mut episodes = Vec::with_capacity(a.episodes);
     let mut total_steps = 0usize;
     // one uncounted step first, so the first measured one does not pay for page faults
-    obs32
-        .iter_mut()
-        .zip(e.reset(a.common.seed))
-        .for_each(|(o, &v)| *o = v as f32);
+    obs_to_f32(&mut obs32, e.reset(a.common.seed));
     let _ = policy.step(&obs32, 0.0);
 
     for i in 0..a.episodes as u64 {
         let seed = a.common.seed + i;
         policy.reset();
         let obs = e.reset(seed);
-        obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
+        obs_to_f32(&mut obs32, obs);
         action.fill(0.0);
         let mut faults = Faults::default();
         let (mut ret, mut steps, mut missed, mut in_a_row) = (0.0f64, 0usize, 0usize, 0usize);
@@ -313,18 +311,12 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
                     .context("recording the safe action")?;
             }
             latency_ns.push(t0.elapsed().as_nanos() as u64);
-            act64
-                .iter_mut()
-                .zip(&action)
-                .for_each(|(o, &v)| *o = v as f64);
+            action_to_f64(&mut act64, &action);
             let s = e.step(&act64).context("simulator step")?;
             ret += s.reward;
             owed_reward += s.reward;
             steps += 1;
-            obs32
-                .iter_mut()
-                .zip(s.obs)
-                .for_each(|(o, &v)| *o = v as f32);
+            obs_to_f32(&mut obs32, s.obs);
             let (terminated, truncated) = (s.terminated, s.truncated);
             let warnings = e.warnings();
             if warnings > warnings_before {

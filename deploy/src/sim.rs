@@ -136,6 +136,16 @@ pub fn check_env(model: &Model, env: Option<EnvArg>, force_env: bool) -> Result<
     Ok(task)
 }
 
+/// The simulator's f64 observation into the policy's f32 buffer.
+pub fn obs_to_f32(dst: &mut [f32], obs: &[f64]) {
+    dst.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
+}
+
+/// The policy's f32 action into the simulator's f64 buffer.
+pub fn action_to_f64(dst: &mut [f64], action: &[f32]) {
+    dst.iter_mut().zip(action).for_each(|(o, &v)| *o = v as f64);
+}
+
 /// How a closed-loop episode ended.
 pub struct EpisodeEnd {
     pub steps: usize,
@@ -157,7 +167,7 @@ pub fn closed_loop<M: SequenceModel>(
     let mut obs32 = vec![0.0f32; sp.obs_dim];
     let mut act64 = vec![0.0f64; sp.act_dim];
     let obs = env.reset(seed);
-    obs32.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
+    obs_to_f32(&mut obs32, obs);
     let (mut ret, mut last_reward, mut steps) = (0.0f64, 0.0f64, 0usize);
     let end = loop {
         let t0 = std::time::Instant::now();
@@ -171,20 +181,14 @@ pub fn closed_loop<M: SequenceModel>(
             }
         };
         let step_us = t0.elapsed().as_secs_f32() * 1e6;
-        act64
-            .iter_mut()
-            .zip(action)
-            .for_each(|(o, &v)| *o = v as f64);
+        action_to_f64(&mut act64, action);
         let s = env
             .step(&act64)
             .with_context(|| format!("env step {steps} of episode seed {seed}"))?;
         ret += s.reward;
         last_reward = s.reward;
         steps += 1;
-        obs32
-            .iter_mut()
-            .zip(s.obs)
-            .for_each(|(o, &v)| *o = v as f32);
+        obs_to_f32(&mut obs32, s.obs);
         let (terminated, truncated) = (s.terminated, s.truncated);
         after_step(&obs32, step_us);
         if terminated {

@@ -217,7 +217,7 @@ fn wrong_inputs_are_refused_with_the_fix() {
     let cache = tmp.join("ars").display().to_string();
     let under_a_file = format!("{demo}/x.safetensors");
     let medium_out = tmp.join("m.safetensors").display().to_string();
-    let cases: Vec<(Vec<&str>, &str)> = vec![
+    let mut cases: Vec<(Vec<&str>, &str)> = vec![
         // a dataset where one episode is expected
         (
             vec!["replay", "--policy", &demo, "--trajectory", &held],
@@ -228,38 +228,9 @@ fn wrong_inputs_are_refused_with_the_fix() {
             vec!["data", "info", &held, "--env", "walker2d"],
             "made for hopper",
         ),
-        // the env check, one place for rollout, eval and run: the dims first (no flag helps),
-        // then the name (--force-env overrides it)
         (
             vec!["rollout", "--policy", &demo, "--env", "walker2d"],
             "the policy acts on 11-dim observations with 3 actions, walker2d has 17 and 6; choose --env hopper",
-        ),
-        (
-            vec![
-                "eval",
-                "--policy",
-                &demo,
-                "--env",
-                "walker2d",
-                "--force-env",
-            ],
-            "the policy acts on 11-dim observations",
-        ),
-        (
-            vec!["run", "--policy", &demo, "--env", "halfcheetah"],
-            "the policy acts on 11-dim observations",
-        ),
-        (
-            vec!["rollout", "--policy", &cheetah, "--env", "walker2d"],
-            "the policy was made for halfcheetah, not walker2d; pass --force-env",
-        ),
-        (
-            vec!["eval", "--policy", &cheetah, "--env", "walker2d"],
-            "the policy was made for halfcheetah, not walker2d; pass --force-env",
-        ),
-        (
-            vec!["run", "--policy", &cheetah, "--env", "walker2d"],
-            "the policy was made for halfcheetah, not walker2d; pass --force-env",
         ),
         (
             vec!["rollout", "--policy", &demo, "--env", "ant"],
@@ -316,6 +287,18 @@ fn wrong_inputs_are_refused_with_the_fix() {
             "not below the expert",
         ),
     ];
+    // the env check, one place for rollout, eval and run: the dims first (--force-env cannot
+    // help), then the name (--force-env overrides it)
+    for cmd in ["rollout", "eval", "run"] {
+        cases.push((
+            vec![cmd, "--policy", &demo, "--env", "walker2d", "--force-env"],
+            "the policy acts on 11-dim observations with 3 actions, walker2d has 17 and 6",
+        ));
+        cases.push((
+            vec![cmd, "--policy", &cheetah, "--env", "walker2d"],
+            "the policy was made for halfcheetah, not walker2d; pass --force-env",
+        ));
+    }
     for (args, says) in cases {
         let (ok, _, err) = cedm(&args);
         assert!(!ok, "{args:?} succeeded");

@@ -14,11 +14,42 @@ from .envs import ENVS
 from .errors import CedmError
 
 ARCHS = ["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"]
-DEFAULTS = argparse.ArgumentDefaultsHelpFormatter
 
 
-class _Help(argparse.ArgumentDefaultsHelpFormatter, argparse.RawDescriptionHelpFormatter):
-    """Defaults shown after each flag's help, and the description's lines kept as written."""
+class DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):
+    """Each flag's default after its help, where there is one to show (not None, not False)."""
+
+    def _get_help_string(self, action):
+        if action.default is None or action.default is False:
+            return action.help
+        return super()._get_help_string(action)
+
+
+class _Help(DefaultsHelp, argparse.RawDescriptionHelpFormatter):
+    """Defaults shown, and the description's lines kept as written."""
+
+
+def size_flags(p):
+    """The model-size flags golden and train share (export reads the sizes from the checkpoint)."""
+    p.add_argument("--hidden", type=int, default=128, help="hidden size")
+    p.add_argument("--layers", type=int, default=3, help="blocks")
+    p.add_argument("--heads", type=int, default=1, help="DT attention heads")
+    p.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
+
+
+def conditioning_flags(p):
+    """The histogram flags of the CE kinds, the same for export, golden and train."""
+    p.add_argument("--n-bins", type=int, default=30, help="CE kinds: histogram bins")
+    p.add_argument(
+        "--hist-mode",
+        default="cdt",
+        choices=["cdt", "normalized"],
+        help="CE kinds: distribution-to-go rows, CDT's reference form or normalised",
+    )
+
+
+def activation_flag(p):
+    p.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"], help="the MLPs' activation")
 
 
 def main(argv=None):
@@ -26,7 +57,7 @@ def main(argv=None):
     sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train}")
 
     e = sub.add_parser(
-        "export", help="a reference checkpoint + its dataset -> one policy .safetensors", formatter_class=DEFAULTS
+        "export", help="a reference checkpoint + its dataset -> one policy .safetensors", formatter_class=DefaultsHelp
     )
     e.add_argument("--arch", required=True, choices=ARCHS, help="architecture of the checkpoint")
     e.add_argument("--checkpoint", required=True, help="torch state_dict (plain, or under state_dict/model_state)")
@@ -36,22 +67,23 @@ def main(argv=None):
     e.add_argument("--target-return", type=float, help="DT: initial return (default: kzl's first target per env)")
     e.add_argument("--return-scale", type=float, help="DT: return scale (default 1000)")
     e.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
-    e.add_argument("--n-bins", type=int, default=30, help="CE kinds: histogram bins")
     e.add_argument("--feature-index", type=int, help="observation index binned (default: the env's x-velocity)")
     e.add_argument("--target", default="best", help="'best' (highest-return episode) or an episode index")
-    e.add_argument(
-        "--hist-mode",
-        default="cdt",
-        choices=["cdt", "normalized"],
-        help="distribution-to-go rows: CDT's reference form, or normalised",
-    )
+    conditioning_flags(e)
     e.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"], help="stored weight type")
-    e.add_argument("--n-head", type=int, default=1, help="DT attention heads (not recoverable from shapes)")
-    e.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"], help="the MLPs' activation")
+    e.add_argument(
+        "--n-head",
+        "--heads",
+        dest="n_head",
+        type=int,
+        default=1,
+        help="DT attention heads (not recoverable from shapes)",
+    )
+    activation_flag(e)
     e.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
     g = sub.add_parser(
-        "golden", help="random-weight reference model + expected actions for parity tests", formatter_class=DEFAULTS
+        "golden", help="random-weight reference model + expected actions for parity tests", formatter_class=DefaultsHelp
     )
     g.add_argument("--arch", required=True, choices=ARCHS, help="architecture of the reference model")
     g.add_argument("--env", default="hopper", choices=sorted(ENVS), help="the env whose dims the model takes")
@@ -64,27 +96,21 @@ def main(argv=None):
     )
     g.add_argument("--steps", type=int, default=240, help="steps of the recorded trajectory")
     g.add_argument("--seed", type=int, default=0, help="seed of the weights and the synthetic dataset")
-    g.add_argument("--hidden", type=int, default=128, help="hidden size")
-    g.add_argument("--layers", type=int, default=3, help="blocks")
-    g.add_argument("--heads", type=int, default=1, help="DT attention heads")
-    g.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
-    g.add_argument("--activation", default="relu", choices=["relu", "gelu", "gelu_new"], help="the MLPs' activation")
-    g.add_argument(
-        "--hist-mode",
-        default="cdt",
-        choices=["cdt", "normalized"],
-        help="CE kinds: distribution-to-go rows, CDT's reference form or normalised",
-    )
+    size_flags(g)
+    activation_flag(g)
+    conditioning_flags(g)
     g.add_argument("--force", action="store_true", help="overwrite this kind's files in --out if they exist")
 
     r = sub.add_parser(
-        "simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests", formatter_class=DEFAULTS
+        "simref", help="Gymnasium v4 reference trajectories for cedm-sim parity tests", formatter_class=DefaultsHelp
     )
     r.add_argument("--out", "--out-dir", dest="out", required=True, help="folder for the sim_*.safetensors files")
     r.add_argument("--seed", type=int, default=0, help="seed of the first case's reset and actions")
     r.add_argument("--force", action="store_true", help="overwrite the sim_*.safetensors files in --out if they exist")
 
-    d = sub.add_parser("dataset", help="import a D4RL .hdf5 file or a Minari dataset folder", formatter_class=DEFAULTS)
+    d = sub.add_parser(
+        "dataset", help="import a D4RL .hdf5 file or a Minari dataset folder", formatter_class=DefaultsHelp
+    )
     d.add_argument("--d4rl", help="a D4RL .hdf5 file")
     d.add_argument("--minari", help="a Minari dataset folder (with data/main_data.hdf5)")
     d.add_argument("--env", choices=sorted(ENVS), help="record the env (for `cedm data info`)")
@@ -94,7 +120,7 @@ def main(argv=None):
     t = sub.add_parser(
         "train",
         help="train a policy with the paper's recipe, checkpointed and resumable, then export it",
-        formatter_class=DEFAULTS,
+        formatter_class=DefaultsHelp,
     )
     t.add_argument("--arch", required=True, choices=ARCHS, help="architecture to train")
     t.add_argument("--dataset", required=True, help="training dataset (.safetensors, D4RL keys; `cedm datagen`)")
@@ -111,18 +137,9 @@ def main(argv=None):
     t.add_argument("--warmup", type=int, default=10_000, help="linear warm-up steps")
     t.add_argument("--clip", type=float, default=0.25, help="gradient-norm clip")
     t.add_argument("--dropout", type=float, default=0.1, help="dropout probability")
-    t.add_argument("--hidden", type=int, default=128, help="hidden size")
-    t.add_argument("--layers", type=int, default=3, help="blocks")
-    t.add_argument("--heads", type=int, default=1, help="DT attention heads")
-    t.add_argument("--context-len", type=int, default=20, help="context length K (steps)")
-    t.add_argument("--n-bins", type=int, default=30, help="CE kinds: histogram bins")
+    size_flags(t)
     t.add_argument("--conv-window", type=int, default=6, help="DC's window")
-    t.add_argument(
-        "--hist-mode",
-        default="cdt",
-        choices=["cdt", "normalized"],
-        help="CE kinds: distribution-to-go rows, CDT's reference form or normalised",
-    )
+    conditioning_flags(t)
     t.add_argument(
         "--sampling",
         default="length",
@@ -157,11 +174,11 @@ def positive(what, v, hi=None):
 
 
 def run(a):
-    if a.cmd in ("export", "golden"):
+    if a.cmd in ("export", "golden", "train"):
         positive("--context-len", a.context_len, 64)
+        positive("--n-bins", a.n_bins, 64)
     if a.cmd == "export":
         positive("--n-head", a.n_head)
-        positive("--n-bins", a.n_bins, 64)
         if a.return_scale is not None and not a.return_scale > 0:
             raise CedmError(f"--return-scale {a.return_scale} must be positive")
     if a.cmd == "golden":
@@ -250,6 +267,7 @@ def run(a):
             a.heads,
             a.context_len,
             a.activation,
+            n_bins=a.n_bins,
             hist_mode=a.hist_mode,
             force=a.force,
         )

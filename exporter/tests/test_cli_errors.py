@@ -8,11 +8,9 @@ import sys
 
 import pytest
 from cedm_export.data import save_dataset, synthetic_dataset
+from commands import export_args, exporter
 
-
-def run(*args, cwd=None):
-    r = subprocess.run([sys.executable, "-m", "cedm_export", *args], capture_output=True, text=True, cwd=cwd)
-    return r.returncode, r.stderr
+run = exporter
 
 
 @pytest.fixture(scope="module")
@@ -88,19 +86,7 @@ def test_export_refuses_a_dataset_of_another_env(files, tmp_path):
         data["timeouts"],
         metadata={"dataset": json.dumps({"env": "walker2d"})},
     )
-    code, err = run(
-        "export",
-        "--arch",
-        "dt",
-        "--checkpoint",
-        str(ckpt),
-        "--dataset",
-        str(ds),
-        "--env",
-        "hopper",
-        "--out",
-        str(tmp_path / "p.safetensors"),
-    )
+    code, err = run(*export_args("dt", str(ckpt), str(ds), str(tmp_path / "p.safetensors")))
     assert code == 2 and "made for walker2d" in err, err
 
 
@@ -110,19 +96,7 @@ def test_export_refuses_a_read_only_out(files, tmp_path):
     ro = tmp_path / "ro"
     ro.mkdir()
     ro.chmod(0o500)
-    code, err = run(
-        "export",
-        "--arch",
-        "dt",
-        "--checkpoint",
-        str(ckpt),
-        "--dataset",
-        str(ds),
-        "--env",
-        "hopper",
-        "--out",
-        str(ro / "p.safetensors"),
-    )
+    code, err = run(*export_args("dt", str(ckpt), str(ds), str(ro / "p.safetensors")))
     assert code == 2 and "cannot write" in err, err
 
 
@@ -164,19 +138,7 @@ def test_a_missing_dataset_is_one_clean_line(tmp_path):
 
 def test_export_into_a_path_that_cannot_be_a_folder(files):
     d, ds, ckpt = files
-    code, err = run(
-        "export",
-        "--arch",
-        "dt",
-        "--checkpoint",
-        str(ckpt),
-        "--dataset",
-        str(ds),
-        "--env",
-        "hopper",
-        "--out",
-        str(ds / "p.safetensors"),
-    )  # ds is a file
+    code, err = run(*export_args("dt", str(ckpt), str(ds), str(ds / "p.safetensors")))  # ds is a file
     assert code == 2 and err.startswith("error:") and "Traceback" not in err, err
 
 

@@ -2,16 +2,12 @@
 built by name from random tensors, its actions computed by a functional forward written here
 (not cedm_export's modules), exported with the CLI and replayed by the Rust `cedm replay`."""
 
-import json
-import os
-import subprocess
-import sys
-
 import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
 from cedm_export.data import save_dataset, synthetic_dataset
+from commands import cedm_bin, export_args, exporter, replay_actions
 from safetensors.numpy import save_file
 
 S, A, H, L, K = 11, 3, 32, 2, 20
@@ -173,8 +169,7 @@ def own_actions(sd, backbone, obs, act, rew, mean, std, target=1800.0, scale=100
     ],
 )
 def test_independent_checkpoint_replayed_by_rust(tmp_path, arch, make, backbone, wrap, tol):
-    cedm = os.environ.get("CEDM_BIN")
-    assert cedm, "set CEDM_BIN to the cedm binary (make test-py does)"
+    cedm_bin()  # fails at once without CEDM_BIN
     g = torch.Generator().manual_seed(21)
     sd = make(g)
     ckpt = tmp_path / "ckpt.pt"
@@ -183,37 +178,12 @@ def test_independent_checkpoint_replayed_by_rust(tmp_path, arch, make, backbone,
     ds = tmp_path / "data.safetensors"
     save_dataset(ds, d["observations"], d["actions"], d["rewards"], d["terminals"], d["timeouts"])
     pol = tmp_path / "policy.safetensors"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cedm_export",
-            "export",
-            "--arch",
-            arch,
-            "--checkpoint",
-            str(ckpt),
-            "--dataset",
-            str(ds),
-            "--env",
-            "hopper",
-            "--out",
-            str(pol),
-            "--target-return",
-            "1800",
-        ],
-        check=True,
-    )
+    code, err = exporter(*export_args(arch, str(ckpt), str(ds), str(pol)), "--target-return", "1800")
+    assert code == 0, err
     obs, act, rew = d["observations"][:225], d["actions"][:225], d["rewards"][:225]
     traj = tmp_path / "traj.safetensors"
     save_file(dict(observations=obs, actions=act, rewards=rew), str(traj))
-    r = subprocess.run(
-        [cedm, "replay", "--policy", str(pol), "--trajectory", str(traj), "--json"],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    rust = np.array(json.loads(r.stdout)["actions"], np.float32)
+    rust = replay_actions(pol, traj)
     mean, std = d["observations"].mean(axis=0), d["observations"].std(axis=0) + 1e-6
     ref = own_actions(sd, backbone, obs, act, rew, mean, std)
     worst = np.abs(rust - ref).max()

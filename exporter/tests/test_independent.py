@@ -1,16 +1,14 @@
 """A checkpoint written by code independent of cedm_export, in the kzl/decision-transformer
 layout, exported with the CLI and replayed by the Rust `cedm replay` (CEDM_BIN)."""
 
-import json
 import math
-import os
 import subprocess
-import sys
 
 import numpy as np
 import torch
 import torch.nn as nn
 from cedm_export.data import save_dataset, synthetic_dataset
+from commands import cedm_bin, export_args, exporter, replay_actions
 from safetensors.numpy import save_file
 
 
@@ -100,8 +98,7 @@ def own_loop(model, obs, act, rew, mean, std, target, scale, K=20):
 
 
 def test_independent_checkpoint_exported_and_replayed_by_rust(tmp_path):
-    cedm = os.environ.get("CEDM_BIN")
-    assert cedm, "set CEDM_BIN to the cedm binary (make test-py does)"
+    cedm_bin()  # fails at once without CEDM_BIN
     torch.manual_seed(11)
     model = KzlStyleDT(11, 3, 64, 2, 1).eval()
     ckpt = tmp_path / "kzl_dt.pt"
@@ -110,37 +107,12 @@ def test_independent_checkpoint_exported_and_replayed_by_rust(tmp_path):
     ds = tmp_path / "data.safetensors"
     save_dataset(ds, d["observations"], d["actions"], d["rewards"], d["terminals"], d["timeouts"])
     pol = tmp_path / "policy.safetensors"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cedm_export",
-            "export",
-            "--arch",
-            "dt",
-            "--checkpoint",
-            str(ckpt),
-            "--dataset",
-            str(ds),
-            "--env",
-            "hopper",
-            "--out",
-            str(pol),
-            "--target-return",
-            "1800",
-        ],
-        check=True,
-    )
+    code, err = exporter(*export_args("dt", str(ckpt), str(ds), str(pol)), "--target-return", "1800")
+    assert code == 0, err
     obs, act, rew = d["observations"][:230], d["actions"][:230], d["rewards"][:230]
     traj = tmp_path / "traj.safetensors"
     save_file(dict(observations=obs, actions=act, rewards=rew), str(traj))
-    r = subprocess.run(
-        [cedm, "replay", "--policy", str(pol), "--trajectory", str(traj), "--json"],
-        check=True,
-        capture_output=True,
-        text=True,
-    )
-    rust = np.array(json.loads(r.stdout)["actions"], np.float32)
+    rust = replay_actions(pol, traj)
     mean = obs_all_mean = d["observations"].mean(axis=0)
     std = d["observations"].std(axis=0) + 1e-6
     assert obs_all_mean.dtype == np.float32
@@ -153,8 +125,7 @@ def test_independent_checkpoint_exported_and_replayed_by_rust(tmp_path):
 
 
 def test_replay_refuses_a_trajectory_of_the_wrong_env(tmp_path):
-    cedm = os.environ.get("CEDM_BIN")
-    assert cedm
+    cedm = cedm_bin()
     torch.manual_seed(0)
     ckpt = tmp_path / "c.pt"
     torch.save(KzlStyleDT(11, 3, 32, 1, 1).state_dict(), ckpt)
@@ -162,25 +133,8 @@ def test_replay_refuses_a_trajectory_of_the_wrong_env(tmp_path):
     ds = tmp_path / "data.safetensors"
     save_dataset(ds, d["observations"], d["actions"], d["rewards"], d["terminals"], d["timeouts"])
     pol = tmp_path / "p.safetensors"
-    subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "cedm_export",
-            "export",
-            "--arch",
-            "dt",
-            "--checkpoint",
-            str(ckpt),
-            "--dataset",
-            str(ds),
-            "--env",
-            "hopper",
-            "--out",
-            str(pol),
-        ],
-        check=True,
-    )
+    code, err = exporter(*export_args("dt", str(ckpt), str(ds), str(pol)))
+    assert code == 0, err
     traj = tmp_path / "t.safetensors"
     save_file(
         dict(

@@ -4,7 +4,6 @@ its export loads in the Rust runtime."""
 import json
 import os
 import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -13,6 +12,7 @@ from cedm_export.binning import dist_to_go_rows, edges_from_range
 from cedm_export.data import save_dataset
 from cedm_export.dmamba import selective_scan
 from cedm_export.train import Batches, TrainError, cdt_rows_fast, recipe, targets, train
+from commands import exporter
 from safetensors import safe_open
 from safetensors.numpy import load_file
 
@@ -178,59 +178,13 @@ def test_bad_training_inputs_are_refused(tmp_path, data):
 
 
 def test_cli_trains_and_the_runtime_loads_the_export(tmp_path, data):
-    py = sys.executable
     out = tmp_path / "p.safetensors"
-    r = subprocess.run(
-        [
-            py,
-            "-m",
-            "cedm_export",
-            "train",
-            "--arch",
-            "cedmamba",
-            "--dataset",
-            str(data),
-            "--env",
-            "hopper",
-            "--out-dir",
-            str(tmp_path / "r"),
-            "--steps",
-            "10",
-            "--hidden",
-            "16",
-            "--layers",
-            "1",
-            "--export",
-            str(out),
-            "--log-every",
-            "5",
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert r.returncode == 0, r.stderr
+    train = ["train", "--arch", "cedmamba", "--dataset", data, "--env", "hopper", "--out-dir", tmp_path / "r"]
+    code, err = exporter(*train, "--steps", 10, "--hidden", 16, "--layers", 1, "--export", out, "--log-every", 5)
+    assert code == 0, err
     assert out.exists()
-    again = subprocess.run(
-        [
-            py,
-            "-m",
-            "cedm_export",
-            "train",
-            "--arch",
-            "cedmamba",
-            "--dataset",
-            str(data),
-            "--env",
-            "hopper",
-            "--out-dir",
-            str(tmp_path / "r"),
-            "--steps",
-            "10",
-        ],
-        capture_output=True,
-        text=True,
-    )
-    assert again.returncode == 2 and "--resume" in again.stderr and "Traceback" not in again.stderr
+    code, err = exporter(*train, "--steps", 10)
+    assert code == 2 and "--resume" in err and "Traceback" not in err
     cedm = os.environ.get("CEDM_BIN")
     if cedm:
         ins = subprocess.run([cedm, "inspect", str(out), "--json"], capture_output=True, text=True)

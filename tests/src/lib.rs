@@ -105,6 +105,15 @@ impl Golden {
         }
     }
 
+    /// The recorded episode, flat: `(observations, actions, rewards)`.
+    pub fn episode(&self) -> (&[f32], &[f32], &[f32]) {
+        (
+            self.get("observations"),
+            self.get("actions"),
+            self.get("rewards"),
+        )
+    }
+
     /// One array, flat.
     pub fn get(&self, key: &str) -> &[f32] {
         &self

@@ -40,12 +40,7 @@ fn steps_allocate_nothing_after_construction() {
         "dmamba_hopper",
     ] {
         let g = Golden::load(stem, "f32");
-        let (model, obs, act, rew) = (
-            &g.model,
-            g.get("observations"),
-            g.get("actions"),
-            g.get("rewards"),
-        );
+        let (model, (obs, act, rew)) = (&g.model, g.episode());
         let spec = model.spec();
         let (s, a) = (spec.state_dim, spec.act_dim);
         let mut policy = model.policy();

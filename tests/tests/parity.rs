@@ -21,12 +21,7 @@ const KINDS: &[(&str, f32)] = &[
 
 fn check(stem: &str, dtype: &str, tol: f32) -> f32 {
     let g = Golden::load(stem, dtype);
-    let (model, obs, act, rew) = (
-        &g.model,
-        g.get("observations"),
-        g.get("actions"),
-        g.get("rewards"),
-    );
+    let (model, (obs, act, rew)) = (&g.model, g.episode());
     let a = model.spec().act_dim;
     let mut worst_all = 0.0f32;
     for (feed, key) in [
@@ -78,12 +73,7 @@ fn f16_and_bf16_policies_stay_within_measured_tolerance() {
 fn fast_step_equals_reference_forward() {
     for stem in ["dt_hopper", "cedt_walker2d", "dc_hopper"] {
         let g = Golden::load(stem, "f32");
-        let (model, obs, act, rew) = (
-            &g.model,
-            g.get("observations"),
-            g.get("actions"),
-            g.get("rewards"),
-        );
+        let (model, (obs, act, rew)) = (&g.model, g.episode());
         let spec = model.spec();
         let (s, a) = (spec.state_dim, spec.act_dim);
         let mut policy = model.policy();
