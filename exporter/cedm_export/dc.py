@@ -31,15 +31,19 @@ class Convolution(nn.Module):
         return out
 
 
+def channel_mlp(hidden, dropout=0.0):
+    """The position-wise MLP of DC's and DMamba's blocks: Linear 4x, exact GELU, Linear, dropout (the
+    `nn.Sequential` indices are the checkpoint names, `mlp.0.weight` ...)."""
+    return nn.Sequential(nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout))
+
+
 class Block(nn.Module):
     def __init__(self, hidden, window, dropout=0.0):
         super().__init__()
         self.ln_1 = nn.LayerNorm(hidden)
         self.conv = Convolution(hidden, window)
         self.ln_2 = nn.LayerNorm(hidden)
-        self.mlp = nn.Sequential(
-            nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout)
-        )
+        self.mlp = channel_mlp(hidden, dropout)
 
     def forward(self, x):
         x = x + self.conv(self.ln_1(x))

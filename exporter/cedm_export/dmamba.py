@@ -13,7 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .dc import SequenceBase
+from .dc import SequenceBase, channel_mlp
 
 
 def selective_scan(x, delta, A, B, C, D, mode="sequential"):
@@ -91,9 +91,7 @@ class Block(nn.Module):
         self.norm_mamba = nn.LayerNorm(hidden)
         self.mamba = Mamba(hidden)
         self.ln_2 = nn.LayerNorm(hidden)
-        self.mlp_channels = nn.Sequential(
-            nn.Linear(hidden, 4 * hidden), nn.GELU(), nn.Linear(4 * hidden, hidden), nn.Dropout(dropout)
-        )
+        self.mlp_channels = channel_mlp(hidden, dropout)
 
     def forward(self, x):
         x = x + self.mamba(self.norm_mamba(x))

@@ -13,20 +13,18 @@ from commands import export_args, exporter
 run = exporter
 
 
+def hopper_dataset(path, seed, n_episodes, ep_len, recorded_env):
+    """A synthetic Hopper dataset whose metadata says it was made for `recorded_env`."""
+    data = synthetic_dataset("hopper", seed=seed, n_episodes=n_episodes, ep_len=ep_len)
+    cols = [data[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")]
+    save_dataset(path, *cols, metadata={"dataset": json.dumps({"env": recorded_env})})
+    return path
+
+
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     d = tmp_path_factory.mktemp("cli")
-    data = synthetic_dataset("hopper", seed=1, n_episodes=4, ep_len=40)
-    ds = d / "d.safetensors"
-    save_dataset(
-        ds,
-        data["observations"],
-        data["actions"],
-        data["rewards"],
-        data["terminals"],
-        data["timeouts"],
-        metadata={"dataset": json.dumps({"env": "hopper"})},
-    )
+    ds = hopper_dataset(d / "d.safetensors", 1, 4, 40, "hopper")
     code, err = run(
         "golden",
         "--arch",
@@ -75,17 +73,7 @@ def test_export_flags_out_of_range(files, extra, says):
 
 def test_export_refuses_a_dataset_of_another_env(files, tmp_path):
     _, _, ckpt = files
-    data = synthetic_dataset("hopper", seed=2, n_episodes=3, ep_len=30)
-    ds = tmp_path / "w.safetensors"
-    save_dataset(
-        ds,
-        data["observations"],
-        data["actions"],
-        data["rewards"],
-        data["terminals"],
-        data["timeouts"],
-        metadata={"dataset": json.dumps({"env": "walker2d"})},
-    )
+    ds = hopper_dataset(tmp_path / "w.safetensors", 2, 3, 30, "walker2d")
     code, err = run(*export_args("dt", str(ckpt), str(ds), str(tmp_path / "p.safetensors")))
     assert code == 2 and "made for walker2d" in err, err
 
