@@ -202,11 +202,11 @@ pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, out)?;
     eprintln!(
-        "wrote {}: {} {} transitions, {} episodes, mean return {mean:.1} (D4RL-normalised {:.1}) in {:.1} s",
+        "wrote {}: {} {} transitions, {}, mean return {mean:.1} (D4RL-normalised {:.1}) in {:.1} s",
         out.display(),
         ds.len(),
         level.name(),
-        st.episodes,
+        crate::args::count(st.episodes, "episode"),
         score::normalized_score(task.name(), mean).unwrap_or(f64::NAN),
         started.elapsed().as_secs_f64()
     );
@@ -302,17 +302,17 @@ pub fn info_cmd(a: &InfoArgs) -> Result<()> {
         .map(|&c| [' ', '.', ':', '-', '=', '+', '*', '#'][(c * 7 / peak) as usize])
         .collect();
     emit(&format!(
-        "{}: {} {} transitions, {} episodes\n  return mean {mean:.1} min {min:.1} max {max:.1} \
-         (D4RL-normalised {:.1} / {:.1} / {:.1})\n  best episode {best}: return {:.1}, {} steps\n  \
+        "{}: {} {} transitions, {}\n  return mean {mean:.1} min {min:.1} max {max:.1} \
+         (D4RL-normalised {:.1} / {:.1} / {:.1})\n  best episode {best}: return {:.1}, {}\n  \
          obs[{fi}] range [{flo:.3}, {fhi:.3}], 30-bin histogram |{bars}|",
         file.display(),
         task.name(),
         n,
-        st.episodes,
+        crate::args::count(st.episodes, "episode"),
         norm(mean),
         norm(min),
         norm(max),
         st.returns[best],
-        st.lengths[best]
+        crate::args::count(st.lengths[best], "step")
     ))
 }

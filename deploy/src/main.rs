@@ -346,11 +346,15 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
     if let Some(t) = raw_config.pointer("/provenance/training") {
         writeln!(
             o,
-            "  trained: {} steps, seed {}, {} ({} threads), {} s, final loss {:.5}",
+            "  trained: {} steps, seed {}, {} ({}), {} s, final loss {:.5}",
             t["steps"],
             t["seed"],
             t["device"].as_str().unwrap_or("?"),
-            t["threads"],
+            t["threads"]
+                .as_u64()
+                .map_or("? threads".to_string(), |n| args::count(
+                    n as usize, "thread"
+                )),
             t["wall_seconds"],
             t["final_loss"].as_f64().unwrap_or(f64::NAN)
         )?;
@@ -358,12 +362,12 @@ fn inspect(path: &Path, json: bool) -> Result<()> {
     if let Some(m) = &model.common().measure {
         writeln!(
             o,
-            "  measured on obs[{}] in {} bins over [{:.4}, {:.4}]; {} held-out targets{}",
+            "  measured on obs[{}] in {} bins over [{:.4}, {:.4}]; {}{}",
             m.feature_index,
             m.bins.len(),
             m.bins.edges()[0],
             m.bins.edges()[m.bins.len()],
-            m.heldout.len(),
+            args::count(m.heldout.len(), "held-out target"),
             if m.heldout.is_empty() {
                 ""
             } else {

@@ -405,11 +405,11 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
     let l = &r.step_latency;
     writeln!(
         o,
-        "{} of {} ({}), {} steps{}",
+        "{} of {} ({}), {}{}",
         count(r.episodes.len(), "episode"),
         r.env,
         r.policy_arch,
-        r.steps,
+        count(r.steps, "step"),
         if r.realtime {
             format!(" paced at {:.1} Hz", r.hz)
         } else {

@@ -71,8 +71,8 @@ pub fn sim_cmd(env: EnvArg, init: &Path, actions: &Path, json: bool) -> Result<(
     let mut o = String::new();
     writeln!(
         o,
-        "{env}: {} steps{}, return {ret:.3} (D4RL-normalised {:.2})",
-        out.rewards.len(),
+        "{env}: {}{}, return {ret:.3} (D4RL-normalised {:.2})",
+        count(out.rewards.len(), "step"),
         if out.terminated.last() == Some(&true) {
             ", terminated"
         } else {
