@@ -9,6 +9,7 @@ use cedm_sim::datagen::{self, Dataset, Level};
 use cedm_sim::{Env, Task, score};
 use indicatif::{ProgressBar, ProgressStyle};
 
+use crate::args::{EnvArg, LevelArg};
 use crate::emit;
 use crate::files::{read_arrays, take};
 
@@ -65,22 +66,55 @@ fn training(task: Task, seed: u64, iterations: usize, cache: &Path) -> Result<Ve
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn datagen_cmd(
-    env: &str,
-    level: &str,
+/// `cedm datagen`.
+#[derive(clap::Args, Debug)]
+pub struct DatagenArgs {
+    /// The task the behaviour policies are trained in.
+    #[arg(long, value_enum)]
+    env: EnvArg,
+    /// The dataset level, as D4RL builds it (`sim/src/datagen.rs`).
+    #[arg(long, value_enum)]
+    level: LevelArg,
+    /// Transitions to keep (default 1M as D4RL; medium-replay keeps every training rollout).
+    #[arg(long)]
     transitions: Option<usize>,
+    /// Seed of the ARS training and of the rollouts.
+    #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// ARS iterations (default per env: hopper 300, halfcheetah 150, walker2d 400).
+    #[arg(long)]
     iterations: Option<usize>,
-    cache: &Path,
-    out: &Path,
+    /// Where trained ARS runs are kept and reused.
+    #[arg(long, default_value = "data/ars")]
+    cache: PathBuf,
+    /// The dataset .safetensors to write (D4RL keys).
+    #[arg(long)]
+    out: PathBuf,
+    /// Overwrite --out if it exists.
+    #[arg(long)]
     force: bool,
-) -> Result<()> {
-    let task = Task::from_name(env)?;
-    let Some(level) = Level::from_name(level) else {
-        bail!(
-            "unknown level '{level}'; choose random, medium, medium-replay, expert or medium-expert"
-        )
-    };
+}
+
+/// `cedm data info`.
+#[derive(clap::Args, Debug)]
+pub struct InfoArgs {
+    /// The dataset .safetensors (D4RL keys).
+    file: PathBuf,
+    /// The env, when the file does not say (imported D4RL files).
+    #[arg(long, value_enum)]
+    env: Option<EnvArg>,
+    /// Observation index of the feature (default: the env's x-velocity).
+    #[arg(long)]
+    feature_index: Option<usize>,
+    /// Print one JSON object instead of text.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
+    let (task, level, seed) = (a.env.task(), a.level.level(), a.seed);
+    let (cache, out) = (a.cache.as_path(), a.out.as_path());
+    let (transitions, iterations, force) = (a.transitions, a.iterations, a.force);
     // refused now, not after the training: an existing or unwritable --out, an unwritable --cache
     crate::files::check_writable(out, force)?;
     if level != Level::Random {
@@ -172,30 +206,25 @@ pub fn datagen_cmd(
     std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
     std::fs::rename(&tmp, out)?;
     eprintln!(
-        "wrote {}: {} {} transitions, {} episodes, mean return {mean:.1} (D4RL-normalised {:.1}) in {:.1} s",
+        "wrote {}: {} {} transitions, {}, mean return {mean:.1} (D4RL-normalised {:.1}) in {:.1} s",
         out.display(),
         ds.len(),
         level.name(),
-        st.episodes,
+        crate::args::count(st.episodes, "episode"),
         score::normalized_score(task.name(), mean).unwrap_or(f64::NAN),
         started.elapsed().as_secs_f64()
     );
     Ok(())
 }
 
-pub fn info_cmd(
-    file: &PathBuf,
-    env: Option<String>,
-    feature_index: Option<usize>,
-    json: bool,
-) -> Result<()> {
+pub fn info_cmd(a: &InfoArgs) -> Result<()> {
+    let (file, feature_index, json) = (&a.file, a.feature_index, a.json);
+    let env = a.env.map(|e| e.name().to_string());
     let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-    let (_, md) = safetensors::SafeTensors::read_metadata(&bytes)
+    let md = cedm_tensorfile::read_metadata(&bytes)
         .with_context(|| format!("{} is not a readable safetensors dataset", file.display()))?;
     let meta: serde_json::Value = md
-        .metadata()
-        .as_ref()
-        .and_then(|m| m.get("dataset"))
+        .get("dataset")
         .and_then(|s| serde_json::from_str(s).ok())
         .unwrap_or(serde_json::Value::Null);
     if let (Some(given), Some(recorded)) = (env.as_deref(), meta["env"].as_str())
@@ -277,17 +306,17 @@ pub fn info_cmd(
         .map(|&c| [' ', '.', ':', '-', '=', '+', '*', '#'][(c * 7 / peak) as usize])
         .collect();
     emit(&format!(
-        "{}: {} {} transitions, {} episodes\n  return mean {mean:.1} min {min:.1} max {max:.1} \
-         (D4RL-normalised {:.1} / {:.1} / {:.1})\n  best episode {best}: return {:.1}, {} steps\n  \
+        "{}: {} {} transitions, {}\n  return mean {mean:.1} min {min:.1} max {max:.1} \
+         (D4RL-normalised {:.1} / {:.1} / {:.1})\n  best episode {best}: return {:.1}, {}\n  \
          obs[{fi}] range [{flo:.3}, {fhi:.3}], 30-bin histogram |{bars}|",
         file.display(),
         task.name(),
         n,
-        st.episodes,
+        crate::args::count(st.episodes, "episode"),
         norm(mean),
         norm(min),
         norm(max),
         st.returns[best],
-        st.lengths[best]
+        crate::args::count(st.lengths[best], "step")
     ))
 }

@@ -22,7 +22,9 @@ use rand_distr::{Distribution, StandardNormal};
 use crate::env::{Env, SimError};
 use crate::locomotion::{Locomotion, Task};
 
-/// ARS hyperparameters (the paper's table as rl-baselines3-zoo records it, envs.md §8.2).
+/// ARS hyperparameters: Mania, Guy and Recht 2018, "Simple random search provides a competitive
+/// approach to reinforcement learning" (arXiv:1803.07055), the paper's table as
+/// rl-baselines3-zoo's `hyperparams/ars.yml` records it.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ArsConfig {
     pub step_size: f64,
@@ -303,8 +305,8 @@ pub fn train(
             }
         });
         let mut eps = Vec::with_capacity(jobs.len());
-        for r in results {
-            eps.push(r.unwrap_or(Err(SimError::EpisodeOver))?);
+        for (job, r) in results.into_iter().enumerate() {
+            eps.push(r.unwrap_or(Err(SimError::MissingRollout { job }))?);
         }
         let shifted = |e: &Episode| e.ret - cfg.shift * e.steps as f64;
         let mut order: Vec<usize> = (0..cfg.directions).collect();

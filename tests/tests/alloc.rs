@@ -51,12 +51,7 @@ fn steps_allocate_nothing_after_construction() {
     for stem in KINDS {
         let g = Golden::load(stem, "f32");
         for mode in [StepMode::Stream, StepMode::Window] {
-            let (model, obs, act, rew) = (
-                &g.model,
-                g.get("observations"),
-                g.get("actions"),
-                g.get("rewards"),
-            );
+            let (model, (obs, act, rew)) = (&g.model, g.episode());
             let spec = model.spec();
             let (s, a) = (spec.state_dim, spec.act_dim);
             let mut policy = model.policy_with(mode);
