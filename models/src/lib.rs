@@ -228,11 +228,6 @@ impl Model {
     /// Scratch for a chosen step mode.
     pub fn scratch_with(&self, mode: StepMode) -> Scratch {
         match self {
-            // A one-step window slides its only step out at every step, so the stream step has
-            // nothing to reuse, and `Dt::forward`'s sliding shift (`copy_within(3 * h..t * h)`)
-            // assumes K >= 2: with K = 1 it panicked from the second step on (found by
-            // tests/tests/fuzz_policy.rs). The window step is the same computation there.
-            Model::Dt(m) if m.config().context_len < 2 => Scratch::Dt(m.scratch(StepMode::Window)),
             Model::Dt(m) => Scratch::Dt(m.scratch(mode)),
             Model::Dc(m) => Scratch::Dc(m.scratch(mode)),
             Model::Dmamba(m) => Scratch::Dmamba(m.scratch()), // one mode: the window

@@ -744,11 +744,9 @@ fn regression_one_step_window_matches_the_reference() {
     }
 }
 
-/// The same crash at its source: `dt::Dt`'s own stream scratch with a one-step window, stepped
-/// without `Model::scratch_with` (which now picks the window step for K = 1).
+/// The same crash at its source: `dt::Dt`'s own stream scratch with a one-step window (its
+/// sliding branch needs two steps to keep one).
 #[test]
-#[ignore = "dt.rs (not editable on this branch): Dt::forward's sliding branch needs n >= 2; \
-            `Model` works around it in models/src/lib.rs"]
 fn regression_dt_stream_scratch_with_one_step_window() {
     use cedm_runtime::{Context, Slot};
     let Model::Dt(dt) =
