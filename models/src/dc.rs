@@ -153,14 +153,7 @@ impl Dc {
             });
         }
         let mut dc = Dc {
-            embed: TokenEmbedding::load(
-                &vb,
-                c,
-                cfg.cond_dim,
-                cfg.state_dim,
-                cfg.act_dim,
-                cfg.max_ep_len,
-            )?,
+            embed: TokenEmbedding::from_config(&vb, &common.config)?,
             head: ActionHead::load(&vb, &tf, c, cfg.act_dim)?,
             pad_history: vec![0.0; cfg.n_layer * (w - 1) * c],
             blocks,

@@ -178,14 +178,7 @@ impl Dmamba {
             });
         }
         Ok(Dmamba {
-            embed: TokenEmbedding::load(
-                &vb,
-                c,
-                cfg.cond_dim,
-                cfg.state_dim,
-                cfg.act_dim,
-                cfg.max_ep_len,
-            )?,
+            embed: TokenEmbedding::from_config(&vb, &common.config)?,
             head: ActionHead::load(&vb, &tf, c, cfg.act_dim)?,
             blocks,
             common,

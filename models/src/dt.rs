@@ -165,7 +165,7 @@ impl Dt {
             });
         }
         Ok(Dt {
-            embed: TokenEmbedding::load(&vb, c, cfg.cond_dim, s, a, cfg.max_ep_len)?,
+            embed: TokenEmbedding::from_config(&vb, &common.config)?,
             head: ActionHead::load(&vb, &tf, c, a)?,
             blocks,
             common,

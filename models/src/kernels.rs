@@ -438,33 +438,7 @@ pub fn attend(a: Attend<'_>) {
 }
 
 pub fn attend_on(path: Path, a: Attend<'_>) {
-    dispatch!(path, m => m::attend(a), attend_portable(a))
-}
-
-/// The portable [`attend`]: the dispatched kernels' portable bodies.
-fn attend_portable(a: Attend<'_>) {
-    let Attend {
-        q,
-        kv,
-        stride,
-        k_off,
-        v_off,
-        d,
-        n,
-        scale,
-        scores,
-        out,
-    } = a;
-    let sc = &mut scores[..n];
-    for (j, w) in sc.iter_mut().enumerate() {
-        *w = dot_on(Path::Portable, &q[..d], &kv[j * stride + k_off..][..d]) / scale;
-    }
-    softmax_on(Path::Portable, sc);
-    let out = &mut out[..d];
-    out.fill(0.0);
-    for (j, &p) in sc.iter().enumerate() {
-        axpy_on(Path::Portable, out, p, &kv[j * stride + v_off..][..d]);
-    }
+    dispatch!(path, m => m::attend(a), attend_ref(a))
 }
 
 /// `x + y` elementwise into `x`.

@@ -274,6 +274,19 @@ pub struct TokenEmbedding {
 }
 
 impl TokenEmbedding {
+    /// The embeddings as the policy's config sizes them.
+    pub fn from_config(vb: &Vb<'_, '_>, c: &crate::PolicyConfig) -> Result<Self, LoadError> {
+        let cond = crate::cond_dim(c);
+        Self::load(
+            vb,
+            c.hidden_size,
+            cond,
+            c.state_dim,
+            c.act_dim,
+            c.max_ep_len,
+        )
+    }
+
     pub fn load(
         vb: &Vb<'_, '_>,
         c: usize,
