@@ -187,7 +187,9 @@ def main():
         text = re.sub(re.escape(begin) + ".*?" + re.escape(end), begin + "\n" + table + end, text, flags=re.S)
     else:
         text += "\n" + begin + "\n" + table + end + "\n"
-    out.write_text(text)
+    from cedm_export.files import write_text  # atomic: written whole, then renamed
+
+    write_text(out, text)
 
 
 def fmt(v):

@@ -132,8 +132,10 @@ def main(argv=None):
             f"W1 {full['metrics']['w1']:.3f}, EACE {full['eace']['eace']:.3f}",
             file=sys.stderr,
         )
-    cards_path.write_text(json.dumps(cards, indent=1, sort_keys=True) + "\n")
-    (ZOO / "README.md").write_text(readme(cards))
+    from cedm_export.files import write_text  # atomic: written whole, then renamed
+
+    write_text(cards_path, json.dumps(cards, indent=1, sort_keys=True) + "\n")
+    write_text(ZOO / "README.md", readme(cards))
 
 
 def readme(cards):

@@ -4,6 +4,7 @@ import numpy as np
 from safetensors.numpy import load_file, save_file
 
 from .errors import CedmError
+from .files import atomic
 
 REQUIRED = {"observations": 2, "actions": 2, "rewards": 1, "terminals": 1, "timeouts": 1}
 
@@ -49,7 +50,8 @@ def save_dataset(path, obs, act, rew, term, tout, extra=None, metadata=None):
     }
     for k, v in (extra or {}).items():
         t[k] = np.ascontiguousarray(v)
-    save_file(t, str(path), metadata=metadata)
+    with atomic(path) as tmp:
+        save_file(t, str(tmp), metadata=metadata)
 
 
 def synthetic_dataset(env, seed, n_episodes=6, ep_len=300):

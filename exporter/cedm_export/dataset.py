@@ -9,6 +9,7 @@ import numpy as np
 from safetensors.numpy import save_file
 
 from .errors import CedmError
+from .files import atomic
 
 
 def fail(msg):
@@ -119,9 +120,10 @@ def import_dataset(out_path, d4rl=None, minari=None, env=None, overwrite=False):
     arrays, meta = from_d4rl(d4rl) if d4rl else from_minari(minari)
     if env:
         meta["env"] = env
-    save_file(
-        {k: np.ascontiguousarray(v) for k, v in arrays.items()},
-        str(out_path),
-        metadata={"dataset": json.dumps(meta, sort_keys=True)},
-    )
+    with atomic(out_path) as tmp:
+        save_file(
+            {k: np.ascontiguousarray(v) for k, v in arrays.items()},
+            str(tmp),
+            metadata={"dataset": json.dumps(meta, sort_keys=True)},
+        )
     return len(arrays["rewards"]), meta

@@ -16,6 +16,7 @@ from .data import episodes, load_dataset
 from .dt import BUFFER_SUFFIXES, expected_keys
 from .envs import env_info
 from .errors import CedmError
+from .files import atomic
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
@@ -372,12 +373,8 @@ def export(
     check_config(config)
     meta = {"format_version": FORMAT_VERSION, "config": json.dumps(config, sort_keys=True)}
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")  # written whole, then renamed: never a partial file
-    try:
+    with atomic(out) as tmp:  # written whole, then renamed: never a partial file
         save_file(tensors, str(tmp), metadata=meta)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     return config
 
 

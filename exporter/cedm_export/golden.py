@@ -13,6 +13,7 @@ from .dt import DecisionTransformer
 from .envs import env_info
 from .errors import CedmError
 from .export import export
+from .files import atomic
 
 
 def randomise(model, seed):
@@ -127,7 +128,8 @@ def make_golden(
     model = build_model(arch, env, hidden, layers, heads, context_len, activation, n_bins).eval()
     randomise(model, seed)
     ckpt = out_dir / f"{stem}.pt"
-    torch.save(model.state_dict(), ckpt)
+    with atomic(ckpt) as tmp:
+        torch.save(model.state_dict(), tmp)
     configs = {}
     for dt in dtypes:
         configs[dt] = export(
@@ -159,11 +161,9 @@ def make_golden(
         golden[f"expected_{feed}"] = rollout(
             model, obs, act, rew, pol["cedm.state_mean"], pol["cedm.state_std"], rows, target, scale, feed
         )
-    save_np(
-        golden,
-        str(out_dir / f"{stem}.golden.safetensors"),
-        metadata={"arch": arch, "env": env, "steps": str(steps), "seed": str(seed)},
-    )
+    with atomic(out_dir / f"{stem}.golden.safetensors") as tmp:
+        save_np(golden, str(tmp), metadata={"arch": arch, "env": env, "steps": str(steps), "seed": str(seed)})
     # a trajectory file for `cedm replay`
-    save_np(dict(observations=obs, actions=act, rewards=rew), str(out_dir / f"{stem}.trajectory.safetensors"))
+    with atomic(out_dir / f"{stem}.trajectory.safetensors") as tmp:
+        save_np(dict(observations=obs, actions=act, rewards=rew), str(tmp))
     return stem

@@ -7,6 +7,7 @@ import numpy as np
 from safetensors.numpy import save_file
 
 from .errors import CedmError
+from .files import atomic
 
 GYM_IDS = {"halfcheetah": "HalfCheetah-v4", "hopper": "Hopper-v4", "walker2d": "Walker2d-v4"}
 
@@ -107,15 +108,17 @@ def make_simref(out_dir, seed=0, force=False):
             "them or choose another --out"
         )
     for env_name in GYM_IDS:
-        save_file(
-            {k: np.ascontiguousarray(v) for k, v in model_constants(env_name).items()},
-            str(out_dir / f"sim_{env_name}_model.safetensors"),
-            metadata={"env": env_name, "gymnasium_id": GYM_IDS[env_name]},
-        )
+        with atomic(out_dir / f"sim_{env_name}_model.safetensors") as tmp:
+            save_file(
+                {k: np.ascontiguousarray(v) for k, v in model_constants(env_name).items()},
+                str(tmp),
+                metadata={"env": env_name, "gymnasium_id": GYM_IDS[env_name]},
+            )
         for i, case in enumerate(CASES):
             d = record(env_name, case, seed + i)
-            save_file(
-                {k: np.ascontiguousarray(v) for k, v in d.items()},
-                str(out_dir / f"sim_{env_name}_{case}.safetensors"),
-                metadata={"env": env_name, "case": case, "gymnasium_id": GYM_IDS[env_name]},
-            )
+            with atomic(out_dir / f"sim_{env_name}_{case}.safetensors") as tmp:
+                save_file(
+                    {k: np.ascontiguousarray(v) for k, v in d.items()},
+                    str(tmp),
+                    metadata={"env": env_name, "case": case, "gymnasium_id": GYM_IDS[env_name]},
+                )

@@ -30,6 +30,7 @@ from .binning import edges_from_range
 from .data import episodes, load_dataset, save_dataset
 from .envs import env_info
 from .errors import CedmError
+from .files import atomic, write_text
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 N_HELD = 5
@@ -199,9 +200,8 @@ def pick_device(device):
 
 
 def atomic_save(obj, path):
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def train(
@@ -303,7 +303,7 @@ def train(
             if log_path.exists()
             else []
         )
-        log_path.write_text("".join(ln + "\n" for ln in keep))
+        write_text(log_path, "".join(ln + "\n" for ln in keep))
     elif log_path.exists():
         log_path.unlink()
 
@@ -386,7 +386,7 @@ def train(
         target_return=float(returns[best[0]]),
         recipe=cfg,
     )
-    (run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    write_text(run_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
     if export_out is not None:
         export_trained(arch, model, cfg, dataset, env, export_out, dtype, summary, fi, hist_mode)
     return summary
@@ -467,9 +467,8 @@ def write_heldout(path, d, eps, best, mid, returns, env, dataset):
         ranks=["best"] * len(best) + ["median"] * len(mid),
         returns=[float(returns[i]) for i in idx],
     )
-    tmp = path.with_name(path.name + ".tmp")
-    save_dataset(
-        tmp,
+    save_dataset(  # atomic: written whole, then renamed
+        path,
         cat["observations"],
         cat["actions"],
         cat["rewards"],
@@ -478,7 +477,6 @@ def write_heldout(path, d, eps, best, mid, returns, env, dataset):
         extra,
         metadata={"dataset": json.dumps(meta, sort_keys=True)},
     )
-    os.replace(tmp, path)
 
 
 def check_writable(folder):
