@@ -423,6 +423,9 @@ pub fn eval_cmd(a: &EvalArgs) -> Result<()> {
     }
     let model = crate::load_model(&a.common.policy)?;
     let task = a.common.task(&model)?;
+    if let Some(path) = a.eace_dataset.as_deref() {
+        check_dataset_env(&model, path, a.common.force_env)?;
+    }
     let threads = a
         .threads
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
@@ -666,6 +669,24 @@ impl EaceResult {
 /// EACE over recorded episodes with teacher forcing: each episode is its own target (its
 /// distribution-to-go rows, or its return), the recorded actions fill the context, and each
 /// step's prediction is compared with the recorded action.
+/// Refuse a dataset recorded in another env than the policy's (by the env its metadata names;
+/// HalfCheetah and Walker2d share dims, so dims alone cannot tell), unless `force_env`.
+pub fn check_dataset_env(model: &Model, path: &Path, force_env: bool) -> Result<()> {
+    let meta = crate::files::metadata(path, "dataset").unwrap_or_default();
+    let recorded = serde_json::from_str::<serde_json::Value>(&meta)
+        .ok()
+        .and_then(|v| v.get("env").and_then(|e| e.as_str()).map(String::from));
+    let own = &model.config().env;
+    match recorded {
+        Some(env) if &env != own && !force_env => bail!(
+            "{} was recorded in {env}, but the policy was made for {own}; pass a {own} dataset, \
+             or --force-env to measure it there anyway",
+            path.display()
+        ),
+        _ => Ok(()),
+    }
+}
+
 pub fn eace_over(model: &Model, path: &Path, set: EpisodeSet) -> Result<EaceResult> {
     let spec = model.spec();
     let (s, a) = (spec.state_dim, spec.act_dim);

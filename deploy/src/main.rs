@@ -83,6 +83,9 @@ enum Cmd {
         /// The policy's held-out episodes (default) or every episode of the file.
         #[arg(long, value_enum, default_value_t = eval::EpisodeSet::Heldout)]
         episodes: eval::EpisodeSet,
+        /// Measure on a dataset recorded in another env than the policy's.
+        #[arg(long)]
+        force_env: bool,
         /// Print one JSON object instead of text.
         #[arg(long)]
         json: bool,
@@ -207,9 +210,11 @@ fn run(cli: Cli) -> Result<()> {
             policy,
             dataset,
             episodes,
+            force_env,
             json,
         } => {
             let model = load_model(&policy)?;
+            eval::check_dataset_env(&model, &dataset, force_env)?;
             let r = eval::eace_over(&model, &dataset, episodes)?;
             if json {
                 return emit(&serde_json::to_string_pretty(&r.to_json())?);

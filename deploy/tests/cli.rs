@@ -233,6 +233,10 @@ fn wrong_inputs_are_refused_with_the_fix() {
             "the policy acts on 11-dim observations with 3 actions, walker2d has 17 and 6; choose --env hopper",
         ),
         (
+            vec!["eace", "--policy", &cheetah, "--dataset", &held],
+            "was recorded in hopper, but the policy was made for halfcheetah",
+        ),
+        (
             vec!["rollout", "--policy", &demo, "--env", "ant"],
             "[possible values: halfcheetah, hopper, walker2d]",
         ),
