@@ -34,6 +34,44 @@ pub fn metadata(path: &Path, key: &str) -> Option<String> {
     cedm_tensorfile::read_metadata(&bytes).ok()?.remove(key)
 }
 
+/// What a safetensors file is, told by its keys, for messages about a file given in the wrong
+/// place: `(what it is, where it goes)`. `None` for a file that is none of the project's kinds.
+pub fn kind_of(path: &Path) -> Option<(&'static str, &'static str)> {
+    let bytes = std::fs::read(path).ok()?;
+    let meta = cedm_tensorfile::read_metadata(&bytes).ok()?;
+    if meta.contains_key("format_version") && meta.contains_key("config") {
+        return Some(("a policy file", "pass it as --policy"));
+    }
+    let st = File::parse(&bytes).ok()?;
+    let names: Vec<String> = st.tensors().into_iter().map(|(n, _)| n).collect();
+    let has = |k: &str| names.iter().any(|n| n == k);
+    if has("w") && has("mu") && has("sigma") {
+        return Some((
+            "an ARS behaviour-policy cache (cedm datagen --cache)",
+            "use the dataset datagen wrote with it",
+        ));
+    }
+    if has("expected_recorded") {
+        return Some((
+            "a golden reference file (python -m cedm_export golden)",
+            "use its .trajectory.safetensors or .dataset.safetensors beside it",
+        ));
+    }
+    if has("observations") && has("terminals") && has("timeouts") {
+        return Some((
+            "a dataset (D4RL keys)",
+            "pass it as --dataset (cedm eace, cedm data info)",
+        ));
+    }
+    if has("observations") && has("actions") && has("rewards") {
+        return Some((
+            "a recorded trajectory",
+            "pass it as --trajectory (cedm replay)",
+        ));
+    }
+    None
+}
+
 /// Take `name` with `cols` columns (or a vector when `cols` is None) from a file's arrays.
 pub fn take(
     arrays: &mut HashMap<String, Array>,
@@ -41,9 +79,12 @@ pub fn take(
     name: &str,
     cols: Option<usize>,
 ) -> Result<Array> {
-    let a = arrays
-        .remove(name)
-        .with_context(|| format!("{} has no float tensor '{name}'", path.display()))?;
+    let a = arrays.remove(name).with_context(|| {
+        let what = kind_of(path).map_or(String::new(), |(kind, hint)| {
+            format!(": it is {kind}; {hint}")
+        });
+        format!("{} has no float tensor '{name}'{what}", path.display())
+    })?;
     match (cols, a.shape.as_slice()) {
         (Some(c), [_, n]) if *n == c => {}
         (None, [_]) => {}

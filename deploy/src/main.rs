@@ -269,7 +269,14 @@ fn metrics_cmd(p: &[f64], q: &[f64], width: f64, json: bool) -> Result<()> {
 }
 
 pub(crate) fn load_model(path: &Path) -> Result<Model> {
-    Model::from_path(path).with_context(|| format!("loading policy {}", path.display()))
+    Model::from_path(path).with_context(|| match files::kind_of(path) {
+        Some((kind, hint)) if kind != "a policy file" => format!(
+            "loading policy {}: it is {kind}, not a policy; {hint}, and give --policy a file of \
+             python -m cedm_export export or train",
+            path.display()
+        ),
+        _ => format!("loading policy {}", path.display()),
+    })
 }
 
 fn inspect(path: &Path, json: bool) -> Result<()> {

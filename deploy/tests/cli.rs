@@ -232,6 +232,15 @@ fn wrong_inputs_are_refused_with_the_fix() {
             vec!["rollout", "--policy", &demo, "--env", "walker2d"],
             "the policy acts on 11-dim observations with 3 actions, walker2d has 17 and 6; choose --env hopper",
         ),
+        // a file of one kind passed as another, named for what it is
+        (
+            vec!["rollout", "--policy", &held],
+            "it is a dataset (D4RL keys), not a policy; pass it as --dataset",
+        ),
+        (
+            vec!["eace", "--policy", &demo, "--dataset", &demo],
+            "it is a policy file; pass it as --policy",
+        ),
         (
             vec!["eace", "--policy", &cheetah, "--dataset", &held],
             "was recorded in hopper, but the policy was made for halfcheetah",
