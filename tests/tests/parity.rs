@@ -5,18 +5,21 @@
 use cedm_runtime::{Feed, SequenceModel, replay};
 use cedm_tests::{Golden, max_diff};
 
-/// Golden stems with their f32 bound: all six kinds, all three envs, both histogram modes.
-/// DMamba's bound is looser: its scan sums in another order than PyTorch's.
-const KINDS: &[(&str, f32)] = &[
-    ("dt_hopper", 1e-5),
-    ("cedt_hopper", 1e-5),
-    ("dt_halfcheetah", 1e-5),
-    ("cedt_walker2d", 1e-5),
-    ("cedt_hopper_normalized", 1e-5),
-    ("dc_hopper", 1e-5),
-    ("cedc_walker2d", 1e-5),
-    ("dmamba_hopper", 1e-4),
-    ("cedmamba_halfcheetah", 1e-4),
+/// Golden stems with their bounds for f32-, f16- and bf16-stored weights: all six kinds, all
+/// three envs, both histogram modes. Each bound is about three times the largest difference
+/// measured over both feeds on the AVX-512 path (2026-12-14; f32 1.2e-6 to 2.7e-6, f16 1.4e-3
+/// to 3.4e-3, bf16 8.4e-3 to 1.9e-2), so a small deliberate error (a LayerNorm epsilon, a
+/// rounded input) shows instead of hiding under a 1e-4 margin. docs/format.md has the figures.
+const KINDS: &[(&str, [f32; 3])] = &[
+    ("dt_hopper", [4e-6, 5e-3, 4e-2]),
+    ("cedt_hopper", [6e-6, 6e-3, 3e-2]),
+    ("dt_halfcheetah", [4e-6, 5e-3, 5e-2]),
+    ("cedt_walker2d", [4e-6, 5e-3, 5e-2]),
+    ("cedt_hopper_normalized", [4e-6, 5e-3, 4e-2]),
+    ("dc_hopper", [5e-6, 5e-3, 5e-2]),
+    ("cedc_walker2d", [4e-6, 6e-3, 4e-2]),
+    ("dmamba_hopper", [6e-6, 8e-3, 5e-2]),
+    ("cedmamba_halfcheetah", [8e-6, 1e-2, 6e-2]),
 ];
 
 fn check(stem: &str, dtype: &str, tol: f32) -> f32 {
@@ -52,7 +55,7 @@ fn check(stem: &str, dtype: &str, tol: f32) -> f32 {
 
 #[test]
 fn f32_policies_match_pytorch_at_every_step() {
-    for (stem, tol) in KINDS {
+    for (stem, [tol, _, _]) in KINDS {
         check(stem, "f32", *tol);
     }
 }
@@ -61,9 +64,9 @@ fn f32_policies_match_pytorch_at_every_step() {
 /// reference and documented in docs/format.md.
 #[test]
 fn f16_and_bf16_policies_stay_within_measured_tolerance() {
-    for (stem, _) in KINDS {
-        check(stem, "f16", 5e-3);
-        check(stem, "bf16", 4e-2);
+    for (stem, [_, f16, bf16]) in KINDS {
+        check(stem, "f16", *f16);
+        check(stem, "bf16", *bf16);
     }
 }
 
@@ -92,8 +95,9 @@ fn fast_step_equals_reference_forward() {
             policy.feed_action(&act[t * a..(t + 1) * a]).expect("feed");
         }
         println!("{stem}: fast vs reference forward, max diff {worst:.3e}");
+        // measured 1.1e-6 to 1.2e-6: the fast and the plain kernels round differently
         assert!(
-            worst <= 1e-5,
+            worst <= 4e-6,
             "{stem}: fast step differs from the reference forward by {worst:e}"
         );
     }
