@@ -96,6 +96,47 @@ def rollout(model, obs, act, rew, mean, std, cond_rows, target, scale, feed):
     return out
 
 
+def conditioning_from_dataset(data, env, n_bins, hist_mode, target_episode):
+    """What the golden reference feeds the model, computed here from the dataset and never read
+    from the policy file the exporter wrote (so an exporter bug cannot hide in both): the
+    references' normalisation (float32 mean and std + 1e-6 over every observation of every
+    complete episode, ddof 0) and, for the histogram kinds, CDT's bin edges over the feature's
+    range and the target episode's distribution-to-go rows, from an own histogram loop."""
+    eps = episodes(data)
+    obs = np.concatenate([data["observations"][s:e] for s, e in eps])
+    mean, std = obs.mean(axis=0), obs.std(axis=0) + 1e-6
+    if target_episode is None:
+        return mean, std, None
+    fi = env_info(env)["feature_index"]
+    feats = [data["observations"][s:e, fi] for s, e in eps]
+    lo32 = min(float(f.min()) for f in feats)
+    hi32 = max(float(f.max()) for f in feats)
+    a, b = float(np.float32(lo32)), float(np.float32(hi32))
+    edges = a + np.arange(n_bins + 1, dtype=np.float64) * ((b - a) / n_bins)
+    edges[-1] = b
+    x = np.clip(feats[target_episode].astype(np.float32), np.float32(a), np.float32(b))
+    onehot = np.stack([np.histogram(v, bins=edges)[0] for v in x]).astype(np.float64)  # (T, B)
+    to_go = onehot[::-1].cumsum(axis=0)[::-1]  # counts from each step to the end
+    if hist_mode == "normalized":
+        rows = to_go / to_go.sum(axis=1, keepdims=True)
+    else:  # CDT's loop leaves row 0 normalised and the later rows as raw counts (its aliasing)
+        rows = to_go.copy()
+        rows[0] /= rows[0].sum()
+    return mean, std, rows
+
+
+def agree(name, ours, theirs, tol):
+    """The exporter's tensor against the one computed here; a disagreement is an exporter bug."""
+    theirs = np.asarray(theirs, dtype=np.float64)
+    ours = np.asarray(ours, dtype=np.float64)
+    if ours.shape != theirs.shape or not np.allclose(ours, theirs, rtol=tol, atol=tol):
+        worst = np.max(np.abs(ours - theirs)) if ours.shape == theirs.shape else float("nan")
+        raise CedmError(
+            f"golden: the exporter's {name} and the one computed from the dataset disagree "
+            f"(shapes {theirs.shape} and {ours.shape}, max difference {worst:.3g}); the exporter is wrong"
+        )
+
+
 def make_golden(
     arch,
     env,
@@ -154,13 +195,19 @@ def make_golden(
     from safetensors.numpy import load_file
 
     pol = load_file(str(out_dir / f"{stem}.{dtypes[0]}.policy.safetensors"))
-    rows = pol.get("cedm.target_rows")
+    hist = arch.startswith("ce")
+    mean, std, rows = conditioning_from_dataset(
+        data, env, n_bins, hist_mode, cfg.get("target_episode") if hist else None
+    )
+    agree("state mean", mean, pol["cedm.state_mean"], 1e-6)
+    agree("state std", std, pol["cedm.state_std"], 1e-6)
+    if hist:
+        agree("target rows", rows, pol["cedm.target_rows"], 1e-6)
     target, scale = cfg.get("target_return", 0.0), cfg.get("return_scale", 1.0)
     golden = dict(observations=obs, actions=act, rewards=rew)
+    mean32, std32 = mean.astype(np.float32), std.astype(np.float32)
     for feed in ("recorded", "own"):
-        golden[f"expected_{feed}"] = rollout(
-            model, obs, act, rew, pol["cedm.state_mean"], pol["cedm.state_std"], rows, target, scale, feed
-        )
+        golden[f"expected_{feed}"] = rollout(model, obs, act, rew, mean32, std32, rows, target, scale, feed)
     with atomic(out_dir / f"{stem}.golden.safetensors") as tmp:
         save_np(golden, str(tmp), metadata={"arch": arch, "env": env, "steps": str(steps), "seed": str(seed)})
     # a trajectory file for `cedm replay`
