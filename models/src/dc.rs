@@ -118,12 +118,9 @@ impl DcScratch {
     /// Bytes of the buffers on the heap (`Vec` capacities).
     pub fn heap_bytes(&self) -> usize {
         let (w, s) = (&self.window, &self.stream);
-        [
+        crate::nn::heap_bytes(&[
             &w.x, &w.u, &w.a, &w.o, &w.m, &s.history, &s.tok, &s.tu, &s.tc, &s.tm,
-        ]
-        .iter()
-        .map(|v| v.capacity() * size_of::<f32>())
-        .sum()
+        ])
     }
 }
 

@@ -126,7 +126,7 @@ pub struct DmambaScratch {
 impl DmambaScratch {
     /// Bytes of the buffers on the heap (`Vec` capacities).
     pub fn heap_bytes(&self) -> usize {
-        [
+        crate::nn::heap_bytes(&[
             &self.x,
             &self.u,
             &self.xh,
@@ -138,10 +138,7 @@ impl DmambaScratch {
             &self.state,
             &self.m,
             &self.o,
-        ]
-        .iter()
-        .map(|v| v.capacity() * size_of::<f32>())
-        .sum()
+        ])
     }
 }
 

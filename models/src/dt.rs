@@ -109,7 +109,7 @@ pub struct DtScratch {
 impl DtScratch {
     /// Bytes of the buffers on the heap (`Vec` capacities).
     pub fn heap_bytes(&self) -> usize {
-        [
+        crate::nn::heap_bytes(&[
             &self.x,
             &self.kv0,
             &self.kv,
@@ -119,10 +119,7 @@ impl DtScratch {
             &self.o,
             &self.m,
             &self.scores,
-        ]
-        .iter()
-        .map(|v| v.capacity() * size_of::<f32>())
-        .sum()
+        ])
     }
 }
 

@@ -192,6 +192,12 @@ impl DepthwiseConv {
     }
 }
 
+/// Bytes of scratch buffers on the heap (their capacities): what [`crate::Scratch::heap_bytes`]
+/// reports for each architecture.
+pub fn heap_bytes(bufs: &[&Vec<f32>]) -> usize {
+    bufs.iter().map(|v| v.capacity() * size_of::<f32>()).sum()
+}
+
 /// Rows per pass through the row-wise layers (norms, projections, MLPs): the per-episode
 /// scratch holds this many rows of each intermediate rather than the whole window. A multiple
 /// of the SIMD kernels' four-row tile; no row's result depends on it.
