@@ -185,6 +185,7 @@ pub mod data {
         }
     }
 
+    /// A tensor's bytes as f64, in its own dtype (bytes as unsigned integers for the rest).
     pub fn decode(d: Dtype, b: &[u8]) -> Vec<f64> {
         match d {
             Dtype::F64 => b
@@ -199,14 +200,23 @@ pub mod data {
                 .chunks_exact(2)
                 .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f64())
                 .collect(),
+            Dtype::BF16 => b
+                .chunks_exact(2)
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f64())
+                .collect(),
             Dtype::I64 => b
                 .chunks_exact(8)
                 .map(|c| i64::from_le_bytes(c.try_into().expect("8")) as f64)
+                .collect(),
+            Dtype::I32 => b
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().expect("4")) as f64)
                 .collect(),
             _ => b.iter().map(|&v| v as f64).collect(),
         }
     }
 
+    /// Values as bytes of dtype `d` (the inverse of [`decode`] where the values fit).
     pub fn encode(d: Dtype, v: &[f64]) -> Vec<u8> {
         let mut out = Vec::with_capacity(v.len() * dtype_size(d));
         for &x in v {
@@ -214,7 +224,10 @@ pub mod data {
                 Dtype::F64 => out.extend(x.to_le_bytes()),
                 Dtype::F32 => out.extend((x as f32).to_le_bytes()),
                 Dtype::F16 => out.extend(half::f16::from_f64(x).to_le_bytes()),
+                Dtype::BF16 => out.extend(half::bf16::from_f64(x).to_le_bytes()),
                 Dtype::I64 => out.extend((x as i64).to_le_bytes()),
+                Dtype::I32 => out.extend((x as i32).to_le_bytes()),
+                Dtype::BOOL => out.push((x != 0.0) as u8),
                 _ => out.push(x as u8),
             }
         }

@@ -16,6 +16,7 @@ use std::collections::HashMap;
 
 use cedm_models::{Model, StepMode};
 use cedm_runtime::SequenceModel;
+use cedm_tests::fuzz::data::{decode, dtype_size, encode};
 use cedm_tests::fuzz::{self, corpus, zoo};
 use proptest::prelude::*;
 use proptest::sample::Index;
@@ -311,54 +312,6 @@ fn mutation() -> impl Strategy<Value = Mutation> {
         6 => one_mutation(),
         1 => prop::collection::vec(one_mutation(), 2..4).prop_map(Mutation::Several),
     ]
-}
-
-fn dtype_size(d: Dtype) -> usize {
-    match d {
-        Dtype::F64 | Dtype::I64 | Dtype::U64 => 8,
-        Dtype::F32 | Dtype::I32 | Dtype::U32 => 4,
-        Dtype::F16 | Dtype::BF16 | Dtype::I16 | Dtype::U16 => 2,
-        _ => 1,
-    }
-}
-
-fn decode(d: Dtype, b: &[u8]) -> Vec<f64> {
-    match d {
-        Dtype::F64 => b
-            .chunks_exact(8)
-            .map(|c| f64::from_le_bytes(c.try_into().expect("8")))
-            .collect(),
-        Dtype::F32 => b
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes(c.try_into().expect("4")) as f64)
-            .collect(),
-        Dtype::F16 => b
-            .chunks_exact(2)
-            .map(|c| half::f16::from_le_bytes([c[0], c[1]]).to_f64())
-            .collect(),
-        Dtype::BF16 => b
-            .chunks_exact(2)
-            .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f64())
-            .collect(),
-        _ => b.iter().map(|&v| v as f64).collect(),
-    }
-}
-
-fn encode(d: Dtype, v: &[f64]) -> Vec<u8> {
-    let mut out = Vec::with_capacity(v.len() * dtype_size(d));
-    for &x in v {
-        match d {
-            Dtype::F64 => out.extend(x.to_le_bytes()),
-            Dtype::F32 => out.extend((x as f32).to_le_bytes()),
-            Dtype::F16 => out.extend(half::f16::from_f64(x).to_le_bytes()),
-            Dtype::BF16 => out.extend(half::bf16::from_f64(x).to_le_bytes()),
-            Dtype::I64 => out.extend((x as i64).to_le_bytes()),
-            Dtype::I32 => out.extend((x as i32).to_le_bytes()),
-            Dtype::BOOL => out.push((x != 0.0) as u8),
-            _ => out.push(x as u8),
-        }
-    }
-    out
 }
 
 /// Write one element of a float tensor as `value` (NaN, Inf, ...), in the tensor's own dtype.
