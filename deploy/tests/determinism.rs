@@ -6,18 +6,10 @@ use std::path::PathBuf;
 
 use cedm_tests::golden_dir;
 
-fn cedm(args: &[&str]) -> Vec<u8> {
-    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cedm"))
-        .args(args)
-        .output()
-        .expect("cedm runs");
-    assert!(
-        out.status.success(),
-        "cedm {}: {}",
-        args.join(" "),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    out.stdout
+fn cedm(args: &[&str]) -> String {
+    let (ok, out, err) = cedm_tests::run(env!("CARGO_BIN_EXE_cedm"), args);
+    assert!(ok, "cedm {}: {err}", args.join(" "));
+    out
 }
 
 #[test]
@@ -45,13 +37,8 @@ fn rollouts_print_the_same_bytes_for_the_same_seed() {
             "--json",
         ];
         let (a, b) = (cedm(&args), cedm(&args));
-        assert!(a.len() > 20, "{stem}: {}", String::from_utf8_lossy(&a));
-        assert!(
-            a == b,
-            "{stem}: two runs differ:\n{}\n{}",
-            String::from_utf8_lossy(&a),
-            String::from_utf8_lossy(&b)
-        );
+        assert!(a.len() > 20, "{stem}: {}", a);
+        assert!(a == b, "{stem}: two runs differ:\n{}\n{}", a, b);
     }
 }
 

@@ -171,16 +171,8 @@ fn every_seed_is_accepted_where_it_belongs() {
             &c("actions.safetensors"),
         ],
     ] {
-        let out = Command::new(env!("CARGO_BIN_EXE_cedm"))
-            .args(&args)
-            .output()
-            .expect("cedm runs");
-        assert!(
-            out.status.success(),
-            "cedm {}: {}",
-            args.join(" "),
-            String::from_utf8_lossy(&out.stderr)
-        );
+        let (ok, _, err) = cedm_tests::run(env!("CARGO_BIN_EXE_cedm"), &args);
+        assert!(ok, "cedm {}: {err}", args.join(" "));
     }
 }
 
