@@ -93,7 +93,7 @@ pub struct DcScratch {
     stream: Stream,
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 struct WindowBufs {
     x: Vec<f32>, // (T, C) residual stream
     u: Vec<f32>, // (T, C) LN_1 outputs, which the convolutions read
@@ -102,7 +102,7 @@ struct WindowBufs {
     m: Vec<f32>, // (ROWS, inner)
 }
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 struct Stream {
     history: Vec<f32>, // (L, W - 1, C) ring, oldest at `head`
     head: usize,
@@ -207,32 +207,14 @@ impl Dc {
     }
 
     pub fn scratch(&self, mode: StepMode) -> DcScratch {
-        let empty = WindowBufs {
-            x: Vec::new(),
-            u: Vec::new(),
-            a: Vec::new(),
-            o: Vec::new(),
-            m: Vec::new(),
+        let (window, stream) = match mode {
+            StepMode::Window => (self.window_bufs(self.cfg.tokens()), Stream::default()),
+            StepMode::Stream => (WindowBufs::default(), self.new_stream()),
         };
-        match mode {
-            StepMode::Window => DcScratch {
-                mode,
-                window: self.window_bufs(self.cfg.tokens()),
-                stream: Stream {
-                    history: Vec::new(),
-                    head: 0,
-                    last_t: None,
-                    tok: Vec::new(),
-                    tu: Vec::new(),
-                    tc: Vec::new(),
-                    tm: Vec::new(),
-                },
-            },
-            StepMode::Stream => DcScratch {
-                mode,
-                window: empty,
-                stream: self.new_stream(),
-            },
+        DcScratch {
+            mode,
+            window,
+            stream,
         }
     }
 

@@ -83,22 +83,6 @@ impl Ops {
     }
 
     #[inline]
-    pub fn dot(self, a: &[f32], b: &[f32]) -> f32 {
-        match self {
-            Ops::Fast => dot(a, b),
-            Ops::Reference => a.iter().zip(b).map(|(x, y)| x * y).sum(),
-        }
-    }
-
-    #[inline]
-    pub fn axpy(self, y: &mut [f32], alpha: f32, x: &[f32]) {
-        match self {
-            Ops::Fast => axpy(y, alpha, x),
-            Ops::Reference => y.iter_mut().zip(x).for_each(|(o, &v)| *o += alpha * v),
-        }
-    }
-
-    #[inline]
     pub fn mul_add(self, y: &mut [f32], w: &[f32], u: &[f32]) {
         match self {
             Ops::Fast => mul_add(y, w, u),
@@ -214,12 +198,6 @@ pub fn linear_portable(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     }
 }
 
-/// One row of [`linear`].
-#[inline]
-pub fn linear_row(x: &[f32], l: &Linear, out: &mut [f32]) {
-    linear(x, 1, l, out)
-}
-
 fn linear_row_portable(x: &[f32], l: &Linear, out: &mut [f32]) {
     let n = l.n_out;
     out[..n].copy_from_slice(&l.b);
@@ -252,13 +230,6 @@ pub fn layer_norm(x: &mut [f32], rows: usize, ln: &LayerNorm) {
 
 pub fn layer_norm_on(path: Path, x: &mut [f32], rows: usize, ln: &LayerNorm) {
     dispatch!(path, m => m::layer_norm(x, rows, ln), layer_norm_ref(x, rows, ln))
-}
-
-/// LayerNorm of `x` into `out` (one or more rows).
-pub fn layer_norm_to(x: &[f32], rows: usize, ln: &LayerNorm, out: &mut [f32]) {
-    let c = ln.w.len();
-    out[..rows * c].copy_from_slice(&x[..rows * c]);
-    layer_norm(out, rows, ln);
 }
 
 /// Reference softmax of one row in place, the row maximum subtracted first.

@@ -281,31 +281,13 @@ pub struct TokenEmbedding {
 
 impl TokenEmbedding {
     /// The embeddings as the policy's config sizes them.
-    pub fn from_config(vb: &Vb<'_, '_>, c: &crate::PolicyConfig) -> Result<Self, LoadError> {
-        let cond = crate::cond_dim(c);
-        Self::load(
-            vb,
-            c.hidden_size,
-            cond,
-            c.state_dim,
-            c.act_dim,
-            c.max_ep_len,
-        )
-    }
-
-    pub fn load(
-        vb: &Vb<'_, '_>,
-        c: usize,
-        cond: usize,
-        s: usize,
-        a: usize,
-        t_ep: usize,
-    ) -> Result<Self, LoadError> {
+    pub fn from_config(vb: &Vb<'_, '_>, cfg: &crate::PolicyConfig) -> Result<Self, LoadError> {
+        let c = cfg.hidden_size;
         Ok(TokenEmbedding {
-            timestep: vb.get("embed_timestep.weight", &[t_ep, c])?,
-            ret: vb.linear("embed_return", cond, c)?,
-            state: vb.linear("embed_state", s, c)?,
-            action: vb.linear("embed_action", a, c)?,
+            timestep: vb.get("embed_timestep.weight", &[cfg.max_ep_len, c])?,
+            ret: vb.linear("embed_return", crate::cond_dim(cfg), c)?,
+            state: vb.linear("embed_state", cfg.state_dim, c)?,
+            action: vb.linear("embed_action", cfg.act_dim, c)?,
             ln: vb.layer_norm("embed_ln", c)?,
             hidden: c,
         })
