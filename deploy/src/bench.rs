@@ -69,6 +69,8 @@ pub enum KernelsArg {
     Avx2,
     /// AVX-512F.
     Avx512,
+    /// AVX-512F, with AVX512-BF16 products for bf16-stored weights.
+    Avx512Bf16,
 }
 
 /// The arguments of `cedm bench`.
@@ -146,6 +148,7 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         KernelsArg::Portable => cpu::Path::Portable,
         KernelsArg::Avx2 => cpu::Path::Avx2,
         KernelsArg::Avx512 => cpu::Path::Avx512,
+        KernelsArg::Avx512Bf16 => cpu::Path::Avx512Bf16,
     };
     if let Err(p) = cpu::set_path(chosen) {
         bail!("this CPU cannot run the {} kernels", p.name());
@@ -226,7 +229,7 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
             "hidden": cfg.hidden_size,
             "n_layer": cfg.n_layer,
             "mode": mode_name,
-            "kernels": chosen.name(),
+            "kernels": model.kernels().name(),
             "core": core,
             "steps": a.steps,
             "p50_us": p50,
@@ -244,7 +247,7 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
             cfg.arch.name(),
             cfg.hidden_size,
             cfg.n_layer,
-            chosen.name(),
+            model.kernels().name(),
             a.steps
         );
         println!(

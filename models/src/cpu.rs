@@ -17,16 +17,22 @@ pub enum Path {
     Avx2,
     /// x86-64 AVX-512F, 16 lanes.
     Avx512,
+    /// AVX-512F kernels, and AVX512-BF16 matrix products (`vdpbf16ps`) for layers stored as
+    /// bf16: their activations are rounded to bf16 too (about 3 significant digits), so a
+    /// bf16-stored policy trades that for about twice the multiply-adds per instruction. f32-
+    /// and f16-stored layers run exactly as on [`Path::Avx512`].
+    Avx512Bf16,
 }
 
 impl Path {
-    pub const ALL: [Path; 3] = [Path::Portable, Path::Avx2, Path::Avx512];
+    pub const ALL: [Path; 4] = [Path::Portable, Path::Avx2, Path::Avx512, Path::Avx512Bf16];
 
     pub fn name(self) -> &'static str {
         match self {
             Path::Portable => "portable",
             Path::Avx2 => "avx2",
             Path::Avx512 => "avx512",
+            Path::Avx512Bf16 => "avx512-bf16",
         }
     }
 
@@ -40,6 +46,11 @@ impl Path {
             }
             #[cfg(all(feature = "std", target_arch = "x86_64"))]
             Path::Avx512 => std::is_x86_feature_detected!("avx512f"),
+            #[cfg(all(feature = "std", target_arch = "x86_64"))]
+            Path::Avx512Bf16 => {
+                std::is_x86_feature_detected!("avx512f")
+                    && std::is_x86_feature_detected!("avx512bf16")
+            }
             #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
             _ => false,
         }
@@ -50,6 +61,7 @@ impl Path {
             Path::Portable => 1,
             Path::Avx2 => 2,
             Path::Avx512 => 3,
+            Path::Avx512Bf16 => 4,
         }
     }
 }
@@ -57,13 +69,14 @@ impl Path {
 /// 0: not chosen yet; otherwise [`Path::code`].
 static CHOSEN: AtomicU8 = AtomicU8::new(0);
 
-/// The path every kernel call takes: the widest available, unless [`set_path`] chose another.
+/// The path every kernel call takes: [`detect`]'s, unless [`set_path`] chose another.
 #[inline]
 pub fn path() -> Path {
     match CHOSEN.load(Ordering::Relaxed) {
         1 => Path::Portable,
         2 => Path::Avx2,
         3 => Path::Avx512,
+        4 => Path::Avx512Bf16,
         _ => {
             let best = detect();
             CHOSEN.store(best.code(), Ordering::Relaxed);
@@ -72,7 +85,9 @@ pub fn path() -> Path {
     }
 }
 
-/// The widest available path.
+/// The widest available f32 path. [`Path::Avx512Bf16`] is only ever chosen by [`set_path`]:
+/// it changes a bf16-stored policy's numbers, and on the Sapphire Rapids Xeon it was measured on
+/// `vdpbf16ps` ran fewer multiply-adds per cycle than the f32 FMA kernels (docs/benchmarks.md).
 pub fn detect() -> Path {
     [Path::Avx512, Path::Avx2]
         .into_iter()

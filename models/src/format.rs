@@ -416,6 +416,13 @@ impl<'a> PolicyFile<'a> {
         Ok(v)
     }
 
+    /// Whether tensor `name` is stored as bf16 (false where it is absent).
+    pub fn is_bf16(&self, name: &str) -> bool {
+        self.st
+            .tensor(name)
+            .is_some_and(|t| t.dtype() == Dtype::BF16)
+    }
+
     /// A float64 tensor (bin edges, target histogram), checked finite.
     pub fn f64(&self, name: &str, shape: &[usize]) -> Result<Vec<f64>, LoadError> {
         let t = self.view(name, shape)?;
@@ -488,6 +495,11 @@ impl<'a> PolicyFile<'a> {
             state_std,
             cond,
             measure,
+            bf16_weights: self
+                .st
+                .tensors()
+                .iter()
+                .any(|(_, t)| t.dtype() == Dtype::BF16),
         })
     }
 

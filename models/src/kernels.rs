@@ -16,7 +16,7 @@ macro_rules! dispatch {
     ($path:expr, $m:ident => $simd:expr, $portable:expr) => {
         match $path {
             #[cfg(all(feature = "std", target_arch = "x86_64"))]
-            Path::Avx512 if Path::Avx512.is_available() => {
+            Path::Avx512 | Path::Avx512Bf16 if Path::Avx512.is_available() => {
                 use crate::simd::avx512 as $m;
                 // SAFETY: the CPU supports AVX-512F (checked by `is_available`).
                 unsafe { $simd }
@@ -146,6 +146,19 @@ pub fn linear_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     }
 }
 
+/// Reference for the bf16 product of [`Path::Avx512Bf16`]: `x` and `W` rounded to bf16 (round
+/// to nearest even), the exact products summed in f64, then the bias added.
+pub fn linear_bf16_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
+    let (k, n) = (l.n_in, l.n_out);
+    let bf = |v: f32| f64::from(half::bf16::from_f32(v).to_f32());
+    for r in 0..rows {
+        for j in 0..n {
+            let acc: f64 = (0..k).map(|i| bf(x[r * k + i]) * bf(l.w[i * n + j])).sum();
+            out[r * n + j] = (f64::from(l.b[j]) + acc) as f32;
+        }
+    }
+}
+
 /// Fast `out (R, N) = x (R, K) W (K, N) + b`.
 #[inline]
 pub fn linear(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
@@ -157,6 +170,11 @@ pub fn linear(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
 pub fn linear_on(path: Path, x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     if l.packed.is_empty() {
         return linear_portable(x, rows, l, out);
+    }
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    if path == Path::Avx512Bf16 && !l.bf16.is_empty() && path.is_available() {
+        // SAFETY: the CPU supports AVX-512F and AVX512-BF16 (checked by `is_available`).
+        return unsafe { crate::simd::avx512::linear_bf16(x, rows, l, out) };
     }
     dispatch!(path, m => m::linear(x, rows, l, out), linear_portable(x, rows, l, out))
 }
@@ -589,6 +607,55 @@ mod tests {
         }
     }
 
+    /// The bf16 product against its reference on the shapes above (odd `K` leaves a half
+    /// pair; 1025 is past what it takes, so the f32 product runs); an f32-stored layer (no
+    /// bf16 panels) takes the f32 product, exact to the f32 bound.
+    #[test]
+    fn bf16_linear_matches_its_reference() {
+        if !Path::Avx512Bf16.is_available() {
+            eprintln!("skipped: this CPU has no AVX512-BF16");
+            return;
+        }
+        let mut s = 13u64;
+        let mut worst_rel = 0.0f32;
+        for &(rows, k, n) in &[
+            (1, 128, 128),
+            (3, 128, 512),
+            (59, 128, 384),
+            (59, 512, 128),
+            (8, 256, 40),
+            (1, 1, 1),
+            (5, 7, 31),
+            (6, 13, 65),
+            (7, 17, 97),
+            (9, 3, 16),
+            (2, 1025, 17),
+        ] {
+            let l = Linear::new(rand_vec(&mut s, k * n, 1.0), rand_vec(&mut s, n, 1.0), k, n);
+            let lb = l.clone().with_bf16();
+            assert_eq!(lb.bf16.is_empty(), k > crate::simd::avx512::BF16_K_MAX);
+            let x = rand_vec(&mut s, rows * k, 1.0);
+            let (mut a, mut b) = (vec![0.0; rows * n], vec![7.0; rows * n + 1]);
+            if lb.bf16.is_empty() {
+                linear_ref(&x, rows, &lb, &mut a);
+            } else {
+                linear_bf16_ref(&x, rows, &lb, &mut a);
+            }
+            linear_on(Path::Avx512Bf16, &x, rows, &lb, &mut b);
+            // f32 sums of k exact products: a few ulps of the sum of magnitudes
+            let scale = (k as f32) * 0.25 + 1.0;
+            let rel = max_diff(&a, &b[..rows * n]) / scale;
+            worst_rel = worst_rel.max(rel);
+            assert!(rel < 4e-7, "rows {rows} k {k} n {n}: {rel:e} of the scale");
+            assert_eq!(b[rows * n], 7.0, "rows {rows} k {k} n {n}: wrote past");
+            // no bf16 panels: the f32 product, as on the avx512 path
+            linear_on(Path::Avx512Bf16, &x, rows, &l, &mut b);
+            linear_ref(&x, rows, &l, &mut a);
+            assert!(max_diff(&a, &b[..rows * n]) < 1e-6 * (k as f32).sqrt() * 4.0);
+        }
+        eprintln!("bf16 product: worst difference {worst_rel:e} of the scale");
+    }
+
     #[test]
     fn layer_norm_softmax_activations_match_reference_on_every_path() {
         let mut s = 5u64;
@@ -655,7 +722,7 @@ mod tests {
             // SAFETY: each probe runs only on a path the CPU has.
             let f = |w: u8, v: f32| unsafe {
                 match path {
-                    Path::Avx512 => crate::simd::avx512::probe::f(w, v),
+                    Path::Avx512 | Path::Avx512Bf16 => crate::simd::avx512::probe::f(w, v),
                     Path::Avx2 => crate::simd::avx2::probe::f(w, v),
                     Path::Portable => f32::NAN,
                 }

@@ -102,6 +102,9 @@ pub struct Common {
     pub state_std: Vec<f32>,
     pub cond: CondData,
     pub measure: Option<Measure>,
+    /// Some tensor is stored as bf16 (its layers' products run in bf16 on
+    /// [`cpu::Path::Avx512Bf16`]).
+    pub bf16_weights: bool,
 }
 
 impl Common {
@@ -194,6 +197,15 @@ impl Model {
             Arch::Dt | Arch::Cedt => Ok(Model::Dt(dt::Dt::new(common, &file)?)),
             Arch::Dc | Arch::Cedc => Ok(Model::Dc(dc::Dc::new(common, &file)?)),
             Arch::Dmamba | Arch::Cedmamba => Ok(Model::Dmamba(dmamba::Dmamba::new(common, &file)?)),
+        }
+    }
+
+    /// The kernel path this model's steps take: [`cpu::path`], except that a model with no
+    /// bf16-stored weight runs [`cpu::Path::Avx512Bf16`] exactly as [`cpu::Path::Avx512`].
+    pub fn kernels(&self) -> cpu::Path {
+        match cpu::path() {
+            cpu::Path::Avx512Bf16 if !self.common().bf16_weights => cpu::Path::Avx512,
+            p => p,
         }
     }
 

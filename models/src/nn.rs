@@ -48,12 +48,28 @@ impl<'f, 'a> Vb<'f, 'a> {
         self.file.f32(&self.full(name), shape)
     }
 
+    /// Whether tensor `name` is stored as bf16.
+    fn is_bf16(&self, name: &str) -> bool {
+        self.file.is_bf16(&self.full(name))
+    }
+
+    /// A layer from `w [in, out]` and `b`, also packed for the bf16 product when its weight
+    /// `weight` is stored as bf16.
+    fn layer(&self, w: Vec<f32>, b: Vec<f32>, n_in: usize, n_out: usize) -> Linear {
+        let l = Linear::new(w, b, n_in, n_out);
+        if self.is_bf16("weight") {
+            l.with_bf16()
+        } else {
+            l
+        }
+    }
+
     /// `nn.Linear(n_in, n_out)`: weight `[out, in]`, transposed here to `[in, out]`.
     pub fn linear(&self, name: &str, n_in: usize, n_out: usize) -> Result<Linear, LoadError> {
         let v = self.pp(name);
         let w = v.get("weight", &[n_out, n_in])?;
         let b = v.get("bias", &[n_out])?;
-        Ok(Linear::new(transpose(&w, n_out, n_in), b, n_in, n_out))
+        Ok(v.layer(transpose(&w, n_out, n_in), b, n_in, n_out))
     }
 
     /// `nn.Linear(n_in, n_out, bias=False)`; the bias is kept as zeros so one kernel serves.
@@ -63,20 +79,17 @@ impl<'f, 'a> Vb<'f, 'a> {
         n_in: usize,
         n_out: usize,
     ) -> Result<Linear, LoadError> {
-        let w = self.pp(name).get("weight", &[n_out, n_in])?;
+        let v = self.pp(name);
+        let w = v.get("weight", &[n_out, n_in])?;
         let wt = transpose(&w, n_out, n_in);
-        Ok(Linear::new(wt, alloc::vec![0.0; n_out], n_in, n_out))
+        Ok(v.layer(wt, alloc::vec![0.0; n_out], n_in, n_out))
     }
 
     /// HF `Conv1D(nf=n_out, nx=n_in)`: weight stored `[in, out]`, kept as is.
     pub fn conv1d_hf(&self, name: &str, n_in: usize, n_out: usize) -> Result<Linear, LoadError> {
         let v = self.pp(name);
-        Ok(Linear::new(
-            v.get("weight", &[n_in, n_out])?,
-            v.get("bias", &[n_out])?,
-            n_in,
-            n_out,
-        ))
+        let (w, b) = (v.get("weight", &[n_in, n_out])?, v.get("bias", &[n_out])?);
+        Ok(v.layer(w, b, n_in, n_out))
     }
 
     /// `nn.LayerNorm(c)` with eps 1e-5.
@@ -127,6 +140,10 @@ pub struct Linear {
     /// `W` and `b` in the SIMD kernels' panel layout (`simd::pack`), made once here; empty
     /// where no SIMD path can run (no_std, other targets).
     pub packed: Vec<f32>,
+    /// `W` as bf16 pair panels (`simd::pack_bf16`) for the AVX512-BF16 product: made only for
+    /// layers stored as bf16 (where rounding `W` to bf16 loses nothing) and `K` up to
+    /// `simd::avx512::BF16_K_MAX`; empty otherwise.
+    pub bf16: Vec<u32>,
 }
 
 impl Linear {
@@ -143,7 +160,18 @@ impl Linear {
             n_in,
             n_out,
             packed,
+            bf16: Vec::new(),
         }
+    }
+
+    /// Also pack `W` for the bf16 product (a no-op where no SIMD path can run, or `K` is wider
+    /// than it takes).
+    pub fn with_bf16(mut self) -> Linear {
+        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        if self.n_in <= crate::simd::avx512::BF16_K_MAX {
+            self.bf16 = crate::simd::pack_bf16(&self.w, self.n_in, self.n_out);
+        }
+        self
     }
 }
 
@@ -156,7 +184,12 @@ impl Linear {
         for row in self.w.chunks_exact(self.n_out) {
             w.extend_from_slice(&row[from..to]);
         }
-        Linear::new(w, self.b[from..to].to_vec(), self.n_in, n)
+        let l = Linear::new(w, self.b[from..to].to_vec(), self.n_in, n);
+        if self.bf16.is_empty() {
+            l
+        } else {
+            l.with_bf16()
+        }
     }
 }
 

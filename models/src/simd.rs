@@ -31,6 +31,31 @@ pub fn pack(w: &[f32], b: &[f32], k: usize, n: usize) -> alloc::vec::Vec<f32> {
     p
 }
 
+/// `w (K, N)` row-major into bf16 pair panels for `avx512::linear_bf16`:
+/// `(ceil(N/32), ceil(K/2), 32)` `u32`s, each the bf16 (round to nearest even) of `W[2p, j]` in
+/// its low half and `W[2p + 1, j]` in its high half, zero past `K` and `N`. The bias stays in
+/// the f32 panels of [`pack`].
+pub fn pack_bf16(w: &[f32], k: usize, n: usize) -> alloc::vec::Vec<u32> {
+    let (panels, kp) = (n.div_ceil(NR), k.div_ceil(2));
+    let bf = |i: usize, j: usize| -> u32 {
+        if i < k {
+            u32::from(half::bf16::from_f32(w[i * n + j]).to_bits())
+        } else {
+            0
+        }
+    };
+    let mut p = alloc::vec![0u32; panels * kp * NR];
+    for pi in 0..panels {
+        for c in 0..NR.min(n - pi * NR) {
+            let j = pi * NR + c;
+            for q in 0..kp {
+                p[(pi * kp + q) * NR + c] = bf(2 * q, j) | (bf(2 * q + 1, j) << 16);
+            }
+        }
+    }
+    p
+}
+
 macro_rules! kernels {
     ($feat:literal) => {
         use crate::nn::{LayerNorm, Linear};
@@ -462,16 +487,9 @@ macro_rules! kernels {
             ldo: usize,
             ncols: usize,
         ) {
-            let mut acc = [[splat(0.0); 8]; M];
             // SAFETY: every offset is inside the extents the caller guarantees.
             unsafe {
-                for row in acc.iter_mut() {
-                    for pp in 0..P {
-                        for v in 0..NV {
-                            row[pp * NV + v] = ld(w.add(pp * ps + v * L));
-                        }
-                    }
-                }
+                let mut acc = bias_tile::<{ M }, P>(w, ps);
                 for kk in 0..k {
                     let mut wv = [splat(0.0); 8];
                     for pp in 0..P {
@@ -486,6 +504,49 @@ macro_rules! kernels {
                         }
                     }
                 }
+                store_tile::<{ M }, P>(&acc, out, ldo, ncols);
+            }
+        }
+
+        /// `M` rows by `P` panels of accumulators (each row starting with panel 0's `NV`
+        /// vectors, the bias loaded) from the first panel of `w` (stride `ps`).
+        ///
+        /// # Safety
+        /// The CPU supports this module's target features; `w` holds `P` panels of `ps` floats.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn bias_tile<const M: usize, const P: usize>(
+            w: *const f32,
+            ps: usize,
+        ) -> [[V; 8]; M] {
+            let mut acc = [[splat(0.0); 8]; M];
+            for row in acc.iter_mut() {
+                for pp in 0..P {
+                    for v in 0..NV {
+                        // SAFETY: panel `pp` is in bounds (the caller's contract).
+                        row[pp * NV + v] = unsafe { ld(w.add(pp * ps + v * L)) };
+                    }
+                }
+            }
+            acc
+        }
+
+        /// Store `M` rows by `P` panels of accumulators at `out` (row stride `ldo`), `ncols`
+        /// of them valid from the first panel's first column.
+        ///
+        /// # Safety
+        /// The CPU supports this module's target features; `out` holds `M` rows of
+        /// `ncols.min(P NR)` writable floats.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn store_tile<const M: usize, const P: usize>(
+            acc: &[[V; 8]; M],
+            out: *mut f32,
+            ldo: usize,
+            ncols: usize,
+        ) {
+            // SAFETY: every offset is inside the extents the caller guarantees.
+            unsafe {
                 for (m, row) in acc.iter().enumerate() {
                     for pp in 0..P {
                         let cols = ncols.saturating_sub(pp * NR).min(NR);
@@ -765,6 +826,144 @@ pub mod avx512 {
     }
 
     kernels!("avx512f");
+
+    /// Widest `K` the bf16 product takes (its converted rows live on the stack); wider layers
+    /// keep the f32 product.
+    pub const BF16_K_MAX: usize = 1024;
+
+    /// 32 bf16 values seen as 16 pairs.
+    #[inline]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    fn bh(v: __m512i) -> __m512bh {
+        // SAFETY: both are 64 plain bytes.
+        unsafe { core::mem::transmute::<__m512i, __m512bh>(v) }
+    }
+
+    /// `M` rows by `P` panels of `out = x W + b` with `vdpbf16ps`: each instruction multiplies
+    /// 16 columns by two `K` at once. `xb` holds the rows as bf16 pairs (stride `ldx` pairs),
+    /// `w` the pair panels (stride `ps2` pairs), `bias` the f32 panels whose first row is the
+    /// bias (stride `ps`).
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F and AVX512-BF16; the pointers hold the extents above for `M`
+    /// rows, `P` panels and `kp` pairs, and `out` `M` rows of `ncols.min(P NR)` floats.
+    #[inline]
+    #[allow(clippy::too_many_arguments)]
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    unsafe fn micro_bf16<const R: usize, const P: usize>(
+        xb: *const u32,
+        ldx: usize,
+        kp: usize,
+        w: *const u32,
+        ps2: usize,
+        bias: *const f32,
+        ps: usize,
+        out: *mut f32,
+        ldo: usize,
+        ncols: usize,
+    ) {
+        // SAFETY: every offset is inside the extents the caller guarantees.
+        unsafe {
+            let mut acc = bias_tile::<R, P>(bias, ps);
+            for kk in 0..kp {
+                let mut wv = [bh(_mm512_setzero_si512()); 4];
+                for pp in 0..P {
+                    for v in 0..NV {
+                        let p = w.add(pp * ps2 + kk * NR + v * L);
+                        wv[pp * NV + v] = bh(_mm512_loadu_si512(p.cast()));
+                    }
+                }
+                for (m, row) in acc.iter_mut().enumerate() {
+                    let xv = bh(_mm512_set1_epi32(*xb.add(m * ldx + kk) as i32));
+                    for j in 0..P * NV {
+                        row[j] = _mm512_dpbf16_ps(row[j], xv, wv[j]);
+                    }
+                }
+            }
+            store_tile::<R, P>(&acc, out, ldo, ncols);
+        }
+    }
+
+    /// Row `x` (`k` floats) as bf16, round to nearest even, two to a `u32` (the lower `K`
+    /// first), zero-padded to `dst.len()` pairs.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    fn to_bf16_pairs(x: &[f32], dst: &mut [u32]) {
+        let k = x.len();
+        assert!(dst.len() * 2 >= k);
+        for (i, d) in dst.chunks_mut(NR / 2).enumerate() {
+            let from = i * NR;
+            let mut tmp = [0.0f32; NR];
+            let src: &[f32] = if from + NR <= k {
+                &x[from..from + NR]
+            } else {
+                let m = k.saturating_sub(from);
+                tmp[..m].copy_from_slice(&x[from..from + m]);
+                &tmp
+            };
+            // SAFETY: `src` holds NR = 32 floats; the 32 bf16 results are stored to a local.
+            let pairs: [u32; NR / 2] = unsafe {
+                let lo = _mm512_loadu_ps(src.as_ptr());
+                let hi = _mm512_loadu_ps(src.as_ptr().add(L));
+                core::mem::transmute::<__m512bh, [u32; NR / 2]>(_mm512_cvtne2ps_pbh(hi, lo))
+            };
+            d.copy_from_slice(&pairs[..d.len()]);
+        }
+    }
+
+    /// `out (R, N) = x (R, K) W (K, N) + b` with the bf16 pair panels (`Linear::bf16`): the
+    /// rows are rounded to bf16 once per call, products are exact and sums f32.
+    ///
+    /// # Safety
+    /// The CPU supports AVX-512F and AVX512-BF16.
+    #[target_feature(enable = "avx512f,avx512bf16")]
+    pub unsafe fn linear_bf16(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
+        let (k, n) = (l.n_in, l.n_out);
+        let (kp, panels) = (k.div_ceil(2), n.div_ceil(NR));
+        let (ps, ps2) = ((k + 1) * NR, kp * NR);
+        assert!(k <= BF16_K_MAX && x.len() >= rows * k && out.len() >= rows * n);
+        assert!(l.packed.len() >= panels * ps && l.bf16.len() >= panels * ps2);
+        let mut xb = [0u32; MR_TALL * BF16_K_MAX / 2];
+        let (wp, bp, op) = (l.bf16.as_ptr(), l.packed.as_ptr(), out.as_mut_ptr());
+        let mut r = 0;
+        while r < rows {
+            let mt = (rows - r).min(MR_TALL);
+            for m in 0..mt {
+                to_bf16_pairs(
+                    &x[(r + m) * k..(r + m + 1) * k],
+                    &mut xb[m * kp..(m + 1) * kp],
+                );
+            }
+            let xp = xb.as_ptr();
+            // five to eight rows: one panel at a time; up to four: two
+            let step = if mt > MR { 1 } else { NP };
+            let mut p = 0;
+            while p < panels {
+                let ncols = n - p * NR;
+                // SAFETY: rows r..r+mt of out, the converted rows in xb and panels p..p+step
+                // (or the last) are in bounds (asserted above); the CPU supports the features.
+                unsafe {
+                    let (w, b, o) = (wp.add(p * ps2), bp.add(p * ps), op.add(r * n + p * NR));
+                    let two = step == 2 && p + 1 < panels;
+                    match (mt, two) {
+                        (1, false) => micro_bf16::<1, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (2, false) => micro_bf16::<2, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (3, false) => micro_bf16::<3, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (4, false) => micro_bf16::<4, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (5, _) => micro_bf16::<5, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (6, _) => micro_bf16::<6, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (7, _) => micro_bf16::<7, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (8, _) => micro_bf16::<8, 1>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (1, true) => micro_bf16::<1, 2>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (2, true) => micro_bf16::<2, 2>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        (3, true) => micro_bf16::<3, 2>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                        _ => micro_bf16::<4, 2>(xp, kp, kp, w, ps2, b, ps, o, n, ncols),
+                    }
+                    p += if two { 2 } else { 1 };
+                }
+            }
+            r += mt;
+        }
+    }
 }
 
 /// AVX2 + FMA: 8 lanes, 3 rows by 1 panel (12 accumulators) per micro-kernel.

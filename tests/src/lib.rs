@@ -118,6 +118,27 @@ impl Golden {
         )
     }
 
+    /// Replay the recorded episode with `feed` and compare every action with PyTorch's
+    /// (`expected_recorded` or `expected_own`): [`max_diff`]'s `(worst, index, rust, torch)`.
+    pub fn against_torch(&self, feed: cedm_runtime::Feed) -> (f32, usize, f32, f32) {
+        use cedm_runtime::SequenceModel;
+        let (obs, act, rew) = self.episode();
+        let expected = self.get(match feed {
+            cedm_runtime::Feed::Recorded => "expected_recorded",
+            cedm_runtime::Feed::Own => "expected_own",
+        });
+        let mut out = vec![0.0f32; expected.len()];
+        let mut policy = self.model.policy();
+        let steps =
+            cedm_runtime::replay(&mut policy, obs, act, rew, feed, &mut out).expect("replay runs");
+        assert_eq!(
+            steps * self.model.spec().act_dim,
+            expected.len(),
+            "replay stopped early"
+        );
+        max_diff(&out, expected)
+    }
+
     /// One array, flat.
     pub fn get(&self, key: &str) -> &[f32] {
         &self

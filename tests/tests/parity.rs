@@ -2,7 +2,7 @@
 //! a 240-step recording, the padded first K steps included, with the context fed the recorded
 //! actions and the policy's own.
 
-use cedm_runtime::{Feed, SequenceModel, replay};
+use cedm_runtime::{Feed, SequenceModel};
 use cedm_tests::{Golden, max_diff};
 
 /// Golden stems with their bounds for f32-, f16- and bf16-stored weights: all six kinds, all
@@ -24,19 +24,10 @@ const KINDS: &[(&str, [f32; 3])] = &[
 
 fn check(stem: &str, dtype: &str, tol: f32) -> f32 {
     let g = Golden::load(stem, dtype);
-    let (model, (obs, act, rew)) = (&g.model, g.episode());
-    let a = model.spec().act_dim;
+    let a = g.model.spec().act_dim;
     let mut worst_all = 0.0f32;
-    for (feed, key) in [
-        (Feed::Recorded, "expected_recorded"),
-        (Feed::Own, "expected_own"),
-    ] {
-        let expected = g.get(key);
-        let mut out = vec![0.0f32; expected.len()];
-        let mut policy = model.policy();
-        let steps = replay(&mut policy, obs, act, rew, feed, &mut out).expect("replay runs");
-        assert_eq!(steps * a, expected.len(), "{stem}: replay stopped early");
-        let (worst, i, x, y) = max_diff(&out, expected);
+    for feed in [Feed::Recorded, Feed::Own] {
+        let (worst, i, x, y) = g.against_torch(feed);
         println!(
             "{stem} {dtype} {feed:?}: max |rust - torch| = {worst:.3e} (step {}, dim {})",
             i / a,

@@ -1,0 +1,45 @@
+//! The AVX512-BF16 products (`cpu::Path::Avx512Bf16`, chosen only on request) against PyTorch:
+//! a bf16-stored policy whose activations are rounded to bf16 as well. Its own test binary,
+//! because the kernel path is process-wide and the other parity tests run the default one.
+
+use cedm_models::cpu::{self, Path};
+use cedm_runtime::{Feed, SequenceModel};
+use cedm_tests::Golden;
+
+/// Golden stems with their bounds: about three times the difference measured on a Sapphire
+/// Rapids Xeon (2026-12-14; 1.2e-2 to 2.3e-2 over both feeds, against 8.4e-3 to 1.9e-2 for
+/// bf16 storage with f32 products in tests/tests/parity.rs).
+const KINDS: &[(&str, f32)] = &[
+    ("dt_hopper", 7e-2),
+    ("cedt_hopper", 4e-2),
+    ("dt_halfcheetah", 5e-2),
+    ("cedt_walker2d", 5e-2),
+    ("cedt_hopper_normalized", 4e-2),
+    ("dc_hopper", 6e-2),
+    ("cedc_walker2d", 4e-2),
+    ("dmamba_hopper", 6e-2),
+    ("cedmamba_halfcheetah", 6e-2),
+];
+
+#[test]
+fn bf16_products_stay_within_measured_tolerance() {
+    if cpu::set_path(Path::Avx512Bf16).is_err() {
+        eprintln!("skipped: this CPU has no AVX512-BF16");
+        return;
+    }
+    for &(stem, tol) in KINDS {
+        let g = Golden::load(stem, "bf16");
+        assert_eq!(g.model.kernels(), Path::Avx512Bf16, "{stem}");
+        let a = g.model.spec().act_dim;
+        for feed in [Feed::Recorded, Feed::Own] {
+            let (worst, i, x, y) = g.against_torch(feed);
+            println!("{stem} bf16 products {feed:?}: max |rust - torch| = {worst:.3e}");
+            assert!(
+                worst <= tol,
+                "{stem} {feed:?}: step {} dim {}: rust {x} torch {y} (diff {worst:e} > {tol:e})",
+                i / a,
+                i % a
+            );
+        }
+    }
+}
