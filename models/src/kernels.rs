@@ -752,7 +752,20 @@ mod tests {
     fn attend_matches_reference_on_every_path() {
         let mut s = 5u64;
         for path in paths() {
-            for &(n, d, stride) in &[(1, 128, 256), (59, 128, 256), (17, 33, 70), (5, 7, 14)] {
+            // heads of 1, 2, 4 and 8 vectors (in registers) and others; key counts that leave
+            // every remainder of the four-key and two-key loops
+            for &(n, d, stride) in &[
+                (1, 128, 256),
+                (59, 128, 256),
+                (60, 128, 256),
+                (7, 128, 256),
+                (2, 64, 128),
+                (3, 32, 64),
+                (6, 16, 40),
+                (5, 48, 96),
+                (17, 33, 70),
+                (5, 7, 14),
+            ] {
                 let q = rand_vec(&mut s, d, 1.0);
                 let kv = rand_vec(&mut s, n * stride, 1.0);
                 let (mut s1, mut s2) = (vec![0.0; n], vec![0.0; n]);

@@ -331,33 +331,98 @@ macro_rules! kernels {
                 out,
             } = a;
             let sc = &mut scores[..n];
-            // SAFETY: the callees need this function's target features, which it has.
+            let out = &mut out[..d];
+            let (k, v) = (&kv[k_off..], &kv[v_off..]);
+            assert!(n == 0 || k.len().min(v.len()) >= (n - 1) * stride + d);
+            // SAFETY: the callees need this function's target features, which it has; the
+            // keys and values they read are in bounds (asserted above).
             unsafe {
-                for (j, w) in sc.iter_mut().enumerate() {
-                    *w = dot(&q[..d], &kv[j * stride + k_off..][..d]) / scale;
-                }
-                softmax(sc);
-                let out = &mut out[..d];
-                if d <= 8 * L && d % L == 0 {
-                    // the weighted sum in registers: the same fma per element, key by key, as
-                    // axpy, without a load and store of `out` per key
-                    let nv = d / L;
-                    let mut acc = [splat(0.0); 8];
-                    for (j, &p) in sc.iter().enumerate() {
-                        let v = &kv[j * stride + v_off..][..d];
-                        let pv = splat(p);
-                        for (i, a) in acc[..nv].iter_mut().enumerate() {
-                            *a = fma(pv, ldv(&v[i * L..]), *a);
+                match (d % L, d / L) {
+                    (0, 1) => attend_regs::<1>(q, k, v, stride, scale, sc, out),
+                    (0, 2) => attend_regs::<2>(q, k, v, stride, scale, sc, out),
+                    (0, 4) => attend_regs::<4>(q, k, v, stride, scale, sc, out),
+                    (0, 8) => attend_regs::<8>(q, k, v, stride, scale, sc, out),
+                    _ => {
+                        for (j, w) in sc.iter_mut().enumerate() {
+                            *w = dot(&q[..d], &k[j * stride..][..d]) / scale;
+                        }
+                        softmax(sc);
+                        out.fill(0.0);
+                        for (j, &p) in sc.iter().enumerate() {
+                            axpy(out, p, &v[j * stride..][..d]);
                         }
                     }
-                    for (i, a) in acc[..nv].iter().enumerate() {
-                        stv(&mut out[i * L..], *a);
+                }
+            }
+        }
+
+        /// [`attend`] for a head of `W` vectors, query and sums in registers. Scores: four keys
+        /// at a time, four independent chains of fma then one horizontal sum per key. Weighted
+        /// sum: even and odd keys in two sets of accumulators, added at the end.
+        ///
+        /// # Safety
+        /// The CPU supports this module's target features; `q` holds `W L` floats, `k` and `v`
+        /// `(sc.len() - 1) stride + W L`, `out` `W L`.
+        #[inline]
+        #[target_feature(enable = $feat)]
+        unsafe fn attend_regs<const W: usize>(
+            q: &[f32],
+            k: &[f32],
+            v: &[f32],
+            stride: usize,
+            scale: f32,
+            sc: &mut [f32],
+            out: &mut [f32],
+        ) {
+            // SAFETY: every read is inside the extents the caller guarantees.
+            unsafe {
+                let (kp, vp) = (k.as_ptr(), v.as_ptr());
+                let mut qv = [splat(0.0); W];
+                for (i, x) in qv.iter_mut().enumerate() {
+                    *x = ldv(&q[i * L..]);
+                }
+                let mut keys = sc.chunks_exact_mut(4);
+                let mut j = 0;
+                for w in &mut keys {
+                    let mut a = [splat(0.0); 4];
+                    for (i, &qi) in qv.iter().enumerate() {
+                        for (u, au) in a.iter_mut().enumerate() {
+                            *au = fma(qi, ld(kp.add((j + u) * stride + i * L)), *au);
+                        }
                     }
-                } else {
-                    out.fill(0.0);
-                    for (j, &p) in sc.iter().enumerate() {
-                        axpy(out, p, &kv[j * stride + v_off..][..d]);
+                    for (wu, au) in w.iter_mut().zip(a) {
+                        *wu = hsum(au) / scale;
                     }
+                    j += 4;
+                }
+                for w in keys.into_remainder() {
+                    let mut a = splat(0.0);
+                    for (i, &qi) in qv.iter().enumerate() {
+                        a = fma(qi, ld(kp.add(j * stride + i * L)), a);
+                    }
+                    *w = hsum(a) / scale;
+                    j += 1;
+                }
+                softmax(sc);
+                let (mut even, mut odd) = ([splat(0.0); W], [splat(0.0); W]);
+                let mut pairs = sc.chunks_exact(2);
+                let mut j = 0;
+                for p in &mut pairs {
+                    let (p0, p1) = (splat(p[0]), splat(p[1]));
+                    for i in 0..W {
+                        even[i] = fma(p0, ld(vp.add(j * stride + i * L)), even[i]);
+                        odd[i] = fma(p1, ld(vp.add((j + 1) * stride + i * L)), odd[i]);
+                    }
+                    j += 2;
+                }
+                if let [p] = pairs.remainder() {
+                    let p0 = splat(*p);
+                    for (i, e) in even.iter_mut().enumerate() {
+                        *e = fma(p0, ld(vp.add(j * stride + i * L)), *e);
+                    }
+                }
+                for i in 0..W {
+                    stv(&mut out[i * L..], add(even[i], odd[i]));
                 }
             }
         }
