@@ -97,14 +97,14 @@ zoo: build
 	scripts/zoo.sh
 	$(PY) scripts/zoo_cards.py
 
-# every kind at K = 50 and 64 for the long-context step benches (policy files only matter)
-$(GOLDEN)/k64/.stamp: $(GOLDEN)/.stamp
-	@for k in 50 64; do mkdir -p $(GOLDEN)/k$$k; for a in dt cedt dc cedc dmamba cedmamba; do \
+# every kind at K = 50 and 100 for the long-context step benches (policy files only matter)
+$(GOLDEN)/k100/.stamp: $(GOLDEN)/.stamp
+	@for k in 50 100; do mkdir -p $(GOLDEN)/k$$k; for a in dt cedt dc cedc dmamba cedmamba; do \
 	    $(PY) -m cedm_export golden --arch $$a --env hopper --context-len $$k --steps 2 --seed 3 \
 	        --out-dir $(GOLDEN)/k$$k --force > /dev/null || exit 1; done; done
 	@touch $@
 
-bench: golden $(GOLDEN)/k64/.stamp
+bench: golden $(GOLDEN)/k100/.stamp
 	$(CARGO) bench -p cedm-bench --bench bench_main
 
 bench-sim: build

@@ -1,9 +1,8 @@
 //! `make bench`: the latency of one policy step (context full; windowed and streaming, from f32
-//! and f16 files; K = 20 for every kind, and K = 50 and 64 from `target/golden/k50`, `k64`), of
-//! each kernel at the shapes a step uses on every kernel path the CPU has, and of one MuJoCo env
-//! step. Policies come from the golden files (`make golden`; `make bench` adds the long ones).
-//! K = 100 is past the runtime's capacity (`cedm_runtime::K_MAX` = 64, which keeps the context
-//! ring and the per-episode state fixed and small), so 64 is the longest context measured.
+//! and f16 files; K = 20 for every kind, and K = 50 and 100 from `target/golden/k50`, `k100`),
+//! of each kernel at the shapes a step uses on every kernel path the CPU has, and of one MuJoCo
+//! env step. Policies come from the golden files (`make golden`; `make bench` adds the long
+//! ones). K = 100 is also the runtime's capacity (`cedm_runtime::K_MAX`).
 
 use std::hint::black_box;
 
@@ -33,9 +32,9 @@ fn policy_step(c: &mut Criterion) {
         ("cedmamba_halfcheetah", "f32", StepMode::Window),
         ("cedmamba_halfcheetah", "f16", StepMode::Window),
     ];
-    // longer contexts: every kind at K = 50 and 64, f32 and f16, each step mode it has
+    // longer contexts: every kind at K = 50 and 100, f32 and f16, each step mode it has
     let mut long = Vec::new();
-    for k in ["k50", "k64"] {
+    for k in ["k50", "k100"] {
         for stem in ["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"] {
             for dtype in ["f32", "f16"] {
                 long.push((format!("{k}/{stem}_hopper"), dtype, StepMode::Window));

@@ -12,6 +12,7 @@ import sys
 
 from .envs import ENVS
 from .errors import CedmError
+from .limits import BINS_MAX, K_MAX
 
 ARCHS = ["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"]
 
@@ -175,8 +176,8 @@ def positive(what, v, hi=None):
 
 def run(a):
     if a.cmd in ("export", "golden", "train"):
-        positive("--context-len", a.context_len, 64)
-        positive("--n-bins", a.n_bins, 64)
+        positive("--context-len", a.context_len, K_MAX)
+        positive("--n-bins", a.n_bins, BINS_MAX)
     if a.cmd == "export":
         positive("--n-head", a.n_head)
         if a.return_scale is not None and not a.return_scale > 0:

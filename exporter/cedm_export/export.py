@@ -17,6 +17,7 @@ from .dt import BUFFER_SUFFIXES, expected_keys
 from .envs import env_info
 from .errors import CedmError
 from .files import atomic
+from .limits import A_MAX, BINS_MAX, K_MAX, S_MAX
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
@@ -376,9 +377,6 @@ def export(
     with atomic(out) as tmp:  # written whole, then renamed: never a partial file
         save_file(tensors, str(tmp), metadata=meta)
     return config
-
-
-K_MAX, S_MAX, A_MAX, BINS_MAX = 64, 64, 16, 64  # cedm_runtime's capacities (runtime/src/lib.rs)
 
 
 def check_config(c):

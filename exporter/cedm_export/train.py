@@ -31,6 +31,7 @@ from .data import episodes, load_dataset, save_dataset
 from .envs import env_info
 from .errors import CedmError
 from .files import atomic, write_text
+from .limits import BINS_MAX, K_MAX
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 N_HELD = 5
@@ -179,12 +180,12 @@ def check_config(arch, cfg):
     for k in ("steps", "batch_size", "hidden", "layers", "heads", "context_len", "n_bins", "conv_window"):
         if int(cfg[k]) < 1:
             raise TrainError(f"--{k.replace('_', '-')} is {cfg[k]}; it must be at least 1")
-    if cfg["context_len"] > 64:
-        raise TrainError(f"--context-len {cfg['context_len']} is above the runtime's limit of 64")
+    if cfg["context_len"] > K_MAX:
+        raise TrainError(f"--context-len {cfg['context_len']} is above the runtime's limit of {K_MAX}")
     if cfg["hidden"] % cfg["heads"]:
         raise TrainError(f"--hidden {cfg['hidden']} is not divisible by --heads {cfg['heads']}")
-    if arch.startswith("ce") and not 2 <= cfg["n_bins"] <= 64:
-        raise TrainError(f"--n-bins {cfg['n_bins']} is outside 2..64 (the runtime's limit)")
+    if arch.startswith("ce") and not 2 <= cfg["n_bins"] <= BINS_MAX:
+        raise TrainError(f"--n-bins {cfg['n_bins']} is outside 2..{BINS_MAX} (the runtime's limit)")
     if cfg["conv_window"] < 2:
         raise TrainError(f"--conv-window {cfg['conv_window']} must be at least 2")
     if not cfg["lr"] > 0 or cfg["warmup"] < 0 or not cfg["clip"] > 0 or not 0 <= cfg["dropout"] < 1:

@@ -7,6 +7,7 @@ import subprocess
 import sys
 
 import pytest
+from cedm_export import limits
 from cedm_export.data import save_dataset, synthetic_dataset
 from commands import export_args, exporter
 
@@ -49,7 +50,7 @@ def files(tmp_path_factory):
     [
         (["--n-head", "0"], "--n-head 0"),
         (["--context-len", "0"], "--context-len 0"),
-        (["--context-len", "65"], "--context-len 65"),
+        (["--context-len", str(limits.K_MAX + 1)], f"--context-len {limits.K_MAX + 1}"),
         (["--n-bins", "0"], "--n-bins 0"),
         (["--target", "foo"], "--target 'foo'"),
         (["--return-scale", "0"], "--return-scale"),

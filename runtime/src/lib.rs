@@ -30,8 +30,10 @@ pub use context::{Context, Slot};
 pub use error::StepError;
 pub use policy::{Feed, Policy, SequenceModel, Spec, replay};
 
-/// Largest context length `K` a policy may use.
-pub const K_MAX: usize = 64;
+/// Largest context length `K` a policy may use: the longest the benchmarks measure (issue #9:
+/// K = 20, 50, 100). The context ring holds `K_MAX` slots of about 580 bytes in every policy,
+/// whatever its `K`, so this is what keeps DT's per-episode state under 256 KiB.
+pub const K_MAX: usize = 100;
 /// Largest observation dimension `S`.
 pub const S_MAX: usize = 64;
 /// Largest action dimension `A`.

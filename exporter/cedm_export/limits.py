@@ -1,0 +1,9 @@
+"""The Rust runtime's capacities (`runtime/src/lib.rs`), refused here before a file is written.
+
+`exporter/tests/test_limits.py` holds these to the Rust constants.
+"""
+
+K_MAX = 100  # longest context window K
+S_MAX = 64  # widest observation
+A_MAX = 16  # widest action
+BINS_MAX = 64  # most histogram bins (COND_MAX)
