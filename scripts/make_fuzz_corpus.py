@@ -28,8 +28,14 @@ from safetensors import safe_open
 from safetensors.numpy import save_file
 
 OUT = "tests/fuzz-corpus"
-KINDS = [("dt", "hopper"), ("cedt", "hopper"), ("dc", "hopper"), ("cedc", "walker2d"),
-         ("dmamba", "hopper"), ("cedmamba", "halfcheetah")]
+KINDS = [
+    ("dt", "hopper"),
+    ("cedt", "hopper"),
+    ("dc", "hopper"),
+    ("cedc", "walker2d"),
+    ("dmamba", "hopper"),
+    ("cedmamba", "halfcheetah"),
+]
 
 
 def read(path):
@@ -41,10 +47,35 @@ def main():
     os.makedirs(f"{OUT}/policy", exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for arch, env in KINDS:
-            subprocess.run([sys.executable, "-m", "cedm_export", "golden", "--arch", arch, "--env", env,
-                            "--out-dir", tmp, "--hidden", "8", "--layers", "1", "--heads", "1",
-                            "--context-len", "4", "--steps", "3", "--seed", "1", "--force"],
-                           check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "cedm_export",
+                    "golden",
+                    "--arch",
+                    arch,
+                    "--env",
+                    env,
+                    "--out-dir",
+                    tmp,
+                    "--hidden",
+                    "8",
+                    "--layers",
+                    "1",
+                    "--heads",
+                    "1",
+                    "--context-len",
+                    "4",
+                    "--steps",
+                    "3",
+                    "--seed",
+                    "1",
+                    "--force",
+                ],
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
             dtypes = ["f16", "bf16", "f32"] if arch == "dt" else ["f16"]
             for dt in dtypes:
                 name = f"{arch}_{env}.{dt}.policy.safetensors"
@@ -54,10 +85,35 @@ def main():
     os.makedirs(f"{OUT}/k1", exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for arch in ["dt", "dc", "dmamba"]:
-            subprocess.run([sys.executable, "-m", "cedm_export", "golden", "--arch", arch, "--env", "hopper",
-                            "--out-dir", tmp, "--hidden", "8", "--layers", "1", "--heads", "1",
-                            "--context-len", "1", "--steps", "12", "--seed", "2", "--force"],
-                           check=True, stdout=subprocess.DEVNULL)
+            subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "cedm_export",
+                    "golden",
+                    "--arch",
+                    arch,
+                    "--env",
+                    "hopper",
+                    "--out-dir",
+                    tmp,
+                    "--hidden",
+                    "8",
+                    "--layers",
+                    "1",
+                    "--heads",
+                    "1",
+                    "--context-len",
+                    "1",
+                    "--steps",
+                    "12",
+                    "--seed",
+                    "2",
+                    "--force",
+                ],
+                check=True,
+                stdout=subprocess.DEVNULL,
+            )
             for part in ["f16.policy", "golden"]:
                 name = f"{arch}_hopper.{part}.safetensors"
                 with open(f"{tmp}/{name}", "rb") as src, open(f"{OUT}/k1/{name}", "wb") as dst:
@@ -80,12 +136,21 @@ def main():
 
     rng = np.random.default_rng(0)
     i, a, s = 2, 3, 11
-    save_file({"w": rng.normal(0, 0.1, (i, a, s)), "mu": rng.normal(0, 1, (i, s)),
-               "sigma": rng.uniform(0.5, 2, (i, s)), "eval_return": np.array([10.0, 20.0]),
-               "env_steps": np.array([1000.0, 2000.0])},
-              f"{OUT}/ars.safetensors",
-              metadata={"ars": json.dumps({"env": "hopper", "seed": 0, "iterations": i,
-                                           "generator": "fuzz seed", "algorithm": "ARS V2-t"})})
+    save_file(
+        {
+            "w": rng.normal(0, 0.1, (i, a, s)),
+            "mu": rng.normal(0, 1, (i, s)),
+            "sigma": rng.uniform(0.5, 2, (i, s)),
+            "eval_return": np.array([10.0, 20.0]),
+            "env_steps": np.array([1000.0, 2000.0]),
+        },
+        f"{OUT}/ars.safetensors",
+        metadata={
+            "ars": json.dumps(
+                {"env": "hopper", "seed": 0, "iterations": i, "generator": "fuzz seed", "algorithm": "ARS V2-t"}
+            )
+        },
+    )
 
     save_file({"qpos": data["infos/qpos"][0], "qvel": data["infos/qvel"][0]}, f"{OUT}/init.safetensors")
     save_file({"actions": np.ascontiguousarray(data["actions"][:6])}, f"{OUT}/actions.safetensors")
