@@ -181,7 +181,7 @@ def main():
     table = render(rows, args)
     print(table)
     out = Path(args.out)
-    text = out.read_text()
+    text = out.read_text() if out.exists() else ""  # a new file gets just the table
     begin, end = "<!-- peers:begin -->", "<!-- peers:end -->"
     if begin in text:
         text = re.sub(re.escape(begin) + ".*?" + re.escape(end), begin + "\n" + table + end, text, flags=re.S)
