@@ -81,7 +81,7 @@ fn policy_step(c: &mut Criterion) {
 }
 
 /// Each kernel at the shapes a step uses (K = 20: 59 tokens, H = 128, inner 512, DMamba
-/// E = 256, N = 16), on every path this CPU has.
+/// E = 256, N = 16), on every path this CPU has (on avx512-bf16 only the products differ).
 fn kernels(c: &mut Criterion) {
     use cedm_models::cpu;
     use cedm_models::format::Activation;
@@ -103,12 +103,51 @@ fn kernels(c: &mut Criterion) {
             (59, 256, 40),
         ] {
             let l = Linear::new(v(n_in * n_out), v(n_out), n_in, n_out);
+            // the bf16 path's products need the layer's bf16 panels (a bf16-stored weight)
+            let l = if path == cpu::Path::Avx512Bf16 {
+                l.with_bf16()
+            } else {
+                l
+            };
             let x = v(rows * n_in);
             let mut out = vec![0.0; rows * n_out];
-            g.bench_function(format!("linear_{rows}x{n_in}x{n_out}/{p}_f32"), |b| {
+            let dtype = if path == cpu::Path::Avx512Bf16 {
+                "bf16"
+            } else {
+                "f32"
+            };
+            g.bench_function(format!("linear_{rows}x{n_in}x{n_out}/{p}_{dtype}"), |b| {
                 b.iter(|| k::linear_on(path, black_box(&x), rows, &l, &mut out))
             });
         }
+        if path == cpu::Path::Avx512Bf16 {
+            continue; // every other kernel is the avx512 one
+        }
+        // DT's attention: one head of 128 for each of 59 rows over the keys up to it
+        let (d, t) = (128, 59);
+        let (q, kv) = (v(t * d), v(t * 2 * d));
+        let (mut scores, mut att) = (vec![0.0; t], vec![0.0; d]);
+        g.bench_function(format!("attend_59x128/{p}_f32"), |b| {
+            b.iter(|| {
+                for i in 0..t {
+                    k::attend_on(
+                        path,
+                        k::Attend {
+                            q: black_box(&q[i * d..(i + 1) * d]),
+                            kv: &kv,
+                            stride: 2 * d,
+                            k_off: 0,
+                            v_off: d,
+                            d,
+                            n: i + 1,
+                            scale: (d as f32).sqrt(),
+                            scores: &mut scores,
+                            out: &mut att,
+                        },
+                    )
+                }
+            })
+        });
         let ln = LayerNorm {
             w: v(128),
             b: v(128),
@@ -184,5 +223,13 @@ fn env_step(c: &mut Criterion) {
     g.finish();
 }
 
-criterion_group!(benches, policy_step, kernels, env_step);
+// 1 s of warm-up and 3 s of samples a bench (criterion's 3 and 5 would make `make bench` take
+// about half an hour): thousands of samples for steps of microseconds to a few milliseconds
+criterion_group! {
+    name = benches;
+    config = Criterion::default()
+        .warm_up_time(std::time::Duration::from_secs(1))
+        .measurement_time(std::time::Duration::from_secs(3));
+    targets = policy_step, kernels, env_step
+}
 criterion_main!(benches);

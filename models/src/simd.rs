@@ -342,6 +342,7 @@ macro_rules! kernels {
                     (0, 2) => attend_regs::<2>(q, k, v, stride, scale, sc, out),
                     (0, 4) => attend_regs::<4>(q, k, v, stride, scale, sc, out),
                     (0, 8) => attend_regs::<8>(q, k, v, stride, scale, sc, out),
+                    (0, 16) => attend_regs::<16>(q, k, v, stride, scale, sc, out),
                     _ => {
                         for (j, w) in sc.iter_mut().enumerate() {
                             *w = dot(&q[..d], &k[j * stride..][..d]) / scale;
@@ -356,7 +357,8 @@ macro_rules! kernels {
             }
         }
 
-        /// [`attend`] for a head of `W` vectors, query and sums in registers. Scores: four keys
+        /// [`attend`] for a head of `W` vectors, query and sums in registers (AVX2's 16 for a
+        /// head of 128 spill some to the stack, still ahead of the generic loop). Scores: four keys
         /// at a time, four independent chains of fma then one horizontal sum per key. Weighted
         /// sum: even and odd keys in two sets of accumulators, added at the end.
         ///
