@@ -72,14 +72,13 @@ fn open_loop_parity_with_gymnasium_v4() {
             let mut env = Locomotion::new(task).expect("env");
             let s = env.spec().obs_dim;
             let o0 = env.set_state(qpos, qvel).expect("state").to_vec();
-            let (mut wo, mut wr) = (worst(&o0, &obs[..s]), 0.0f64);
+            let (mut wo, mut wr, mut wx) = (worst(&o0, &obs[..s]), 0.0f64, 0.0f64);
             let mut terminated_at = None;
             for t in 0..steps {
                 let step = env.step(&acts[t * a..(t + 1) * a]).expect("step");
                 wo = wo.max(worst(step.obs, &obs[(t + 1) * s..(t + 2) * s]));
-                wr = wr
-                    .max((step.reward - rew[t]).abs())
-                    .max((step.info.x_velocity - xv[t]).abs());
+                wr = wr.max((step.reward - rew[t]).abs());
+                wx = wx.max((step.info.x_velocity - xv[t]).abs());
                 assert_eq!(
                     step.terminated,
                     term[t] == 1.0,
@@ -90,12 +89,12 @@ fn open_loop_parity_with_gymnasium_v4() {
                 }
             }
             println!(
-                "{:>11} {case:>10}: {steps:4} steps, max |obs diff| {wo:.2e}, max |reward diff| {wr:.2e}",
+                "{:>11} {case:>10}: {steps:4} steps, max |obs diff| {wo:.2e}, max |reward diff| {wr:.2e}, max |x-velocity diff| {wx:.2e}",
                 task.name()
             );
             assert!(
-                wo == 0.0 && wr == 0.0,
-                "{task:?} {case}: obs {wo:e}, reward {wr:e}"
+                wo == 0.0 && wr == 0.0 && wx == 0.0,
+                "{task:?} {case}: obs {wo:e}, reward {wr:e}, x-velocity {wx:e}"
             );
             if term[steps - 1] == 1.0 {
                 assert_eq!(terminated_at, Some(steps - 1));
