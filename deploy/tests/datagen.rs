@@ -1,9 +1,12 @@
 //! `cedm datagen` and `cedm data info` end to end at small sizes: every level, determinism for a
-//! seed, and what a dataset must satisfy (episode ends, action range, states behind observations).
+//! seed, what a dataset must satisfy on every key it holds (shapes, dtypes, the states behind the
+//! observations, episode ends, ranges), medium-expert's order, and data info's histogram.
 
 use std::path::{Path, PathBuf};
 
-use cedm_tests::read_arrays;
+use cedm_sim::{Env, Locomotion, Task};
+use cedm_tensorfile::Dtype;
+use cedm_tests::read_arrays_f64;
 
 fn cedm(args: &[&str]) -> (bool, String, String) {
     cedm_tests::run(env!("CARGO_BIN_EXE_cedm"), args)
@@ -39,49 +42,140 @@ fn make(dir: &Path, cache: &Path, level: &str, n: &str, seed: &str) -> PathBuf {
     out
 }
 
-/// Episode ends, action range and the qpos/qvel behind each observation.
+/// The keys a generated dataset holds, with their dtypes: a key added to `Dataset::to_bytes`
+/// fails [`check_dataset`] until its invariants are checked there too.
+const KEYS: [(&str, Dtype); 8] = [
+    ("observations", Dtype::F32),
+    ("actions", Dtype::F32),
+    ("rewards", Dtype::F32),
+    ("next_observations", Dtype::F32),
+    ("terminals", Dtype::U8),
+    ("timeouts", Dtype::U8),
+    ("infos/qpos", Dtype::F64),
+    ("infos/qvel", Dtype::F64),
+];
+
+/// Hopper-v4's health check (`sim/src/locomotion.rs`, Gymnasium's `hopper_v4.py`): on the state
+/// after a step, which a `terminals` row ends on and any other row does not.
+fn hopper_healthy(qpos_tail: &[f64], qvel: &[f64]) -> bool {
+    // qpos_tail is qpos[1:] = (z, angle, joints...)
+    let (z, angle) = (qpos_tail[0], qpos_tail[1]);
+    let state_ok = qpos_tail[1..]
+        .iter()
+        .chain(qvel)
+        .all(|&v| -100.0 < v && v < 100.0);
+    state_ok && 0.7 < z && -0.2 < angle && angle < 0.2
+}
+
+/// The invariants of every key of a Hopper dataset written by `cedm datagen`, exact where the
+/// claim is exact, then `cedm data info` over it. Returns data info's JSON.
 fn check_dataset(path: &Path, n: Option<usize>) -> serde_json::Value {
-    let a = read_arrays(&std::fs::read(path).expect("read"));
-    let (obs, oshape) = &a["observations"];
-    let (act, _) = &a["actions"];
-    let (term, _) = &a["terminals"];
-    let (tout, _) = &a["timeouts"];
-    let (qpos, qshape) = &a["infos/qpos"];
-    let (next, _) = &a["next_observations"];
-    let rows = oshape[0];
+    let bytes = std::fs::read(path).expect("read");
+    let file = cedm_tensorfile::File::parse(&bytes).expect("parses");
+    let mut names: Vec<String> = file.tensors().into_iter().map(|(k, _)| k).collect();
+    names.sort();
+    let mut want: Vec<String> = KEYS.iter().map(|(k, _)| k.to_string()).collect();
+    want.sort();
+    assert_eq!(names, want, "{}: the keys", path.display());
+    for (k, dtype) in KEYS {
+        let t = file.tensor(k).expect("present");
+        assert_eq!(t.dtype(), dtype, "{k}: dtype");
+    }
+    let a = read_arrays_f64(&bytes);
+    let sp = Locomotion::new(Task::Hopper).expect("env").spec();
+    let (s, act_dim, nq, nv) = (sp.obs_dim, sp.act_dim, sp.nq, sp.nv);
+    let rows = a["rewards"].1[0];
     if let Some(n) = n {
         assert_eq!(rows, n, "{}", path.display());
     }
+    for (k, shape) in [
+        ("observations", vec![rows, s]),
+        ("next_observations", vec![rows, s]),
+        ("actions", vec![rows, act_dim]),
+        ("rewards", vec![rows]),
+        ("terminals", vec![rows]),
+        ("timeouts", vec![rows]),
+        ("infos/qpos", vec![rows, nq]),
+        ("infos/qvel", vec![rows, nv]),
+    ] {
+        assert_eq!(a[k].1, shape, "{k}: shape");
+        assert!(a[k].0.iter().all(|v| v.is_finite()), "{k}: NaN or Inf");
+    }
+    let col = |k: &str| a[k].0.as_slice();
+    let (obs, next, act, rew) = (
+        col("observations"),
+        col("next_observations"),
+        col("actions"),
+        col("rewards"),
+    );
+    let (term, tout, qpos, qvel) = (
+        col("terminals"),
+        col("timeouts"),
+        col("infos/qpos"),
+        col("infos/qvel"),
+    );
+    let row = |v: &'_ [f64], w: usize, i: usize| -> Vec<f64> { v[i * w..(i + 1) * w].to_vec() };
     assert!(
         act.iter().all(|v| (-1.0..=1.0).contains(v)),
         "actions outside [-1, 1]"
     );
-    let (s, nq) = (oshape[1], qshape[1]);
+    // the states are float64 as MuJoCo holds them, not float32 values widened
+    assert!(
+        qvel.iter().any(|&v| v as f32 as f64 != v) && qpos.iter().any(|&v| v as f32 as f64 != v),
+        "infos/qpos or infos/qvel holds only float32 values"
+    );
     let mut len = 0;
     for i in 0..rows {
-        // the observation is qpos[1:] ++ clip(qvel) of the recorded pre-step state
-        for j in 0..nq - 1 {
-            assert_eq!(
-                obs[i * s + j],
-                qpos[i * nq + j + 1],
-                "row {i}: obs vs infos/qpos"
-            );
+        // the observation is (qpos[1:] ++ clip(qvel, -10, 10)) of the state before the step,
+        // rounded once to float32
+        let want: Vec<f64> = qpos[i * nq + 1..(i + 1) * nq]
+            .iter()
+            .copied()
+            .chain(row(qvel, nv, i).iter().map(|v| v.clamp(-10.0, 10.0)))
+            .map(|v| v as f32 as f64)
+            .collect();
+        assert_eq!(
+            row(obs, s, i),
+            want,
+            "row {i}: observations vs infos/qpos, infos/qvel"
+        );
+        for (k, v) in [("terminals", term[i]), ("timeouts", tout[i])] {
+            assert!(v == 0.0 || v == 1.0, "row {i}: {k} = {v}");
         }
-        len += 1;
         assert!(
             !(term[i] == 1.0 && tout[i] == 1.0),
             "row {i}: terminal and timeout"
         );
+        len += 1;
+        let next_row = row(next, s, i);
+        let healthy = hopper_healthy(&next_row[..nq - 1], &next_row[nq - 1..]);
+        if term[i] == 1.0 {
+            // (a velocity the observation clipped at 10 may be the one beyond 100)
+            let clipped = next_row[nq - 1..].iter().any(|v| v.abs() == 10.0);
+            assert!(
+                len <= sp.max_steps && (!healthy || clipped),
+                "row {i}: terminal"
+            );
+        } else {
+            // a transition that did not end at a fall ends in a healthy state, and only the
+            // 1000th step of an episode times out
+            assert!(healthy, "row {i}: unhealthy, not terminal");
+            assert_eq!(
+                tout[i] == 1.0,
+                len == sp.max_steps,
+                "row {i}: timeout at {len}"
+            );
+        }
         if term[i] == 1.0 || tout[i] == 1.0 {
-            assert!(len <= 1000);
             len = 0;
         } else if i + 1 < rows {
             assert_eq!(
-                &next[i * s..(i + 1) * s],
-                &obs[(i + 1) * s..(i + 2) * s],
-                "row {i}: next_obs mid-episode"
+                next_row,
+                row(obs, s, i + 1),
+                "row {i}: next_observations mid-episode"
             );
         }
+        assert!(rew[i].is_finite());
     }
     let (ok, out, err) = cedm(&["data", "info", path.to_str().expect("utf8"), "--json"]);
     assert!(ok, "{err}");
@@ -95,13 +189,32 @@ fn check_dataset(path: &Path, n: Option<usize>) -> serde_json::Value {
     ] {
         assert!(!v[k].is_null(), "data info lacks {k}");
     }
-    assert_eq!(
-        v["feature"]["histogram"]
-            .as_array()
-            .map(|h| h.iter().filter_map(|c| c.as_u64()).sum::<u64>()),
-        Some(rows as u64)
+    let hist: Vec<u64> = serde_json::from_value(v["feature"]["histogram"].clone()).expect("hist");
+    assert_eq!(hist.iter().sum::<u64>(), rows as u64);
+    assert!(
+        hist.iter().filter(|&&c| c > 0).count() > 3,
+        "the x-velocity spreads over more than 3 of 30 bins: {hist:?}"
     );
     v
+}
+
+/// Every key's rows `..k` of two datasets, equal bit for bit.
+fn same_rows(a: &Path, b: &Path, k: usize) {
+    let (a, b) = (
+        read_arrays_f64(&std::fs::read(a).expect("a")),
+        read_arrays_f64(&std::fs::read(b).expect("b")),
+    );
+    for (key, _) in KEYS {
+        let w: usize = a[key].1[1..].iter().product();
+        let (x, y) = (&a[key].0, &b[key].0);
+        if let Some(i) = (0..k).find(|&i| x[i * w..(i + 1) * w] != y[i * w..(i + 1) * w]) {
+            panic!(
+                "{key}: row {i} of the first {k} differs: {:?} vs {:?}",
+                &x[i * w..(i + 1) * w],
+                &y[i * w..(i + 1) * w]
+            );
+        }
+    }
 }
 
 #[test]
@@ -112,7 +225,8 @@ fn every_level_at_small_size() {
     let medium = check_dataset(&make(&dir, &cache, "medium", "3000", "1"), Some(3000));
     let expert = check_dataset(&make(&dir, &cache, "expert", "3000", "1"), Some(3000));
     let replay = check_dataset(&make(&dir, &cache, "medium-replay", "100000", "1"), None);
-    let me = check_dataset(&make(&dir, &cache, "medium-expert", "2000", "1"), None);
+    let me_path = make(&dir, &cache, "medium-expert", "2000", "1");
+    let me = check_dataset(&me_path, None);
     let r = |v: &serde_json::Value| v["return_mean"].as_f64().expect("mean");
     println!(
         "hopper returns: random {:.1} medium {:.1} expert {:.1} replay {:.1}",
@@ -129,10 +243,18 @@ fn every_level_at_small_size() {
         r(&medium) > r(&random),
         "a trained policy beats random actions"
     );
-    assert!(
-        me["transitions"].as_u64().expect("n") > 2000
-            && me["transitions"].as_u64().expect("n") <= 4000
-    );
+    // medium-expert is medium cut after its last complete episode, then expert (D4RL's order):
+    // its first rows are the medium file's (the same episodes: 2000 rows of medium are the first
+    // 2000 of 3000), then 2000 of expert
+    let medium_path = dir.join("medium-1.safetensors");
+    let ends = read_arrays_f64(&std::fs::read(&medium_path).expect("medium"));
+    let cut = (0..2000)
+        .rev()
+        .find(|&i| ends["terminals"].0[i] == 1.0 || ends["timeouts"].0[i] == 1.0)
+        .map_or(0, |i| i + 1);
+    assert!(cut > 0, "medium has a complete episode in 2000 rows");
+    same_rows(&me_path, &medium_path, cut);
+    assert_eq!(me["transitions"].as_u64(), Some(cut as u64 + 2000));
     assert_eq!(medium["metadata"]["level"], "medium");
     assert!(medium["metadata"]["medium_iteration"].as_u64().is_some());
     // the cache holds the training run, which later levels reused
@@ -188,6 +310,44 @@ fn datagen_refuses_bad_requests_without_overwriting() {
     assert_eq!(
         std::fs::read(&out).expect("still there"),
         b"the user's file"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `data info`'s histogram against counts known by construction: an x-velocity (Hopper's
+/// obs[5]) of `k + 0.5` on `k % 4 + 1` rows for each bin `k` of 30 over [0, 30], and the two end
+/// values, which fall in the first and the last bin.
+#[test]
+fn data_info_histogram_counts_each_bin() {
+    let dir = tmp("histogram");
+    let mut xs = vec![0.0f32, 30.0];
+    for k in 0..30 {
+        xs.extend(std::iter::repeat_n(k as f32 + 0.5, k % 4 + 1));
+    }
+    let mut want: Vec<u64> = (0..30).map(|k| (k % 4 + 1) as u64).collect();
+    want[0] += 1;
+    want[29] += 1;
+    let (n, s) = (xs.len(), 11);
+    let mut obs = vec![0.0f32; n * s];
+    xs.iter().enumerate().for_each(|(i, &x)| obs[i * s + 5] = x);
+    let mut timeouts = vec![0u8; n];
+    timeouts[n - 1] = 1;
+    let path = dir.join("hist.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    w.f32("observations", &[n, s], &obs)
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &vec![0; n])
+        .u8("timeouts", &[n], &timeouts)
+        .meta("dataset", serde_json::json!({"env": "hopper"}));
+    std::fs::write(&path, w.to_bytes().expect("bytes")).expect("write");
+    let (ok, out, err) = cedm(&["data", "info", path.to_str().expect("utf8"), "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    let hist: Vec<u64> = serde_json::from_value(v["feature"]["histogram"].clone()).expect("hist");
+    assert_eq!(hist, want);
+    assert_eq!(
+        (v["feature"]["min"].as_f64(), v["feature"]["max"].as_f64()),
+        (Some(0.0), Some(30.0))
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
