@@ -244,10 +244,10 @@ pub fn info_cmd(a: &InfoArgs) -> Result<()> {
         .get("observations")
         .and_then(|o| o.shape.get(1).copied())
         .with_context(|| format!("{} has no 2-D float 'observations' tensor", file.display()))?;
-    let obs = take(&mut a, file, "observations", Some(s))?;
-    let rew = take(&mut a, file, "rewards", None)?;
-    let term = take(&mut a, file, "terminals", None)?;
-    let tout = take(&mut a, file, "timeouts", None)?;
+    let obs = take(&mut a, file, "observations", Some(s), "")?;
+    let rew = take(&mut a, file, "rewards", None, "")?;
+    let term = take(&mut a, file, "terminals", None, "")?;
+    let tout = take(&mut a, file, "timeouts", None, "")?;
     let n = rew.data.len();
     if obs.shape[0] != n || term.data.len() != n || tout.data.len() != n {
         bail!(

@@ -606,16 +606,23 @@ pub struct Episodes {
 
 pub fn read_episodes(path: &Path, s: usize, a: usize) -> Result<Episodes> {
     let mut arr = read_arrays(path)?;
-    let mut take = |name: &str, cols: Option<usize>| crate::files::take(&mut arr, path, name, cols);
-    let obs = take("observations", Some(s))
-        .with_context(|| format!("the policy needs {s}-dim observations"))?;
-    let act =
-        take("actions", Some(a)).with_context(|| format!("the policy needs {a}-dim actions"))?;
-    let rew = take("rewards", None)?;
-    let term =
-        take("terminals", None).context("a dataset needs terminals and timeouts (D4RL keys)")?;
-    let tout =
-        take("timeouts", None).context("a dataset needs terminals and timeouts (D4RL keys)")?;
+    let mut take = |name: &str, cols: Option<usize>, why: &str| {
+        crate::files::take(&mut arr, path, name, cols, why)
+    };
+    let obs = take(
+        "observations",
+        Some(s),
+        &format!("the policy needs {s}-dim observations"),
+    )?;
+    let act = take(
+        "actions",
+        Some(a),
+        &format!("the policy needs {a}-dim actions"),
+    )?;
+    let rew = take("rewards", None, "")?;
+    let d4rl = "a dataset needs terminals and timeouts (D4RL keys)";
+    let term = take("terminals", None, d4rl)?;
+    let tout = take("timeouts", None, d4rl)?;
     let n = rew.shape[0];
     if obs.shape[0] != n || act.shape[0] != n || term.shape[0] != n || tout.shape[0] != n {
         bail!("{}: the D4RL keys have different lengths", path.display());

@@ -73,31 +73,44 @@ pub fn kind_of(path: &Path) -> Option<(&'static str, &'static str)> {
 }
 
 /// Take `name` with `cols` columns (or a vector when `cols` is None) from a file's arrays.
+/// `why` (or "") says what needs the tensor or its shape ("the policy expects 11-dim
+/// observations"); it is said where the file's layout is at fault (the tensor missing, or of
+/// another shape), never before a fault in its values (NaN or Inf), which the message leads with.
 pub fn take(
     arrays: &mut HashMap<String, Array>,
     path: &Path,
     name: &str,
     cols: Option<usize>,
+    why: &str,
 ) -> Result<Array> {
+    let why = if why.is_empty() {
+        String::new()
+    } else {
+        format!(" ({why})")
+    };
     let a = arrays.remove(name).with_context(|| {
         let what = kind_of(path).map_or(String::new(), |(kind, hint)| {
             format!(": it is {kind}; {hint}")
         });
-        format!("{} has no float tensor '{name}'{what}", path.display())
+        format!("{} has no float tensor '{name}'{why}{what}", path.display())
     })?;
     match (cols, a.shape.as_slice()) {
         (Some(c), [_, n]) if *n == c => {}
         (None, [_]) => {}
         (Some(c), s) => bail!(
-            "{}: '{name}' has shape {s:?}, expected [T, {c}]",
+            "{}: '{name}' has shape {s:?}, expected [T, {c}]{why}",
             path.display()
         ),
-        (None, s) => bail!("{}: '{name}' has shape {s:?}, expected [T]", path.display()),
+        (None, s) => bail!(
+            "{}: '{name}' has shape {s:?}, expected [T]{why}",
+            path.display()
+        ),
     }
     if let Some(i) = a.data.iter().position(|v| !v.is_finite()) {
         bail!(
-            "{}: '{name}' holds NaN or Inf at flat index {i}",
-            path.display()
+            "{}: '{name}' holds NaN or Inf at flat index {i} (row {}); the file is broken",
+            path.display(),
+            i / a.shape.get(1).copied().unwrap_or(1).max(1)
         );
     }
     Ok(a)
@@ -114,11 +127,21 @@ pub struct Trajectory {
 impl Trajectory {
     pub fn read(path: &Path, state_dim: usize, act_dim: usize) -> Result<Trajectory> {
         let mut a = read_arrays(path)?;
-        let obs = take(&mut a, path, "observations", Some(state_dim))
-            .with_context(|| format!("the policy expects {state_dim}-dim observations"))?;
-        let act = take(&mut a, path, "actions", Some(act_dim))
-            .with_context(|| format!("the policy expects {act_dim}-dim actions"))?;
-        let rew = take(&mut a, path, "rewards", None)?;
+        let obs = take(
+            &mut a,
+            path,
+            "observations",
+            Some(state_dim),
+            &format!("the policy expects {state_dim}-dim observations"),
+        )?;
+        let act = take(
+            &mut a,
+            path,
+            "actions",
+            Some(act_dim),
+            &format!("the policy expects {act_dim}-dim actions"),
+        )?;
+        let rew = take(&mut a, path, "rewards", None, "")?;
         let steps = rew.shape[0];
         if obs.shape[0] != steps || act.shape[0] != steps {
             bail!(

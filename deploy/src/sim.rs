@@ -38,13 +38,28 @@ pub fn sim_cmd(env: EnvArg, init: &Path, actions: &Path, json: bool) -> Result<(
     let mut e = Locomotion::new(task)?;
     let sp = e.spec();
     let mut st = read_arrays(init)?;
-    let qpos =
-        take(&mut st, init, "qpos", None).with_context(|| format!("{env} has nq = {}", sp.nq))?;
-    let qvel =
-        take(&mut st, init, "qvel", None).with_context(|| format!("{env} has nv = {}", sp.nv))?;
+    let qpos = take(
+        &mut st,
+        init,
+        "qpos",
+        None,
+        &format!("{env} has nq = {}", sp.nq),
+    )?;
+    let qvel = take(
+        &mut st,
+        init,
+        "qvel",
+        None,
+        &format!("{env} has nv = {}", sp.nv),
+    )?;
     let mut at = read_arrays(actions)?;
-    let acts = take(&mut at, actions, "actions", Some(sp.act_dim))
-        .with_context(|| format!("{env} has {} actuators", sp.act_dim))?;
+    let acts = take(
+        &mut at,
+        actions,
+        "actions",
+        Some(sp.act_dim),
+        &format!("{env} has {} actuators", sp.act_dim),
+    )?;
     let obs0 = e
         .set_state(&qpos.data, &qvel.data)
         .with_context(|| format!("setting the state from {}", init.display()))?;

@@ -321,3 +321,47 @@ fn wrong_inputs_are_refused_with_the_fix() {
     assert!(!tmp.join("m.safetensors").exists());
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+/// A broken trajectory's message leads with what is broken: a NaN is named with its tensor and
+/// index, without the policy's dims before it (which are said only when the shape is wrong).
+#[test]
+fn a_broken_trajectory_is_refused_naming_the_tensor() {
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-traj-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let policy = g("cedt_hopper.f32.policy.safetensors");
+    let traj = std::fs::read(g("cedt_hopper.trajectory.safetensors")).expect("trajectory");
+    let nan = cedm_tests::rebuild(&traj, |w| {
+        let x = w.get_mut("observations").expect("observations");
+        x.data[4 * 24..4 * 25].copy_from_slice(&f32::NAN.to_le_bytes());
+    });
+    let wide = cedm_tests::rebuild(&traj, |w| {
+        let x = w.get_mut("actions").expect("actions");
+        x.shape = vec![x.shape[0] * x.shape[1]];
+    });
+    for (bytes, says, not) in [
+        (
+            nan,
+            "'observations' holds NaN or Inf at flat index 24 (row 2); the file is broken",
+            "expects",
+        ),
+        (wide, "'actions' has shape [", "NaN"),
+    ] {
+        let f = tmp.join("t.safetensors");
+        std::fs::write(&f, bytes).expect("write");
+        let (ok, _, err) = cedm(&[
+            "replay",
+            "--policy",
+            &policy,
+            "--trajectory",
+            f.to_str().expect("utf8"),
+        ]);
+        assert!(!ok && err.contains(says) && !err.contains(not), "{err}");
+        if says.contains("shape") {
+            assert!(
+                err.contains("expected [T, 3] (the policy expects 3-dim actions)"),
+                "{err}"
+            );
+        }
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+}

@@ -45,7 +45,8 @@ pub enum Error {
     /// The bytes are not a safetensors file: a bad header, or a truncated file.
     #[error("{message}")]
     Parse { message: String },
-    /// A tensor to be written whose bytes do not match its dtype and shape.
+    /// A tensor whose bytes do not match its dtype and shape (one to be written, or one in a
+    /// file read), or that a truncated file ends inside.
     #[error("tensor '{name}': {message}")]
     Tensor { name: String, message: String },
 }
@@ -75,10 +76,15 @@ pub struct File<'a> {
 
 impl<'a> File<'a> {
     /// Parse and validate the header (offsets, sizes, dtypes) of `bytes`.
+    /// A file whose header is sound but whose data does not fit it is refused naming the tensor
+    /// at fault ([`Error::Tensor`]): one whose byte range is not what its dtype and shape need,
+    /// or the one the file ends inside.
     pub fn parse(bytes: &'a [u8]) -> Result<File<'a>, Error> {
-        let metadata = read_metadata(bytes)?;
-        let st = SafeTensors::deserialize(bytes).map_err(parse_err)?;
-        Ok(File { st, metadata })
+        let checked = read_metadata(bytes).and_then(|metadata| {
+            let st = SafeTensors::deserialize(bytes).map_err(parse_err)?;
+            Ok(File { st, metadata })
+        });
+        checked.map_err(|e| tensor_at_fault(bytes).unwrap_or(e))
     }
 
     /// Every `__metadata__` entry (empty when the file has none).
@@ -111,6 +117,49 @@ impl<'a> File<'a> {
         v.sort_by(|a, b| a.0.cmp(&b.0));
         v
     }
+}
+
+/// The tensor a refused file's fault lies in, read from its header: the first, in data order,
+/// whose byte range does not hold its dtype and shape, or that runs past the end of the file.
+/// `None` when the header itself is unreadable (safetensors' message says why).
+fn tensor_at_fault(bytes: &[u8]) -> Option<Error> {
+    let n = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
+    let header = bytes.get(8..8usize.checked_add(n)?)?;
+    let header: BTreeMap<String, serde_json::Value> = serde_json::from_slice(header).ok()?;
+    let have = bytes.len() - 8 - n;
+    let mut tensors = Vec::new();
+    for (name, t) in header.iter().filter(|(k, _)| *k != "__metadata__") {
+        let dtype: Dtype = serde_json::from_value(t.get("dtype")?.clone()).ok()?;
+        let shape: Vec<usize> = serde_json::from_value(t.get("shape")?.clone()).ok()?;
+        let (start, end): (usize, usize) =
+            serde_json::from_value(t.get("data_offsets")?.clone()).ok()?;
+        tensors.push((start, end, name, dtype, shape));
+    }
+    tensors.sort_by_key(|t| (t.0, t.1));
+    tensors
+        .into_iter()
+        .find_map(|(start, end, name, dtype, shape)| {
+            let need = shape
+                .iter()
+                .try_fold(dtype.bitsize(), |b, &d| b.checked_mul(d))?
+                / 8;
+            let message = if end.checked_sub(start) != Some(need) {
+                let held = end.saturating_sub(start);
+                format!(
+                    "{dtype:?} {shape:?} needs {need} bytes, but its data_offsets \
+                 [{start}, {end}] hold {held}; the file was written or edited wrongly"
+                )
+            } else if end > have {
+                let into = have.saturating_sub(start);
+                format!("the file ends {into} bytes into its {need} bytes of data: it is truncated")
+            } else {
+                return None;
+            };
+            Some(Error::Tensor {
+                name: name.clone(),
+                message,
+            })
+        })
 }
 
 /// One stored tensor: dtype, shape and its bytes in the file.
@@ -366,5 +415,26 @@ mod tests {
         assert!(e.to_string().starts_with("tensor 'x': "), "{e}");
         let e = File::parse(&[1, 2, 3]).expect_err("too short");
         assert!(!e.to_string().is_empty());
+    }
+
+    #[test]
+    fn a_file_cut_inside_a_tensor_names_it() {
+        let mut w = Writer::new();
+        w.f32("a", &[2], &[1.0, 2.0]).f32("b", &[4], &[0.0; 4]);
+        let bytes = w.to_bytes().expect("writes");
+        for cut in [bytes.len() - 1, bytes.len() - 15] {
+            let e = File::parse(&bytes[..cut]).expect_err("cut");
+            assert!(
+                matches!(&e, Error::Tensor { name, .. } if name == "b"),
+                "cut {cut}: {e}"
+            );
+            assert!(e.to_string().contains("truncated"), "{e}");
+        }
+        // cut inside "a": the first tensor in data order that runs past the end
+        let e = File::parse(&bytes[..bytes.len() - 17]).expect_err("cut");
+        assert!(
+            matches!(&e, Error::Tensor { name, .. } if name == "a"),
+            "{e}"
+        );
     }
 }

@@ -192,3 +192,160 @@ fn a_dc_window_of_one_is_refused() {
         "{e}"
     );
 }
+
+/// The dtypes a policy stores its weights in, with the golden policy of each.
+const WEIGHT_DTYPES: [(&str, Dtype); 3] = [
+    ("f32", Dtype::F32),
+    ("f16", Dtype::F16),
+    ("bf16", Dtype::BF16),
+];
+
+fn policy_in(dtype: &str) -> Vec<u8> {
+    golden_bytes(&format!("cedt_hopper.{dtype}.policy.safetensors"))
+}
+
+/// `v` as the little-endian bytes of one value of `dtype`.
+fn value_bytes(dtype: Dtype, v: f64) -> Vec<u8> {
+    match dtype {
+        Dtype::F64 => v.to_le_bytes().to_vec(),
+        Dtype::F32 => (v as f32).to_le_bytes().to_vec(),
+        Dtype::F16 => half::f16::from_f64(v).to_le_bytes().to_vec(),
+        Dtype::BF16 => half::bf16::from_f64(v).to_le_bytes().to_vec(),
+        d => panic!("no float dtype: {d:?}"),
+    }
+}
+
+/// A policy file with value `v` at flat index `at` of tensor `name`, whatever its dtype.
+fn with_value(bytes: &[u8], name: &str, at: usize, v: f64) -> Vec<u8> {
+    rebuild(bytes, |w| {
+        let x = w.get_mut(name).expect("present");
+        let b = value_bytes(x.dtype, v);
+        x.data[at * b.len()..(at + 1) * b.len()].copy_from_slice(&b);
+    })
+}
+
+/// The error names the tensor, and says what is wrong with it, in every dtype.
+fn names(e: &LoadError, name: &str, what: &str) {
+    let msg = e.to_string();
+    assert!(
+        msg.contains(&format!("'{name}'")) && msg.contains(what),
+        "the message does not name '{name}' and say '{what}': {msg}"
+    );
+}
+
+#[test]
+fn nan_and_inf_are_refused_by_name_in_every_dtype() {
+    let name = "transformer.h.2.mlp.c_fc.weight";
+    for (file, dtype) in WEIGHT_DTYPES {
+        let p = policy_in(file);
+        let r = cedm_tensorfile::File::parse(&p).expect("parses");
+        assert_eq!(r.tensor(name).expect("present").dtype(), dtype, "{file}");
+        for (bad, at) in [
+            (f64::NAN, 5usize),
+            (f64::INFINITY, 77),
+            (f64::NEG_INFINITY, 0),
+        ] {
+            let e = refused(&with_value(&p, name, at, bad));
+            assert_eq!(
+                e,
+                LoadError::NonFinite {
+                    name: name.into(),
+                    index: at
+                },
+                "{file} {bad}"
+            );
+            names(&e, name, "NaN or Inf at flat index");
+        }
+    }
+}
+
+/// The tensors besides the weights keep their own dtypes in every file (float32 normalisation
+/// and target rows, float64 bins): NaN in each, and a zero or negative std, are named.
+#[test]
+fn nan_in_normalisation_and_bins_and_a_zero_std_are_refused_by_name() {
+    for (file, _) in WEIGHT_DTYPES {
+        let p = policy_in(file);
+        for name in [
+            "cedm.state_mean",
+            "cedm.state_std",
+            "cedm.target_rows",
+            "cedm.bin_edges",
+            "cedm.target_hist",
+        ] {
+            let e = refused(&with_value(&p, name, 1, f64::NAN));
+            names(&e, name, "NaN or Inf");
+        }
+        for std in [0.0, -1.0] {
+            let e = refused(&with_value(&p, "cedm.state_std", 3, std));
+            assert!(
+                matches!(
+                    e,
+                    LoadError::Config {
+                        field: "cedm.state_std",
+                        ..
+                    }
+                ),
+                "{file} std {std}: {e}"
+            );
+            names(&e, "cedm.state_std", "");
+        }
+    }
+}
+
+#[test]
+fn a_wrong_shape_is_refused_by_name_in_every_dtype() {
+    let name = "transformer.h.0.attn.c_proj.weight";
+    for (file, _) in WEIGHT_DTYPES {
+        let e = refused(&rebuild(&policy_in(file), |w| {
+            let x = w.get_mut(name).expect("present");
+            let n = x.shape[1];
+            x.shape = vec![x.shape[0] / 2, 2 * n]; // same bytes, wrong layout
+        }));
+        assert!(matches!(e, LoadError::Shape { .. }), "{file}: {e}");
+        names(&e, name, "has shape [64, 256]");
+    }
+}
+
+/// A tensor whose bytes stop short of its shape, in a file that is otherwise whole, and a file
+/// cut inside a tensor: both name the tensor.
+#[test]
+fn truncated_tensor_data_is_refused_by_name_in_every_dtype() {
+    let name = "transformer.h.1.mlp.c_proj.weight";
+    for (file, _) in WEIGHT_DTYPES {
+        let p = policy_in(file);
+        // the header's byte range for `name`, shortened by 6 bytes; later ranges moved down
+        let n = u64::from_le_bytes(p[..8].try_into().expect("8 bytes")) as usize;
+        let mut header: serde_json::Value =
+            serde_json::from_slice(&p[8..8 + n]).expect("header json");
+        let (start, end) = {
+            let o = &header[name]["data_offsets"];
+            (
+                o[0].as_u64().expect("start") as usize,
+                o[1].as_u64().expect("end") as usize,
+            )
+        };
+        for (_, t) in header.as_object_mut().expect("object").iter_mut() {
+            if let Some(o) = t.get_mut("data_offsets") {
+                let (s, e) = (
+                    o[0].as_u64().expect("s") as usize,
+                    o[1].as_u64().expect("e") as usize,
+                );
+                let shift = |x: usize| if x >= end { x - 6 } else { x };
+                *o = serde_json::json!([shift(s), if s == start { e - 6 } else { shift(e) }]);
+            }
+        }
+        let mut h = serde_json::to_vec(&header).expect("json");
+        h.resize(h.len().div_ceil(8) * 8, b' ');
+        let data = [
+            &p[8 + n..8 + n + start + (end - start - 6)],
+            &p[8 + n + end..],
+        ]
+        .concat();
+        let bytes = [&(h.len() as u64).to_le_bytes()[..], &h, &data].concat();
+        let e = refused(&bytes);
+        names(&e, name, "bytes");
+        // the file cut 10 bytes into `name`'s data
+        let e = refused(&p[..8 + n + start + 10]);
+        names(&e, name, "truncated");
+    }
+}
