@@ -32,7 +32,17 @@ fn training(task: Task, seed: u64, iterations: usize, cache: &Path) -> Result<Ve
         task.name()
     ));
     if let Ok(bytes) = std::fs::read(&file) {
+        let generator = cedm_tensorfile::read_metadata(&bytes)
+            .ok()
+            .and_then(|m| serde_json::from_str::<serde_json::Value>(m.get("ars")?).ok())
+            .and_then(|m| m["generator"].as_str().map(String::from))
+            .unwrap_or_default();
         match datagen::snapshots_for_task(task, &bytes) {
+            Ok(_) if generator != datagen::GENERATOR => eprintln!(
+                "note: {} was trained by {generator:?}, not {}; training again",
+                file.display(),
+                datagen::GENERATOR
+            ),
             Ok(s) if s.len() == iterations => return Ok(s),
             Ok(_) => eprintln!(
                 "note: {} is not a complete training run; training again",

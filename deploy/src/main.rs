@@ -50,21 +50,9 @@ enum Cmd {
         #[arg(long)]
         json: bool,
     },
-    /// Step a MuJoCo task from a given state through given actions (open loop).
-    Sim {
-        /// The task.
-        #[arg(long, value_enum)]
-        env: EnvArg,
-        /// A .safetensors with qpos [nq] and qvel [nv] (f64 or f32).
-        #[arg(long)]
-        init_state: PathBuf,
-        /// A .safetensors with actions [T, A] (f32 or f64).
-        #[arg(long)]
-        actions: PathBuf,
-        /// Print {"observations", "rewards", "terminated", "x_velocity"}.
-        #[arg(long)]
-        json: bool,
-    },
+    /// Step a MuJoCo task from a given state through given actions (open loop), or from a
+    /// dataset row's recorded state through its recorded actions, measuring the drift.
+    Sim(sim::SimArgs),
     /// Run a policy closed loop in its MuJoCo task and report returns and D4RL scores
     /// (mean ± std over the episodes).
     Rollout(sim::RolloutArgs),
@@ -192,12 +180,7 @@ fn run(cli: Cli) -> Result<()> {
             feed,
             json,
         } => replay_cmd(&policy, &trajectory, feed, json),
-        Cmd::Sim {
-            env,
-            init_state,
-            actions,
-            json,
-        } => sim::sim_cmd(env, &init_state, &actions, json),
+        Cmd::Sim(a) => sim::sim_cmd(&a),
         Cmd::Bench(args) => bench::bench_cmd(&args),
         Cmd::BenchSim { env, steps, json } => sim::bench_sim(env, steps, json),
         Cmd::Datagen(a) => data::datagen_cmd(&a),

@@ -177,6 +177,33 @@ fn check_dataset(path: &Path, n: Option<usize>) -> serde_json::Value {
         }
         assert!(rew[i].is_finite());
     }
+    // the states, actions and rewards agree with the simulator: replayed from the first row of
+    // an episode, every recorded observation, reward and state comes back bit for bit
+    let starts: Vec<usize> = std::iter::once(0)
+        .chain(
+            (0..rows - 1)
+                .filter(|&i| term[i] == 1.0 || tout[i] == 1.0)
+                .map(|i| i + 1),
+        )
+        .collect();
+    for &row in [
+        starts[0],
+        starts[starts.len() / 2],
+        starts[starts.len() - 1],
+    ]
+    .iter()
+    {
+        let d = sim_drift(path, row);
+        for k in ["max_obs", "max_reward", "max_state"] {
+            assert_eq!(
+                d[k].as_f64(),
+                Some(0.0),
+                "{}: row {row}: {k}: {d}",
+                path.display()
+            );
+        }
+        assert_eq!(d["terminations_agree"], true, "row {row}: {d}");
+    }
     let (ok, out, err) = cedm(&["data", "info", path.to_str().expect("utf8"), "--json"]);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out).expect("json");
@@ -196,6 +223,15 @@ fn check_dataset(path: &Path, n: Option<usize>) -> serde_json::Value {
         "the x-velocity spreads over more than 3 of 30 bins: {hist:?}"
     );
     v
+}
+
+/// `cedm sim --dataset path --row row --json`'s drift.
+fn sim_drift(path: &Path, row: usize) -> serde_json::Value {
+    let (p, r) = (path.to_str().expect("utf8"), row.to_string());
+    let (ok, out, err) = cedm(&["sim", "--dataset", p, "--row", &r, "--json"]);
+    assert!(ok, "sim --dataset {p} --row {r}: {err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    v["drift"].clone()
 }
 
 /// Every key's rows `..k` of two datasets, equal bit for bit.
@@ -349,5 +385,129 @@ fn data_info_histogram_counts_each_bin() {
         (v["feature"]["min"].as_f64(), v["feature"]["max"].as_f64()),
         (Some(0.0), Some(30.0))
     );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `cedm sim --dataset D --row N` from a row inside an episode, with other actions, and its
+/// refusals: a row out of range, a file without the states, a dataset of another env.
+#[test]
+fn sim_from_a_dataset_row() {
+    let dir = tmp("sim-row");
+    let data = dir.join("random.safetensors");
+    let d = data.to_str().expect("utf8");
+    let (ok, _, err) = cedm(&[
+        "datagen",
+        "--env",
+        "hopper",
+        "--level",
+        "random",
+        "--transitions",
+        "3000",
+        "--seed",
+        "4",
+        "--out",
+        d,
+    ]);
+    assert!(ok, "{err}");
+    let bytes = std::fs::read(&data).expect("dataset");
+    let a = read_arrays_f64(&bytes);
+    let ends: Vec<usize> = (0..3000)
+        .filter(|&i| a["terminals"].0[i] == 1.0 || a["timeouts"].0[i] == 1.0)
+        .collect();
+    // a row inside an episode: MuJoCo's solver starts without the warm start the recording had
+    // (qacc_warmstart is no D4RL key), which Hopper's states show only far below float32
+    let mid = ends[0] + 1 + (ends[1] - ends[0]) / 2;
+    let drift = sim_drift(&data, mid);
+    assert_eq!(drift["end"].as_u64(), Some(ends[1] as u64 + 1), "{drift}");
+    assert_eq!(
+        drift["steps"].as_u64(),
+        Some((ends[1] + 1 - mid) as u64),
+        "{drift}"
+    );
+    assert!(
+        drift["max_state"].as_f64().is_some_and(|x| x < 1e-10),
+        "{drift}"
+    );
+    assert_eq!(drift["terminations_agree"], true, "{drift}");
+    let (ok, out, err) = cedm(&["sim", "--dataset", d, "--row", &mid.to_string()]);
+    assert!(
+        ok && out.contains(&format!("replayed rows {mid}..{}", ends[1] + 1)),
+        "{out}{err}"
+    );
+    // other actions: replayed from the row's state, no drift to measure
+    let acts = dir.join("actions.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    w.f32("actions", &[5, 3], &[0.1; 15]);
+    std::fs::write(&acts, w.to_bytes().expect("bytes")).expect("write");
+    let ac = acts.to_str().expect("utf8");
+    let (ok, out, err) = cedm(&[
+        "sim",
+        "--dataset",
+        d,
+        "--row",
+        "7",
+        "--actions",
+        ac,
+        "--json",
+    ]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    assert!(v.get("drift").is_none() && v["rewards"].as_array().is_some_and(|r| r.len() == 5));
+    let first: Vec<f64> = serde_json::from_value(v["observations"][0].clone()).expect("obs");
+    assert_eq!(
+        first.iter().map(|&x| x as f32 as f64).collect::<Vec<_>>(),
+        a["observations"].0[7 * 11..8 * 11],
+        "the state of row 7"
+    );
+    // refusals, each naming the problem and the fix
+    let no_states = dir.join("no-states.safetensors");
+    std::fs::write(
+        &no_states,
+        cedm_tests::rebuild(&bytes, |w| {
+            w.remove("infos/qpos");
+        }),
+    )
+    .expect("write");
+    let no_meta = dir.join("no-meta.safetensors");
+    std::fs::write(
+        &no_meta,
+        cedm_tests::rebuild(&bytes, |w| {
+            w.metadata.clear();
+        }),
+    )
+    .expect("write");
+    let (ns, nm) = (
+        no_states.to_str().expect("utf8"),
+        no_meta.to_str().expect("utf8"),
+    );
+    for (args, says) in [
+        (
+            vec!["sim", "--dataset", d, "--row", "3000"],
+            "--row 3000 is outside",
+        ),
+        (
+            vec!["sim", "--dataset", ns, "--row", "0"],
+            "has no 'infos/qpos': cedm sim --dataset starts from a row's recorded state",
+        ),
+        (vec!["sim", "--dataset", ns], "D4RL's v2 .hdf5 files"),
+        (
+            vec!["sim", "--dataset", d, "--env", "walker2d"],
+            "was made for hopper, not --env walker2d",
+        ),
+        (
+            vec!["sim", "--dataset", nm, "--env", "walker2d"],
+            "expected [T, 17] (walker2d has 17-dim observations; was the dataset recorded in another env? pass its --env)",
+        ),
+        (vec!["sim", "--dataset", nm], "does not say its env"),
+        (vec!["sim", "--row", "3"], "--dataset"),
+        (
+            vec!["sim", "--env", "hopper", "--init-state", d, "--dataset", d],
+            "cannot be used with",
+        ),
+    ] {
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok && err.contains(says), "{args:?}: {err}");
+        assert!(!err.contains("panicked"), "{args:?}: {err}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -1,9 +1,9 @@
 //! Fuzzing the file loaders of `cedm` through the binary: trajectories (`cedm replay`),
-//! datasets (`cedm eace`, `cedm data info`) and sim states and actions (`cedm sim`), each fed
-//! mutated corpus files (tests/fuzz-corpus/: truncation, bit flips, a bad header length, keys
-//! dropped or renamed, lengths and columns that disagree, other dtypes, NaN/Inf/huge values,
-//! all-terminal or no-terminal episodes, huge shapes in the header, metadata dropped or naming
-//! another env) and the other kinds of file in their place.
+//! datasets (`cedm eace`, `cedm data info`, `cedm sim --dataset`) and sim states and actions
+//! (`cedm sim`), each fed mutated corpus files (tests/fuzz-corpus/: truncation, bit flips, a bad
+//! header length, keys dropped or renamed, lengths and columns that disagree, other dtypes,
+//! NaN/Inf/huge values, all-terminal or no-terminal episodes, huge shapes in the header,
+//! metadata dropped or naming another env) and the other kinds of file in their place.
 //!
 //! The property: `cedm` exits 0, or 1 with a message; never a panic (exit 101) or a signal.
 //! One case is one process, so these targets run a quarter of `FUZZ_CASES`.
@@ -139,6 +139,16 @@ fn fuzz_sim_state_and_actions() {
 }
 
 #[test]
+fn fuzz_sim_dataset_row() {
+    // row 3 of the seed's 18, inside its first episode (rows 0..6)
+    target("sim_dataset", 1, |f| {
+        ["sim", "--dataset", f, "--row", "3", "--json"]
+            .map(String::from)
+            .to_vec()
+    });
+}
+
+#[test]
 fn every_seed_is_accepted_where_it_belongs() {
     let (p, c) = (policy(), |n: &str| {
         corpus_dir().join(n).display().to_string()
@@ -161,6 +171,7 @@ fn every_seed_is_accepted_where_it_belongs() {
             "all",
         ],
         vec!["data", "info", &c("dataset.safetensors")],
+        vec!["sim", "--dataset", &c("dataset.safetensors"), "--row", "3"],
         vec![
             "sim",
             "--env",

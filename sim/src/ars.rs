@@ -172,6 +172,10 @@ pub struct Episode {
 }
 
 /// Roll one episode of `act` from `reset(seed)`, at most `max_len` steps.
+///
+/// The env is given each action rounded to float32, the precision a dataset records it in (as
+/// D4RL's float32 policies acted), so that a dataset's recorded actions, replayed from its
+/// recorded states, reproduce it bit for bit (`cedm sim --dataset`).
 pub fn rollout(
     env: &mut Locomotion,
     seed: u64,
@@ -187,6 +191,7 @@ pub fn rollout(
     while steps < max_len {
         stats.push(&obs);
         act(&obs, &mut a);
+        a.iter_mut().for_each(|v| *v = *v as f32 as f64);
         let (qpos, qvel) = if record {
             (env.qpos().to_vec(), env.qvel().to_vec())
         } else {

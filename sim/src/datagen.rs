@@ -16,8 +16,10 @@
 //!
 //! Behaviour noise: D4RL's SAC policies sampled from a tanh-Gaussian; a linear policy is
 //! deterministic, so medium and expert rollouts add `N(0, 0.03^2)` to each action before the
-//! `[-1, 1]` clip. Episodes end at a fall (`terminals`) or at 1000 steps (`timeouts`); only
-//! complete episodes are collected, then the arrays are cut to the requested size, as D4RL did.
+//! `[-1, 1]` clip. Each action acts rounded to float32, as it is recorded, so that replaying a
+//! dataset's actions from its recorded states reproduces it exactly. Episodes end at a fall
+//! (`terminals`) or at 1000 steps (`timeouts`); only complete episodes are collected, then the
+//! arrays are cut to the requested size, as D4RL did.
 
 use cedm_tensorfile::{File, Writer};
 use rand::rngs::StdRng;
@@ -29,7 +31,9 @@ use crate::env::{Env, SimError};
 use crate::locomotion::{Locomotion, Task};
 use crate::score;
 
-pub const GENERATOR: &str = "cedm-datagen 1";
+/// The generator's version, in every dataset's and ARS cache's metadata; a cache of another
+/// version is trained again. 2: actions act as the float32 the dataset records.
+pub const GENERATOR: &str = "cedm-datagen 2";
 /// Std of the Gaussian behaviour noise on medium and expert actions. Measured on the ARS
 /// policies here: at 0.1 HalfCheetah's best snapshots lose 60-80% of their return (they flip
 /// over), at 0.03 about 10-30%, Hopper's 0-10%.
