@@ -26,7 +26,7 @@ help:
 	@echo "make bench-peers - cedm bench vs PyTorch, TorchScript and ONNX Runtime on one core (CORE=1)"
 	@echo "make fuzz        - bounded fuzz run of the loaders and binning (FUZZ_CASES=N, default 20000)"
 	@echo "make soak        - a policy stepped 1M times: memory and latency over time (STEPS=N, POLICY=FILE)"
-	@echo "make data        - D4RL-style datasets for every env and level (slow; TRANSITIONS=N)"
+	@echo "make data        - D4RL-style datasets for every env and level (slow; TRANSITIONS=N, THREADS=N)"
 	@echo "make zoo         - retrain the bundled policies from make data (hours on CPU), remake their cards"
 	@echo "make lint        - cargo fmt --check, clippy -D warnings (workspace and nostd-check), ruff check and ruff format --check"
 	@echo "make fmt         - cargo fmt (workspace and nostd-check) and ruff format"
@@ -86,8 +86,9 @@ run: build
 	target/release/cedm eval --policy $(RUN_ZOO)/dt.safetensors --episodes 20 \
 	    --eace-dataset $(RUN_ZOO)/heldout.safetensors --plot target/figure2-dt.svg --force
 
-# every env at every level into data/ (D4RL sizes; TRANSITIONS=N scales down). Trains ARS
-# behaviour policies first (cached in data/ars); tens of minutes on 2 cores.
+# every env at every level into data/ (D4RL sizes; TRANSITIONS=N scales down; THREADS=N, default
+# every core, changes no byte). Trains ARS behaviour policies first (cached in data/ars); tens of
+# minutes on 2 cores.
 data: build
 	scripts/make_data.sh
 

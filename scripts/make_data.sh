@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# make data: every env at every level into data/, D4RL sizes unless TRANSITIONS is set, then a
-# summary table (data/summary.md) of size, normalised return and generation time.
+# make data: every env at every level into data/, D4RL sizes unless TRANSITIONS is set, on every
+# core unless THREADS is set (the files are the same for any number), then a summary table
+# (data/summary.md) of size, normalised return and generation time.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 CEDM=target/release/cedm
@@ -13,6 +14,7 @@ for env in hopper halfcheetah walker2d; do
         out=data/$env-$level.safetensors
         args=(--env "$env" --level "$level" --seed "$SEED" --cache data/ars --out "$out" --force)
         [ -n "${TRANSITIONS:-}" ] && args+=(--transitions "$TRANSITIONS")
+        [ -n "${THREADS:-}" ] && args+=(--threads "$THREADS")
         start=$(date +%s.%N)
         "$CEDM" datagen "${args[@]}"
         end=$(date +%s.%N)

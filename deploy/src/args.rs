@@ -88,6 +88,28 @@ impl ClosedLoopArgs {
     }
 }
 
+/// `--threads`, wherever work is spread over threads (`eval`'s episodes, `datagen`'s episodes and
+/// ARS rollouts): each piece of work depends on its index alone, so the result is the same for
+/// any number, and the default is every core.
+#[derive(Args, Debug, Clone, Copy)]
+pub struct Threads {
+    /// Threads to spread the episodes over (default: every available core; the result is the
+    /// same, bit for bit, for any number).
+    #[arg(long)]
+    pub threads: Option<usize>,
+}
+
+impl Threads {
+    /// The number asked for, or every available core; 0 is refused.
+    pub fn get(self) -> Result<usize> {
+        match self.threads {
+            Some(0) => anyhow::bail!("--threads 0: use at least one thread"),
+            Some(n) => Ok(n),
+            None => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
+        }
+    }
+}
+
 /// `n` and its noun, singular for one: "1 episode", "3 episodes".
 pub fn count(n: usize, noun: &str) -> String {
     if n == 1 {

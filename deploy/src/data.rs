@@ -25,8 +25,15 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
-/// Load the ARS run for (env, seed, iterations) from the cache folder, or train and save it.
-fn training(task: Task, seed: u64, iterations: usize, cache: &Path) -> Result<Vec<ars::Snapshot>> {
+/// Load the ARS run for (env, seed, iterations) from the cache folder, or train and save it on
+/// `threads` threads (the same run for any number).
+fn training(
+    task: Task,
+    seed: u64,
+    iterations: usize,
+    threads: usize,
+    cache: &Path,
+) -> Result<Vec<ars::Snapshot>> {
     let file = cache.join(format!(
         "ars-{}-seed{seed}-it{iterations}.safetensors",
         task.name()
@@ -59,7 +66,7 @@ fn training(task: Task, seed: u64, iterations: usize, cache: &Path) -> Result<Ve
         task,
         seed,
         iterations,
-        2,
+        threads,
         0,
         |p| {
             pb.set_position(p.iteration as u64 + 1);
@@ -103,6 +110,8 @@ pub struct DatagenArgs {
     /// Overwrite --out if it exists.
     #[arg(long)]
     force: bool,
+    #[command(flatten)]
+    threads: crate::args::Threads,
 }
 
 /// `cedm data info`.
@@ -125,6 +134,7 @@ pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
     let (task, level, seed) = (a.env.task(), a.level.level(), a.seed);
     let (cache, out) = (a.cache.as_path(), a.out.as_path());
     let (transitions, iterations, force) = (a.transitions, a.iterations, a.force);
+    let threads = a.threads.get()?;
     // refused now, not after the training: an existing or unwritable --out, an unwritable --cache
     crate::files::check_writable(out, force)?;
     if level != Level::Random {
@@ -146,9 +156,9 @@ pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
     });
     let ds = if level == Level::Random {
         meta["behaviour"] = "uniform random actions in [-1, 1]".into();
-        datagen::random(task, n, seed)?
+        datagen::random(task, n, seed, threads)?
     } else {
-        let snaps = training(task, seed, iterations, cache)?;
+        let snaps = training(task, seed, iterations, threads, cache)?;
         let (mi, ei, expert_noisy) = datagen::pick_levels(task, &snaps)?;
         if mi >= ei || snaps[mi].eval_return >= expert_noisy {
             bail!(
@@ -166,7 +176,8 @@ pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
         meta["expert_eval_return"] = snaps[ei].eval_return.into();
         let sample = |snap: &ars::Snapshot, n: usize, seed: u64, what: &str| -> Result<Dataset> {
             let pb = bar(n as u64, what);
-            let d = datagen::sample(task, &snap.policy, n, seed, |k| pb.set_position(k as u64))?;
+            let tick = |k: usize| pb.set_position(k as u64);
+            let d = datagen::sample(task, &snap.policy, n, seed, threads, tick)?;
             pb.finish_and_clear();
             Ok(d)
         };
@@ -186,7 +197,7 @@ pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
                     task,
                     seed,
                     mi + 1,
-                    2,
+                    threads,
                     mi + 1,
                     |p| pb.set_position(p.iteration as u64 + 1),
                     |e| d.push_episode(&e),

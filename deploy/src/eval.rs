@@ -405,10 +405,8 @@ pub struct EvalArgs {
     /// the zoo's heldout.safetensors).
     #[arg(long)]
     eace_dataset: Option<PathBuf>,
-    /// Threads the episodes are spread over (default: every available core; the result does
-    /// not depend on it).
-    #[arg(long)]
-    threads: Option<usize>,
+    #[command(flatten)]
+    threads: crate::args::Threads,
     /// Write the paper's Figure 2 for this run (histograms and returns) as SVG.
     #[arg(long)]
     plot: Option<PathBuf>,
@@ -426,12 +424,7 @@ pub fn eval_cmd(a: &EvalArgs) -> Result<()> {
     if let Some(path) = a.eace_dataset.as_deref() {
         check_dataset_env(&model, path, a.common.force_env)?;
     }
-    let threads = a
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    if threads == 0 {
-        bail!("--threads 0: use at least one thread");
-    }
+    let threads = a.threads.get()?;
     let json = a.common.json;
     let report = evaluate(
         &model,

@@ -20,8 +20,21 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn make(dir: &Path, cache: &Path, level: &str, n: &str, seed: &str) -> PathBuf {
-    let out = dir.join(format!("{level}-{seed}.safetensors"));
-    let (ok, _, err) = cedm(&[
+    make_with(dir, cache, level, n, seed, &[])
+}
+
+/// `cedm datagen` of a Hopper level with 12 ARS iterations, and `extra` flags, into `dir`.
+fn make_with(
+    dir: &Path,
+    cache: &Path,
+    level: &str,
+    n: &str,
+    seed: &str,
+    extra: &[&str],
+) -> PathBuf {
+    let out = dir.join(format!("{level}-{seed}{}.safetensors", extra.join("")));
+    let (c, o) = (cache.to_str().expect("utf8"), out.to_str().expect("utf8"));
+    let mut args = vec![
         "datagen",
         "--env",
         "hopper",
@@ -34,10 +47,12 @@ fn make(dir: &Path, cache: &Path, level: &str, n: &str, seed: &str) -> PathBuf {
         "--iterations",
         "12",
         "--cache",
-        cache.to_str().expect("utf8"),
+        c,
         "--out",
-        out.to_str().expect("utf8"),
-    ]);
+        o,
+    ];
+    args.extend_from_slice(extra);
+    let (ok, _, err) = cedm(&args);
     assert!(ok, "datagen {level}: {err}");
     out
 }
@@ -312,6 +327,46 @@ fn same_seed_gives_a_byte_identical_file() {
     );
     let c = make(&dir, &dir.join("cache-b"), "medium", "2000", "8");
     assert_ne!(bytes_a, std::fs::read(&c).expect("c"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `--threads` changes nothing: 1, 2 and 3 threads write the same bytes, for the levels that
+/// sample episodes (random; medium-expert, two policies) and the one ARS training writes
+/// (medium-replay), each thread count training its own ARS run.
+#[test]
+fn any_number_of_threads_writes_the_same_bytes() {
+    let dir = tmp("threads");
+    for (level, n) in [
+        ("random", "3000"),
+        ("medium-expert", "3000"),
+        ("medium-replay", "100000"),
+    ] {
+        let bytes: Vec<Vec<u8>> = ["1", "2", "3"]
+            .iter()
+            .map(|t| {
+                let cache = dir.join(format!("cache-{t}"));
+                let f = make_with(&dir, &cache, level, n, "5", &["--threads", t]);
+                std::fs::read(f).expect("written")
+            })
+            .collect();
+        assert!(bytes[0] == bytes[1], "{level}: 1 and 2 threads differ");
+        assert!(bytes[0] == bytes[2], "{level}: 1 and 3 threads differ");
+    }
+    let (ok, _, err) = cedm(&[
+        "datagen",
+        "--env",
+        "hopper",
+        "--level",
+        "random",
+        "--threads",
+        "0",
+        "--out",
+        "x",
+    ]);
+    assert!(
+        !ok && err.contains("--threads 0: use at least one thread"),
+        "{err}"
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

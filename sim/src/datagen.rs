@@ -21,6 +21,10 @@
 //! (`terminals`) or at 1000 steps (`timeouts`); only complete episodes are collected, then the
 //! arrays are cut to the requested size, as D4RL did.
 
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc;
+
 use cedm_tensorfile::{File, Writer};
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -32,7 +36,8 @@ use crate::locomotion::{Locomotion, Task};
 use crate::score;
 
 /// The generator's version, in every dataset's and ARS cache's metadata; a cache of another
-/// version is trained again. 2: actions act as the float32 the dataset records.
+/// version is trained again. 2: actions act as the float32 the dataset records; each episode
+/// draws its actions or noise from a generator of its own (so that threads change nothing).
 pub const GENERATOR: &str = "cedm-datagen 2";
 /// Std of the Gaussian behaviour noise on medium and expert actions. Measured on the ARS
 /// policies here: at 0.1 HalfCheetah's best snapshots lose 60-80% of their return (they flip
@@ -264,54 +269,110 @@ impl Dataset {
     }
 }
 
-/// Episodes of uniform random actions until `n` transitions.
-pub fn random(task: Task, n: usize, seed: u64) -> Result<Dataset, SimError> {
-    let mut env = Locomotion::new(task)?;
-    let mut ds = Dataset::new(&env);
-    let mut rng = StdRng::seed_from_u64(seed ^ 0x5EED_0000);
-    let mut ep = 0u64;
-    while ds.len() < n {
-        let e = rollout(&mut env, seed.wrapping_add(ep), 1000, true, |_, a| {
-            a.iter_mut().for_each(|v| *v = rng.random_range(-1.0..=1.0));
-        })?;
-        ds.push_episode(&e);
-        ep += 1;
-    }
+/// The generator of episode `k`'s actions or noise in the stream `stream`: each episode has its
+/// own, so that it depends on its index alone, whichever thread runs it.
+fn episode_rng(stream: u64, k: u64) -> StdRng {
+    StdRng::seed_from_u64(stream ^ k.wrapping_mul(0x9E37_79B9_7F4A_7C15))
+}
+
+/// Episodes `0, 1, 2, ...` of `episode` (given an env and the episode's index) on `threads`
+/// threads, kept in index order until the dataset holds `n` transitions, then cut to `n`. An
+/// episode depends on its index alone, so the dataset is the same, byte for byte, for any number
+/// of threads (a thread may finish an episode after the last one kept; it is dropped).
+fn collect(
+    task: Task,
+    n: usize,
+    threads: usize,
+    episode: impl Fn(&mut Locomotion, u64) -> Result<Episode, SimError> + Sync,
+    mut tick: impl FnMut(usize),
+) -> Result<Dataset, SimError> {
+    let model = Locomotion::new(task)?.model();
+    let mut ds = Dataset::new(&Locomotion::with_model(task, model.clone()));
+    let (next, stop) = (AtomicU64::new(0), AtomicBool::new(false));
+    std::thread::scope(|scope| {
+        let (tx, rx) = mpsc::channel();
+        for _ in 0..threads.max(1) {
+            let (tx, model) = (tx.clone(), model.clone());
+            let (next, stop, episode) = (&next, &stop, &episode);
+            scope.spawn(move || {
+                let mut env = Locomotion::with_model(task, model);
+                while !stop.load(Ordering::Relaxed) {
+                    let k = next.fetch_add(1, Ordering::Relaxed);
+                    if tx.send((k, episode(&mut env, k))).is_err() {
+                        break;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        // episodes arrive in any order; they are kept in index order
+        let mut pending = BTreeMap::new();
+        let mut want = 0u64;
+        let mut kept = || {
+            for (k, e) in &rx {
+                pending.insert(k, e);
+                while let Some(e) = pending.remove(&want) {
+                    ds.push_episode(&e?);
+                    want += 1;
+                    tick(ds.len().min(n));
+                    if ds.len() >= n {
+                        return Ok(());
+                    }
+                }
+            }
+            Err(SimError::MissingRollout { job: want as usize })
+        };
+        let r = kept();
+        stop.store(true, Ordering::Relaxed);
+        drop(rx);
+        r
+    })?;
     ds.truncate(n);
     Ok(ds)
 }
 
-/// Episodes of `policy` with Gaussian behaviour noise until `n` transitions.
+/// Episodes of uniform random actions until `n` transitions, on `threads` threads (the same
+/// bytes for any number).
+pub fn random(task: Task, n: usize, seed: u64, threads: usize) -> Result<Dataset, SimError> {
+    collect(
+        task,
+        n,
+        threads,
+        |env, k| {
+            let mut rng = episode_rng(seed ^ 0x5EED_0000, k);
+            rollout(env, seed.wrapping_add(k), 1000, true, |_, a| {
+                a.iter_mut().for_each(|v| *v = rng.random_range(-1.0..=1.0));
+            })
+        },
+        |_| {},
+    )
+}
+
+/// Episodes of `policy` with Gaussian behaviour noise until `n` transitions, on `threads`
+/// threads (the same bytes for any number); `tick` sees the transitions kept so far.
 pub fn sample(
     task: Task,
     policy: &LinearPolicy,
     n: usize,
     seed: u64,
-    mut tick: impl FnMut(usize),
+    threads: usize,
+    tick: impl FnMut(usize),
 ) -> Result<Dataset, SimError> {
-    let mut env = Locomotion::new(task)?;
-    let mut ds = Dataset::new(&env);
-    let mut rng = StdRng::seed_from_u64(seed ^ 0xBE4A_0000);
     let noise = behaviour_noise()?;
-    let mut ep = 0u64;
-    while ds.len() < n {
-        let e = rollout(
-            &mut env,
-            seed.wrapping_add(1_000_000 + ep),
-            1000,
-            true,
-            |o, a| {
+    collect(
+        task,
+        n,
+        threads,
+        |env, k| {
+            let mut rng = episode_rng(seed ^ 0xBE4A_0000, k);
+            rollout(env, seed.wrapping_add(1_000_000 + k), 1000, true, |o, a| {
                 policy.act(o, None, a);
                 a.iter_mut()
                     .for_each(|v| *v = (*v + noise.sample(&mut rng)).clamp(-1.0, 1.0));
-            },
-        )?;
-        ds.push_episode(&e);
-        tick(ds.len().min(n));
-        ep += 1;
-    }
-    ds.truncate(n);
-    Ok(ds)
+            })
+        },
+        tick,
+    )
 }
 
 /// Summary statistics of a dataset's complete episodes (for `cedm data info`).
