@@ -149,35 +149,20 @@ impl Recording {
                 );
             }
         }
-        let other = "was the dataset recorded in another env? pass its --env";
-        let obs = take(
-            &mut a,
-            path,
+        // the env's columns: a dataset of another env fails here, saying so
+        let mut columns = |name: &str, cols: usize, has: String| {
+            let why =
+                format!("{env} has {has}; was the dataset recorded in another env? pass its --env");
+            take(&mut a, path, name, Some(cols), &why)
+        };
+        let obs = columns(
             "observations",
-            Some(sp.obs_dim),
-            &format!("{env} has {}-dim observations; {other}", sp.obs_dim),
+            sp.obs_dim,
+            format!("{}-dim observations", sp.obs_dim),
         )?;
-        let acts = take(
-            &mut a,
-            path,
-            "actions",
-            Some(sp.act_dim),
-            &format!("{env} has {} actuators; {other}", sp.act_dim),
-        )?;
-        let qpos = take(
-            &mut a,
-            path,
-            "infos/qpos",
-            Some(sp.nq),
-            &format!("{env} has nq = {}; {other}", sp.nq),
-        )?;
-        let qvel = take(
-            &mut a,
-            path,
-            "infos/qvel",
-            Some(sp.nv),
-            &format!("{env} has nv = {}; {other}", sp.nv),
-        )?;
+        let acts = columns("actions", sp.act_dim, format!("{} actuators", sp.act_dim))?;
+        let qpos = columns("infos/qpos", sp.nq, format!("nq = {}", sp.nq))?;
+        let qvel = columns("infos/qvel", sp.nv, format!("nv = {}", sp.nv))?;
         let d4rl = "a dataset needs terminals and timeouts (D4RL keys)";
         let rew = take(&mut a, path, "rewards", None, "")?;
         let term = take(&mut a, path, "terminals", None, d4rl)?;

@@ -448,22 +448,8 @@ fn data_info_histogram_counts_each_bin() {
 #[test]
 fn sim_from_a_dataset_row() {
     let dir = tmp("sim-row");
-    let data = dir.join("random.safetensors");
+    let data = make(&dir, &dir.join("cache"), "random", "3000", "4");
     let d = data.to_str().expect("utf8");
-    let (ok, _, err) = cedm(&[
-        "datagen",
-        "--env",
-        "hopper",
-        "--level",
-        "random",
-        "--transitions",
-        "3000",
-        "--seed",
-        "4",
-        "--out",
-        d,
-    ]);
-    assert!(ok, "{err}");
     let bytes = std::fs::read(&data).expect("dataset");
     let a = read_arrays_f64(&bytes);
     let ends: Vec<usize> = (0..3000)
