@@ -405,10 +405,8 @@ pub struct EvalArgs {
     /// the zoo's heldout.safetensors).
     #[arg(long)]
     eace_dataset: Option<PathBuf>,
-    /// Threads the episodes are spread over (default: every available core; the result does
-    /// not depend on it).
-    #[arg(long)]
-    threads: Option<usize>,
+    #[command(flatten)]
+    threads: crate::args::Threads,
     /// Write the paper's Figure 2 for this run (histograms and returns) as SVG.
     #[arg(long)]
     plot: Option<PathBuf>,
@@ -426,12 +424,7 @@ pub fn eval_cmd(a: &EvalArgs) -> Result<()> {
     if let Some(path) = a.eace_dataset.as_deref() {
         check_dataset_env(&model, path, a.common.force_env)?;
     }
-    let threads = a
-        .threads
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    if threads == 0 {
-        bail!("--threads 0: use at least one thread");
-    }
+    let threads = a.threads.get()?;
     let json = a.common.json;
     let report = evaluate(
         &model,
@@ -606,16 +599,23 @@ pub struct Episodes {
 
 pub fn read_episodes(path: &Path, s: usize, a: usize) -> Result<Episodes> {
     let mut arr = read_arrays(path)?;
-    let mut take = |name: &str, cols: Option<usize>| crate::files::take(&mut arr, path, name, cols);
-    let obs = take("observations", Some(s))
-        .with_context(|| format!("the policy needs {s}-dim observations"))?;
-    let act =
-        take("actions", Some(a)).with_context(|| format!("the policy needs {a}-dim actions"))?;
-    let rew = take("rewards", None)?;
-    let term =
-        take("terminals", None).context("a dataset needs terminals and timeouts (D4RL keys)")?;
-    let tout =
-        take("timeouts", None).context("a dataset needs terminals and timeouts (D4RL keys)")?;
+    let mut take = |name: &str, cols: Option<usize>, why: &str| {
+        crate::files::take(&mut arr, path, name, cols, why)
+    };
+    let obs = take(
+        "observations",
+        Some(s),
+        &format!("the policy needs {s}-dim observations"),
+    )?;
+    let act = take(
+        "actions",
+        Some(a),
+        &format!("the policy needs {a}-dim actions"),
+    )?;
+    let rew = take("rewards", None, "")?;
+    let d4rl = "a dataset needs terminals and timeouts (D4RL keys)";
+    let term = take("terminals", None, d4rl)?;
+    let tout = take("timeouts", None, d4rl)?;
     let n = rew.shape[0];
     if obs.shape[0] != n || act.shape[0] != n || term.shape[0] != n || tout.shape[0] != n {
         bail!("{}: the D4RL keys have different lengths", path.display());
