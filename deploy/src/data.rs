@@ -306,10 +306,17 @@ pub fn info_cmd(a: &InfoArgs) -> Result<()> {
     let (flo, fhi) = feat
         .iter()
         .fold((f32::MAX, f32::MIN), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+    // a constant feature has no range to bin over: one unit around it, so every value lands in
+    // the middle bin instead of in none
+    let (lo, hi) = if flo < fhi {
+        (flo, fhi)
+    } else {
+        (flo - 0.5, flo + 0.5)
+    };
+    let bins = Bins::from_range(lo, hi, 30)
+        .with_context(|| format!("binning obs[{fi}] over [{lo}, {hi}]"))?;
     let mut hist = vec![0u64; 30];
-    if let Ok(bins) = Bins::from_range(flo, fhi, 30) {
-        feat.iter().for_each(|&x| hist[bins.bin_of(x)] += 1);
-    }
+    feat.iter().for_each(|&x| hist[bins.bin_of(x)] += 1);
     let out = serde_json::json!({
         "file": file.display().to_string(), "env": task.name(), "transitions": n, "episodes": st.episodes,
         "return_mean": mean, "return_min": min, "return_max": max,

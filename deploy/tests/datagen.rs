@@ -411,6 +411,27 @@ fn datagen_refuses_bad_requests_without_overwriting() {
 #[test]
 fn data_info_histogram_counts_each_bin() {
     let dir = tmp("histogram");
+    let info = |name: &str, xs: &[f32]| -> serde_json::Value {
+        let (n, s) = (xs.len(), 11);
+        let mut obs = vec![0.0f32; n * s];
+        xs.iter().enumerate().for_each(|(i, &x)| obs[i * s + 5] = x);
+        let mut timeouts = vec![0u8; n];
+        timeouts[n - 1] = 1;
+        let path = dir.join(name);
+        let mut w = cedm_tensorfile::Writer::new();
+        w.f32("observations", &[n, s], &obs)
+            .f32("rewards", &[n], &vec![1.0; n])
+            .u8("terminals", &[n], &vec![0; n])
+            .u8("timeouts", &[n], &timeouts)
+            .meta("dataset", serde_json::json!({"env": "hopper"}));
+        std::fs::write(&path, w.to_bytes().expect("bytes")).expect("write");
+        let (ok, out, err) = cedm(&["data", "info", path.to_str().expect("utf8"), "--json"]);
+        assert!(ok, "{err}");
+        serde_json::from_str(&out).expect("json")
+    };
+    let hist = |v: &serde_json::Value| -> Vec<u64> {
+        serde_json::from_value(v["feature"]["histogram"].clone()).expect("hist")
+    };
     let mut xs = vec![0.0f32, 30.0];
     for k in 0..30 {
         xs.extend(std::iter::repeat_n(k as f32 + 0.5, k % 4 + 1));
@@ -418,28 +439,17 @@ fn data_info_histogram_counts_each_bin() {
     let mut want: Vec<u64> = (0..30).map(|k| (k % 4 + 1) as u64).collect();
     want[0] += 1;
     want[29] += 1;
-    let (n, s) = (xs.len(), 11);
-    let mut obs = vec![0.0f32; n * s];
-    xs.iter().enumerate().for_each(|(i, &x)| obs[i * s + 5] = x);
-    let mut timeouts = vec![0u8; n];
-    timeouts[n - 1] = 1;
-    let path = dir.join("hist.safetensors");
-    let mut w = cedm_tensorfile::Writer::new();
-    w.f32("observations", &[n, s], &obs)
-        .f32("rewards", &[n], &vec![1.0; n])
-        .u8("terminals", &[n], &vec![0; n])
-        .u8("timeouts", &[n], &timeouts)
-        .meta("dataset", serde_json::json!({"env": "hopper"}));
-    std::fs::write(&path, w.to_bytes().expect("bytes")).expect("write");
-    let (ok, out, err) = cedm(&["data", "info", path.to_str().expect("utf8"), "--json"]);
-    assert!(ok, "{err}");
-    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
-    let hist: Vec<u64> = serde_json::from_value(v["feature"]["histogram"].clone()).expect("hist");
-    assert_eq!(hist, want);
+    let v = info("hist.safetensors", &xs);
+    assert_eq!(hist(&v), want);
     assert_eq!(
         (v["feature"]["min"].as_f64(), v["feature"]["max"].as_f64()),
         (Some(0.0), Some(30.0))
     );
+    // a constant feature: every value in the middle bin, not an empty histogram
+    let v = info("constant.safetensors", &[2.0; 9]);
+    let mut want = vec![0u64; 30];
+    want[15] = 9;
+    assert_eq!(hist(&v), want);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
