@@ -43,81 +43,35 @@ def read(path):
         return {k: f.get_tensor(k) for k in f.keys()}, (f.metadata() or {})
 
 
+def golden(arch, env, out_dir, context_len, steps, seed):
+    """A tiny random-weight golden of one kind (hidden 8, one layer, one head) into out_dir."""
+    args = ["golden", "--arch", arch, "--env", env, "--out-dir", out_dir, "--hidden", "8", "--layers", "1"]
+    args += ["--heads", "1", "--context-len", str(context_len), "--steps", str(steps), "--seed", str(seed)]
+    subprocess.run([sys.executable, "-m", "cedm_export", *args, "--force"], check=True, stdout=subprocess.DEVNULL)
+
+
+def copy(src, dst):
+    with open(src, "rb") as f, open(dst, "wb") as g:
+        g.write(f.read())
+
+
 def main():
     os.makedirs(f"{OUT}/policy", exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for arch, env in KINDS:
-            subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "cedm_export",
-                    "golden",
-                    "--arch",
-                    arch,
-                    "--env",
-                    env,
-                    "--out-dir",
-                    tmp,
-                    "--hidden",
-                    "8",
-                    "--layers",
-                    "1",
-                    "--heads",
-                    "1",
-                    "--context-len",
-                    "4",
-                    "--steps",
-                    "3",
-                    "--seed",
-                    "1",
-                    "--force",
-                ],
-                check=True,
-                stdout=subprocess.DEVNULL,
-            )
+            golden(arch, env, tmp, context_len=4, steps=3, seed=1)
             dtypes = ["f16", "bf16", "f32"] if arch == "dt" else ["f16"]
             for dt in dtypes:
                 name = f"{arch}_{env}.{dt}.policy.safetensors"
-                with open(f"{tmp}/{name}", "rb") as src, open(f"{OUT}/policy/{name}", "wb") as dst:
-                    dst.write(src.read())
+                copy(f"{tmp}/{name}", f"{OUT}/policy/{name}")
 
     os.makedirs(f"{OUT}/k1", exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         for arch in ["dt", "dc", "dmamba"]:
-            subprocess.run(
-                [
-                    sys.executable,
-                    "-m",
-                    "cedm_export",
-                    "golden",
-                    "--arch",
-                    arch,
-                    "--env",
-                    "hopper",
-                    "--out-dir",
-                    tmp,
-                    "--hidden",
-                    "8",
-                    "--layers",
-                    "1",
-                    "--heads",
-                    "1",
-                    "--context-len",
-                    "1",
-                    "--steps",
-                    "12",
-                    "--seed",
-                    "2",
-                    "--force",
-                ],
-                check=True,
-                stdout=subprocess.DEVNULL,
-            )
+            golden(arch, "hopper", tmp, context_len=1, steps=12, seed=2)
             for part in ["f16.policy", "golden"]:
                 name = f"{arch}_hopper.{part}.safetensors"
-                with open(f"{tmp}/{name}", "rb") as src, open(f"{OUT}/k1/{name}", "wb") as dst:
-                    dst.write(src.read())
+                copy(f"{tmp}/{name}", f"{OUT}/k1/{name}")
 
     traj, _ = read("zoo/hopper-demo.trajectory.safetensors")
     save_file({k: np.ascontiguousarray(v[:12]) for k, v in traj.items()}, f"{OUT}/trajectory.safetensors")
