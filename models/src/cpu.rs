@@ -96,7 +96,8 @@ pub fn detect() -> Path {
 }
 
 /// Choose the path (for benchmarks and comparisons); refused, with the path unchanged, when the
-/// CPU cannot run it.
+/// CPU cannot run it. [`Path::Avx512Bf16`] takes effect for models loaded after the call (their
+/// bf16-stored layers are packed for it at load).
 pub fn set_path(p: Path) -> Result<(), Path> {
     if !p.is_available() {
         return Err(p);

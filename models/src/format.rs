@@ -495,11 +495,12 @@ impl<'a> PolicyFile<'a> {
             state_std,
             cond,
             measure,
-            bf16_weights: self
-                .st
-                .tensors()
-                .iter()
-                .any(|(_, t)| t.dtype() == Dtype::BF16),
+            bf16_products: crate::cpu::path() == crate::cpu::Path::Avx512Bf16
+                && self
+                    .st
+                    .tensors()
+                    .iter()
+                    .any(|(_, t)| t.dtype() == Dtype::BF16),
         })
     }
 

@@ -102,9 +102,9 @@ pub struct Common {
     pub state_std: Vec<f32>,
     pub cond: CondData,
     pub measure: Option<Measure>,
-    /// Some tensor is stored as bf16 (its layers' products run in bf16 on
-    /// [`cpu::Path::Avx512Bf16`]).
-    pub bf16_weights: bool,
+    /// The bf16-stored layers were packed for the bf16 products: some tensor is stored as bf16
+    /// and [`cpu::Path::Avx512Bf16`] was the path at load.
+    pub bf16_products: bool,
 }
 
 impl Common {
@@ -200,11 +200,12 @@ impl Model {
         }
     }
 
-    /// The kernel path this model's steps take: [`cpu::path`], except that a model with no
-    /// bf16-stored weight runs [`cpu::Path::Avx512Bf16`] exactly as [`cpu::Path::Avx512`].
+    /// The kernel path this model's steps take: [`cpu::path`], except that a model without
+    /// bf16 products (no bf16-stored weight, or loaded before the bf16 path was chosen) runs
+    /// [`cpu::Path::Avx512Bf16`] exactly as [`cpu::Path::Avx512`].
     pub fn kernels(&self) -> cpu::Path {
         match cpu::path() {
-            cpu::Path::Avx512Bf16 if !self.common().bf16_weights => cpu::Path::Avx512,
+            cpu::Path::Avx512Bf16 if !self.common().bf16_products => cpu::Path::Avx512,
             p => p,
         }
     }

@@ -54,10 +54,11 @@ impl<'f, 'a> Vb<'f, 'a> {
     }
 
     /// A layer from `w [in, out]` and `b`, also packed for the bf16 product when its weight
-    /// `weight` is stored as bf16.
+    /// `weight` is stored as bf16 and the bf16 path was chosen before the load (elsewhere the
+    /// panels would only take memory).
     fn layer(&self, w: Vec<f32>, b: Vec<f32>, n_in: usize, n_out: usize) -> Linear {
         let l = Linear::new(w, b, n_in, n_out);
-        if self.is_bf16("weight") {
+        if self.is_bf16("weight") && crate::cpu::path() == crate::cpu::Path::Avx512Bf16 {
             l.with_bf16()
         } else {
             l
@@ -141,8 +142,8 @@ pub struct Linear {
     /// where no SIMD path can run (no_std, other targets).
     pub packed: Vec<f32>,
     /// `W` as bf16 pair panels (`simd::pack_bf16`) for the AVX512-BF16 product: made only for
-    /// layers stored as bf16 (where rounding `W` to bf16 loses nothing) and `K` up to
-    /// `simd::avx512::BF16_K_MAX`; empty otherwise.
+    /// layers stored as bf16 (where rounding `W` to bf16 loses nothing), loaded on that path,
+    /// with `K` up to `simd::avx512::BF16_K_MAX`; empty otherwise.
     pub bf16: Vec<u32>,
 }
 

@@ -23,10 +23,16 @@ const KINDS: &[(&str, f32)] = &[
 
 #[test]
 fn bf16_products_stay_within_measured_tolerance() {
-    if cpu::set_path(Path::Avx512Bf16).is_err() {
+    if !Path::Avx512Bf16.is_available() {
         eprintln!("skipped: this CPU has no AVX512-BF16");
         return;
     }
+    // a model loaded before the path is chosen keeps the f32 products, bit for bit
+    let before = Golden::load("dt_hopper", "bf16");
+    let default = before.against_torch(Feed::Own);
+    cpu::set_path(Path::Avx512Bf16).expect("available");
+    assert_eq!(before.model.kernels(), Path::Avx512);
+    assert_eq!(before.against_torch(Feed::Own), default);
     for &(stem, tol) in KINDS {
         let g = Golden::load(stem, "bf16");
         assert_eq!(g.model.kernels(), Path::Avx512Bf16, "{stem}");
