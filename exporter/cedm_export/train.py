@@ -15,6 +15,7 @@ sampler's numpy generator and torch's RNG (dropout), so a resumed run ends with 
 weights as an uninterrupted one on the same machine and thread count.
 """
 
+import hashlib
 import json
 import math
 import os
@@ -259,6 +260,8 @@ def train(
     if meta_env is not None and meta_env != env:
         raise TrainError(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env}")
     s_dim, a_dim = d["observations"].shape[1], d["actions"].shape[1]
+    # another dataset of the same size (a regenerated `make data`) must not resume a run
+    digest = hashlib.sha256(np.ascontiguousarray(d["rewards"], np.float32).tobytes()).hexdigest()[:16]
     if (s_dim, a_dim) != (info["state_dim"], info["act_dim"]):
         raise TrainError(
             f"dataset {dataset} has observation/action dims {s_dim}/{a_dim}, but {env} has "
@@ -288,10 +291,12 @@ def train(
     if resume and ckpt_path.exists():
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
         same = {k: v for k, v in ck["cfg"].items() if k != "steps"} == {k: v for k, v in cfg.items() if k != "steps"}
-        if ck["arch"] != arch or not same or ck["dataset_episodes"] != len(eps) or ck["seed"] != seed:
+        # the dataset by its rewards' digest (checkpoints before it had only the episode count)
+        other_data = ck["dataset_episodes"] != len(eps) or ck.get("dataset_digest", digest) != digest
+        if ck["arch"] != arch or not same or other_data or ck["seed"] != seed:
             raise TrainError(
                 f"{ckpt_path} is from another run (arch, recipe or dataset differ); "
-                "resume with the same arguments or choose another --out-dir"
+                "resume with the same arguments and dataset or choose another --out-dir"
             )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])
@@ -323,6 +328,7 @@ def train(
                 np_rng=rng.bit_generator.state,
                 torch_rng=torch.get_rng_state(),
                 dataset_episodes=len(eps),
+                dataset_digest=digest,
                 seed=seed,
             ),
             ckpt_path,

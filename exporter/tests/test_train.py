@@ -81,6 +81,13 @@ def test_a_resume_with_another_recipe_is_refused(tmp_path, data):
         train("dt", data, "hopper", tmp_path / "r", steps=20, **TINY)
 
 
+def test_a_resume_on_another_dataset_of_the_same_size_is_refused(tmp_path, data):
+    train("dt", data, "hopper", tmp_path / "r", steps=10, **TINY)
+    other = dataset(tmp_path / "other.safetensors", seed=1)  # same episodes, other numbers
+    with pytest.raises(TrainError, match="dataset differ"):
+        train("dt", other, "hopper", tmp_path / "r", steps=20, resume=True, **TINY)
+
+
 def test_training_lowers_the_loss(tmp_path, data):
     s = train("cedt", data, "hopper", tmp_path / "r", steps=300, lr=1e-3, **{**TINY, "log_every": 50})
     log = [json.loads(x)["loss"] for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
