@@ -29,9 +29,23 @@ pub fn read_arrays(path: &Path) -> Result<HashMap<String, Array>> {
 }
 
 /// The `__metadata__` entry `key` of a safetensors file (`None` when the file or key is absent).
+/// Only the header is read: a dataset is hundreds of MB, and commands ask for its env before
+/// they load it.
 pub fn metadata(path: &Path, key: &str) -> Option<String> {
-    let bytes = std::fs::read(path).ok()?;
-    cedm_tensorfile::read_metadata(&bytes).ok()?.remove(key)
+    use std::io::Read as _;
+    let mut f = std::fs::File::open(path).ok()?;
+    let mut head = [0u8; 8];
+    f.read_exact(&mut head).ok()?;
+    // safetensors' own limit on a header (its MAX_HEADER_SIZE)
+    let n = usize::try_from(u64::from_le_bytes(head))
+        .ok()?
+        .min(100_000_000);
+    let mut header = Vec::with_capacity(n);
+    f.take(n as u64).read_to_end(&mut header).ok()?;
+    // safetensors' read_metadata wants the whole file (it checks the data's length), so the
+    // header's JSON is read here: `{"__metadata__": {key: string, ..}, tensor: {..}, ..}`
+    let v: serde_json::Value = serde_json::from_slice(&header).ok()?;
+    v.get("__metadata__")?.get(key)?.as_str().map(String::from)
 }
 
 /// What a safetensors file is, told by its keys, for messages about a file given in the wrong
@@ -210,4 +224,36 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
         .with_context(|| format!("cannot write into {}; choose another path", dir.display()))?;
     let _ = std::fs::remove_file(&probe);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::metadata;
+
+    /// `metadata` reads the header alone: a file cut after it still gives its entries.
+    #[test]
+    fn metadata_comes_from_the_header_alone() {
+        let dir = std::env::temp_dir().join(format!("cedm-meta-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let mut w = cedm_tensorfile::Writer::new();
+        w.f32("rewards", &[1000], &vec![1.0; 1000])
+            .meta("dataset", r#"{"env": "hopper", "level": "heldout"}"#);
+        let bytes = w.to_bytes().expect("bytes");
+        let whole = dir.join("whole.safetensors");
+        std::fs::write(&whole, &bytes).expect("write");
+        let header_len = 8 + u64::from_le_bytes(bytes[..8].try_into().expect("8")) as usize;
+        let cut = dir.join("cut.safetensors");
+        std::fs::write(&cut, &bytes[..header_len]).expect("write");
+        for f in [&whole, &cut] {
+            assert_eq!(
+                metadata(f, "dataset").as_deref(),
+                Some(r#"{"env": "hopper", "level": "heldout"}"#),
+                "{}",
+                f.display()
+            );
+            assert_eq!(metadata(f, "other"), None);
+        }
+        assert_eq!(metadata(&dir.join("absent.safetensors"), "dataset"), None);
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 }
