@@ -7,7 +7,6 @@
 //! (the refills after a reset included).
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::path::Path;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
@@ -73,13 +72,16 @@ pub enum KernelsArg {
     Avx512Bf16,
 }
 
+/// The most `--steps` (and `--warmup`) one `cedm bench` takes.
+const MAX_STEPS: usize = 10_000_000;
+
 /// The arguments of `cedm bench`.
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
     /// The policy .safetensors.
     #[arg(long)]
     pub policy: std::path::PathBuf,
-    /// Timed steps.
+    /// Timed steps (1 to 10,000,000).
     #[arg(long, default_value_t = 2000)]
     pub steps: usize,
     /// How each step is computed.
@@ -143,6 +145,14 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
     if a.steps == 0 {
         bail!("--steps must be at least 1");
     }
+    // one latency sample is kept per step
+    if a.steps > MAX_STEPS || a.warmup > MAX_STEPS {
+        bail!(
+            "--steps {} / --warmup {}: give at most {MAX_STEPS} each (run several benches for more)",
+            a.steps,
+            a.warmup
+        );
+    }
     let chosen = match a.kernels {
         KernelsArg::Auto => cpu::detect(),
         KernelsArg::Portable => cpu::Path::Portable,
@@ -154,7 +164,7 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         bail!("this CPU cannot run the {} kernels", p.name());
     }
     let core = pin(a.core)?;
-    let model = load(&a.policy)?;
+    let model = crate::load_model(&a.policy)?;
     let cfg = model.config();
     let k = cfg.context_len;
     let mode = match a.mode {
@@ -256,8 +266,4 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         );
     }
     Ok(())
-}
-
-fn load(path: &Path) -> Result<Model> {
-    Model::from_path(path).with_context(|| format!("loading policy {}", path.display()))
 }

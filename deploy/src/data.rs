@@ -256,15 +256,43 @@ pub fn info_cmd(a: &InfoArgs) -> Result<()> {
             file.display()
         );
     }
-    let env = env.or_else(|| meta["env"].as_str().map(String::from)).context(
-        "the dataset does not say its env (no cedm metadata); pass --env halfcheetah|hopper|walker2d",
-    )?;
+    let env = env
+        .or_else(|| meta["env"].as_str().map(String::from))
+        .with_context(|| match crate::files::unless_dataset(file) {
+            other if !other.is_empty() => format!("{} is no dataset{other}", file.display()),
+            _ => "the dataset does not say its env (no cedm metadata); pass --env \
+                  halfcheetah|hopper|walker2d"
+                .to_string(),
+        })?;
     let task = Task::from_name(&env)?;
     let mut a = read_arrays(file)?;
     let s = a
         .get("observations")
         .and_then(|o| o.shape.get(1).copied())
-        .with_context(|| format!("{} has no 2-D float 'observations' tensor", file.display()))?;
+        .with_context(|| {
+            let what = crate::files::unless_dataset(file);
+            format!(
+                "{} has no 2-D float 'observations' tensor{what}",
+                file.display()
+            )
+        })?;
+    let want = cedm_sim::Locomotion::new(task)?.spec().obs_dim;
+    if s != want {
+        let fits: Vec<&str> = Task::ALL
+            .iter()
+            .filter(|t| cedm_sim::Locomotion::new(**t).is_ok_and(|e| e.spec().obs_dim == s))
+            .map(|t| t.name())
+            .collect();
+        bail!(
+            "{} holds {s}-dim observations, but {env} has {want}; {}",
+            file.display(),
+            if fits.is_empty() {
+                "it is no dataset of these envs".to_string()
+            } else {
+                format!("pass --env {}", fits.join(" or "))
+            }
+        );
+    }
     let obs = take(&mut a, file, "observations", Some(s), "")?;
     let rew = take(&mut a, file, "rewards", None, "")?;
     let term = take(&mut a, file, "terminals", None, "")?;

@@ -86,6 +86,15 @@ pub fn kind_of(path: &Path) -> Option<(&'static str, &'static str)> {
     None
 }
 
+/// For a file given as a dataset: `": it is <kind>; <where it goes>"` when it is another of the
+/// project's kinds, else "" (appended to the message about what the file lacks).
+pub fn unless_dataset(path: &Path) -> String {
+    match kind_of(path) {
+        Some((kind, hint)) if kind != "a dataset (D4RL keys)" => format!(": it is {kind}; {hint}"),
+        _ => String::new(),
+    }
+}
+
 /// Take `name` with `cols` columns (or a vector when `cols` is None) from a file's arrays.
 /// `why` (or "") says what needs the tensor or its shape ("the policy expects 11-dim
 /// observations"); it is said where the file's layout is at fault (the tensor missing, or of

@@ -252,20 +252,25 @@ fn metrics_cmd(p: &[f64], q: &[f64], width: f64, json: bool) -> Result<()> {
 }
 
 pub(crate) fn load_model(path: &Path) -> Result<Model> {
-    Model::from_path(path).with_context(|| match files::kind_of(path) {
+    Model::from_path(path).with_context(|| policy_error(path))
+}
+
+/// The context of a policy that failed to load: what the file is instead, when it is another
+/// of the project's kinds (a dataset, a trajectory, ...).
+pub(crate) fn policy_error(path: &Path) -> String {
+    match files::kind_of(path) {
         Some((kind, hint)) if kind != "a policy file" => format!(
             "loading policy {}: it is {kind}, not a policy; {hint}, and give --policy a file of \
              python -m cedm_export export or train",
             path.display()
         ),
         _ => format!("loading policy {}", path.display()),
-    })
+    }
 }
 
 fn inspect(path: &Path, json: bool) -> Result<()> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let model =
-        Model::from_bytes(&bytes).with_context(|| format!("loading policy {}", path.display()))?;
+    let model = Model::from_bytes(&bytes).with_context(|| policy_error(path))?;
     let file = PolicyFile::parse(&bytes)?;
     let cfg = model.config();
     let tensors = file.tensors();

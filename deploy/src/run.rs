@@ -226,8 +226,7 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
     validate(a)?;
     let path = &a.common.policy;
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let model =
-        Model::from_bytes(&bytes).with_context(|| format!("loading policy {}", path.display()))?;
+    let model = Model::from_bytes(&bytes).with_context(|| crate::policy_error(path))?;
     let file = PolicyFile::parse(&bytes)?;
     let task = a.common.task(&model)?;
     let mut e = Locomotion::new(task)?;

@@ -162,8 +162,7 @@ impl<'m> Session<'m> {
 }
 
 pub fn serve_cmd(a: &ServeArgs) -> Result<()> {
-    let model = Model::from_path(&a.policy)
-        .with_context(|| format!("loading policy {}", a.policy.display()))?;
+    let model = crate::load_model(&a.policy)?;
     if a.stdio {
         let mut r = io::stdin().lock();
         let mut w = io::stdout().lock();

@@ -131,10 +131,14 @@ impl Recording {
             ),
             (Some(e), _) => e.task(),
             (None, Some(r)) => Task::from_name(r)?,
-            (None, None) => bail!(
-                "{} does not say its env (no cedm metadata); pass --env halfcheetah|hopper|walker2d",
-                path.display()
-            ),
+            (None, None) => match crate::files::unless_dataset(path) {
+                other if !other.is_empty() => bail!("{} is no dataset{other}", path.display()),
+                _ => bail!(
+                    "{} does not say its env (no cedm metadata); pass --env \
+                     halfcheetah|hopper|walker2d",
+                    path.display()
+                ),
+            },
         };
         let sp = Locomotion::new(task)?.spec();
         let env = task.name();
@@ -551,6 +555,9 @@ pub fn bench_action(t: usize, i: usize) -> f64 {
 }
 
 pub fn bench_sim(env: EnvArg, steps: usize, json: bool) -> Result<()> {
+    if steps == 0 {
+        bail!("--steps must be at least 1");
+    }
     let task = env.task();
     let mut e = Locomotion::new(task)?;
     let a = e.spec().act_dim;

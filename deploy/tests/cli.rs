@@ -217,7 +217,58 @@ fn wrong_inputs_are_refused_with_the_fix() {
     let cache = tmp.join("ars").display().to_string();
     let under_a_file = format!("{demo}/x.safetensors");
     let medium_out = tmp.join("m.safetensors").display().to_string();
+    // a Hopper dataset without cedm metadata (an import), for the dims check of data info
+    let bare = tmp.join("bare.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    let n = 4;
+    w.f32("observations", &[n, 11], &vec![0.5; n * 11])
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &[0, 0, 0, 1])
+        .u8("timeouts", &[n], &[0; 4]);
+    std::fs::write(&bare, w.to_bytes().expect("bytes")).expect("write");
+    let bare = bare.display().to_string();
     let mut cases: Vec<(Vec<&str>, &str)> = vec![
+        // huge or zero step counts
+        (
+            vec![
+                "bench",
+                "--policy",
+                &demo,
+                "--steps",
+                "18446744073709551615",
+            ],
+            "give at most 10000000 each",
+        ),
+        (
+            vec!["bench-sim", "--env", "hopper", "--steps", "0"],
+            "--steps must be at least 1",
+        ),
+        // a dataset's dims against the env it is said to be from
+        (
+            vec!["data", "info", &bare, "--env", "halfcheetah"],
+            "holds 11-dim observations, but halfcheetah has 17; pass --env hopper",
+        ),
+        // a policy where a dataset goes, and a dataset where a policy goes, on every command
+        (
+            vec!["data", "info", &demo],
+            "is no dataset: it is a policy file; pass it as --policy",
+        ),
+        (
+            vec!["sim", "--dataset", &demo],
+            "is no dataset: it is a policy file; pass it as --policy",
+        ),
+        (
+            vec!["inspect", "--policy", &held],
+            "it is a dataset (D4RL keys), not a policy",
+        ),
+        (
+            vec!["bench", "--policy", &held],
+            "it is a dataset (D4RL keys), not a policy",
+        ),
+        (
+            vec!["serve", "--policy", &held, "--stdio"],
+            "it is a dataset (D4RL keys), not a policy",
+        ),
         // a dataset where one episode is expected
         (
             vec!["replay", "--policy", &demo, "--trajectory", &held],
