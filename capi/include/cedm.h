@@ -27,7 +27,8 @@
 // The bytes are not a policy file this runtime can load (the message says what is wrong).
 #define CEDM_ERR_LOAD -3
 
-// An observation, reward or action holds NaN or an infinity; nothing changed.
+// An observation, reward or action holds NaN or an infinity, or a value that overflows float32
+// once normalised; nothing changed.
 #define CEDM_ERR_NON_FINITE -4
 
 // The episode is over: `max_ep_len` steps, or every row of a histogram policy's target, were

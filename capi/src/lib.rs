@@ -36,7 +36,8 @@ pub const CEDM_ERR_POINTER: c_int = -1;
 pub const CEDM_ERR_LENGTH: c_int = -2;
 /// The bytes are not a policy file this runtime can load (the message says what is wrong).
 pub const CEDM_ERR_LOAD: c_int = -3;
-/// An observation, reward or action holds NaN or an infinity; nothing changed.
+/// An observation, reward or action holds NaN or an infinity, or a value that overflows float32
+/// once normalised; nothing changed.
 pub const CEDM_ERR_NON_FINITE: c_int = -4;
 /// The episode is over: `max_ep_len` steps, or every row of a histogram policy's target, were
 /// used. Call `cedm_policy_reset`.
@@ -128,7 +129,7 @@ impl Failure {
     fn step(e: StepError) -> Failure {
         let code = match e {
             StepError::ObservationLength { .. } | StepError::ActionLength { .. } => CEDM_ERR_LENGTH,
-            StepError::NonFinite { .. } => CEDM_ERR_NON_FINITE,
+            StepError::NonFinite { .. } | StepError::OutOfRange { .. } => CEDM_ERR_NON_FINITE,
             StepError::EpisodeOver { .. } | StepError::TargetExhausted { .. } => {
                 CEDM_ERR_EPISODE_END
             }

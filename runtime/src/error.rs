@@ -18,6 +18,14 @@ pub enum StepError {
          state is unchanged (check the sensor or simulator that produced it)"
     )]
     NonFinite { what: &'static str, index: usize },
+    /// A finite input too large for the policy's float32 inputs: it overflows once normalised
+    /// (or, for the return-to-go, once divided by the scale).
+    #[error(
+        "{what}[{index}] is finite but overflows float32 once normalised (far outside the \
+         data the policy was trained on); the step was refused and the episode state is \
+         unchanged (check the sensor or simulator that produced it)"
+    )]
+    OutOfRange { what: &'static str, index: usize },
     /// The episode is longer than the timestep embedding (`max_ep_len`).
     #[error(
         "the episode reached max_ep_len = {max_ep_len} steps, the length of the \

@@ -143,9 +143,12 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
                 self.rtg = None;
             }
             (Conditioning::ReturnToGo { .. }, Conditioning::ReturnToGo { target, scale }) => {
-                if !(target.is_finite() && scale.is_finite() && scale > 0.0) {
+                // the model sees target / scale in float32
+                let fits = target.is_finite() && scale.is_finite() && scale > 0.0;
+                if !(fits && ((target / scale) as f32).is_finite()) {
                     return Err(StepError::Conditioning {
-                        expected: "a finite target return and a positive scale",
+                        expected: "a finite target return and a positive scale, their \
+                                   quotient within float32",
                     });
                 }
                 self.rtg = Some(ReturnToGo::new(target, scale));
@@ -267,7 +270,17 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
         for i in 0..state_dim {
             slot.state[i] = (observation[i] - mean[i]) / std[i];
         }
-        match (self.cond, self.rtg.as_mut()) {
+        // a finite observation far out of the data (1e38) overflows once normalised; refused
+        // here, before it enters the context, where it would spoil the next K steps
+        if let Some(index) = slot.state[..state_dim].iter().position(|v| !v.is_finite()) {
+            return Err(StepError::OutOfRange {
+                what: "observation",
+                index,
+            });
+        }
+        // the return-to-go after this reward, kept only if the step succeeds
+        let mut rtg = self.rtg;
+        match (self.cond, rtg.as_mut()) {
             (Conditioning::Histogram { rows, n_bins }, _) => {
                 let target_len = rows.len() / n_bins;
                 if self.t >= target_len {
@@ -281,10 +294,17 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
                     rtg.after_reward(last_reward);
                 }
                 slot.cond[0] = rtg.value();
+                if !slot.cond[0].is_finite() {
+                    return Err(StepError::OutOfRange {
+                        what: "return-to-go (after the reward)",
+                        index: 0,
+                    });
+                }
             }
             (Conditioning::ReturnToGo { .. }, None) => unreachable!("set in Policy::new"),
         }
 
+        self.rtg = rtg;
         self.ctx.begin_step(slot);
         let action = &mut self.action[..act_dim];
         self.model.predict(&self.ctx, &mut self.scratch, action);
@@ -345,7 +365,7 @@ mod tests {
             &[1.0, 0.0]
         }
         fn state_std(&self) -> &[f32] {
-            &[2.0, 1.0]
+            &[2.0, 1e-3]
         }
         fn conditioning(&self) -> Conditioning<'_> {
             if self.hist {
@@ -503,6 +523,47 @@ mod tests {
             })
         );
         assert_eq!(p.t(), 1);
+    }
+
+    /// Finite inputs that overflow float32 once normalised (an observation, the return-to-go
+    /// after a huge reward, a huge target) are refused and change nothing: the next good step
+    /// gives what it gives in a policy that never saw them.
+    #[test]
+    fn inputs_that_overflow_once_normalised_change_nothing() {
+        let m = Probe {
+            rows: [0.0; 6],
+            hist: false,
+        };
+        let mut p = Policy::new(&m, ());
+        assert_eq!(p.step(&[3.0, 0.0], 0.0).unwrap(), &[2.0]);
+        // 1e38 / 1e-3 is past f32::MAX
+        assert_eq!(
+            p.step(&[1.0, 1e38], 5.0),
+            Err(StepError::OutOfRange {
+                what: "observation",
+                index: 1
+            })
+        );
+        // 1e300 / 10 as f32 is infinite: the return-to-go would be
+        assert_eq!(
+            p.step(&[1.0, 0.0], 1e300),
+            Err(StepError::OutOfRange {
+                what: "return-to-go (after the reward)",
+                index: 0
+            })
+        );
+        assert_eq!(p.t(), 1);
+        // R1 = 1 - 5/10 = 0.5, s = 0, previous action 2: as in rtg_normalisation_and_placeholder
+        assert_eq!(p.step(&[1.0, 0.0], 5.0).unwrap(), &[2.5]);
+        p.reset();
+        assert!(matches!(
+            p.set_conditioning(Conditioning::ReturnToGo {
+                target: 1e300,
+                scale: 10.0
+            }),
+            Err(StepError::Conditioning { .. })
+        ));
+        assert_eq!(p.step(&[3.0, 0.0], 0.0).unwrap(), &[2.0]);
     }
 }
 
