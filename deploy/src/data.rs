@@ -76,9 +76,7 @@ fn training(
     )?;
     pb.finish_and_clear();
     std::fs::create_dir_all(cache).with_context(|| format!("creating {}", cache.display()))?;
-    let tmp = file.with_extension("partial");
-    std::fs::write(&tmp, datagen::snapshots_to_bytes(task, seed, &snaps)?)?;
-    std::fs::rename(&tmp, &file)?;
+    crate::files::write_atomic(&file, &datagen::snapshots_to_bytes(task, seed, &snaps)?)?;
     Ok(snaps)
 }
 
@@ -223,9 +221,7 @@ pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
-    let tmp = out.with_extension("partial");
-    std::fs::write(&tmp, bytes).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, out)?;
+    crate::files::write_atomic(out, &bytes)?;
     eprintln!(
         "wrote {}: {} {} transitions, {}, mean return {mean:.1} (D4RL-normalised {:.1}) in {:.1} s",
         out.display(),

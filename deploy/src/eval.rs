@@ -417,6 +417,7 @@ pub struct EvalArgs {
 
 pub fn eval_cmd(a: &EvalArgs) -> Result<()> {
     if let Some(p) = &a.plot {
+        crate::plot::check_path(p)?;
         crate::files::check_writable(p, a.force)?;
     }
     let model = crate::load_model(&a.common.policy)?;

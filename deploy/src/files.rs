@@ -48,6 +48,40 @@ pub fn metadata(path: &Path, key: &str) -> Option<String> {
     v.get("__metadata__")?.get(key)?.as_str().map(String::from)
 }
 
+/// Write `bytes` to `path` whole or not at all: into a uniquely named temporary file in the same
+/// folder (created new, so no other file is touched), renamed over `path` when complete; on any
+/// failure the temporary is removed and `path` is as it was.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write as _;
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    let name = path
+        .file_name()
+        .map_or_else(|| std::ffi::OsString::from("out"), |n| n.to_os_string());
+    // 0644 less the umask, as File::create gives (tempfile's own default is 0600)
+    use std::os::unix::fs::PermissionsExt as _;
+    let mut tmp = tempfile::Builder::new()
+        .prefix(&name)
+        .suffix(".partial")
+        .permissions(std::fs::Permissions::from_mode(0o644))
+        .tempfile_in(dir)
+        .with_context(|| {
+            format!(
+                "creating a temporary file for {} in {}",
+                path.display(),
+                dir.display()
+            )
+        })?;
+    tmp.write_all(bytes)
+        .with_context(|| format!("writing {}", path.display()))?;
+    tmp.persist(path)
+        .map_err(|e| e.error)
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
 /// What a safetensors file is, told by its keys, for messages about a file given in the wrong
 /// place: `(what it is, where it goes)`. `None` for a file that is none of the project's kinds.
 pub fn kind_of(path: &Path) -> Option<(&'static str, &'static str)> {
@@ -211,6 +245,13 @@ impl Trajectory {
 /// Refuse an output path that exists (unless `force`) or whose folder cannot be written, before
 /// any long work starts.
 pub fn check_writable(path: &Path, force: bool) -> Result<()> {
+    if path.is_dir() {
+        bail!(
+            "{} is a folder; give a file path (e.g. {})",
+            path.display(),
+            path.join("out").display()
+        );
+    }
     if path.exists() && !force {
         bail!(
             "{} exists; pass --force to overwrite it or choose another path",
@@ -237,7 +278,40 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::metadata;
+    use super::{metadata, write_atomic};
+
+    /// An atomic write touches no other file (the old fixed `.tmp` / `.partial` names clobbered
+    /// a user's file of that name), and a failed one leaves no temporary behind.
+    #[test]
+    fn atomic_writes_touch_nothing_else() {
+        let dir = std::env::temp_dir().join(format!("cedm-atomic-{}", std::process::id()));
+        std::fs::create_dir_all(dir.join("a-folder.svg")).expect("dir");
+        for name in ["y.svg.tmp", "y.svg.partial", "y.partial"] {
+            std::fs::write(dir.join(name), "precious").expect("write");
+        }
+        write_atomic(&dir.join("y.svg"), b"<svg/>").expect("write");
+        assert_eq!(std::fs::read(dir.join("y.svg")).expect("read"), b"<svg/>");
+        assert!(write_atomic(&dir.join("a-folder.svg"), b"<svg/>").is_err());
+        let mut names: Vec<String> = std::fs::read_dir(&dir)
+            .expect("list")
+            .map(|e| e.expect("entry").file_name().to_string_lossy().into_owned())
+            .collect();
+        names.sort();
+        assert_eq!(
+            names,
+            [
+                "a-folder.svg",
+                "y.partial",
+                "y.svg",
+                "y.svg.partial",
+                "y.svg.tmp"
+            ]
+        );
+        for name in ["y.svg.tmp", "y.svg.partial", "y.partial"] {
+            assert_eq!(std::fs::read(dir.join(name)).expect("read"), b"precious");
+        }
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     /// `metadata` reads the header alone: a file cut after it still gives its entries.
     #[test]

@@ -3,19 +3,24 @@
 
 use std::path::Path;
 
-use anyhow::{Context as _, Result, bail};
+use anyhow::{Result, bail};
 use plotters::prelude::*;
 
 use crate::eval::Report;
 
-pub fn figure2(report: &Report, path: &Path) -> Result<()> {
+/// Refuse a --plot path that is no `.svg` (checked before the episodes run).
+pub fn check_path(path: &Path) -> Result<()> {
     match path.extension().and_then(|e| e.to_str()) {
-        Some("svg") => {}
+        Some(e) if e.eq_ignore_ascii_case("svg") => Ok(()),
         _ => bail!(
             "--plot {}: write an .svg file (the plot is drawn as SVG)",
             path.display()
         ),
     }
+}
+
+pub fn figure2(report: &Report, path: &Path) -> Result<()> {
+    check_path(path)?;
     let edges: Vec<f64> = serde_json::from_value(report.histogram["edges"].clone())?;
     let rollout: Vec<u64> = serde_json::from_value(report.histogram["rollout"].clone())?;
     let target: Vec<f64> = serde_json::from_value(report.histogram["target"].clone())?;
@@ -99,8 +104,5 @@ pub fn figure2(report: &Report, path: &Path) -> Result<()> {
         }))?;
         root.present()?;
     }
-    let tmp = path.with_extension("svg.tmp");
-    std::fs::write(&tmp, svg).with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
+    crate::files::write_atomic(path, svg.as_bytes())
 }

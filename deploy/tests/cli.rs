@@ -227,6 +227,7 @@ fn wrong_inputs_are_refused_with_the_fix() {
         .u8("timeouts", &[n], &[0; 4]);
     std::fs::write(&bare, w.to_bytes().expect("bytes")).expect("write");
     let bare = bare.display().to_string();
+    let tmp_dir = tmp.display().to_string();
     let mut cases: Vec<(Vec<&str>, &str)> = vec![
         // huge or zero step counts
         (
@@ -242,6 +243,17 @@ fn wrong_inputs_are_refused_with_the_fix() {
         (
             vec!["bench-sim", "--env", "hopper", "--steps", "0"],
             "--steps must be at least 1",
+        ),
+        // outputs refused before any work: not an .svg, a folder
+        (
+            vec!["eval", "--policy", &demo, "--plot", "x.png"],
+            "write an .svg file",
+        ),
+        (
+            vec![
+                "datagen", "--env", "hopper", "--level", "random", "--out", &tmp_dir, "--force",
+            ],
+            "is a folder; give a file path",
         ),
         // a dataset's dims against the env it is said to be from
         (
