@@ -30,24 +30,22 @@ def cpu_model():
     return platform.processor() or "unknown"
 
 
-def run_eval(cedm, policy, episodes, seed, eace=None):
-    cmd = [
-        cedm,
-        "eval",
-        "--policy",
-        str(policy.relative_to(ROOT)),
-        "--episodes",
-        str(episodes),
-        "--seed",
-        str(seed),
-        "--json",
-    ]
+def eval_args(policy, episodes, seed, eace=None):
+    """`cedm eval`'s arguments for a card, as a user would type them (without --json)."""
+    args = ["eval", "--policy", str(policy.relative_to(ROOT)), "--episodes", str(episodes), "--seed", str(seed)]
     if eace:
-        cmd += ["--eace-dataset", str(eace.relative_to(ROOT))]
+        args += ["--eace-dataset", str(eace.relative_to(ROOT))]
+    return args
+
+
+def run_eval(cedm, policy, episodes, seed, eace=None):
+    """Run `cedm eval --json` for a card: (its result, the command a user copies, without --json)."""
+    args = eval_args(policy, episodes, seed, eace)
+    cmd = [cedm, *args, "--json"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
     if r.returncode != 0:
         sys.exit(f"error: {' '.join(cmd)} failed: {r.stderr.strip()}")
-    return json.loads(r.stdout), " ".join(["cedm"] + cmd[1:-1])
+    return json.loads(r.stdout), " ".join(["cedm", *args])
 
 
 def dataset_meta(path):
@@ -132,9 +130,9 @@ def main(argv=None):
             f"W1 {full['metrics']['w1']:.3f}, EACE {full['eace']['eace']:.3f}",
             file=sys.stderr,
         )
-    from cedm_export.files import write_text  # atomic: written whole, then renamed
+    from cedm_export.files import json_text, write_text  # atomic: written whole, then renamed
 
-    write_text(cards_path, json.dumps(cards, indent=1, sort_keys=True) + "\n")
+    write_text(cards_path, json_text(cards, "zoo card", indent=1, sort_keys=True) + "\n")
     write_text(ZOO / "README.md", readme(cards))
 
 

@@ -7,6 +7,38 @@ from .errors import CedmError
 from .files import atomic
 
 REQUIRED = {"observations": 2, "actions": 2, "rewards": 1, "terminals": 1, "timeouts": 1}
+FINITE = ("observations", "actions", "rewards", "next_observations")  # the float columns a model reads
+
+
+def first_non_finite(d, keys=FINITE):
+    """(key, row, column or None, "NaN"/"Inf"/"-Inf") of the first NaN or Inf in `keys` (those
+    present), in that key order, or None when every value is finite."""
+    for k in keys:
+        if k not in d:
+            continue
+        v = np.asarray(d[k])
+        if not np.issubdtype(v.dtype, np.floating):
+            continue
+        bad = ~np.isfinite(v)
+        if not bad.any():
+            continue
+        at = np.argwhere(bad)[0]
+        x = v[tuple(at)]
+        what = "NaN" if np.isnan(x) else ("Inf" if x > 0 else "-Inf")
+        return k, int(at[0]), (int(at[1]) if len(at) > 1 else None), what
+    return None
+
+
+def check_finite(d, path, then="run again"):
+    """Refuse a dataset with a NaN or Inf where a model reads it, naming the key and the row."""
+    bad = first_non_finite(d)
+    if bad is not None:
+        k, row, col, what = bad
+        where = f"row {row}" + (f" (column {col})" if col is not None else "")
+        if "terminals" in d and "timeouts" in d:  # the episode it is in, counted as `episodes` does
+            done = d["terminals"][:row].astype(bool) | d["timeouts"][:row].astype(bool)
+            where += f", in episode {int(np.count_nonzero(done))}"
+        raise CedmError(f"dataset {path}: '{k}' holds {what} at {where}; fix or drop that episode and {then}")
 
 
 def load_dataset(path):
@@ -26,6 +58,7 @@ def load_dataset(path):
     for k in REQUIRED:
         if d[k].shape[0] != n:
             raise CedmError(f"dataset {path}: '{k}' has {d[k].shape[0]} rows but observations has {n}")
+    check_finite(d, path)
     return d
 
 

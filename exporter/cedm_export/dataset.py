@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 from safetensors.numpy import save_file
 
+from .data import check_finite
+from .envs import ENVS, env_info
 from .errors import CedmError
-from .files import atomic
+from .files import atomic, json_text
 
 
 def fail(msg):
@@ -107,8 +109,24 @@ def check_lengths(out, path):
     for k, v in out.items():
         if len(v) != n:
             fail(f"{path}: '{k}' has {len(v)} rows, rewards has {n}")
-    if not np.isfinite(out["observations"]).all():
-        fail(f"{path}: observations hold NaN or Inf")
+    check_finite(out, path, then="import again")
+
+
+def check_env(out, path, env):
+    """Refuse labelling a dataset with an env whose observation/action dims it does not have."""
+    s, a = (out[k].shape[1] if out[k].ndim == 2 else None for k in ("observations", "actions"))
+    info = env_info(env)
+    if (s, a) == (info["state_dim"], info["act_dim"]):
+        return
+    fits = [e for e, i in sorted(ENVS.items()) if (i["state_dim"], i["act_dim"]) == (s, a)]
+    if len(fits) == 1:
+        fix = f"pass --env {fits[0]}, whose dims match"
+    elif fits:
+        fix = f"pass {' or '.join(f'--env {e}' for e in fits)}, whose dims match (the file's dims cannot tell which)"
+    else:
+        known = ", ".join(f"{e} {i['state_dim']}/{i['act_dim']}" for e, i in sorted(ENVS.items()))
+        fix = f"no env known here has those dims ({known}); import it without --env"
+    fail(f"{path} has observation/action dims {s}/{a} but --env {env} has {info['state_dim']}/{info['act_dim']}; {fix}")
 
 
 def import_dataset(out_path, d4rl=None, minari=None, env=None, overwrite=False):
@@ -119,11 +137,12 @@ def import_dataset(out_path, d4rl=None, minari=None, env=None, overwrite=False):
         fail("give exactly one of --d4rl FILE.hdf5 or --minari DIR")
     arrays, meta = from_d4rl(d4rl) if d4rl else from_minari(minari)
     if env:
+        check_env(arrays, d4rl or minari, env)
         meta["env"] = env
     with atomic(out_path) as tmp:
         save_file(
             {k: np.ascontiguousarray(v) for k, v in arrays.items()},
             str(tmp),
-            metadata={"dataset": json.dumps(meta, sort_keys=True)},
+            metadata={"dataset": json_text(meta, sort_keys=True)},
         )
     return len(arrays["rewards"]), meta

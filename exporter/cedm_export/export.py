@@ -2,6 +2,7 @@
 file (weights under the references' names, normalisation, bins, target rows, JSON config)."""
 
 import json
+import math
 import os
 import subprocess
 from pathlib import Path
@@ -16,7 +17,7 @@ from .data import episodes, load_dataset
 from .dt import BUFFER_SUFFIXES, expected_keys
 from .envs import env_info
 from .errors import CedmError
-from .files import atomic
+from .files import atomic, json_text
 from .limits import A_MAX, BINS_MAX, K_MAX, S_MAX
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
@@ -260,6 +261,10 @@ def export(
     heldout:I` condition on them without the dataset."""
     if arch not in ARCHS:
         fail(f"--arch {arch} is not one of {', '.join(ARCHS)}")
+    if target_return is not None and not math.isfinite(target_return):
+        fail(f"--target-return {target_return} is not a finite number; give the return to condition on")
+    if return_scale is not None and not (math.isfinite(return_scale) and return_scale > 0):
+        fail(f"--return-scale {return_scale} must be a positive finite number (the references use 1000)")
     info = env_info(env)
     out = Path(out)
     if out.exists() and not overwrite:
@@ -372,7 +377,7 @@ def export(
         tensors["cedm.target_rows"] = torch.from_numpy(rows.astype(np.float32))
         config.update(conditioning="histogram", hist_mode=hist_mode, target_return=float(returns[ti]))
     check_config(config)
-    meta = {"format_version": FORMAT_VERSION, "config": json.dumps(config, sort_keys=True)}
+    meta = {"format_version": FORMAT_VERSION, "config": json_text(config, "policy config", sort_keys=True)}
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic(out) as tmp:  # written whole, then renamed: never a partial file
         save_file(tensors, str(tmp), metadata=meta)

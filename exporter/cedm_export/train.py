@@ -31,7 +31,7 @@ from .binning import edges_from_range
 from .data import episodes, load_dataset, save_dataset
 from .envs import env_info
 from .errors import CedmError
-from .files import atomic, write_text
+from .files import atomic, json_text, write_text
 from .limits import BINS_MAX, K_MAX
 
 ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
@@ -315,7 +315,10 @@ def train(
 
     write_heldout(run_dir / "heldout.safetensors", d, eps, best, mid, returns, env, dataset)
 
+    saved_step = step if resume and ckpt_path.exists() else None  # the step the checkpoint on disk holds
+
     def save_ckpt():
+        nonlocal saved_step
         atomic_save(
             dict(
                 arch=arch,
@@ -333,6 +336,7 @@ def train(
             ),
             ckpt_path,
         )
+        saved_step = step
 
     bar = Progress(cfg["steps"], step, enabled=progress)
     model.train()
@@ -360,16 +364,18 @@ def train(
             loss_acc += lv
             n_acc += 1
             if not math.isfinite(lv):
-                raise TrainError(
-                    f"the loss became {lv} at step {step}; lower --lr or check the dataset "
-                    f"(the last good checkpoint is {ckpt_path})"
+                last = (
+                    f"the last good checkpoint is {ckpt_path}, from step {saved_step}"
+                    if saved_step is not None and ckpt_path.exists()
+                    else "no checkpoint was written yet"
                 )
+                raise TrainError(f"the loss became {lv} at step {step}; lower --lr or check the dataset ({last})")
             if step % log_every == 0 or step == cfg["steps"]:
                 now = time.perf_counter()
                 rec = dict(
                     step=step, loss=loss_acc / n_acc, lr=sched.get_last_lr()[0], seconds_per_step=(now - t_log) / n_acc
                 )
-                log.write(json.dumps(rec) + "\n")
+                log.write(json_text(rec, "training log line") + "\n")
                 log.flush()
                 bar.update(step, rec["loss"])
                 t_log, loss_acc, n_acc = now, 0.0, 0
@@ -393,7 +399,7 @@ def train(
         target_return=float(returns[best[0]]),
         recipe=cfg,
     )
-    write_text(run_dir / "summary.json", json.dumps(summary, indent=1) + "\n")
+    write_text(run_dir / "summary.json", json_text(summary, "training summary", indent=1) + "\n")
     if export_out is not None:
         export_trained(arch, model, cfg, dataset, env, export_out, dtype, summary, fi, hist_mode)
     return summary
@@ -482,7 +488,7 @@ def write_heldout(path, d, eps, best, mid, returns, env, dataset):
         cat["terminals"],
         tout,
         extra,
-        metadata={"dataset": json.dumps(meta, sort_keys=True)},
+        metadata={"dataset": json_text(meta, "held-out dataset metadata", sort_keys=True)},
     )
 
 

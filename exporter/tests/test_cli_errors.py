@@ -79,6 +79,22 @@ def test_export_refuses_a_dataset_of_another_env(files, tmp_path):
     assert code == 2 and "made for walker2d" in err, err
 
 
+def test_export_refuses_a_dataset_with_a_nan(files, tmp_path):
+    """The new user's case: one NaN observation. Before, export wrote the policy and exited 0, and
+    the runtime then refused it blaming the checkpoint."""
+    _, _, ckpt = files
+    data = synthetic_dataset("hopper", seed=1, n_episodes=4, ep_len=40)
+    data["observations"][100, 3] = float("nan")
+    ds = tmp_path / "nan.safetensors"
+    save_dataset(ds, *(data[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")))
+    out = tmp_path / "p.safetensors"
+    code, err = run(*export_args("dt", str(ckpt), str(ds), str(out)))
+    assert code == 2 and "Traceback" not in err, err
+    assert f"error: dataset {ds}: 'observations' holds NaN at row 100 (column 3)" in err, err
+    assert "fix or drop that episode" in err and "checkpoint" not in err, err
+    assert not out.exists()
+
+
 @pytest.mark.skipif(os.geteuid() == 0, reason="root writes into read-only folders")
 def test_export_refuses_a_read_only_out(files, tmp_path):
     _, ds, ckpt = files

@@ -12,13 +12,13 @@ from safetensors import safe_open
 from safetensors.numpy import load_file
 
 
-def d4rl_file(path, with_timeouts=True):
+def d4rl_file(path, with_timeouts=True, dims=(11, 3)):
     rng = np.random.default_rng(0)
     n = 25
     with h5py.File(path, "w") as f:
-        f["observations"] = rng.normal(size=(n, 11)).astype(np.float32)
-        f["next_observations"] = rng.normal(size=(n, 11)).astype(np.float32)
-        f["actions"] = rng.uniform(-1, 1, (n, 3)).astype(np.float32)
+        f["observations"] = rng.normal(size=(n, dims[0])).astype(np.float32)
+        f["next_observations"] = rng.normal(size=(n, dims[0])).astype(np.float32)
+        f["actions"] = rng.uniform(-1, 1, (n, dims[1])).astype(np.float32)
         f["rewards"] = rng.normal(size=n).astype(np.float32)
         term = np.zeros(n, bool)
         term[9] = True
@@ -112,3 +112,39 @@ def test_bad_inputs_are_refused(tmp_path):
     import_dataset(out, d4rl=src)
     with pytest.raises(CedmError, match="--force"):
         import_dataset(out, d4rl=src)
+
+
+def test_an_env_whose_dims_differ_is_refused(tmp_path):
+    """A Hopper file (11/3) labelled walker2d (17/6) used to be written with exit 0."""
+    src = tmp_path / "hopper.hdf5"
+    d4rl_file(src)
+    out = tmp_path / "o.safetensors"
+    with pytest.raises(CedmError) as e:
+        import_dataset(out, d4rl=src, env="walker2d")
+    msg = str(e.value)
+    assert "observation/action dims 11/3 but --env walker2d has 17/6; pass --env hopper" in msg, msg
+    assert not out.exists()
+    wide = tmp_path / "wide.hdf5"
+    d4rl_file(wide, dims=(17, 6))
+    with pytest.raises(CedmError, match="pass --env halfcheetah or --env walker2d"):
+        import_dataset(out, d4rl=wide, env="hopper")
+    odd = tmp_path / "odd.hdf5"
+    d4rl_file(odd, dims=(5, 2))
+    with pytest.raises(CedmError, match="5/2 .* import it without --env"):
+        import_dataset(out, d4rl=odd, env="hopper")
+    assert not out.exists()
+    import_dataset(out, d4rl=wide, env="walker2d")  # the right env, and no env, are taken
+    import_dataset(out, d4rl=odd, overwrite=True)
+
+
+def test_nan_or_inf_is_refused_by_key_and_row(tmp_path):
+    src = tmp_path / "inf.hdf5"
+    d4rl_file(src)
+    with h5py.File(src, "r+") as f:
+        r = f["rewards"][:]
+        r[4] = np.inf
+        f["rewards"][...] = r
+    out = tmp_path / "o.safetensors"
+    with pytest.raises(CedmError, match=r"'rewards' holds Inf at row 4, in episode 0; fix or drop that episode"):
+        import_dataset(out, d4rl=src, env="hopper")
+    assert not out.exists()

@@ -127,3 +127,39 @@ def test_refuses_nan_wrong_arch_wrong_env_and_overwrite(tmp_path, dataset):
     export("dt", ckpt, ds, "hopper", out, overwrite=True)
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
     refuse(None, lambda: export("dt", tmp_path / "junk.pt", ds, "hopper", out, overwrite=True), "cannot load")
+
+
+@pytest.mark.parametrize(
+    "key, at, value, says",
+    [
+        ("observations", (100, 3), float("nan"), "'observations' holds NaN at row 100 (column 3), in episode 2"),
+        ("rewards", (7,), float("inf"), "'rewards' holds Inf at row 7, in episode 0"),
+        ("actions", (60, 1), float("nan"), "'actions' holds NaN at row 60 (column 1), in episode 1"),
+        ("next_observations", (199, 0), -float("inf"), "'next_observations' holds -Inf at row 199 (column 0)"),
+    ],
+)
+def test_refuses_a_dataset_with_nan_or_inf(tmp_path, dataset, key, at, value, says):
+    """A NaN or Inf in the data is named with its key and row, not written into the policy (where
+    the runtime blamed the checkpoint for a NaN mean, or the config held `Infinity`)."""
+    _, d = dataset
+    d = {k: v.copy() for k, v in d.items()}
+    d["next_observations"] = np.roll(d["observations"], -1, axis=0)
+    d[key][at] = value
+    ds = tmp_path / "bad.safetensors"
+    cols = [d[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")]
+    save_dataset(ds, *cols, extra={"next_observations": d["next_observations"]})
+    ckpt, _ = checkpoint(tmp_path, cond_dim=30)
+    out = tmp_path / "p.safetensors"
+    refuse(None, lambda: export("cedt", ckpt, ds, "hopper", out), f"dataset {ds}: {says}", "fix or drop that episode")
+    assert not out.exists()
+
+
+def test_refuses_a_number_json_cannot_hold(tmp_path, dataset):
+    ds, _ = dataset
+    ckpt, _ = checkpoint(tmp_path)
+    out = tmp_path / "p.safetensors"
+    refuse(None, lambda: export("dt", ckpt, ds, "hopper", out, target_return=float("inf")), "--target-return inf")
+    refuse(None, lambda: export("dt", ckpt, ds, "hopper", out, return_scale=float("inf")), "--return-scale inf")
+    nan_loss = dict(steps=1, final_loss=float("nan"))  # any non-finite number: refused, not written as NaN
+    refuse(None, lambda: export("dt", ckpt, ds, "hopper", out, training=nan_loss), "'provenance.training.final_loss'")
+    assert not out.exists()

@@ -23,3 +23,14 @@ def test_an_interrupted_write_keeps_the_old_file_and_no_temporary(tmp_path):
             raise KeyboardInterrupt
     assert p.read_text() == "old"
     assert sorted(tmp_path.iterdir()) == [p]
+
+
+def test_json_refuses_nan_and_infinity_by_field():
+    """No JSON the exporter writes may hold NaN or Infinity (invalid JSON, unreadable by the runtime)."""
+    from cedm_export.errors import CedmError
+    from cedm_export.files import json_text
+
+    assert json_text({"b": 1.5, "a": [1, "x"]}, sort_keys=True) == '{"a": [1, "x"], "b": 1.5}'
+    for bad, field in (({"a": {"b": [1.0, float("inf")]}}, "'a.b.1' is inf"), ({"t": float("nan")}, "'t' is nan")):
+        with pytest.raises(CedmError, match=field):
+            json_text(bad, "policy config")

@@ -8,9 +8,11 @@ import subprocess
 import numpy as np
 import pytest
 import torch
+from cedm_export import train as train_module
 from cedm_export.binning import dist_to_go_rows, edges_from_range
 from cedm_export.data import save_dataset
 from cedm_export.dmamba import selective_scan
+from cedm_export.errors import CedmError
 from cedm_export.train import Batches, TrainError, cdt_rows_fast, recipe, targets, train
 from commands import exporter
 from safetensors import safe_open
@@ -182,6 +184,49 @@ def test_bad_training_inputs_are_refused(tmp_path, data):
     small = dataset(tmp_path / "small.safetensors", n_episodes=6)
     with pytest.raises(TrainError, match="at least 11"):
         train("dt", small, "hopper", tmp_path / "c", steps=1, **TINY)
+
+
+@pytest.mark.parametrize("key, at", [("observations", (100, 3)), ("actions", (200, 1)), ("rewards", (50,))])
+def test_a_dataset_with_nan_or_inf_is_refused_before_training(tmp_path, data, key, at):
+    """A NaN observation used to fail at step 1 naming a checkpoint that did not exist; a NaN
+    action trained to the end with exit 0; an Inf reward wrote `Infinity` into summary.json."""
+    d = load_file(str(data))
+    d[key][at] = np.inf if key == "rewards" else np.nan
+    bad = tmp_path / "bad.safetensors"
+    save_dataset(bad, *(d[k] for k in ("observations", "actions", "rewards", "terminals", "timeouts")))
+    what = "Inf" if key == "rewards" else "NaN"
+    with pytest.raises(CedmError, match=rf"'{key}' holds {what} at row {at[0]}\b.*fix or drop that episode"):
+        train("dt", bad, "hopper", tmp_path / "r", steps=5, export_out=tmp_path / "p.safetensors", **TINY)
+    assert not (tmp_path / "r" / "checkpoint.pt").exists() and not (tmp_path / "p.safetensors").exists()
+
+
+def nan_loss_at(monkeypatch, at):
+    """Make the training loss NaN from step `at` on."""
+    calls = []
+
+    def mse_loss(pred, target):
+        calls.append(1)
+        loss = torch.nn.functional.mse_loss(pred, target)
+        return loss * float("nan") if len(calls) >= at else loss
+
+    monkeypatch.setattr(train_module, "F", type("F", (), {"mse_loss": staticmethod(mse_loss)}))
+
+
+def test_a_nan_loss_names_a_checkpoint_only_if_one_was_written(tmp_path, data, monkeypatch):
+    nan_loss_at(monkeypatch, 1)
+    with pytest.raises(TrainError) as e:
+        train("dt", data, "hopper", tmp_path / "a", steps=30, **TINY)
+    msg = str(e.value)
+    assert "the loss became nan at step 1" in msg and "no checkpoint was written yet" in msg, msg
+    assert "checkpoint.pt" not in msg and not (tmp_path / "a" / "checkpoint.pt").exists()
+    nan_loss_at(monkeypatch, 15)  # TINY checkpoints every 10 steps
+    with pytest.raises(TrainError) as e:
+        train("dt", data, "hopper", tmp_path / "b", steps=30, **TINY)
+    ckpt = tmp_path / "b" / "checkpoint.pt"
+    assert f"at step 15; lower --lr or check the dataset (the last good checkpoint is {ckpt}, from step 10)" in str(
+        e.value
+    )
+    assert torch.load(ckpt, weights_only=False)["step"] == 10
 
 
 def test_cli_trains_and_the_runtime_loads_the_export(tmp_path, data):
