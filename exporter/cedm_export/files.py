@@ -20,6 +20,11 @@ def atomic(path):
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         yield tmp
+        # the writers (safetensors' among them) may create the file 0600: give it what a plain
+        # open() would, 0666 less the umask
+        mask = os.umask(0)
+        os.umask(mask)
+        os.chmod(tmp, 0o666 & ~mask)
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)

@@ -1,7 +1,10 @@
 """Nothing lost: every exporter writer goes through cedm_export.files.atomic (issue 10)."""
 
+import os
+import stat
 from pathlib import Path
 
+import numpy as np
 import pytest
 from cedm_export.files import atomic, write_text
 
@@ -34,3 +37,16 @@ def test_json_refuses_nan_and_infinity_by_field():
     for bad, field in (({"a": {"b": [1.0, float("inf")]}}, "'a.b.1' is inf"), ({"t": float("nan")}, "'t' is nan")):
         with pytest.raises(CedmError, match=field):
             json_text(bad, "policy config")
+
+
+def test_a_written_file_gets_the_umask_mode_not_0600(tmp_path):
+    from safetensors.numpy import save_file
+
+    mask = os.umask(0o022)
+    try:
+        with atomic(tmp_path / "p.safetensors") as tmp:
+            save_file({"x": np.zeros(2, np.float32)}, str(tmp))
+            os.chmod(tmp, 0o600)  # as a writer may create it
+        assert stat.S_IMODE(os.stat(tmp_path / "p.safetensors").st_mode) == 0o644
+    finally:
+        os.umask(mask)
