@@ -9,6 +9,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, Result, bail};
+use cedm_models::format::HeldOutCfg;
 use cedm_models::{Measure, Model};
 use cedm_runtime::metrics::{Distances, Eace, EaceParams, KL_EPS, normalise};
 use cedm_runtime::{Conditioning, FeatureHistogram, HistMode, SequenceModel};
@@ -595,7 +596,9 @@ pub struct Episodes {
     pub actions: Vec<f32>,
     pub rewards: Vec<f32>,
     pub bounds: Vec<(usize, usize)>,
-    pub is_heldout_file: bool,
+    /// For a held-out file (`level: heldout`, written by `train`): the training dataset's
+    /// indices of its episodes, in its order.
+    pub heldout_of: Option<Vec<usize>>,
 }
 
 pub fn read_episodes(path: &Path, s: usize, a: usize) -> Result<Episodes> {
@@ -635,16 +638,27 @@ pub fn read_episodes(path: &Path, s: usize, a: usize) -> Result<Episodes> {
             path.display()
         );
     }
-    let meta = crate::files::metadata(path, "dataset").unwrap_or_default();
-    let is_heldout_file =
-        meta.contains("\"level\": \"heldout\"") || meta.contains("\"level\":\"heldout\"");
+    let meta: serde_json::Value = crate::files::metadata(path, "dataset")
+        .and_then(|m| serde_json::from_str(&m).ok())
+        .unwrap_or_default();
+    let heldout_of = (meta["level"] == "heldout").then(|| {
+        meta["episodes"]
+            .as_array()
+            .map(|v| {
+                v.iter()
+                    .filter_map(|e| e.as_u64())
+                    .map(|e| e as usize)
+                    .collect()
+            })
+            .unwrap_or_default()
+    });
     let f = |v: Array| v.data.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
     Ok(Episodes {
         observations: f(obs),
         actions: f(act),
         rewards: f(rew),
         bounds,
-        is_heldout_file,
+        heldout_of,
     })
 }
 
@@ -688,15 +702,57 @@ pub fn check_dataset_env(model: &Model, path: &Path, force_env: bool) -> Result<
     }
 }
 
+/// Episode `i` of `eps` must be the held-out episode `h` the policy recorded: its length and
+/// return (to 1e-3 of it), or the EACE would be of other episodes than the policy held out.
+fn same_episode(eps: &Episodes, path: &Path, i: usize, h: &HeldOutCfg) -> Result<()> {
+    let (b0, b1) = eps.bounds[i];
+    let ret: f64 = eps.rewards[b0..b1].iter().map(|&r| r as f64).sum();
+    if b1 - b0 != h.len || (ret - h.ret).abs() > 1e-3 * h.ret.abs().max(1.0) {
+        bail!(
+            "episode {i} of {} has {} steps and return {ret:.1}, but the policy's held-out \
+             episode {} had {} steps and return {:.1}: the file is not the dataset (or held-out \
+             file) this policy was trained with; pass that one, or --episodes all",
+            path.display(),
+            b1 - b0,
+            h.episode,
+            h.len,
+            h.ret
+        );
+    }
+    Ok(())
+}
+
 pub fn eace_over(model: &Model, path: &Path, set: EpisodeSet) -> Result<EaceResult> {
     let spec = model.spec();
     let (s, a) = (spec.state_dim, spec.act_dim);
     let eps = read_episodes(path, s, a)?;
-    let chosen: Vec<usize> = match set {
-        EpisodeSet::All => (0..eps.bounds.len()).collect(),
-        EpisodeSet::Heldout if eps.is_heldout_file => (0..eps.bounds.len()).collect(),
-        EpisodeSet::Heldout => {
-            let held = &model.config().heldout;
+    let held = &model.config().heldout;
+    let chosen: Vec<usize> = match (set, &eps.heldout_of) {
+        (EpisodeSet::All, _) => (0..eps.bounds.len()).collect(),
+        (EpisodeSet::Heldout, Some(of)) => {
+            // a held-out file: its episodes must be this policy's (when it lists them)
+            if !held.is_empty() {
+                let mut mine: Vec<usize> = held.iter().map(|h| h.episode).collect();
+                let mut its = of.clone();
+                mine.sort_unstable();
+                its.sort_unstable();
+                if mine != its || of.len() != eps.bounds.len() {
+                    bail!(
+                        "{} holds the held-out episodes {of:?} of another run, but this policy \
+                         held out {mine:?} of its training dataset: pass the heldout.safetensors \
+                         written with this policy, or --episodes all",
+                        path.display()
+                    );
+                }
+                for (i, e) in of.iter().enumerate() {
+                    if let Some(h) = held.iter().find(|h| h.episode == *e) {
+                        same_episode(&eps, path, i, h)?;
+                    }
+                }
+            }
+            (0..eps.bounds.len()).collect()
+        }
+        (EpisodeSet::Heldout, None) => {
             if held.is_empty() {
                 bail!("the policy lists no held-out episodes; pass --episodes all");
             }
@@ -710,6 +766,7 @@ pub fn eace_over(model: &Model, path: &Path, set: EpisodeSet) -> Result<EaceResu
                         h.episode
                     );
                 }
+                same_episode(&eps, path, h.episode, h)?;
             }
             held.iter().map(|h| h.episode).collect()
         }

@@ -228,6 +228,22 @@ fn wrong_inputs_are_refused_with_the_fix() {
     std::fs::write(&bare, w.to_bytes().expect("bytes")).expect("write");
     let bare = bare.display().to_string();
     let tmp_dir = tmp.display().to_string();
+    // 1500 two-step Hopper episodes: enough for the zoo policy's held-out indices, not its
+    // episodes
+    let many = tmp.join("many.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    let n = 3000;
+    let ends: Vec<u8> = (0..n).map(|i| (i % 2) as u8).collect();
+    w.f32("observations", &[n, 11], &vec![0.1; n * 11])
+        .f32("actions", &[n, 3], &vec![0.0; n * 3])
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &ends)
+        .u8("timeouts", &[n], &vec![0; n])
+        .meta("dataset", serde_json::json!({"env": "hopper"}));
+    std::fs::write(&many, w.to_bytes().expect("bytes")).expect("write");
+    let many = many.display().to_string();
+    let replay_policy = zoo("hopper-medium-replay/cedt.safetensors");
+    let medium_held = zoo("hopper-medium/heldout.safetensors");
     let mut cases: Vec<(Vec<&str>, &str)> = vec![
         // huge or zero step counts
         (
@@ -243,6 +259,22 @@ fn wrong_inputs_are_refused_with_the_fix() {
         (
             vec!["bench-sim", "--env", "hopper", "--steps", "0"],
             "--steps must be at least 1",
+        ),
+        // EACE over other episodes than the policy held out: another run's held-out file, a
+        // dataset whose episodes at those indices are not the recorded ones
+        (
+            vec![
+                "eace",
+                "--policy",
+                &replay_policy,
+                "--dataset",
+                &medium_held,
+            ],
+            "of another run, but this policy held out",
+        ),
+        (
+            vec!["eace", "--policy", &replay_policy, "--dataset", &many],
+            "has 2 steps and return 2.0, but the policy's held-out episode",
         ),
         // outputs refused before any work: not an .svg, a folder
         (
