@@ -227,9 +227,11 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         lat[lat.len() - 1],
     );
     let per_step = allocs as f64 / a.steps as f64;
-    let mode_name = match a.mode {
-        ModeArg::Window => "window",
-        ModeArg::Stream => "stream",
+    // what ran: DMamba has only the window (its stream mode runs the window too)
+    let (mode_name, mode_note) = match (a.mode, &model) {
+        (ModeArg::Window, _) => ("window", ""),
+        (ModeArg::Stream, Model::Dmamba(_)) => ("window", " (DMamba has no stream step)"),
+        (ModeArg::Stream, _) => ("stream", ""),
     };
     if a.json {
         let v = serde_json::json!({
@@ -252,7 +254,8 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         println!("{v}");
     } else {
         println!(
-            "{} ({}, K {k}, H {}, {} layers), {mode_name}, {} kernels, core {core}, {} steps",
+            "{} ({}, K {k}, H {}, {} layers), {mode_name}{mode_note}, {} kernels, core {core}, \
+             {} steps",
             a.policy.display(),
             cfg.arch.name(),
             cfg.hidden_size,

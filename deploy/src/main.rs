@@ -231,11 +231,13 @@ fn metrics_cmd(p: &[f64], q: &[f64], width: f64, json: bool) -> Result<()> {
         if let Some(i) = h.iter().position(|v| !v.is_finite() || *v < 0.0) {
             bail!("--{name}[{i}] = {} is not a non-negative number", h[i]);
         }
-        let s: f64 = h.iter().sum();
-        if s <= 0.0 {
+        // scaled by the largest count first, so that counts near f64::MAX do not sum to inf
+        let top = h.iter().copied().fold(0.0, f64::max);
+        if top <= 0.0 {
             bail!("--{name} sums to zero; a histogram needs some mass");
         }
-        Ok(h.iter().map(|v| v / s).collect())
+        let s: f64 = h.iter().map(|v| v / top).sum();
+        Ok(h.iter().map(|v| v / top / s).collect())
     };
     let (p, q) = (norm(p, "p")?, norm(q, "q")?);
     let d = Distances::between(&p, &q, width);

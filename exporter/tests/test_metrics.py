@@ -56,6 +56,9 @@ def test_hand_computed_cases():
     assert metrics([1, 0, 0, 0], [0, 0, 0, 1], 0.5)["tv"] == pytest.approx(1.0, abs=1e-15)
     same = metrics([2, 3, 5], [0.2, 0.3, 0.5], 1.0)
     assert same["w1"] == pytest.approx(0, abs=1e-15) and same["kl"] == pytest.approx(0, abs=1e-12)
+    # counts whose sum overflows a double are the same histogram as [1, 1]
+    huge = metrics([1e308, 1e308], [1, 1], 1.0)
+    assert huge["w1"] == 0 and huge["tv"] == 0
 
 
 @pytest.mark.parametrize(
