@@ -212,6 +212,16 @@ pub fn resolve_target(model: &Model, arg: &TargetArg, seed: u64) -> Result<Targe
         TargetArg::Velocity { mean, std } => {
             use rand::SeedableRng;
             use rand_distr::{Distribution, Normal};
+            // a mean outside the bins puts the whole target in an edge bin: not what was meant
+            let edges = measure_of(model)?.bins.edges().to_vec();
+            let (lo, hi) = (edges[0], edges[edges.len() - 1]);
+            if !(lo..=hi).contains(mean) {
+                bail!(
+                    "--target velocity:{mean} lies outside the policy's x-velocity bins \
+                     [{lo:.2}, {hi:.2}] (the range of its training data): every target step \
+                     would fall in an edge bin; give a velocity within them"
+                );
+            }
             let len = cfg.target_len.unwrap_or(1000).min(model.spec().max_ep_len);
             let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
             let normal = Normal::new(*mean, *std).context("velocity target")?;

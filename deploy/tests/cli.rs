@@ -276,6 +276,17 @@ fn wrong_inputs_are_refused_with_the_fix() {
             vec!["eace", "--policy", &replay_policy, "--dataset", &many],
             "has 2 steps and return 2.0, but the policy's held-out episode",
         ),
+        // a velocity target beyond the bins would be one edge bin
+        (
+            vec![
+                "eval",
+                "--policy",
+                &replay_policy,
+                "--target",
+                "velocity:1e9",
+            ],
+            "lies outside the policy's x-velocity bins",
+        ),
         // outputs refused before any work: not an .svg, a folder
         (
             vec!["eval", "--policy", &demo, "--plot", "x.png"],
