@@ -118,8 +118,12 @@ fn pin(want: Option<usize>) -> Result<usize> {
             .find(|&c| unsafe { libc::CPU_ISSET(c, &set) })
             .context("empty affinity mask")?,
     };
-    if core >= n {
-        bail!("core {core} is beyond CPU_SETSIZE");
+    // SAFETY: `CPU_ISSET` reads `set` (the inherited mask) at indices below `CPU_SETSIZE`.
+    let allowed: Vec<usize> = (0..n)
+        .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
+        .collect();
+    if !allowed.contains(&core) {
+        bail!("--core {core}: this process may run on cores {allowed:?}; choose one of them");
     }
     // SAFETY: as above; `CPU_ZERO`/`CPU_SET` write only inside `set`, `core < CPU_SETSIZE`.
     unsafe {

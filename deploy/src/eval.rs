@@ -68,7 +68,14 @@ impl std::str::FromStr for TargetArg {
         if s.is_empty() {
             return Err("empty target; use best, heldout:I, FILE or velocity:MEAN[:STD]".into());
         }
-        Ok(TargetArg::File(PathBuf::from(s)))
+        let path = PathBuf::from(s);
+        if !path.exists() {
+            return Err(format!(
+                "{s} is no file; a target is best, heldout:I, velocity:MEAN[:STD] or the path \
+                 of a recorded episode (.safetensors)"
+            ));
+        }
+        Ok(TargetArg::File(path))
     }
 }
 

@@ -276,6 +276,15 @@ fn wrong_inputs_are_refused_with_the_fix() {
             vec!["eace", "--policy", &replay_policy, "--dataset", &many],
             "has 2 steps and return 2.0, but the policy's held-out episode",
         ),
+        // a target that is none of the forms; a core the process may not run on
+        (
+            vec!["eval", "--policy", &replay_policy, "--target", "worst"],
+            "worst is no file; a target is best, heldout:I",
+        ),
+        (
+            vec!["bench", "--policy", &demo, "--core", "4096"],
+            "this process may run on cores",
+        ),
         // a velocity target beyond the bins would be one edge bin
         (
             vec![
