@@ -167,10 +167,11 @@ impl Linear {
 
     /// Also pack `W` for the bf16 product (a no-op where no SIMD path can run, or `K` is wider
     /// than it takes).
-    pub fn with_bf16(mut self) -> Linear {
+    pub fn with_bf16(self) -> Linear {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
         if self.n_in <= crate::simd::avx512::BF16_K_MAX {
-            self.bf16 = crate::simd::pack_bf16(&self.w, self.n_in, self.n_out);
+            let bf16 = crate::simd::pack_bf16(&self.w, self.n_in, self.n_out);
+            return Linear { bf16, ..self };
         }
         self
     }
