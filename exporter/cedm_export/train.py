@@ -189,8 +189,14 @@ def check_config(arch, cfg):
         raise TrainError(f"--n-bins {cfg['n_bins']} is outside 2..{BINS_MAX} (the runtime's limit)")
     if cfg["conv_window"] < 2:
         raise TrainError(f"--conv-window {cfg['conv_window']} must be at least 2")
-    if not cfg["lr"] > 0 or cfg["warmup"] < 0 or not cfg["clip"] > 0 or not 0 <= cfg["dropout"] < 1:
-        raise TrainError("--lr and --clip must be positive, --warmup non-negative and --dropout in [0, 1)")
+    for flag, ok, want in [
+        ("lr", 0 < cfg["lr"] < math.inf, "a positive, finite learning rate"),
+        ("clip", 0 < cfg["clip"] < math.inf, "a positive, finite gradient-norm clip"),
+        ("warmup", cfg["warmup"] >= 0, "a step count of 0 or more"),
+        ("dropout", 0 <= cfg["dropout"] < 1, "a probability in [0, 1)"),
+    ]:
+        if not ok:
+            raise TrainError(f"--{flag} {cfg[flag]}: give {want}")
 
 
 def pick_device(device):

@@ -3,6 +3,7 @@ its export loads in the Rust runtime."""
 
 import json
 import os
+import re
 import subprocess
 
 import numpy as np
@@ -88,6 +89,15 @@ def test_a_resume_on_another_dataset_of_the_same_size_is_refused(tmp_path, data)
     other = dataset(tmp_path / "other.safetensors", seed=1)  # same episodes, other numbers
     with pytest.raises(TrainError, match="dataset differ"):
         train("dt", other, "hopper", tmp_path / "r", steps=20, resume=True, **TINY)
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [("lr", float("nan")), ("lr", float("inf")), ("clip", 0.0), ("warmup", -1), ("dropout", 2.0)],
+)
+def test_a_bad_recipe_flag_is_named(tmp_path, data, flag, value):
+    with pytest.raises(TrainError, match=re.escape(f"--{flag} {value}: give")):
+        train("dt", data, "hopper", tmp_path / "r", steps=10, **{**TINY, flag: value})
 
 
 def test_training_lowers_the_loss(tmp_path, data):
