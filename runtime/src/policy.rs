@@ -304,7 +304,6 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
             (Conditioning::ReturnToGo { .. }, None) => unreachable!("set in Policy::new"),
         }
 
-        self.rtg = rtg;
         self.ctx.begin_step(slot);
         let action = &mut self.action[..act_dim];
         self.model.predict(&self.ctx, &mut self.scratch, action);
@@ -312,6 +311,7 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
             action.fill(0.0);
             return Err(StepError::ModelOutput { index });
         }
+        self.rtg = rtg;
         self.ctx.set_current_action(action);
         self.t += 1;
         Ok(&self.action[..act_dim])
