@@ -61,6 +61,9 @@ impl LevelArg {
     }
 }
 
+/// The largest `--seed`: seed + i must not wrap for the most episodes a command runs (100,000).
+const SEED_MAX: u64 = u64::MAX - 100_000;
+
 /// The policy and the task of a closed loop (`rollout`, `eval`, `run`).
 #[derive(Args, Debug, Clone)]
 pub struct ClosedLoopArgs {
@@ -73,8 +76,9 @@ pub struct ClosedLoopArgs {
     /// Run a policy in another env than its own (dims must still match).
     #[arg(long)]
     pub force_env: bool,
-    /// Seed of the first episode's reset noise; episode i uses seed + i.
-    #[arg(long, default_value_t = 0)]
+    /// Seed of the first episode's reset noise; episode i uses seed + i (so the seed leaves
+    /// room for 100,000 episodes below 2^64).
+    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(..=SEED_MAX))]
     pub seed: u64,
     /// Print one JSON object instead of text.
     #[arg(long)]

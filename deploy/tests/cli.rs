@@ -378,6 +378,17 @@ fn wrong_inputs_are_refused_with_the_fix() {
             vec!["rollout", "--policy", &demo, "--episodes", "0"],
             "1 to 100000",
         ),
+        // a seed whose episodes' seed + i would wrap past 2^64
+        (
+            vec![
+                "rollout",
+                "--policy",
+                &demo,
+                "--seed",
+                "18446744073709551615",
+            ],
+            "is not in 0..=18446744073709451615",
+        ),
         // an output that cannot be written, refused before training
         (
             vec![
