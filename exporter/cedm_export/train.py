@@ -212,7 +212,20 @@ def atomic_save(obj, path):
         torch.save(obj, tmp)
 
 
-def train(
+def train(arch, dataset, env, run_dir, **kw):
+    """Train one policy in `run_dir` (checkpoint.pt, log.jsonl, heldout.safetensors) and export it to
+    `export_out` if given. Returns the summary dict also written to run_dir/summary.json. A run
+    refused before it wrote anything (a bad dataset, a bad flag) leaves no empty `run_dir` behind."""
+    made = not Path(run_dir).exists()
+    try:
+        return _train(arch, dataset, env, run_dir, **kw)
+    except CedmError:
+        if made and Path(run_dir).is_dir() and not any(Path(run_dir).iterdir()):
+            Path(run_dir).rmdir()
+        raise
+
+
+def _train(
     arch,
     dataset,
     env,
@@ -233,8 +246,7 @@ def train(
     amp="auto",
     **overrides,
 ):
-    """Train one policy in `run_dir` (checkpoint.pt, log.jsonl, heldout.safetensors) and export it to
-    `export_out` if given. Returns the summary dict also written to run_dir/summary.json."""
+    """`train`'s work."""
     cfg = recipe(arch)
     unknown = set(overrides) - set(cfg)
     if unknown:

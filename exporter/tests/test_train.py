@@ -100,6 +100,17 @@ def test_a_bad_recipe_flag_is_named(tmp_path, data, flag, value):
         train("dt", data, "hopper", tmp_path / "r", steps=10, **{**TINY, flag: value})
 
 
+def test_a_refused_run_leaves_no_empty_folder(tmp_path):
+    bad = tmp_path / "bad.safetensors"
+    dataset(bad)
+    d = load_file(str(bad))
+    d["rewards"][3] = np.nan
+    save_dataset(bad, d["observations"], d["actions"], d["rewards"], d["terminals"], d["timeouts"])
+    with pytest.raises(CedmError, match="'rewards' holds NaN"):
+        train("dt", bad, "hopper", tmp_path / "run", steps=10, **TINY)
+    assert not (tmp_path / "run").exists()
+
+
 def test_training_lowers_the_loss(tmp_path, data):
     s = train("cedt", data, "hopper", tmp_path / "r", steps=300, lr=1e-3, **{**TINY, "log_every": 50})
     log = [json.loads(x)["loss"] for x in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
