@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from safetensors import safe_open
 
 from .binning import edges_from_range
 from .data import episodes, load_dataset, save_dataset
@@ -498,6 +499,12 @@ def write_heldout(path, d, eps, best, mid, returns, env, dataset):
         ranks=["best"] * len(best) + ["median"] * len(mid),
         returns=[float(returns[i]) for i in idx],
     )
+    # the generator of the dataset the episodes come from (cedm datagen names it), so a replay's
+    # drift can be told apart (generator 1 acted in float64; docs/datasets.md)
+    with safe_open(str(dataset), "np") as f:
+        source = json.loads((f.metadata() or {}).get("dataset", "{}"))
+    if isinstance(source, dict) and "generator" in source:
+        meta["generator"] = source["generator"]
     save_dataset(  # atomic: written whole, then renamed
         path,
         cat["observations"],

@@ -47,7 +47,7 @@ def dataset(path, n_episodes=16, seed=0):
         cat(rew),
         cat(term),
         cat(tout),
-        metadata={"dataset": json.dumps({"env": "hopper", "level": "test"})},
+        metadata={"dataset": json.dumps({"env": "hopper", "level": "test", "generator": "test-gen 1"})},
     )
     return path
 
@@ -98,6 +98,13 @@ def test_a_resume_on_another_dataset_of_the_same_size_is_refused(tmp_path, data)
 def test_a_bad_recipe_flag_is_named(tmp_path, data, flag, value):
     with pytest.raises(TrainError, match=re.escape(f"--{flag} {value}: give")):
         train("dt", data, "hopper", tmp_path / "r", steps=10, **{**TINY, flag: value})
+
+
+def test_the_heldout_file_names_its_source_generator(tmp_path, data):
+    train("dt", data, "hopper", tmp_path / "r", steps=10, **TINY)
+    with safe_open(str(tmp_path / "r" / "heldout.safetensors"), "np") as f:
+        meta = json.loads(f.metadata()["dataset"])
+    assert meta["generator"] == "test-gen 1" and meta["level"] == "heldout"
 
 
 def test_a_refused_run_leaves_no_empty_folder(tmp_path):
