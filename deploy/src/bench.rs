@@ -111,17 +111,14 @@ fn pin(want: Option<usize>) -> Result<usize> {
         bail!("sched_getaffinity: {}", std::io::Error::last_os_error());
     }
     let n = libc::CPU_SETSIZE as usize;
-    // SAFETY: `CPU_ISSET` reads `set` at an index below `CPU_SETSIZE`.
-    let core = match want {
-        Some(c) => c,
-        None => (0..n)
-            .find(|&c| unsafe { libc::CPU_ISSET(c, &set) })
-            .context("empty affinity mask")?,
-    };
     // SAFETY: `CPU_ISSET` reads `set` (the inherited mask) at indices below `CPU_SETSIZE`.
     let allowed: Vec<usize> = (0..n)
         .filter(|&c| unsafe { libc::CPU_ISSET(c, &set) })
         .collect();
+    let core = match want {
+        Some(c) => c,
+        None => *allowed.first().context("empty affinity mask")?,
+    };
     if !allowed.contains(&core) {
         bail!("--core {core}: this process may run on cores {allowed:?}; choose one of them");
     }
