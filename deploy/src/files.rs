@@ -40,12 +40,9 @@ pub fn metadata(path: &Path, key: &str) -> Option<String> {
     let n = usize::try_from(u64::from_le_bytes(head))
         .ok()?
         .min(100_000_000);
-    let mut header = Vec::with_capacity(n);
-    f.take(n as u64).read_to_end(&mut header).ok()?;
-    // safetensors' read_metadata wants the whole file (it checks the data's length), so the
-    // header's JSON is read here: `{"__metadata__": {key: string, ..}, tensor: {..}, ..}`
-    let v: serde_json::Value = serde_json::from_slice(&header).ok()?;
-    v.get("__metadata__")?.get(key)?.as_str().map(String::from)
+    let mut bytes = head.to_vec();
+    f.take(n as u64).read_to_end(&mut bytes).ok()?;
+    cedm_tensorfile::header_metadata(&bytes)?.remove(key)
 }
 
 /// Write `bytes` to `path` whole or not at all: into a uniquely named temporary file in the same

@@ -67,6 +67,28 @@ pub fn read_metadata(bytes: &[u8]) -> Result<BTreeMap<String, String>, Error> {
         .unwrap_or_default())
 }
 
+/// The JSON header of a file: bytes `8..8 + n`, `n` the little-endian `u64` the file starts with.
+/// A prefix of the file that holds the header is enough; `None` when `bytes` is shorter.
+pub fn header(bytes: &[u8]) -> Option<&[u8]> {
+    let n = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
+    bytes.get(8..8usize.checked_add(n)?)
+}
+
+/// The `__metadata__` of a file from its header alone: `bytes` may stop where the header ends
+/// (safetensors' own [`read_metadata`] wants the whole file, data included). `None` when the
+/// header is missing or is not a JSON object.
+pub fn header_metadata(bytes: &[u8]) -> Option<BTreeMap<String, String>> {
+    let h: BTreeMap<String, serde_json::Value> = serde_json::from_slice(header(bytes)?).ok()?;
+    let Some(serde_json::Value::Object(m)) = h.get("__metadata__") else {
+        return Some(BTreeMap::new());
+    };
+    Some(
+        m.iter()
+            .filter_map(|(k, v)| Some((k.clone(), v.as_str()?.to_string())))
+            .collect(),
+    )
+}
+
 /// A parsed file: its metadata and its tensors, borrowed from the bytes.
 #[derive(Debug)]
 pub struct File<'a> {
@@ -123,10 +145,9 @@ impl<'a> File<'a> {
 /// whose byte range does not hold its dtype and shape, or that runs past the end of the file.
 /// `None` when the header itself is unreadable (safetensors' message says why).
 fn tensor_at_fault(bytes: &[u8]) -> Option<Error> {
-    let n = usize::try_from(u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?)).ok()?;
-    let header = bytes.get(8..8usize.checked_add(n)?)?;
+    let header = header(bytes)?;
+    let have = bytes.len() - 8 - header.len();
     let header: BTreeMap<String, serde_json::Value> = serde_json::from_slice(header).ok()?;
-    let have = bytes.len() - 8 - n;
     let mut tensors = Vec::new();
     for (name, t) in header.iter().filter(|(k, _)| *k != "__metadata__") {
         let dtype: Dtype = serde_json::from_value(t.get("dtype")?.clone()).ok()?;
@@ -359,6 +380,23 @@ impl Writer {
 mod tests {
     use super::*;
     use alloc::vec;
+
+    /// The header's metadata from the whole file and from a prefix that stops at the header's
+    /// end, the same as safetensors' `read_metadata` of the whole file; nothing from less.
+    #[test]
+    fn header_metadata_needs_only_the_header() {
+        let mut w = Writer::new();
+        w.f32("x", &[64], &[0.5; 64])
+            .meta("dataset", "{\"env\": \"hopper\"}");
+        let bytes = w.to_bytes().expect("bytes");
+        let end = 8 + header(&bytes).expect("header").len();
+        let whole = read_metadata(&bytes).expect("metadata");
+        assert_eq!(header_metadata(&bytes).as_ref(), Some(&whole));
+        assert_eq!(header_metadata(&bytes[..end]).as_ref(), Some(&whole));
+        assert_eq!(whole["dataset"], "{\"env\": \"hopper\"}");
+        assert!(read_metadata(&bytes[..end]).is_err());
+        assert_eq!(header_metadata(&bytes[..end - 1]), None);
+    }
 
     #[test]
     fn every_float_dtype_round_trips() {
