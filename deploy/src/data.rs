@@ -237,12 +237,10 @@ pub fn datagen_cmd(a: &DatagenArgs) -> Result<()> {
 pub fn info_cmd(a: &InfoArgs) -> Result<()> {
     let (file, feature_index, json) = (&a.file, a.feature_index, a.json);
     let env = a.env.map(|e| e.name().to_string());
-    let bytes = std::fs::read(file).with_context(|| format!("reading {}", file.display()))?;
-    let md = cedm_tensorfile::read_metadata(&bytes)
-        .with_context(|| format!("{} is not a readable safetensors dataset", file.display()))?;
-    let meta: serde_json::Value = md
-        .get("dataset")
-        .and_then(|s| serde_json::from_str(s).ok())
+    // one read of the file (refused here if it is no safetensors file), then its header again
+    let mut a = read_arrays(file)?;
+    let meta: serde_json::Value = crate::files::metadata(file, "dataset")
+        .and_then(|s| serde_json::from_str(&s).ok())
         .unwrap_or(serde_json::Value::Null);
     if let (Some(given), Some(recorded)) = (env.as_deref(), meta["env"].as_str())
         && given != recorded
@@ -261,7 +259,6 @@ pub fn info_cmd(a: &InfoArgs) -> Result<()> {
                 .to_string(),
         })?;
     let task = Task::from_name(&env)?;
-    let mut a = read_arrays(file)?;
     let s = a
         .get("observations")
         .and_then(|o| o.shape.get(1).copied())
