@@ -9,7 +9,7 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers lint fmt clean fuzz soak
+.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train lint fmt clean fuzz soak
 
 help:
 	@echo "make run         - set up, build, and evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
@@ -24,6 +24,7 @@ help:
 	@echo "make bench       - criterion benches (step latency)"
 	@echo "make bench-sim   - cedm-sim against Gymnasium, env steps per second"
 	@echo "make bench-peers - cedm bench vs PyTorch, TorchScript and ONNX Runtime on one core (CORE=1)"
+	@echo "make bench-train - seconds per training step, train's CPU kernels vs a plain eager loop (CORE=1)"
 	@echo "make fuzz        - bounded fuzz run of the loaders and binning (FUZZ_CASES=N, default 20000)"
 	@echo "make soak        - a policy stepped 1M times: memory and latency over time (STEPS=N, POLICY=FILE)"
 	@echo "make data        - D4RL-style datasets for every env and level (slow; TRANSITIONS=N, THREADS=N)"
@@ -115,6 +116,10 @@ bench-sim: build
 CORE ?= 1
 bench-peers: build
 	$(PY) bench/peers.py --core $(CORE)
+
+# seconds per training step: train's CPU kernels against a plain eager loop, on one core (CORE=1)
+bench-train: setup
+	$(PY) bench/train_step.py --core $(CORE) --kinds dt,cedt,dc,cedc,dmamba
 
 # ruff is pinned in exporter/requirements.txt (installed by setup); its settings are in ruff.toml
 RUFF ?= $(PY) -m ruff

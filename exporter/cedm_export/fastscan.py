@@ -13,12 +13,10 @@ Shapes: x, delta (b, L, E); A (E, N); B, C (b, L, N); D (E); float32, contiguous
 """
 
 import ctypes
-import hashlib
-import os
-import subprocess
-from pathlib import Path
 
 import torch
+
+from . import cbuild
 
 SOURCE = r"""
 #include <math.h>
@@ -101,23 +99,9 @@ def _load():
     if _tried:
         return _lib
     _tried = True
-    repo = Path(__file__).resolve().parents[2]
-    default = repo / "target" / "fastscan" if (repo / "Cargo.toml").exists() else Path.home() / ".cache" / "cedm_export"
-    cache = Path(os.environ.get("CEDM_CACHE", default))
-    flags = ["-O3", "-ffast-math", "-march=native", "-fPIC", "-shared"]  # built and used on this machine only
-    tag = hashlib.sha256((SOURCE + " ".join(flags) + _cpu()).encode()).hexdigest()[:16]
-    so = cache / f"fastscan-{tag}.so"
-    try:
-        if not so.exists():
-            cache.mkdir(parents=True, exist_ok=True)
-            src = cache / f"fastscan-{tag}.c"
-            src.write_text(SOURCE)
-            tmp = so.with_name(so.name + f".{os.getpid()}.tmp")
-            cc = os.environ.get("CC", "cc")
-            subprocess.run([cc, *flags, "-o", str(tmp), str(src), "-lm"], check=True, capture_output=True, timeout=120)
-            os.replace(tmp, so)
-        lib = ctypes.CDLL(str(so))
-    except (OSError, subprocess.SubprocessError):
+    # the source and flags are the cache key: -ffast-math stays this kernel's own
+    lib = cbuild.load("fastscan", SOURCE, ["-ffast-math"])
+    if lib is None:
         return None
     fp = ctypes.POINTER(ctypes.c_float)
     i = ctypes.c_int
@@ -125,13 +109,6 @@ def _load():
     lib.scan_bwd.argtypes = [i, i, i, i] + [fp] * 15
     _lib = lib
     return lib
-
-
-def _cpu():
-    try:
-        return next(ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return ""
 
 
 def available():

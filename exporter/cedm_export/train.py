@@ -10,8 +10,12 @@ over the real (unpadded) steps. The target protocol is CDT's (`targets`): episod
 return, the 5 best and the 5 around the median held out of training, the best one the default
 target.
 
+Speed: on CPU the model trains with fastops' kernels swapped in (one-pass dropout drawn from a
+counter-based generator, bf16 ReLU, DC's mixer in one loop) and AdamW's fused step; `--kernels
+torch` trains the plain modules on PyTorch's own ops. `bench/train_step.py` measures both.
+
 Resuming: a checkpoint holds the model, AdamW, the warm-up schedule, the step, the batch
-sampler's numpy generator and torch's RNG (dropout), so a resumed run ends with the same
+sampler's numpy generator, torch's RNG and the dropout generator's state, so a resumed run ends with the same
 weights as an uninterrupted one on the same machine and thread count.
 """
 
@@ -28,6 +32,7 @@ import torch
 import torch.nn.functional as F
 from safetensors import safe_open
 
+from . import fastops
 from .binning import edges_from_range
 from .data import episodes, load_dataset, save_dataset
 from .envs import env_info
@@ -176,6 +181,22 @@ def build(arch, cfg, state_dim, act_dim):
     return model
 
 
+def gradient_step(model, opt, batch, *, with_mask, bf16, clip):
+    """One step of the recipe on a batch (states, actions, cond, timesteps, mask): the action MSE
+    over the real steps under bf16 autocast (when `bf16`), the gradient norm clipped to `clip`,
+    one optimizer step. Returns the loss (a tensor)."""
+    states, actions, cond, ts, mask = batch
+    with torch.autocast(device_type=states.device.type, dtype=torch.bfloat16, enabled=bf16):
+        pred = model(states, actions, cond, ts, mask) if with_mask else model(states, actions, cond, ts)
+    m = mask.bool()
+    loss = F.mse_loss(pred.float()[m], actions[m])
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), clip)
+    opt.step()
+    return loss
+
+
 def check_config(arch, cfg):
     if arch not in ARCHS:
         raise TrainError(f"--arch {arch} is not one of {', '.join(ARCHS)}")
@@ -245,6 +266,7 @@ def _train(
     feature_index=None,
     progress=True,
     amp="auto",
+    kernels="fast",
     **overrides,
 ):
     """`train`'s work."""
@@ -301,7 +323,11 @@ def _train(
 
     torch.manual_seed(seed)
     model = build(arch, cfg, s_dim, a_dim).to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"])
+    # the fast CPU kernels (fastops: one-pass dropout from a counter-based generator, bf16 ReLU,
+    # DC's mixer; AdamW's fused CPU step) compute the same functions of the same parameters
+    drop_rng = fastops.DropoutRng(seed)
+    fast = kernels == "fast" and device == "cpu" and bool(fastops.speed_up(model, drop_rng))
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"], fused=fast or None)
     warm = max(cfg["warmup"], 1)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min((s + 1) / warm, 1.0))
     rng = np.random.default_rng(seed)
@@ -323,6 +349,8 @@ def _train(
         rng.bit_generator.state = ck["np_rng"]
         torch.set_rng_state(ck["torch_rng"])
         step, wall = ck["step"], ck["wall"]
+        # a checkpoint from before fastops (torch's dropout) resumes with masks no run drew before
+        drop_rng.set_state(ck.get("drop_rng", {"seed": drop_rng.seed, "calls": 1 << 40 | step}))
         keep = (
             [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["step"] <= step]
             if log_path.exists()
@@ -349,6 +377,7 @@ def _train(
                 sched=sched.state_dict(),
                 np_rng=rng.bit_generator.state,
                 torch_rng=torch.get_rng_state(),
+                drop_rng=drop_rng.state(),
                 dataset_episodes=len(eps),
                 dataset_digest=digest,
                 seed=seed,
@@ -364,18 +393,8 @@ def _train(
     with open(log_path, "a") as log:
         while step < cfg["steps"]:
             t0 = time.perf_counter()
-            states, actions, cond, ts, mask = (x.to(device) for x in data.sample(rng, cfg["batch_size"]))
-            with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=use_bf16):
-                if family_has_mask:
-                    pred = model(states, actions, cond, ts, mask)
-                else:
-                    pred = model(states, actions, cond, ts)
-            m = mask.bool()
-            loss = F.mse_loss(pred.float()[m], actions[m])
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), cfg["clip"])
-            opt.step()
+            batch = [x.to(device) for x in data.sample(rng, cfg["batch_size"])]
+            loss = gradient_step(model, opt, batch, with_mask=family_has_mask, bf16=use_bf16, clip=cfg["clip"])
             sched.step()
             step += 1
             wall += time.perf_counter() - t0
@@ -410,6 +429,7 @@ def _train(
         device=device,
         threads=torch.get_num_threads(),
         bf16_autocast=use_bf16,
+        kernels="fast" if fast else "torch",
         wall_seconds=round(wall, 1),
         final_loss=last_loss(log_path),
         heldout_best=best,

@@ -1,0 +1,317 @@
+"""Fast CPU kernels for training, swapped into a reference model in place (`speed_up`): the
+state dict, and so export and the golden references, do not change.
+
+- Dropout in one pass, its mask drawn from a counter-based generator (below).
+- ReLU on bfloat16 (DT's MLP under autocast): PyTorch's bf16 `relu` and `threshold_backward`
+  take several ns an element; one C loop each.
+- DC's token mixer: three depthwise causal convolutions over the whole sequence of which each
+  token keeps one (`Convolution.forward`), as one float32 C loop that computes only the kept
+  outputs, forward and backward; `convolution_backward` was 30% of a DC step.
+
+Dropout:
+
+PyTorch's CPU dropout draws a Bernoulli mask from its generator at about 10 ns an element, then
+multiplies in a second pass: in a DT training step that is 18% of the time. Here element i of
+dropout call c keeps its value iff `hash(key_c, i) >= p * 2^32`, where `hash` is SplitMix64's
+finaliser over `key_c + i * golden` (32 high bits) and `key_c` is the hash of (run seed, c); the
+kept values are scaled by 1 / (1 - p) in float32. One C loop draws and applies the mask, and the
+backward pass draws the same mask again from (key, i) instead of storing it.
+
+The generator's whole state is the run seed and the call counter (`DropoutRng`), which the
+training checkpoint keeps, so a resumed run draws the same masks as an uninterrupted one. The
+drop probability is `round(p * 2^32) / 2^32`, within 2.4e-10 of p. Float32 and bfloat16
+tensors (autocast's products) are handled; bfloat16 results are rounded to nearest even, as
+PyTorch rounds. `torch_dropout_equivalent` in the tests checks the statistics against
+`nn.Dropout`.
+"""
+
+import ctypes
+import types
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from . import cbuild
+
+SOURCE = r"""
+#include <stddef.h>
+#include <stdint.h>
+static inline uint64_t mix(uint64_t z) {
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
+    return z ^ (z >> 31);
+}
+static inline uint32_t fmix32(uint32_t h) {  /* MurmurHash3's finaliser */
+    h ^= h >> 16; h *= 0x85ebca6bu; h ^= h >> 13; h *= 0xc2b2ae35u; return h ^ (h >> 16);
+}
+/* 32 random bits of element i: two rounds of fmix32 keyed by both halves of the 64-bit key
+   (32-bit products vectorise 16 to a register; n < 2^32 elements per call) */
+static inline uint32_t bits(uint64_t key, int64_t i) {
+    return fmix32(fmix32((uint32_t)i ^ (uint32_t)key) + (uint32_t)(key >> 32));
+}
+void drop_f32(int64_t n, uint64_t key, uint32_t thr, float scale, const float* restrict x,
+              float* restrict y) {
+    for (int64_t i = 0; i < n; i++) y[i] = bits(key, i) >= thr ? x[i] * scale : 0.0f;
+}
+static inline float bf16_to_f32(uint16_t h) {
+    union { uint32_t u; float f; } v = { (uint32_t)h << 16 };
+    return v.f;
+}
+static inline uint16_t f32_to_bf16(float f) {  /* round to nearest even; NaN stays NaN */
+    union { float f; uint32_t u; } v = { f };
+    if (f != f) return 0x7fc0;
+    return (uint16_t)((v.u + 0x7fffu + ((v.u >> 16) & 1u)) >> 16);
+}
+void drop_bf16(int64_t n, uint64_t key, uint32_t thr, float scale, const uint16_t* restrict x,
+               uint16_t* restrict y) {
+    for (int64_t i = 0; i < n; i++)
+        y[i] = bits(key, i) >= thr ? f32_to_bf16(bf16_to_f32(x[i]) * scale) : 0;
+}
+/* ReLU on bfloat16: y = x > 0 ? x : 0; backward: g where y > 0 (as threshold_backward) */
+void relu_bf16(int64_t n, const uint16_t* restrict x, uint16_t* restrict y) {
+    for (int64_t i = 0; i < n; i++) y[i] = bf16_to_f32(x[i]) > 0.0f ? x[i] : 0;
+}
+void relu_bwd_bf16(int64_t n, const uint16_t* restrict y, const uint16_t* restrict g,
+                   uint16_t* restrict gx) {
+    for (int64_t i = 0; i < n; i++) gx[i] = bf16_to_f32(y[i]) > 0.0f ? g[i] : 0;
+}
+/* DC's mixer: token p of u (b, L, H) takes conv (p mod 3): out[p] = bias[m] + sum_j w[m, j] *
+   u[p - (W - 1) + j], rows before 0 zero (the reference prepends W - 1 zero rows). w is (3, W, H),
+   bias (3, H), H contiguous everywhere. */
+void dwconv3_fwd(int b, int L, int H, int W, const float* restrict u, const float* restrict w,
+                 const float* restrict bias, float* restrict out) {
+    for (int i = 0; i < b; i++)
+    for (int p = 0; p < L; p++) {
+        int m = p % 3;
+        float* restrict o = out + ((size_t)i * L + p) * H;
+        const float* restrict bm = bias + (size_t)m * H;
+        for (int h = 0; h < H; h++) o[h] = bm[h];
+        for (int j = 0; j < W; j++) {
+            int q = p - (W - 1) + j;
+            if (q < 0) continue;
+            const float* restrict uq = u + ((size_t)i * L + q) * H;
+            const float* restrict wj = w + ((size_t)m * W + j) * H;
+            for (int h = 0; h < H; h++) o[h] += wj[h] * uq[h];
+        }
+    }
+}
+/* its adjoint; gu, gw, gb zeroed by the caller */
+void dwconv3_bwd(int b, int L, int H, int W, const float* restrict u, const float* restrict w,
+                 const float* restrict g, float* restrict gu, float* restrict gw,
+                 float* restrict gb) {
+    for (int i = 0; i < b; i++)
+    for (int p = 0; p < L; p++) {
+        int m = p % 3;
+        const float* restrict gp = g + ((size_t)i * L + p) * H;
+        float* restrict gbm = gb + (size_t)m * H;
+        for (int h = 0; h < H; h++) gbm[h] += gp[h];
+        for (int j = 0; j < W; j++) {
+            int q = p - (W - 1) + j;
+            if (q < 0) continue;
+            const float* restrict uq = u + ((size_t)i * L + q) * H;
+            const float* restrict wj = w + ((size_t)m * W + j) * H;
+            float* restrict guq = gu + ((size_t)i * L + q) * H;
+            float* restrict gwj = gw + ((size_t)m * W + j) * H;
+            for (int h = 0; h < H; h++) {
+                guq[h] += wj[h] * gp[h];
+                gwj[h] += gp[h] * uq[h];
+            }
+        }
+    }
+}
+/* the mask alone, for tests: 1 kept, 0 dropped */
+void mask_u8(int64_t n, uint64_t key, uint32_t thr, uint8_t* restrict m) {
+    for (int64_t i = 0; i < n; i++) m[i] = bits(key, i) >= thr;
+}
+"""
+
+_lib = None
+_tried = False
+MASK64 = (1 << 64) - 1
+
+
+def _load():
+    global _lib, _tried
+    if _tried:
+        return _lib
+    _tried = True
+    lib = cbuild.load("fastops", SOURCE)
+    if lib is None:
+        return None
+    i64, u64, u32, f32, vp = ctypes.c_int64, ctypes.c_uint64, ctypes.c_uint32, ctypes.c_float, ctypes.c_void_p
+    lib.drop_f32.argtypes = [i64, u64, u32, f32, vp, vp]
+    lib.drop_bf16.argtypes = [i64, u64, u32, f32, vp, vp]
+    lib.mask_u8.argtypes = [i64, u64, u32, vp]
+    lib.relu_bf16.argtypes = [i64, vp, vp]
+    lib.relu_bwd_bf16.argtypes = [i64, vp, vp, vp]
+    i = ctypes.c_int
+    lib.dwconv3_fwd.argtypes = [i, i, i, i, vp, vp, vp, vp]
+    lib.dwconv3_bwd.argtypes = [i, i, i, i, vp, vp, vp, vp, vp, vp]
+    _lib = lib
+    return lib
+
+
+def available():
+    return _load() is not None
+
+
+def _mix(z):
+    z &= MASK64
+    z = ((z ^ (z >> 30)) * 0xBF58476D1CE4E5B9) & MASK64
+    z = ((z ^ (z >> 27)) * 0x94D049BB133111EB) & MASK64
+    return z ^ (z >> 31)
+
+
+def threshold(p):
+    return min(round(p * 2**32), 2**32 - 1)
+
+
+class DropoutRng:
+    """The dropout generator of one training run: a seed and the number of dropout calls so far.
+    `state()` / `set_state()` go into and out of the checkpoint."""
+
+    def __init__(self, seed):
+        self.seed = int(seed) & MASK64
+        self.calls = 0
+
+    def next_key(self):
+        key = _mix(_mix(self.seed ^ 0xD1B54A32D192ED03) + self.calls) >> 1  # an int64 (what autograd records)
+        self.calls += 1
+        return key
+
+    def state(self):
+        return {"seed": self.seed, "calls": self.calls}
+
+    def set_state(self, s):
+        self.seed, self.calls = int(s["seed"]), int(s["calls"])
+
+
+def _apply(x, key, p):
+    x = x.contiguous()
+    y = torch.empty_like(x)
+    thr, scale = threshold(p), 1.0 / (1.0 - p)
+    if x.dtype == torch.float32:
+        _lib.drop_f32(x.numel(), key, thr, scale, x.data_ptr(), y.data_ptr())
+    elif x.dtype == torch.bfloat16:
+        _lib.drop_bf16(x.numel(), key, thr, scale, x.data_ptr(), y.data_ptr())
+    else:
+        raise TypeError(f"fastdrop handles float32 and bfloat16, not {x.dtype}")
+    return y
+
+
+class _Drop(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x, key, p):
+        ctx.key, ctx.p = key, p
+        return _apply(x, key, p)
+
+    @staticmethod
+    def backward(ctx, g):
+        return _apply(g, ctx.key, ctx.p), None, None
+
+
+def mask(shape, key, p):
+    """The keep mask (bool) that a dropout call with `key` applies to a tensor of `shape`."""
+    m = torch.empty(shape, dtype=torch.uint8)
+    _load().mask_u8(m.numel(), key, threshold(p), m.data_ptr())
+    return m.bool()
+
+
+class FastDropout(nn.Module):
+    """`nn.Dropout(p)` with its mask from a `DropoutRng` (shared by every dropout of a model)."""
+
+    def __init__(self, p, rng):
+        super().__init__()
+        self.p, self.rng = p, rng
+
+    def forward(self, x):
+        if not self.training or self.p == 0:
+            return x
+        if x.device.type != "cpu":  # CUDA's own generator is fast; its state is torch's
+            return nn.functional.dropout(x, self.p, True)
+        return _Drop.apply(x, self.rng.next_key(), self.p)
+
+    def extra_repr(self):
+        return f"p={self.p}, counter-based"
+
+
+class _ReluBf16(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, x):
+        x = x.contiguous()
+        y = torch.empty_like(x)
+        _lib.relu_bf16(x.numel(), x.data_ptr(), y.data_ptr())
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        (y,) = ctx.saved_tensors
+        g = g.to(torch.bfloat16).contiguous()
+        gx = torch.empty_like(g)
+        _lib.relu_bwd_bf16(g.numel(), y.data_ptr(), g.data_ptr(), gx.data_ptr())
+        return gx
+
+
+def relu(x):
+    """F.relu, by the C loop for a bfloat16 CPU tensor."""
+    if x.dtype == torch.bfloat16 and x.device.type == "cpu":
+        return _ReluBf16.apply(x)
+    return F.relu(x)
+
+
+class _DwConv3(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, u, w, bias):  # u (b, L, H), w (3, W, H), bias (3, H); float32
+        u, w, bias = (v.detach().float().contiguous() for v in (u, w, bias))
+        b, L, H = u.shape
+        out = torch.empty(b, L, H)
+        _lib.dwconv3_fwd(b, L, H, w.shape[1], u.data_ptr(), w.data_ptr(), bias.data_ptr(), out.data_ptr())
+        ctx.save_for_backward(u, w)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        u, w = ctx.saved_tensors
+        g = g.float().contiguous()
+        b, L, H = u.shape
+        gu, gw, gb = torch.zeros_like(u), torch.zeros_like(w), torch.zeros(3, H)
+        _lib.dwconv3_bwd(
+            b, L, H, w.shape[1], u.data_ptr(), w.data_ptr(), g.data_ptr(), gu.data_ptr(), gw.data_ptr(), gb.data_ptr()
+        )
+        return gu, gw, gb
+
+
+def dc_mixer(conv, u):
+    """dc.Convolution's forward in one float32 C loop (each token computes only the output of
+    its own convolution): the same function of the same parameters."""
+    convs = (conv.rtg_conv1d, conv.obs_conv1d, conv.act_conv1d)
+    w = torch.stack([c.weight[:, 0, :].t() for c in convs])  # (3, W, H)
+    bias = torch.stack([c.bias for c in convs])
+    with torch.autocast("cpu", enabled=False):
+        return _DwConv3.apply(u.float(), w.float(), bias.float())
+
+
+def speed_up(model, rng):
+    """Swap the fast kernels into `model` in place: every nn.Dropout becomes a FastDropout drawing
+    from `rng`, DT's ReLU and DC's mixer their C loops. Parameters, buffers and the state dict are
+    untouched. Returns the names of what was swapped (empty when the kernels cannot be built: the
+    model then trains on PyTorch's own ops)."""
+    from . import dc, dt
+
+    if not available():
+        return []
+    done = []
+    for parent_name, parent in list(model.named_modules()):
+        for name, child in list(parent.named_children()):
+            if type(child) is nn.Dropout:
+                setattr(parent, name, FastDropout(child.p, rng))
+                done.append(f"{parent_name}.{name}".lstrip("."))
+        if isinstance(parent, dt.MLP) and parent.act is F.relu:
+            parent.act = relu
+            done.append(f"{parent_name}.act")
+        if isinstance(parent, dc.Convolution):
+            parent.forward = types.MethodType(dc_mixer, parent)
+            done.append(parent_name)
+    return done
