@@ -1,10 +1,11 @@
-"""python -m cedm_export {export,golden,simref,dataset,train} ...
+"""python -m cedm_export {export,golden,simref,dataset,train,sweep} ...
 
 export: a reference checkpoint + its dataset -> one policy .safetensors.
 golden: random-weight reference models and their expected actions, for the Rust parity tests.
 simref: Gymnasium v4 reference trajectories, for the cedm-sim parity tests.
 dataset: import a D4RL .hdf5 file or a Minari dataset folder.
 train: train a policy with the paper's recipe, checkpointed and resumable, then export it.
+sweep: a study's grid of trials on Ray (study/grid.toml), results in study/results/.
 """
 
 import argparse
@@ -55,7 +56,7 @@ def activation_flag(p):
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m cedm_export", description=__doc__, formatter_class=_Help)
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train,sweep}")
 
     e = sub.add_parser(
         "export", help="a reference checkpoint + its dataset -> one policy .safetensors", formatter_class=DefaultsHelp
@@ -151,10 +152,28 @@ def main(argv=None):
     t.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where torch trains")
     t.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
     t.add_argument("--amp", default="auto", choices=["auto", "bf16", "off"], help="bf16 autocast (auto: on CPU)")
+    t.add_argument(
+        "--kernels",
+        default="fast",
+        choices=["fast", "torch"],
+        help="CPU: fastops' kernels and fused AdamW (fast), or the plain modules on PyTorch's ops",
+    )
     t.add_argument("--checkpoint-every", type=int, default=1000, help="steps between checkpoints")
     t.add_argument("--log-every", type=int, default=100, help="steps between log lines")
     t.add_argument("--resume", action="store_true", help="continue the run in --out-dir from its checkpoint")
     t.add_argument("--force", action="store_true", help="overwrite --export if it exists")
+
+    w = sub.add_parser(
+        "sweep",
+        help="a study's grid of trials on Ray: train in segments, export, cedm eval, results in study/results",
+        formatter_class=DefaultsHelp,
+    )
+    w.add_argument("--grid", required=True, help="the grid (TOML), e.g. study/grid.toml")
+    w.add_argument("--address", help="a Ray cluster's address (default: a local Ray runtime, no set-up)")
+    w.add_argument("--lanes", type=int, default=1, help="local runtime: trials trained at once, one core each")
+    w.add_argument("--root", default=".", help="the repository: study/results, runs/study, data/")
+    w.add_argument("--cedm", default="target/release/cedm", help="the cedm binary that evaluates")
+    w.add_argument("--max-segments", type=int, help="stop after this many segments (default: all)")
 
     a = p.parse_args(argv)
     try:
@@ -209,6 +228,7 @@ def run(a):
             force=a.force or a.resume,
             hist_mode=a.hist_mode,
             amp=a.amp,
+            kernels=a.kernels,
             steps=a.steps,
             batch_size=a.batch_size,
             lr=a.lr,
@@ -278,6 +298,11 @@ def run(a):
 
         n, meta = import_dataset(a.out, a.d4rl, a.minari, a.env, a.force)
         print(f"wrote {a.out}: {n} transitions from {meta['source']}")
+    elif a.cmd == "sweep":
+        from .sweep import sweep
+
+        positive("--lanes", a.lanes)
+        sweep(a.grid, root=a.root, address=a.address, lanes=a.lanes, cedm=a.cedm, max_segments=a.max_segments)
     elif a.cmd == "simref":
         from .simref import make_simref
 

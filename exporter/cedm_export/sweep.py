@@ -1,0 +1,78 @@
+"""`python -m cedm_export sweep --grid study/grid.toml [--address ADDR]`: a study's trials on Ray.
+
+Each Ray task is one segment of one trial (`study.run_segment`: train to the next evaluation
+point, export, `cedm eval`, append the results). A trial has at most one segment in flight, and
+the next segment goes to the trial with the fewest steps done, so every learning curve of a grid
+advances together and a stop at any moment leaves them level. Without `--address` Ray starts a
+local runtime of `--lanes` CPUs (one training thread each); with it, the tasks go to that cluster,
+whose workers need this repository at the same path (the datasets, the cedm binary).
+"""
+
+import sys
+import time
+
+from .study import Study, load_grid, progress
+
+
+def sweep(grid, root=".", address=None, lanes=1, cedm="target/release/cedm", out=sys.stderr, max_segments=None):
+    """Run every unfinished segment of the grid; returns the number of segments run."""
+    import ray
+
+    trials, data = load_grid(grid)
+    study = Study(root, data=data, cedm=cedm)
+    for t in trials:  # a missing dataset is said before Ray starts
+        study.dataset(t)
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=lanes, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        return _drive(ray, study, trials, out, max_segments)
+    finally:
+        ray.shutdown()
+
+
+def _drive(ray, study, trials, out, max_segments):
+    from .study import run_segment
+
+    task = ray.remote(num_cpus=1, max_retries=0)(run_segment)
+    capacity = max(int(ray.cluster_resources().get("CPU", 1)), 1)
+    in_flight = {}  # ObjectRef -> trial
+    ran, seconds_per_step, t_start = 0, [], time.perf_counter()
+
+    def report(extra=""):
+        done, left, finished = progress(study, trials)
+        eta = ""
+        if seconds_per_step:
+            rate = sum(seconds_per_step) / len(seconds_per_step)
+            steps_left = sum(t.steps - study.done_steps(t) for t in trials)
+            eta = f", about {steps_left * rate / capacity / 3600:.1f} h left at {rate * 1000:.0f} ms a step"
+        out.write(
+            f"sweep: {finished}/{len(trials)} trials finished; segments {done} done, {len(in_flight)} running, "
+            f"{left - len(in_flight)} waiting{eta}{extra}\n"
+        )
+        out.flush()
+
+    report()
+    while True:
+        busy = set(in_flight.values())
+        todo = sorted(
+            (t for t in trials if not study.finished(t) and t.id not in busy),
+            key=lambda t: (study.done_steps(t), trials.index(t)),
+        )
+        while todo and len(in_flight) < capacity and (max_segments is None or ran + len(in_flight) < max_segments):
+            t = todo.pop(0)
+            in_flight[task.remote(study, t)] = t.id
+        if not in_flight:
+            break
+        ready, _ = ray.wait(list(in_flight), num_returns=1)
+        tid = in_flight.pop(ready[0])
+        trial_id, steps, seconds = ray.get(ready[0])
+        ran += 1
+        t = next(t for t in trials if t.id == trial_id)
+        seg = steps - max([s for s in t.segments() if s < steps], default=0)
+        if seconds > 0 and seg > 0:
+            seconds_per_step.append(seconds / seg)
+        report(f" (last: {tid} to {steps} steps in {seconds / 60:.1f} min)")
+    out.write(f"sweep: done in {(time.perf_counter() - t_start) / 60:.1f} min, {ran} segments run\n")
+    return ran

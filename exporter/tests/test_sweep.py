@@ -1,0 +1,80 @@
+"""The study's sweep on a local Ray runtime: a tiny grid (two trials of 4 steps, evaluated after 2
+and 4) trains, exports and evaluates with the real `cedm eval`; a stopped sweep picks up where it
+stopped, and a finished one runs nothing again."""
+
+import io
+
+import pytest
+from cedm_export.study import N_TARGETS, StudyError, Study, load_grid
+from cedm_export.sweep import sweep
+from commands import cedm_bin
+from test_train import dataset
+
+GRID = """
+[defaults]
+steps = 4
+eval_every = 2
+episodes = 1
+data = "data"
+
+[[cell]]
+env = "hopper"
+levels = ["tiny"]
+kinds = ["dt", "cedt"]
+seeds = [0]
+recipe = { hidden = 16, layers = 1, batch_size = 4, warmup = 2 }
+"""
+
+
+@pytest.fixture
+def root(tmp_path):
+    (tmp_path / "data").mkdir()
+    dataset(tmp_path / "data" / "hopper-tiny.safetensors")
+    (tmp_path / "grid.toml").write_text(GRID)
+    return tmp_path
+
+
+def test_a_tiny_grid_runs_on_local_ray_and_is_never_rerun(root):
+    log = io.StringIO()
+    # stopped after one segment, as a killed sweep would be; the next run finishes the rest
+    assert sweep(root / "grid.toml", root=root, cedm=cedm_bin(), out=log, max_segments=1) == 1
+    assert sweep(root / "grid.toml", root=root, cedm=cedm_bin(), out=log) == 3
+    trials, _ = load_grid(root / "grid.toml")
+    study = Study(root, cedm=cedm_bin())
+    for t in trials:
+        lines = study.lines(t)
+        # the learning curve's point (best target) after step 2, every held-out target after 4
+        assert [ln["steps"] for ln in lines] == [2] + [4] * N_TARGETS
+        assert [ln["target_index"] for ln in lines] == [0] + list(range(N_TARGETS))
+        for ln in lines:
+            assert ln["kind"] == t.kind and ln["seed"] == 0 and ln["generator"] == "test-gen 1"
+            assert ln["recipe"]["hidden"] == 16 and ln["episodes"] == 1
+            for k in ("return_mean", "normalized_mean", "w1", "kl", "tv", "cpu", "commit", "train_wall_seconds"):
+                assert k in ln, k
+        assert "eace" in lines[0] and "mean_action_error" in lines[0]
+        assert study.finished(t)
+    before = {t.id: study.results_path(t).read_text() for t in trials}
+    assert sweep(root / "grid.toml", root=root, cedm=cedm_bin(), out=log) == 0
+    assert before == {t.id: study.results_path(t).read_text() for t in trials}
+    assert "2/2 trials finished" in log.getvalue()
+
+
+def test_grid_mistakes_are_named(tmp_path):
+    g = tmp_path / "g.toml"
+    with pytest.raises(StudyError, match="does not exist"):
+        load_grid(g)
+    g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\n")
+    with pytest.raises(StudyError, match="no 'seeds'"):
+        load_grid(g)
+    g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['gpt']\nseeds = [0]\n")
+    with pytest.raises(StudyError, match="kind 'gpt'"):
+        load_grid(g)
+    g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0, 0]\n")
+    with pytest.raises(StudyError, match="appears twice"):
+        load_grid(g)
+    g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0]\nstep = 5\n")
+    with pytest.raises(StudyError, match="unknown keys step"):
+        load_grid(g)
+    g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['nope']\nkinds = ['dt']\nseeds = [0]\n")
+    with pytest.raises(StudyError, match="make data"):
+        sweep(g, root=tmp_path)
