@@ -5,7 +5,7 @@ stopped, and a finished one runs nothing again."""
 import io
 
 import pytest
-from cedm_export.study import N_TARGETS, StudyError, Study, load_grid
+from cedm_export.study import N_TARGETS, Study, StudyError, load_grid
 from cedm_export.sweep import sweep
 from commands import cedm_bin
 from test_train import dataset
