@@ -9,7 +9,7 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train lint fmt clean fuzz soak
+.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train study study-report study-tiny lint fmt clean fuzz soak
 
 help:
 	@echo "make run         - set up, build, and evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
@@ -29,6 +29,9 @@ help:
 	@echo "make soak        - a policy stepped 1M times: memory and latency over time (STEPS=N, POLICY=FILE)"
 	@echo "make data        - D4RL-style datasets for every env and level (slow; TRANSITIONS=N, THREADS=N)"
 	@echo "make zoo         - retrain the bundled policies from make data (hours on CPU), remake their cards"
+	@echo "make study       - the study's grid on Ray (GRID=study/grid.toml, CORE=1; resumable), then study-report"
+	@echo "make study-report - docs/results.md from the committed study/results"
+	@echo "make study-tiny  - the sweep end to end on a two-trial grid of 4 steps (into target/study-tiny)"
 	@echo "make lint        - cargo fmt --check, clippy -D warnings (workspace and nostd-check), ruff check and ruff format --check"
 	@echo "make fmt         - cargo fmt (workspace and nostd-check) and ruff format"
 	@echo "make clean       - cargo clean, and nostd-check's target"
@@ -120,6 +123,30 @@ bench-peers: build
 # seconds per training step: train's CPU kernels against a plain eager loop, on one core (CORE=1)
 bench-train: setup
 	$(PY) bench/train_step.py --core $(CORE) --kinds dt,cedt,dc,cedc,dmamba
+
+# the study (issue #19, docs/results.md): the grid's trials on a local Ray runtime, one training
+# lane pinned to core CORE (default 1), from a frozen copy of the exporter at HEAD (target/study-code),
+# so that edits to the tree never reach a running sweep; results in study/results/ (commit them as
+# they come), checkpoints in runs/study/ (ignored). Stop it at any time: it resumes. Then the report.
+GRID ?= study/grid.toml
+study: build
+	rm -rf target/study-code && mkdir -p target/study-code && git archive HEAD exporter | tar -x -C target/study-code
+	CEDM_STUDY_COMMIT=$$(git rev-parse --short=12 HEAD) PYTHONPATH=target/study-code/exporter \
+	    taskset -c $(CORE) $(PY) -m cedm_export sweep --grid $(GRID)
+	$(MAKE) study-report
+
+study-report: setup
+	$(PY) -m cedm_export report
+
+# the sweep end to end on a tiny grid (two trials of 4 steps) and a small generated dataset, into
+# target/study-tiny (not study/results): what test_sweep runs, as a command
+study-tiny: build
+	mkdir -p target/study-tiny/data
+	[ -f target/study-tiny/data/hopper-medium-replay.safetensors ] || target/release/cedm datagen --env hopper \
+	    --level medium-replay --transitions 20000 --cache target/study-tiny/ars --out target/study-tiny/data/hopper-medium-replay.safetensors
+	$(PY) -m cedm_export sweep --grid study/tiny.toml --root target/study-tiny --cedm $(CURDIR)/target/release/cedm
+	$(PY) -m cedm_export report --results target/study-tiny/study/results --out target/study-tiny/results.md \
+	    --figures target/study-tiny/figures
 
 # ruff is pinned in exporter/requirements.txt (installed by setup); its settings are in ruff.toml
 RUFF ?= $(PY) -m ruff

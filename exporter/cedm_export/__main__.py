@@ -1,4 +1,4 @@
-"""python -m cedm_export {export,golden,simref,dataset,train,sweep} ...
+"""python -m cedm_export {export,golden,simref,dataset,train,sweep,report} ...
 
 export: a reference checkpoint + its dataset -> one policy .safetensors.
 golden: random-weight reference models and their expected actions, for the Rust parity tests.
@@ -6,6 +6,7 @@ simref: Gymnasium v4 reference trajectories, for the cedm-sim parity tests.
 dataset: import a D4RL .hdf5 file or a Minari dataset folder.
 train: train a policy with the paper's recipe, checkpointed and resumable, then export it.
 sweep: a study's grid of trials on Ray (study/grid.toml), results in study/results/.
+report: docs/results.md from the study's results.
 """
 
 import argparse
@@ -56,7 +57,7 @@ def activation_flag(p):
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m cedm_export", description=__doc__, formatter_class=_Help)
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train,sweep}")
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train,sweep,report}")
 
     e = sub.add_parser(
         "export", help="a reference checkpoint + its dataset -> one policy .safetensors", formatter_class=DefaultsHelp
@@ -174,6 +175,13 @@ def main(argv=None):
     w.add_argument("--root", default=".", help="the repository: study/results, runs/study, data/")
     w.add_argument("--cedm", default="target/release/cedm", help="the cedm binary that evaluates")
     w.add_argument("--max-segments", type=int, help="stop after this many segments (default: all)")
+
+    rp = sub.add_parser(
+        "report", help="docs/results.md from the study's results (study/results/*.jsonl)", formatter_class=DefaultsHelp
+    )
+    rp.add_argument("--results", default="study/results", help="the folder of result files")
+    rp.add_argument("--out", default="docs/results.md", help="the document to write")
+    rp.add_argument("--figures", default="docs/figures", help="where the plots go")
 
     a = p.parse_args(argv)
     try:
@@ -303,6 +311,10 @@ def run(a):
 
         positive("--lanes", a.lanes)
         sweep(a.grid, root=a.root, address=a.address, lanes=a.lanes, cedm=a.cedm, max_segments=a.max_segments)
+    elif a.cmd == "report":
+        from .report import write_report
+
+        print(f"wrote {write_report(a.results, a.out, a.figures)}")
     elif a.cmd == "simref":
         from .simref import make_simref
 

@@ -16,6 +16,7 @@ best and the 5 around the median) and EACE over the held-out episodes. The sweep
 """
 
 import json
+import os
 import platform
 import subprocess
 import time
@@ -156,6 +157,11 @@ def cpu_model():
 
 
 def commit(root):
+    """The commit the trial's code is from: CEDM_STUDY_COMMIT when the sweep runs a frozen copy of
+    the exporter (as `make study` does, so that edits to the tree do not reach a running sweep),
+    else the repository's HEAD."""
+    if os.environ.get("CEDM_STUDY_COMMIT"):
+        return os.environ["CEDM_STUDY_COMMIT"]
     try:
         git = ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"]
         out = subprocess.run(git, capture_output=True, text=True)

@@ -53,7 +53,7 @@ def _drive(ray, study, trials, out, max_segments):
         )
         out.flush()
 
-    report()
+    first = True
     while True:
         busy = set(in_flight.values())
         todo = sorted(
@@ -63,6 +63,9 @@ def _drive(ray, study, trials, out, max_segments):
         while todo and len(in_flight) < capacity and (max_segments is None or ran + len(in_flight) < max_segments):
             t = todo.pop(0)
             in_flight[task.remote(study, t)] = t.id
+        if first:
+            report()
+            first = False
         if not in_flight:
             break
         ready, _ = ray.wait(list(in_flight), num_returns=1)

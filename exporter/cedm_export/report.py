@@ -1,0 +1,273 @@
+"""`python -m cedm_export report`: docs/results.md from the study's committed results
+(study/results/*.jsonl), in the paper's layout, with the paper's own figures beside ours.
+
+Everything in the document is computed here from the result lines; nothing is typed in by hand
+but the paper's figures (`PAPER`, from its tables 1-3 and 10-15, mean ± std over 5 seeds, D4RL
+data). A cell of ours is the mean ± std over the seeds that reached the cell's step count; the
+step count is said beside it, since a study stopped early leaves cells at fewer steps.
+"""
+
+import json
+import statistics
+from collections import defaultdict
+from pathlib import Path
+
+from .files import write_text
+
+LEVELS = ("medium", "medium-expert", "medium-replay")
+SHORT = {"medium": "Med", "medium-expert": "Med-Exp", "medium-replay": "Med-Rep"}
+ENVS = ("halfcheetah", "hopper", "walker2d")
+PAIRS = (("cedt", "dt"), ("cedc", "dc"), ("cedmamba", "dmamba"))
+
+# The paper's Hopper rows (tables 1, 2, 3, 10-15): metric -> kind -> (Med, Med-Exp, Med-Rep),
+# each (mean, std); None where the paper's table does not give it.
+PAPER = {
+    "w1": {
+        "cedt": ((0.14, 0.02), (0.13, 0.03), (0.26, 0.18)),
+        "dt": ((0.14, 0.02), (0.13, 0.03), (0.70, 0.18)),
+        "cedc": ((0.13, 0.02), (0.12, 0.04), (0.28, 0.19)),
+        "dc": ((0.15, 0.03), (0.15, 0.07), (0.93, 0.33)),
+        "cedmamba": ((0.15, 0.03), (0.10, 0.02), (0.39, 0.23)),
+        "dmamba": ((0.14, 0.03), (0.15, 0.02), (0.65, 0.18)),
+    },
+    "normalized_mean": {
+        "cedt": ((59.85, 0.52), (78.88, 16.25), (62.11, 17.96)),
+        "dt": ((57.80, 2.41), (90.16, 11.58), (20.34, 5.51)),
+        "cedc": ((62.67, 1.62), (75.06, 8.86), (75.14, 13.39)),
+        "dc": ((59.13, 3.28), (76.57, 19.08), (30.84, 24.95)),
+    },
+    "kl": {
+        "cedt": ((0.10, 0.02), (0.10, 0.03), (0.40, 0.38)),
+        "dt": ((0.14, 0.02), (0.15, 0.08), (0.88, 0.41)),
+        "cedc": ((0.11, 0.03), (0.08, 0.03), (0.38, 0.36)),
+        "dc": ((0.17, 0.02), (0.12, 0.05), (0.89, 0.26)),
+        "cedmamba": ((0.10, 0.03), (0.06, 0.01), (0.82, 0.69)),
+        "dmamba": ((0.11, 0.03), (0.19, 0.07), (0.95, 0.40)),
+    },
+    "tv": {
+        "cedt": ((0.18, 0.02), (0.15, 0.03), (0.31, 0.14)),
+        "dt": ((0.19, 0.03), (0.19, 0.07), (0.53, 0.13)),
+        "cedc": ((0.17, 0.03), (0.15, 0.03), (0.31, 0.14)),
+        "dc": ((0.22, 0.02), (0.17, 0.04), (0.51, 0.09)),
+        "cedmamba": ((0.17, 0.02), (0.12, 0.01), (0.47, 0.18)),
+        "dmamba": ((0.18, 0.03), (0.21, 0.04), (0.54, 0.12)),
+    },
+}
+PAPER_RETURN_NOTE = "the paper's table 3 prints no DMamba/CEDMamba returns for Hopper (its return half is missing)"
+
+
+def load(results):
+    lines = []
+    for p in sorted(Path(results).glob("*.jsonl")):
+        lines += [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()]
+    return lines
+
+
+def ms(xs, digits=2):
+    if not xs:
+        return "—"
+    m = statistics.fmean(xs)
+    s = statistics.stdev(xs) if len(xs) > 1 else 0.0
+    return f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def final_cells(lines):
+    """(kind, env, level, hist_mode) -> {"steps": S, "seeds": {seed: line}} at the largest step
+    count every seed of the cell reached, best target (heldout:0)."""
+    by = defaultdict(lambda: defaultdict(dict))
+    for ln in lines:
+        if ln["target_index"] == 0:
+            by[(ln["kind"], ln["env"], ln["level"], ln["hist_mode"])][ln["seed"]][ln["steps"]] = ln
+    cells = {}
+    for key, seeds in by.items():
+        common = set.intersection(*(set(v) for v in seeds.values()))
+        if common:
+            s = max(common)
+            cells[key] = {"steps": s, "seeds": {seed: v[s] for seed, v in seeds.items()}}
+    return cells
+
+
+def curves(lines):
+    """(env, level, kind, hist_mode, seed) -> [(steps, normalised, w1)] on the best target."""
+    out = defaultdict(list)
+    for ln in lines:
+        if ln["target_index"] == 0:
+            out[(ln["env"], ln["level"], ln["kind"], ln["hist_mode"], ln["seed"])].append(
+                (ln["steps"], ln["normalized_mean"], ln["w1"])
+            )
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def plot_curves(cs, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    groups = sorted({(e, lv) for e, lv, *_ in cs})
+    fig, axes = plt.subplots(2, len(groups), figsize=(5 * len(groups), 6), squeeze=False)
+    for j, (env, level) in enumerate(groups):
+        for (e, lv, kind, mode, seed), pts in sorted(cs.items()):
+            if (e, lv) != (env, level):
+                continue
+            label = f"{kind}{' (normalized)' if mode == 'normalized' else ''} seed {seed}"
+            steps = [p[0] / 1000 for p in pts]
+            style = "-" if kind.startswith("ce") else "--"
+            axes[0][j].plot(steps, [p[1] for p in pts], style, marker="o", label=label)
+            axes[1][j].plot(steps, [p[2] for p in pts], style, marker="o", label=label)
+        axes[0][j].set_title(f"{env}-{level}")
+        axes[0][j].set_ylabel("normalised return (best target)")
+        axes[1][j].set_ylabel("W1 to the best target")
+        axes[1][j].set_xlabel("training steps (thousands)")
+        axes[0][j].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, format="svg", metadata={"Date": None})
+    plt.close(fig)
+
+
+def paper(metric, kind, level):
+    rows = PAPER.get(metric, {}).get(kind)
+    if rows is None:
+        return "—"
+    m, s = rows[LEVELS.index(level)]
+    return f"{m:.2f} ± {s:.2f}"
+
+
+def table(cells, metric, title, pairs=PAIRS, digits=2, lower_better=True):
+    """One of the paper's tables for `metric`, ours and the paper's per (kind, level) on Hopper,
+    and the same for the other envs where we have cells (no paper column shown for them)."""
+    out = [f"### {title}", ""]
+    out.append("| env | kind | " + " | ".join(f"{SHORT[lv]} (ours)" for lv in LEVELS) + " | steps | paper (Hopper) |")
+    out.append("|---|---|" + "---|" * (len(LEVELS) + 2))
+    for ce, base in pairs:
+        for env in ENVS:
+            for kind in (ce, base):
+                row = [cells.get((kind, env, lv, "cdt")) for lv in LEVELS]
+                if not any(row):
+                    continue
+                vals = [ms([c["seeds"][s][metric] for s in c["seeds"]], digits) if c else "—" for c in row]
+                steps = sorted({c["steps"] for c in row if c})
+                ns = sorted({len(c["seeds"]) for c in row if c})
+                step_note = ", ".join(f"{s // 1000}k" for s in steps) + f" ({'/'.join(map(str, ns))} seeds)"
+                p = " / ".join(paper(metric, kind, lv) for lv in LEVELS) if env == "hopper" else ""
+                out.append(f"| {env} | {kind} | " + " | ".join(vals) + f" | {step_note} | {p} |")
+    out.append("")
+    return out
+
+
+def verdicts(cells):
+    """Cell by cell: does the CE kind beat its baseline on W1 and on return, by more than the spread?"""
+    out = ["### CE against its baseline, cell by cell", ""]
+    out.append("| cell | W1 CE / base | return CE / base | verdict |")
+    out.append("|---|---|---|---|")
+    for ce, base in PAIRS:
+        for env in ENVS:
+            for lv in LEVELS:
+                a, b = cells.get((ce, env, lv, "cdt")), cells.get((base, env, lv, "cdt"))
+                if not (a and b):
+                    continue
+                w = [[c["seeds"][s]["w1"] for s in c["seeds"]] for c in (a, b)]
+                r = [[c["seeds"][s]["normalized_mean"] for s in c["seeds"]] for c in (a, b)]
+
+                def beats(x, y, lower):
+                    mx, my = statistics.fmean(x), statistics.fmean(y)
+                    sx = statistics.stdev(x) if len(x) > 1 else 0.0
+                    sy = statistics.stdev(y) if len(y) > 1 else 0.0
+                    better = mx < my if lower else mx > my
+                    clear = abs(mx - my) > sx + sy
+                    if len(x) < 2 or len(y) < 2:
+                        return ("better" if better else "worse") + " (one seed: spread unknown)"
+                    return ("better" if better else "worse") + ("" if clear else ", within the spread")
+
+                v = f"W1 {beats(*w, True)}; return {beats(*r, False)}"
+                steps = f"{a['steps'] // 1000}k / {b['steps'] // 1000}k steps"
+                out.append(
+                    f"| {env}-{lv} {ce} vs {base} ({steps}) | {ms(w[0])} / {ms(w[1])} | "
+                    f"{ms(r[0], 1)} / {ms(r[1], 1)} | {v} |"
+                )
+    out.append("")
+    return out
+
+
+def eace_table(lines):
+    """EACE beside the mean action error, at each trial's last evaluated step (best target)."""
+    out = ["### EACE and the mean action error", ""]
+    out.append(
+        "EACE rewards a policy that is wrong with low confidence: an untrained policy scores well. "
+        "The mean action error (teacher-forced over the held-out episodes) is printed beside it so that "
+        "a low EACE from a poor policy can be told apart.",
+    )
+    out.append("")
+    out.append("| trial | steps | EACE | mean action error |")
+    out.append("|---|---|---|---|")
+    last = {}
+    for ln in lines:
+        if "eace" in ln and (ln["trial"] not in last or ln["steps"] > last[ln["trial"]]["steps"]):
+            last[ln["trial"]] = ln
+    for t, ln in sorted(last.items()):
+        out.append(f"| {t} | {ln['steps']} | {ln['eace']:.3f} | {ln['mean_action_error']:.3f} |")
+    out.append("")
+    return out
+
+
+def curve_table(cs):
+    out = ["| trial | " + "steps: normalised return / W1 to the best target |", "|---|---|"]
+    for (env, level, kind, mode, seed), pts in sorted(cs.items()):
+        cells = "; ".join(f"{s // 1000}k: {n:.1f} / {w:.2f}" for s, n, w in pts)
+        out.append(f"| {env}-{level} {kind}{' normalized' if mode == 'normalized' else ''} s{seed} | {cells} |")
+    out.append("")
+    return out
+
+
+def write_report(results="study/results", out="docs/results.md", figures="docs/figures"):
+    lines = load(results)
+    if not lines:
+        body = ["# Results", "", f"No study results in {results} yet: run `make study`.", ""]
+        write_text(out, "\n".join(body))
+        return out
+    cells = final_cells(lines)
+    cs = curves(lines)
+    Path(figures).mkdir(parents=True, exist_ok=True)
+    curve_svg = Path(figures) / "learning-curves.svg"
+    plot_curves(cs, curve_svg)
+    commits = sorted({ln["commit"] for ln in lines})
+    cpus = sorted({ln["cpu"] for ln in lines})
+    gens = sorted({f"{ln['dataset']} ({ln['generator']})" for ln in lines})
+    rel = (
+        Path(curve_svg).relative_to(Path(out).parent) if Path(curve_svg).is_relative_to(Path(out).parent) else curve_svg
+    )
+    body = [
+        "# Results: the paper's claim on our own policies",
+        "",
+        "Written by `make study-report` (`python -m cedm_export report`) from `study/results/*.jsonl`; "
+        "the trials come from `python -m cedm_export sweep --grid study/grid.toml` (`make study`). "
+        "Every number below is computed from those files. Our datasets are generated by `cedm datagen` "
+        "(docs/datasets.md), the paper's are D4RL's: compare the direction and size of each effect, not "
+        "equal figures.",
+        "",
+        f"- Result lines: {len(lines)} from {len({ln['trial'] for ln in lines})} trials; commits {', '.join(commits)}.",
+        f"- CPUs: {'; '.join(cpus)}.",
+        f"- Datasets: {'; '.join(gens)}.",
+        "- Recipe: the paper's (tables 4-6, `train.recipe`); 20 evaluation episodes per target (reset seeds "
+        "0-19); the target of the tables is the best held-out episode (`heldout:0`).",
+        "",
+        "## Learning curves",
+        "",
+        f"![learning curves]({rel})",
+        "",
+        *curve_table(cs),
+        "## Tables 1-3 (Hopper), ours beside the paper's",
+        "",
+        "Ours: mean ± std over seeds at the step count given (the largest that every seed of the cell "
+        "reached). Paper: mean ± std over 5 seeds, in the order Med / Med-Exp / Med-Rep. "
+        f"Return is D4RL-normalised; {PAPER_RETURN_NOTE}.",
+        "",
+        *table(cells, "w1", "W1 to the best target (lower is better)"),
+        *table(cells, "normalized_mean", "Normalised return (higher is better)", digits=1),
+        *table(cells, "kl", "KL(rollout || target)"),
+        *table(cells, "tv", "TV"),
+        *verdicts(cells),
+        *eace_table(lines),
+    ]
+    write_text(out, "\n".join(body))
+    return out
