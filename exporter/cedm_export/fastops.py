@@ -2,8 +2,9 @@
 state dict, and so export and the golden references, do not change.
 
 - Dropout in one pass, its mask drawn from a counter-based generator (below).
-- ReLU on bfloat16 (DT's MLP under autocast): PyTorch's bf16 `relu` and `threshold_backward`
-  take several ns an element; one C loop each.
+- DT's products (HF Conv1D) under autocast by oneDNN's linear, the MLP's ReLU fused into it as a
+  post-op: aten's bf16 addmm with its bias and the ReLU after it made three passes over each
+  output where this makes one; ReLU's backward is one C loop.
 - DC's token mixer: three depthwise causal convolutions over the whole sequence of which each
   token keeps one (`Convolution.forward`), as one float32 C loop that computes only the kept
   outputs, forward and backward; `convolution_backward` was 30% of a DC step.
@@ -68,10 +69,7 @@ void drop_bf16(int64_t n, uint64_t key, uint32_t thr, float scale, const uint16_
     for (int64_t i = 0; i < n; i++)
         y[i] = bits(key, i) >= thr ? f32_to_bf16(bf16_to_f32(x[i]) * scale) : 0;
 }
-/* ReLU on bfloat16: y = x > 0 ? x : 0; backward: g where y > 0 (as threshold_backward) */
-void relu_bf16(int64_t n, const uint16_t* restrict x, uint16_t* restrict y) {
-    for (int64_t i = 0; i < n; i++) y[i] = bf16_to_f32(x[i]) > 0.0f ? x[i] : 0;
-}
+/* ReLU's backward on bfloat16: g where y > 0 (as threshold_backward) */
 void relu_bwd_bf16(int64_t n, const uint16_t* restrict y, const uint16_t* restrict g,
                    uint16_t* restrict gx) {
     for (int64_t i = 0; i < n; i++) gx[i] = bf16_to_f32(y[i]) > 0.0f ? g[i] : 0;
@@ -143,7 +141,6 @@ def _load():
     lib.drop_f32.argtypes = [i64, u64, u32, f32, vp, vp]
     lib.drop_bf16.argtypes = [i64, u64, u32, f32, vp, vp]
     lib.mask_u8.argtypes = [i64, u64, u32, vp]
-    lib.relu_bf16.argtypes = [i64, vp, vp]
     lib.relu_bwd_bf16.argtypes = [i64, vp, vp, vp]
     i = ctypes.c_int
     lib.dwconv3_fwd.argtypes = [i, i, i, i, vp, vp, vp, vp]
@@ -236,29 +233,50 @@ class FastDropout(nn.Module):
         return f"p={self.p}, counter-based"
 
 
-class _ReluBf16(torch.autograd.Function):
+class _Linear(torch.autograd.Function):
+    """y = act(x @ W + b) with W stored (in, out) as HF's Conv1D stores it, its products in
+    bfloat16 as autocast's addmm makes them (float32 sums, a bfloat16 result), run by oneDNN's
+    linear with the ReLU as its post-op: aten's bf16 addmm and the ReLU after it made three passes
+    over the output where this makes one. The backward pass is autocast's: bfloat16 products, the
+    input's gradient returned in the input's dtype and the parameters' in float32."""
+
     @staticmethod
-    def forward(ctx, x):
-        x = x.contiguous()
-        y = torch.empty_like(x)
-        _lib.relu_bf16(x.numel(), x.data_ptr(), y.data_ptr())
-        ctx.save_for_backward(y)
-        return y
+    def forward(ctx, x, w, b, act):
+        bf = torch.bfloat16
+        n_in, n_out = w.shape
+        x16, w16 = x.reshape(-1, n_in).to(bf), w.to(bf)
+        y = torch.ops.mkldnn._linear_pointwise(x16, w16.t().contiguous(), b.to(bf), act, [], "")
+        ctx.save_for_backward(x16, w16, y if act == "relu" else None)
+        ctx.in_dtype, ctx.shape, ctx.act = x.dtype, x.shape, act
+        return y.view(*x.shape[:-1], n_out)
 
     @staticmethod
     def backward(ctx, g):
-        (y,) = ctx.saved_tensors
-        g = g.to(torch.bfloat16).contiguous()
-        gx = torch.empty_like(g)
-        _lib.relu_bwd_bf16(g.numel(), y.data_ptr(), g.data_ptr(), gx.data_ptr())
-        return gx
+        x16, w16, y = ctx.saved_tensors
+        g = g.reshape(-1, w16.shape[1]).to(torch.bfloat16).contiguous()
+        if ctx.act == "relu":
+            gr = torch.empty_like(g)
+            _lib.relu_bwd_bf16(g.numel(), y.data_ptr(), g.data_ptr(), gr.data_ptr())
+            g = gr
+        gx = (g @ w16.t()).to(ctx.in_dtype).view(ctx.shape)
+        gw = (x16.t() @ g).float()
+        gb = g.sum(0).float()
+        return gx, gw, gb, None
 
 
-def relu(x):
-    """F.relu, by the C loop for a bfloat16 CPU tensor."""
-    if x.dtype == torch.bfloat16 and x.device.type == "cpu":
-        return _ReluBf16.apply(x)
-    return F.relu(x)
+def conv1d_linear(conv, x):
+    """dt.Conv1D's forward through `_Linear` (bfloat16 products when autocast is on)."""
+    if not torch.is_autocast_enabled("cpu") or x.device.type != "cpu":
+        return torch.addmm(conv.bias, x.reshape(-1, x.size(-1)), conv.weight).view(*x.shape[:-1], conv.nf)
+    return _Linear.apply(x, conv.weight, conv.bias, "none")
+
+
+def dt_mlp(mlp, x):
+    """dt.MLP's forward with c_fc's ReLU fused into its product (ReLU models under autocast)."""
+    if not torch.is_autocast_enabled("cpu") or x.device.type != "cpu":
+        return mlp.dropout(mlp.c_proj(F.relu(mlp.c_fc(x))))
+    h = _Linear.apply(x, mlp.c_fc.weight, mlp.c_fc.bias, "relu")
+    return mlp.dropout(_Linear.apply(h, mlp.c_proj.weight, mlp.c_proj.bias, "none"))
 
 
 class _DwConv3(torch.autograd.Function):
@@ -295,9 +313,9 @@ def dc_mixer(conv, u):
 
 def speed_up(model, rng):
     """Swap the fast kernels into `model` in place: every nn.Dropout becomes a FastDropout drawing
-    from `rng`, DT's ReLU and DC's mixer their C loops. Parameters, buffers and the state dict are
-    untouched. Returns the names of what was swapped (empty when the kernels cannot be built: the
-    model then trains on PyTorch's own ops)."""
+    from `rng`, DT's products and MLP `_Linear` (ReLU models), DC's mixer its C loop. Parameters,
+    buffers and the state dict are untouched. Returns the names of what was swapped (empty when
+    the kernels cannot be built: the model then trains on PyTorch's own ops)."""
     from . import dc, dt
 
     if not available():
@@ -309,8 +327,11 @@ def speed_up(model, rng):
                 setattr(parent, name, FastDropout(child.p, rng))
                 done.append(f"{parent_name}.{name}".lstrip("."))
         if isinstance(parent, dt.MLP) and parent.act is F.relu:
-            parent.act = relu
+            parent.forward = types.MethodType(dt_mlp, parent)
             done.append(f"{parent_name}.act")
+        if isinstance(parent, dt.Conv1D) and not parent_name.rsplit(".", 1)[0].endswith("mlp"):  # dt_mlp's
+            parent.forward = types.MethodType(conv1d_linear, parent)
+            done.append(parent_name)
         if isinstance(parent, dc.Convolution):
             parent.forward = types.MethodType(dc_mixer, parent)
             done.append(parent_name)

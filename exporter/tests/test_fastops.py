@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-from cedm_export import dc, fastops
+from cedm_export import dc, dt, fastops
 from cedm_export.train import build, gradient_step, recipe
 
 pytestmark = pytest.mark.skipif(not fastops.available(), reason="no C compiler: fastops falls back to torch")
@@ -63,16 +63,35 @@ def test_eval_mode_and_p0_are_the_identity():
     assert fastops.FastDropout(0.0, fastops.DropoutRng(0))(x) is x
 
 
-def test_relu_bf16_equals_torch_with_its_gradient():
-    x = (torch.randn(4096, 64) * 3).bfloat16()
-    x[0, :4] = torch.tensor([0.0, -0.0, 1e-30, -1e-30]).bfloat16()
-    g = torch.randn(4096, 64).bfloat16()
-    a, b = x.clone().requires_grad_(), x.clone().requires_grad_()
-    ya, yb = fastops.relu(a), F.relu(b)
-    ya.backward(g)
-    yb.backward(g)
-    assert torch.equal(ya, yb)
-    assert torch.equal(a.grad, b.grad)
+@pytest.mark.parametrize("act", ["relu", "none"])
+def test_dt_products_equal_autocasts_addmm_with_their_gradients(act):
+    """`_Linear` (oneDNN, ReLU fused) against the reference's addmm (+ ReLU) under autocast: the
+    same bfloat16 products, so equal to bfloat16 rounding of the output and of every gradient."""
+    torch.manual_seed(0)
+    conv = dt.Conv1D(96, 64)
+    conv.bias.data.normal_()
+    x = torch.randn(7, 30, 64)
+    g = torch.randn(7, 30, 96)
+    out, grads = [], []
+    for fast in (False, True):
+        xi = x.clone().requires_grad_()
+        conv.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            if fast:
+                y = fastops._Linear.apply(xi, conv.weight, conv.bias, act)
+            else:
+                y = conv(xi)
+                y = F.relu(y) if act == "relu" else y
+        y.backward(g.to(y.dtype))
+        out.append(y.float())
+        grads.append([xi.grad, conv.weight.grad, conv.bias.grad])
+    assert out[0].dtype == out[1].dtype
+    # measured equal on a Sapphire Rapids (aten's bf16 addmm runs oneDNN too); allowed: one
+    # bfloat16 rounding of the scale, for a CPU whose two paths pick different kernels
+    assert (out[0] - out[1]).abs().max() <= 2**-8 * out[0].abs().max()
+    for a, b in zip(*grads, strict=True):
+        assert a.dtype == b.dtype
+        assert (a - b).abs().max() <= 2**-7 * a.abs().max(), (a - b).abs().max() / a.abs().max()
 
 
 def test_dc_mixer_equals_the_reference_convolution():
@@ -98,8 +117,8 @@ def test_speed_up_swaps_without_touching_the_state_dict():
     m = build("dt", cfg, 11, 3)
     before = {k: v.clone() for k, v in m.state_dict().items()}
     swapped = fastops.speed_up(m, fastops.DropoutRng(0))
-    # embd, then per block attn, resid and mlp dropout and the MLP's ReLU
-    assert len(swapped) == 1 + 2 * 4, swapped
+    # embd, then per block: attn, resid and mlp dropout, c_attn, attn's c_proj, the MLP
+    assert len(swapped) == 1 + 2 * 6, swapped
     after = m.state_dict()
     assert before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
     assert not any(type(x) is torch.nn.Dropout for x in m.modules())
