@@ -7,7 +7,8 @@ state dict, and so export and the golden references, do not change.
   output where this makes one; ReLU's backward is one C loop.
 - DC's token mixer: three depthwise causal convolutions over the whole sequence of which each
   token keeps one (`Convolution.forward`), as one float32 C loop that computes only the kept
-  outputs, forward and backward; `convolution_backward` was 30% of a DC step.
+  outputs, forward and backward; `convolution_backward` was 30% of a DC step. Mamba's causal
+  conv1d runs the same loop (one convolution).
 
 Dropout:
 
@@ -74,14 +75,15 @@ void relu_bwd_bf16(int64_t n, const uint16_t* restrict y, const uint16_t* restri
                    uint16_t* restrict gx) {
     for (int64_t i = 0; i < n; i++) gx[i] = bf16_to_f32(y[i]) > 0.0f ? g[i] : 0;
 }
-/* DC's mixer: token p of u (b, L, H) takes conv (p mod 3): out[p] = bias[m] + sum_j w[m, j] *
-   u[p - (W - 1) + j], rows before 0 zero (the reference prepends W - 1 zero rows). w is (3, W, H),
-   bias (3, H), H contiguous everywhere. */
-void dwconv3_fwd(int b, int L, int H, int W, const float* restrict u, const float* restrict w,
+/* Causal depthwise convolutions over u (b, L, H), token p taking conv m = p mod T: out[p] =
+   bias[m] + sum_j w[m, j] * u[p - (W - 1) + j], rows before 0 zero (the references prepend or pad
+   W - 1 zero rows). w is (T, W, H), bias (T, H), H contiguous everywhere. DC's mixer is T = 3
+   (one convolution per token type), Mamba's conv1d T = 1. */
+void dwconv_fwd(int T, int b, int L, int H, int W, const float* restrict u, const float* restrict w,
                  const float* restrict bias, float* restrict out) {
     for (int i = 0; i < b; i++)
     for (int p = 0; p < L; p++) {
-        int m = p % 3;
+        int m = p % T;
         float* restrict o = out + ((size_t)i * L + p) * H;
         const float* restrict bm = bias + (size_t)m * H;
         for (int h = 0; h < H; h++) o[h] = bm[h];
@@ -95,12 +97,12 @@ void dwconv3_fwd(int b, int L, int H, int W, const float* restrict u, const floa
     }
 }
 /* its adjoint; gu, gw, gb zeroed by the caller */
-void dwconv3_bwd(int b, int L, int H, int W, const float* restrict u, const float* restrict w,
+void dwconv_bwd(int T, int b, int L, int H, int W, const float* restrict u, const float* restrict w,
                  const float* restrict g, float* restrict gu, float* restrict gw,
                  float* restrict gb) {
     for (int i = 0; i < b; i++)
     for (int p = 0; p < L; p++) {
-        int m = p % 3;
+        int m = p % T;
         const float* restrict gp = g + ((size_t)i * L + p) * H;
         float* restrict gbm = gb + (size_t)m * H;
         for (int h = 0; h < H; h++) gbm[h] += gp[h];
@@ -143,8 +145,8 @@ def _load():
     lib.mask_u8.argtypes = [i64, u64, u32, vp]
     lib.relu_bwd_bf16.argtypes = [i64, vp, vp, vp]
     i = ctypes.c_int
-    lib.dwconv3_fwd.argtypes = [i, i, i, i, vp, vp, vp, vp]
-    lib.dwconv3_bwd.argtypes = [i, i, i, i, vp, vp, vp, vp, vp, vp]
+    lib.dwconv_fwd.argtypes = [i, i, i, i, i, vp, vp, vp, vp]
+    lib.dwconv_bwd.argtypes = [i, i, i, i, i, vp, vp, vp, vp, vp, vp]
     _lib = lib
     return lib
 
@@ -279,13 +281,13 @@ def dt_mlp(mlp, x):
     return mlp.dropout(_Linear.apply(h, mlp.c_proj.weight, mlp.c_proj.bias, "none"))
 
 
-class _DwConv3(torch.autograd.Function):
+class _DwConv(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, u, w, bias):  # u (b, L, H), w (3, W, H), bias (3, H); float32
+    def forward(ctx, u, w, bias):  # u (b, L, H), w (T, W, H), bias (T, H); float32
         u, w, bias = (v.detach().float().contiguous() for v in (u, w, bias))
         b, L, H = u.shape
         out = torch.empty(b, L, H)
-        _lib.dwconv3_fwd(b, L, H, w.shape[1], u.data_ptr(), w.data_ptr(), bias.data_ptr(), out.data_ptr())
+        _lib.dwconv_fwd(w.shape[0], b, L, H, w.shape[1], u.data_ptr(), w.data_ptr(), bias.data_ptr(), out.data_ptr())
         ctx.save_for_backward(u, w)
         return out
 
@@ -294,9 +296,19 @@ class _DwConv3(torch.autograd.Function):
         u, w = ctx.saved_tensors
         g = g.float().contiguous()
         b, L, H = u.shape
-        gu, gw, gb = torch.zeros_like(u), torch.zeros_like(w), torch.zeros(3, H)
-        _lib.dwconv3_bwd(
-            b, L, H, w.shape[1], u.data_ptr(), w.data_ptr(), g.data_ptr(), gu.data_ptr(), gw.data_ptr(), gb.data_ptr()
+        gu, gw, gb = torch.zeros_like(u), torch.zeros_like(w), torch.zeros(w.shape[0], H)
+        _lib.dwconv_bwd(
+            w.shape[0],
+            b,
+            L,
+            H,
+            w.shape[1],
+            u.data_ptr(),
+            w.data_ptr(),
+            g.data_ptr(),
+            gu.data_ptr(),
+            gw.data_ptr(),
+            gb.data_ptr(),
         )
         return gu, gw, gb
 
@@ -308,7 +320,25 @@ def dc_mixer(conv, u):
     w = torch.stack([c.weight[:, 0, :].t() for c in convs])  # (3, W, H)
     bias = torch.stack([c.bias for c in convs])
     with torch.autocast("cpu", enabled=False):
-        return _DwConv3.apply(u.float(), w.float(), bias.float())
+        return _DwConv.apply(u.float(), w.float(), bias.float())
+
+
+def mamba_forward(mamba, u):
+    """dmamba.Mamba's forward with its causal depthwise conv1d as the C loop on (b, L, E), without
+    the two transposes and the padded tail the reference's nn.Conv1d makes."""
+    from .dmamba import selective_scan
+
+    b, L, _ = u.shape
+    x, z = mamba.in_proj(u).chunk(2, dim=-1)
+    w = mamba.conv1d.weight[:, 0, :].t()[None]  # (1, W, E)
+    with torch.autocast("cpu", enabled=False):
+        x = _DwConv.apply(x.float(), w.float(), mamba.conv1d.bias[None].float())
+    x = F.silu(x)
+    dt, B, C = torch.split(mamba.x_proj(x), [mamba.dt_rank, mamba.d_state, mamba.d_state], dim=-1)
+    delta = F.softplus(mamba.dt_proj(dt))
+    A = -torch.exp(mamba.A_log.float())
+    y = selective_scan(x, delta, A, B, C, mamba.D, mamba.scan)
+    return mamba.out_proj(y * F.silu(z))
 
 
 def speed_up(model, rng):
@@ -316,7 +346,7 @@ def speed_up(model, rng):
     from `rng`, DT's products and MLP `_Linear` (ReLU models), DC's mixer its C loop. Parameters,
     buffers and the state dict are untouched. Returns the names of what was swapped (empty when
     the kernels cannot be built: the model then trains on PyTorch's own ops)."""
-    from . import dc, dt
+    from . import dc, dmamba, dt
 
     if not available():
         return []
@@ -334,5 +364,8 @@ def speed_up(model, rng):
             done.append(parent_name)
         if isinstance(parent, dc.Convolution):
             parent.forward = types.MethodType(dc_mixer, parent)
+            done.append(parent_name)
+        if isinstance(parent, dmamba.Mamba):
+            parent.forward = types.MethodType(mamba_forward, parent)
             done.append(parent_name)
     return done

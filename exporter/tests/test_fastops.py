@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 import torch.nn.functional as F
-from cedm_export import dc, dt, fastops
+from cedm_export import dc, dmamba, dt, fastops
 from cedm_export.train import build, gradient_step, recipe
 
 pytestmark = pytest.mark.skipif(not fastops.available(), reason="no C compiler: fastops falls back to torch")
@@ -110,6 +110,25 @@ def test_dc_mixer_equals_the_reference_convolution():
     assert (out - ref).abs().max() <= 1e-5 * ref.abs().max()  # measured 0
     for w, h in zip(want, got, strict=True):
         assert (w - h).abs().max() <= 1e-6 * w.abs().max(), (w - h).abs().max()  # measured 3.8e-7 of scale
+
+
+def test_mamba_conv_equals_the_reference_block():
+    torch.manual_seed(0)
+    m = dmamba.Mamba(32)
+    m.scan = "fused"
+    u = torch.randn(4, 60, 32, requires_grad=True)
+    g = torch.randn(4, 60, 32)
+    ref = m(u)
+    ref.backward(g)
+    want = [u.grad.clone()] + [p.grad.clone() for p in m.parameters()]
+    u.grad = None
+    m.zero_grad(set_to_none=True)
+    out = fastops.mamba_forward(m, u)
+    out.backward(g)
+    got = [u.grad] + [p.grad for p in m.parameters()]
+    assert (out - ref).abs().max() <= 3e-7 * ref.abs().max()  # measured 7.5e-8
+    for w, h in zip(want, got, strict=True):
+        assert (w - h).abs().max() <= 2e-6 * w.abs().max()  # measured 5.5e-7
 
 
 def test_speed_up_swaps_without_touching_the_state_dict():
