@@ -49,6 +49,8 @@ class Trial:
     hist_mode: str = "cdt"
     # overrides of the recipe (a tiny grid's sizes; empty for the paper's recipe)
     recipe: tuple = field(default_factory=tuple)
+    # the grid cell it came from: the sweep runs cells in order (compare=False: not part of the trial)
+    cell: int = field(default=0, compare=False)
 
     @property
     def id(self):
@@ -88,7 +90,7 @@ def load_grid(path):
                 if kind not in KINDS:
                     raise StudyError(f"{path}: cell {i}: kind '{kind}' is not one of {', '.join(KINDS)}")
                 for seed in c["seeds"]:
-                    t = Trial(kind=kind, env=c["env"], level=level, seed=int(seed), **extra)
+                    t = Trial(kind=kind, env=c["env"], level=level, seed=int(seed), cell=i, **extra)
                     if t.steps < 1 or t.eval_every < 1 or t.episodes < 1:
                         raise StudyError(f"{path}: trial {t.id}: steps, eval_every and episodes must be >= 1")
                     if t.id in seen:

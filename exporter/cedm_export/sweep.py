@@ -2,8 +2,9 @@
 
 Each Ray task is one segment of one trial (`study.run_segment`: train to the next evaluation
 point, export, `cedm eval`, append the results). A trial has at most one segment in flight, and
-the next segment goes to the trial with the fewest steps done, so every learning curve of a grid
-advances together and a stop at any moment leaves them level. Without `--address` Ray starts a
+the next segment goes to the earliest cell of the grid with a trial left, and within it to the
+trial with the fewest steps done: the grid's cells run in the order written, and the learning
+curves of one cell advance together, so a stop at any moment leaves them level. Without `--address` Ray starts a
 local runtime of `--lanes` CPUs (one training thread each); with it, the tasks go to that cluster,
 whose workers need this repository at the same path (the datasets, the cedm binary).
 """
@@ -58,7 +59,7 @@ def _drive(ray, study, trials, out, max_segments):
         busy = set(in_flight.values())
         todo = sorted(
             (t for t in trials if not study.finished(t) and t.id not in busy),
-            key=lambda t: (study.done_steps(t), trials.index(t)),
+            key=lambda t: (t.cell, study.done_steps(t), trials.index(t)),
         )
         while todo and len(in_flight) < capacity and (max_segments is None or ran + len(in_flight) < max_segments):
             t = todo.pop(0)
