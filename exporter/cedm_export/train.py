@@ -25,6 +25,7 @@ import math
 import os
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -234,6 +235,55 @@ def atomic_save(obj, path):
         torch.save(obj, tmp)
 
 
+@dataclass
+class Prepared:
+    """What a run trains on: the dataset `d`, its episodes and their returns, CDT's held-out
+    targets, the rewards' digest (a checkpoint resumes only on the same data) and the batches."""
+
+    d: dict
+    eps: list
+    returns: np.ndarray
+    best: list
+    mid: list
+    digest: str
+    data: "Batches"
+    s_dim: int
+    a_dim: int
+    feature_index: int
+
+
+def prepare(arch, dataset, env, cfg, feature_index=None):
+    """Read and check the dataset, hold CDT's targets out and lay out the batches (train and
+    multirun share it)."""
+    info = env_info(env)
+    d = load_dataset(dataset)
+    from .export import dataset_env
+
+    meta_env = dataset_env(dataset)
+    if meta_env is not None and meta_env != env:
+        raise TrainError(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env}")
+    s_dim, a_dim = d["observations"].shape[1], d["actions"].shape[1]
+    # another dataset of the same size (a regenerated `make data`) must not resume a run
+    digest = hashlib.sha256(np.ascontiguousarray(d["rewards"], np.float32).tobytes()).hexdigest()[:16]
+    if (s_dim, a_dim) != (info["state_dim"], info["act_dim"]):
+        raise TrainError(
+            f"dataset {dataset} has observation/action dims {s_dim}/{a_dim}, but {env} has "
+            f"{info['state_dim']}/{info['act_dim']}; check --env"
+        )
+    eps = episodes(d)
+    returns = np.array([float(d["rewards"][s:e].astype(np.float64).sum()) for s, e in eps])
+    best, mid = targets(returns)
+    held = set(best + mid)
+    train_idx = [i for i in range(len(eps)) if i not in held]
+    fi = info["feature_index"] if feature_index is None else int(feature_index)
+    if not 0 <= fi < s_dim:
+        raise TrainError(f"--feature-index {fi} is outside the observation (0..{s_dim - 1})")
+    feats = np.concatenate([d["observations"][s:e, fi] for s, e in eps])
+    edges = edges_from_range(min(feats), max(feats), cfg["n_bins"])
+    data = Batches(d, eps, train_idx, arch, cfg, info["return_scale"], fi, edges)
+    return Prepared(d, eps, returns, best, mid, digest, data, s_dim, a_dim, fi)
+
+
 def train(arch, dataset, env, run_dir, **kw):
     """Train one policy in `run_dir` (checkpoint.pt, log.jsonl, heldout.safetensors) and export it to
     `export_out` if given. Returns the summary dict also written to run_dir/summary.json. A run
@@ -277,7 +327,6 @@ def _train(
     cfg.update({k: v for k, v in overrides.items() if v is not None})
     cfg["hist_mode"] = hist_mode
     check_config(arch, cfg)
-    info = env_info(env)
     run_dir = Path(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     if ckpt_path.exists() and not resume:
@@ -294,32 +343,17 @@ def _train(
         torch.set_num_threads(int(threads))
     use_bf16 = (amp == "bf16") or (amp == "auto" and device == "cpu")
 
-    d = load_dataset(dataset)
-    from .export import dataset_env
-
-    meta_env = dataset_env(dataset)
-    if meta_env is not None and meta_env != env:
-        raise TrainError(f"dataset {dataset} was made for {meta_env}, not --env {env}; pass --env {meta_env}")
-    s_dim, a_dim = d["observations"].shape[1], d["actions"].shape[1]
-    # another dataset of the same size (a regenerated `make data`) must not resume a run
-    digest = hashlib.sha256(np.ascontiguousarray(d["rewards"], np.float32).tobytes()).hexdigest()[:16]
-    if (s_dim, a_dim) != (info["state_dim"], info["act_dim"]):
-        raise TrainError(
-            f"dataset {dataset} has observation/action dims {s_dim}/{a_dim}, but {env} has "
-            f"{info['state_dim']}/{info['act_dim']}; check --env"
-        )
-    eps = episodes(d)
-    returns = np.array([float(d["rewards"][s:e].astype(np.float64).sum()) for s, e in eps])
-    best, mid = targets(returns)
-    held = set(best + mid)
-    train_idx = [i for i in range(len(eps)) if i not in held]
-    fi = info["feature_index"] if feature_index is None else int(feature_index)
-    if not 0 <= fi < s_dim:
-        raise TrainError(f"--feature-index {fi} is outside the observation (0..{s_dim - 1})")
-    feats = np.concatenate([d["observations"][s:e, fi] for s, e in eps])
-    edges = edges_from_range(min(feats), max(feats), cfg["n_bins"])
-    scale = info["return_scale"]
-    data = Batches(d, eps, train_idx, arch, cfg, scale, fi, edges)
+    prep = prepare(arch, dataset, env, cfg, feature_index)
+    d, eps, returns, best, mid, digest, data = (
+        prep.d,
+        prep.eps,
+        prep.returns,
+        prep.best,
+        prep.mid,
+        prep.digest,
+        prep.data,
+    )
+    s_dim, a_dim, fi = prep.s_dim, prep.a_dim, prep.feature_index
 
     torch.manual_seed(seed)
     model = build(arch, cfg, s_dim, a_dim).to(device)
