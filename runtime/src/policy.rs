@@ -1,6 +1,10 @@
 //! The step API: `reset()` for a new episode, then `step(observation, last_reward) -> action`
-//! every control step. Nothing here allocates; the model is borrowed immutably, so one model
-//! serves any number of concurrent episodes, each with its own [`Policy`].
+//! every control step. Nothing here allocates. A [`Policy`] holds its model through
+//! [`Borrow`] (as tract's `SimpleState<P: Borrow<Plan>>`): `&Model`, so one model serves any
+//! number of concurrent episodes, each with its own policy, or an owner (`Model`, `Box`, `Arc`),
+//! so a handle such as the C ABI's keeps model and episode together without a self-borrow.
+
+use core::borrow::Borrow;
 
 use crate::conditioning::{Conditioning, ReturnToGo};
 use crate::context::{Context, Slot};
@@ -42,27 +46,44 @@ pub trait SequenceModel {
     fn predict(&self, ctx: &Context, scratch: &mut Self::Scratch, action: &mut [f32]);
 }
 
-/// One episode of a policy: the model, borrowed, and everything the episode changes.
+/// One episode of a policy: the model `M`, held through `P` (borrowed, `&'c M`, by default),
+/// and everything the episode changes.
+///
+/// `'c` is how long a target given to [`Policy::set_conditioning`] is borrowed for (and, with
+/// the default `P = &'c M`, the model too). A policy that owns its model and conditions on the
+/// model's own target or a return borrows nothing: `Policy<'static, Model, Model>`, made by
+/// [`Policy::holding`] ([`Policy::new`] takes `&M`).
 #[derive(Debug)]
-pub struct Policy<'m, M: SequenceModel> {
-    model: &'m M,
+pub struct Policy<'c, M: SequenceModel, P: Borrow<M> = &'c M> {
+    model: P,
     scratch: M::Scratch,
     spec: Spec,
     ctx: Context,
-    /// What conditions each step: the model's own target unless `set_conditioning` changed it.
-    cond: Conditioning<'m>,
+    /// Histogram rows and their bin count that `set_conditioning` gave in place of the model's
+    /// own target. `None`: the model's own, read from the model at each step (a policy that
+    /// owns its model cannot borrow from it here); a return given lives in `rtg`.
+    given_rows: Option<(&'c [f32], usize)>,
     rtg: Option<ReturnToGo>,
     t: usize,
     action: [f32; A_MAX],
 }
 
-impl<'m, M: SequenceModel> Policy<'m, M> {
-    /// A policy ready for its first episode. `scratch` comes from the model's constructor of
-    /// scratch buffers (the only place that allocates).
-    pub fn new(model: &'m M, scratch: M::Scratch) -> Self {
-        let spec = model.spec();
-        let cond = model.conditioning();
-        let rtg = match cond {
+impl<'c, M: SequenceModel> Policy<'c, M> {
+    /// A policy of a borrowed model, ready for its first episode. `scratch` comes from the
+    /// model's constructor of scratch buffers (the only place that allocates).
+    pub fn new(model: &'c M, scratch: M::Scratch) -> Self {
+        Policy::holding(model, scratch)
+    }
+}
+
+impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
+    /// A policy ready for its first episode, of the model `holder` holds: a reference, or an
+    /// owner (the model itself, a `Box`, an `Arc`), which the policy then keeps and drops.
+    pub fn holding(holder: P, scratch: M::Scratch) -> Self {
+        let model = holder;
+        let m = model.borrow();
+        let spec = m.spec();
+        let rtg = match m.conditioning() {
             Conditioning::ReturnToGo { target, scale } => Some(ReturnToGo::new(target, scale)),
             Conditioning::Histogram { .. } => None,
         };
@@ -71,7 +92,7 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
             scratch,
             spec,
             ctx: Context::new(spec.context_len),
-            cond,
+            given_rows: None,
             rtg,
             t: 0,
             action: [0.0; A_MAX],
@@ -123,8 +144,8 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
     /// an episode, or `reset()` after): other distribution-to-go rows made with the model's bins,
     /// or another initial return. The kind and width must be the model's; otherwise nothing
     /// changes and [`StepError::Conditioning`] says why.
-    pub fn set_conditioning(&mut self, cond: Conditioning<'m>) -> Result<(), StepError> {
-        match (self.model.conditioning(), cond) {
+    pub fn set_conditioning(&mut self, cond: Conditioning<'c>) -> Result<(), StepError> {
+        match (self.model().conditioning(), cond) {
             (
                 Conditioning::Histogram { n_bins, .. },
                 Conditioning::Histogram { rows, n_bins: b },
@@ -141,6 +162,7 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
                     });
                 }
                 self.rtg = None;
+                self.given_rows = Some((rows, b));
             }
             (Conditioning::ReturnToGo { .. }, Conditioning::ReturnToGo { target, scale }) => {
                 // the model sees target / scale in float32
@@ -152,6 +174,7 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
                     });
                 }
                 self.rtg = Some(ReturnToGo::new(target, scale));
+                self.given_rows = None;
             }
             (Conditioning::Histogram { .. }, _) => {
                 return Err(StepError::Conditioning {
@@ -164,13 +187,12 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
                 });
             }
         }
-        self.cond = cond;
         self.reset();
         Ok(())
     }
 
-    pub fn model(&self) -> &'m M {
-        self.model
+    pub fn model(&self) -> &M {
+        self.model.borrow()
     }
 
     pub fn spec(&self) -> Spec {
@@ -266,7 +288,8 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
 
         let mut slot = Slot::ZERO;
         slot.timestep = self.t as u32;
-        let (mean, std) = (self.model.state_mean(), self.model.state_std());
+        let model = self.model.borrow();
+        let (mean, std) = (model.state_mean(), model.state_std());
         for i in 0..state_dim {
             slot.state[i] = (observation[i] - mean[i]) / std[i];
         }
@@ -280,8 +303,9 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
         }
         // the return-to-go after this reward, kept only if the step succeeds
         let mut rtg = self.rtg;
-        match (self.cond, rtg.as_mut()) {
+        match (model.conditioning(), rtg.as_mut()) {
             (Conditioning::Histogram { rows, n_bins }, _) => {
+                let (rows, n_bins) = self.given_rows.unwrap_or((rows, n_bins));
                 let target_len = rows.len() / n_bins;
                 if self.t >= target_len {
                     return Err(StepError::TargetExhausted { target_len });
@@ -306,7 +330,7 @@ impl<'m, M: SequenceModel> Policy<'m, M> {
 
         self.ctx.begin_step(slot);
         let action = &mut self.action[..act_dim];
-        self.model.predict(&self.ctx, &mut self.scratch, action);
+        model.predict(&self.ctx, &mut self.scratch, action);
         if let Some(index) = action.iter().position(|v| !v.is_finite()) {
             action.fill(0.0);
             return Err(StepError::ModelOutput { index });
@@ -423,6 +447,29 @@ mod tests {
             p.step(&[1.0, 0.0], 0.0),
             Err(StepError::TargetExhausted { target_len: 2 })
         );
+    }
+
+    /// A policy that owns its model (the model itself, or a `Box` of it, as the C ABI's handle)
+    /// steps exactly as one that borrows it, its own histogram target included (read from the
+    /// model at each step, since it cannot be borrowed from the policy's own field).
+    #[test]
+    fn an_owned_model_steps_as_a_borrowed_one() {
+        let probe = || Probe {
+            rows: [7.0, 0.0, 0.0, 9.0, 0.0, 0.0],
+            hist: true,
+        };
+        let m = probe();
+        let mut borrowed = Policy::new(&m, ());
+        let mut owned: Policy<'static, Probe, Probe> = Policy::holding(probe(), ());
+        let mut boxed: Policy<'static, Probe, Box<Probe>> = Policy::holding(Box::new(probe()), ());
+        for obs in [[1.0, 0.0], [3.0, 0.0], [1.0, 0.0]] {
+            let b = borrowed.step(&obs, 0.0);
+            assert_eq!(owned.step(&obs, 0.0), b);
+            assert_eq!(boxed.step(&obs, 0.0), b);
+        }
+        assert_eq!(owned.model().rows, m.rows);
+        owned.reset();
+        assert_eq!(owned.step(&[1.0, 0.0], 0.0).unwrap(), &[7.0]);
     }
 
     #[test]
@@ -580,8 +627,8 @@ pub enum Feed {
 /// row-major; the predicted actions go to `out (T', A)`. Returns `T'`, the steps taken: `T`, or
 /// fewer when the policy ends first (a histogram target shorter than the recording, or
 /// `max_ep_len`). The return-to-go follows the recorded rewards.
-pub fn replay<M: SequenceModel>(
-    policy: &mut Policy<'_, M>,
+pub fn replay<M: SequenceModel, P: Borrow<M>>(
+    policy: &mut Policy<'_, M, P>,
     observations: &[f32],
     actions: &[f32],
     rewards: &[f32],
