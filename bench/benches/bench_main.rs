@@ -86,7 +86,7 @@ fn kernels(c: &mut Criterion) {
     use cedm_models::cpu;
     use cedm_models::format::Activation;
     use cedm_models::kernels as k;
-    use cedm_models::nn::{LayerNorm, Linear};
+    use cedm_models::layers::{LayerNorm, Linear};
     let mut g = c.benchmark_group("kernel");
     let v = |n: usize| -> Vec<f32> { (0..n).map(|i| (i as f32 * 0.37).sin()).collect() };
     for path in cpu::available() {

@@ -22,53 +22,34 @@ use alloc::vec::Vec;
 
 use cedm_runtime::{Context, Slot};
 
-use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile};
+use crate::common::{Common, Dims, StepMode};
+use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile, required};
 use crate::kernels::{Ops, add_assign};
-use crate::nn::{ActionHead, DepthwiseConv, LayerNorm, Mlp, ROWS, RowBufs, TokenEmbedding, Vb};
-use crate::{Common, StepMode};
+use crate::layers::LayerNorm;
+use crate::nn::{ActionHead, DepthwiseConv, Mlp, ROWS, RowBufs, TokenEmbedding, TokenKind, Vb};
 
-/// The sizes of a DC/CEDC, made once from the policy config.
+/// The sizes of a DC/CEDC, made once from the policy config (the MLP width `n_inner` is `4C`
+/// in the references).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DcConfig {
-    pub state_dim: usize,
-    pub act_dim: usize,
-    /// 1 for return-to-go, `B` for a histogram row.
-    pub cond_dim: usize,
-    pub hidden: usize,
-    pub n_layer: usize,
-    /// The MLP width, `4C` in the references.
-    pub n_inner: usize,
+    pub dims: Dims,
     /// The convolution window `W`.
     pub window: usize,
-    pub context_len: usize,
-    pub max_ep_len: usize,
 }
 
 impl DcConfig {
     pub fn new(c: &PolicyConfig) -> Result<DcConfig, LoadError> {
         Ok(DcConfig {
-            state_dim: c.state_dim,
-            act_dim: c.act_dim,
-            cond_dim: crate::cond_dim(c),
-            hidden: c.hidden_size,
-            n_layer: c.n_layer,
-            n_inner: c.n_inner,
-            window: crate::required(c.conv_window, "conv_window")?,
-            context_len: c.context_len,
-            max_ep_len: c.max_ep_len,
+            dims: Dims::new(c),
+            window: required(c.conv_window, "conv_window")?,
         })
-    }
-
-    /// Tokens in a window as the step computes it, `3K - 1` (the newest action is read by none).
-    pub fn tokens(&self) -> usize {
-        3 * self.context_len - 1
     }
 }
 
 #[derive(Debug, Clone)]
 struct Block {
     ln_1: LayerNorm,
-    conv: [DepthwiseConv; 3], // rtg, obs, act: (W, C) each
+    conv: [DepthwiseConv; 3], // by `TokenKind`: rtg, obs, act, (W, C) each
     mlp: Mlp,                 // ln_2, (C, 4C), GELU, (4C, C)
 }
 
@@ -127,11 +108,12 @@ impl DcScratch {
 impl Dc {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dc, LoadError> {
         let cfg = DcConfig::new(&common.config)?;
-        let (c, w) = (cfg.hidden, cfg.window);
-        let vb = Vb::root(file);
+        let dims = cfg.dims;
+        let (c, w) = (dims.hidden, cfg.window);
+        let vb = Vb::root(file, common.bf16_products);
         let tf = vb.pp("transformer");
-        let mut blocks = Vec::with_capacity(cfg.n_layer);
-        for i in 0..cfg.n_layer {
+        let mut blocks = Vec::with_capacity(dims.n_layer);
+        for i in 0..dims.n_layer {
             let b = tf.pp(&alloc::format!("h.{i}"));
             let conv = b.pp("conv");
             blocks.push(Block {
@@ -143,28 +125,28 @@ impl Dc {
                 ],
                 mlp: Mlp {
                     ln: b.layer_norm("ln_2", c)?,
-                    fc1: b.linear("mlp.0", c, cfg.n_inner)?,
-                    fc2: b.linear("mlp.2", cfg.n_inner, c)?,
+                    fc1: b.linear("mlp.0", c, dims.n_inner)?,
+                    fc2: b.linear("mlp.2", dims.n_inner, c)?,
                     act: Activation::Gelu,
                 },
             });
         }
         let mut dc = Dc {
-            embed: TokenEmbedding::from_config(&vb, &common.config)?,
-            head: ActionHead::load(&vb, &tf, c, cfg.act_dim)?,
-            pad_history: vec![0.0; cfg.n_layer * (w - 1) * c],
+            embed: TokenEmbedding::load(&vb, &dims)?,
+            head: ActionHead::load(&vb, &tf, c, dims.act_dim)?,
+            pad_history: vec![0.0; dims.n_layer * (w - 1) * c],
             blocks,
             common,
             cfg,
         };
         // the stream state after K - 1 padding steps, from the window's zero rows
         let mut st = dc.new_stream();
-        let pad = [(&Slot::ZERO, 0), (&Slot::ZERO, 1), (&Slot::ZERO, 2)];
-        for _ in 0..cfg.context_len - 1 {
+        let pad = TokenKind::ALL.map(|kind| (&Slot::ZERO, kind));
+        for _ in 0..dims.context_len - 1 {
             dc.stream_tokens(&mut st, &pad);
         }
         let w1 = w - 1;
-        for layer in 0..cfg.n_layer {
+        for layer in 0..dims.n_layer {
             for j in 0..w1 {
                 let from = (layer * w1 + (st.head + j) % w1) * c;
                 let to = (layer * w1 + j) * c;
@@ -183,32 +165,35 @@ impl Dc {
     }
 
     fn new_stream(&self) -> Stream {
-        let c = self.cfg.hidden;
+        let (dims, c) = (self.cfg.dims, self.cfg.dims.hidden);
         Stream {
-            history: vec![0.0; self.cfg.n_layer * (self.cfg.window - 1) * c],
+            history: vec![0.0; dims.n_layer * (self.cfg.window - 1) * c],
             head: 0,
             last_t: None,
             tok: vec![0.0; 3 * c],
             tu: vec![0.0; 3 * c],
             tc: vec![0.0; 3 * c],
-            tm: vec![0.0; 3 * self.cfg.n_inner],
+            tm: vec![0.0; 3 * dims.n_inner],
         }
     }
 
     fn window_bufs(&self, rows_t: usize) -> WindowBufs {
-        let c = self.cfg.hidden;
+        let c = self.cfg.dims.hidden;
         WindowBufs {
             x: vec![0.0; rows_t * c],
             u: vec![0.0; rows_t * c],
             a: vec![0.0; ROWS * c],
             o: vec![0.0; ROWS * c],
-            m: vec![0.0; ROWS * self.cfg.n_inner],
+            m: vec![0.0; ROWS * self.cfg.dims.n_inner],
         }
     }
 
     pub fn scratch(&self, mode: StepMode) -> DcScratch {
         let (window, stream) = match mode {
-            StepMode::Window => (self.window_bufs(self.cfg.tokens()), Stream::default()),
+            StepMode::Window => (
+                self.window_bufs(self.cfg.dims.step_tokens()),
+                Stream::default(),
+            ),
             StepMode::Stream => (WindowBufs::default(), self.new_stream()),
         };
         DcScratch {
@@ -227,7 +212,7 @@ impl Dc {
 
     /// The window form with the plain reference kernels: the oracle. Allocates.
     pub fn forward_reference(&self, ctx: &Context, action: &mut [f32]) {
-        let mut w = self.window_bufs(self.cfg.tokens());
+        let mut w = self.window_bufs(self.cfg.dims.step_tokens());
         self.forward_window(Ops::Reference, ctx, &mut w, action)
     }
 
@@ -239,8 +224,9 @@ impl Dc {
     /// # Shapes
     /// `T = 3K - 1` tokens (the newest action placeholder is read by nothing) of `C` channels.
     fn forward_window(&self, ops: Ops, ctx: &Context, s: &mut WindowBufs, action: &mut [f32]) {
-        let (c, k, w) = (self.cfg.hidden, self.cfg.context_len, self.cfg.window);
-        let t = self.cfg.tokens();
+        let dims = &self.cfg.dims;
+        let (c, k, w) = (dims.hidden, dims.context_len, self.cfg.window);
+        let t = dims.step_tokens();
         let WindowBufs { x, u, a, o, m } = s;
         self.embed.embed_padded(ops, ctx, k, t, x); // (T, C)
         let last = self.blocks.len() - 1;
@@ -252,7 +238,7 @@ impl Dc {
                 for p in r0..r1 {
                     let out = &mut o[(p - r0) * c..(p - r0 + 1) * c];
                     let u = &*u;
-                    blk.conv[p % 3].apply(ops, out, |kk| {
+                    blk.conv[TokenKind::of_row(p).index()].apply(ops, out, |kk| {
                         let src = (p + kk + 1).checked_sub(w)?;
                         Some(&u[src * c..(src + 1) * c])
                     });
@@ -274,8 +260,8 @@ impl Dc {
     /// convolution reading its last `W - 1` LN_1 outputs and the batch's earlier tokens; the
     /// newest token's final hidden state is left in the last row used of `st.tok`. Batching
     /// the three tokens of a step lets each weight matrix be read once per step, not thrice.
-    fn stream_tokens(&self, st: &mut Stream, tokens: &[(&Slot, usize)]) {
-        let (c, w1) = (self.cfg.hidden, self.cfg.window - 1);
+    fn stream_tokens(&self, st: &mut Stream, tokens: &[(&Slot, TokenKind)]) {
+        let (c, w1) = (self.cfg.dims.hidden, self.cfg.window - 1);
         let nt = tokens.len();
         debug_assert!((1..=3).contains(&nt));
         let ops = Ops::Fast;
@@ -290,7 +276,7 @@ impl Dc {
             for (j, &(_, kind)) in tokens.iter().enumerate() {
                 // token j's taps: the last W of (history oldest first, then batch tokens 0..=j)
                 let (hist, tu, head) = (&*hist, &st.tu, st.head);
-                blk.conv[kind].apply(ops, &mut st.tc[j * c..(j + 1) * c], |kk| {
+                blk.conv[kind.index()].apply(ops, &mut st.tc[j * c..(j + 1) * c], |kk| {
                     Some(if j + kk < w1 {
                         let r = (head + j + kk) % w1;
                         &hist[r * c..(r + 1) * c]
@@ -320,12 +306,13 @@ impl Dc {
         let Some(cur) = ctx.current() else { return };
         let t = cur.timestep;
         let n = ctx.len();
-        let c = self.cfg.hidden;
+        let c = self.cfg.dims.hidden;
         let prev = (n >= 2).then(|| ctx.steps().nth(n - 2)).flatten();
         let newest = match prev {
             // the previous action, now known, then this step's return and state
             Some(prev) if t > 0 && st.last_t == Some(t - 1) => {
-                self.stream_tokens(st, &[(prev, 2), (cur, 0), (cur, 1)]);
+                let (a, r, s) = (TokenKind::Action, TokenKind::Conditioning, TokenKind::State);
+                self.stream_tokens(st, &[(prev, a), (cur, r), (cur, s)]);
                 2
             }
             _ => {
@@ -335,9 +322,10 @@ impl Dc {
                 st.history.copy_from_slice(&self.pad_history);
                 st.head = 0;
                 for slot in ctx.steps().take(n - 1) {
-                    self.stream_tokens(st, &[(slot, 0), (slot, 1), (slot, 2)]);
+                    self.stream_tokens(st, &TokenKind::ALL.map(|kind| (slot, kind)));
                 }
-                self.stream_tokens(st, &[(cur, 0), (cur, 1)]);
+                let (r, s) = (TokenKind::Conditioning, TokenKind::State);
+                self.stream_tokens(st, &[(cur, r), (cur, s)]);
                 1
             }
         };

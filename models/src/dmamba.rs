@@ -22,25 +22,17 @@ use alloc::vec::Vec;
 
 use cedm_runtime::Context;
 
-use crate::Common;
-use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile};
+use crate::common::{Common, Dims};
+use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile, required};
 use crate::kernels::{Ops, Scan, add_assign};
-use crate::nn::{
-    ActionHead, DepthwiseConv, LayerNorm, Linear, Mlp, ROWS, RowBufs, TokenEmbedding, Vb,
-};
+use crate::layers::{LayerNorm, Linear};
+use crate::nn::{ActionHead, DepthwiseConv, Mlp, ROWS, RowBufs, TokenEmbedding, Vb};
 
 /// The sizes of a DMamba/CEDMamba, made once from the policy config (mamba-ssm's names in
 /// brackets).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DmambaConfig {
-    pub state_dim: usize,
-    pub act_dim: usize,
-    /// 1 for return-to-go, `B` for a histogram row.
-    pub cond_dim: usize,
-    pub hidden: usize,
-    pub n_layer: usize,
-    /// The channel MLP's width.
-    pub n_inner: usize,
+    pub dims: Dims,
     /// `E` inner channels (`d_inner = expand * C`).
     pub e: usize,
     /// `N` SSM state size (`d_state`).
@@ -49,31 +41,17 @@ pub struct DmambaConfig {
     pub r: usize,
     /// The causal convolution's width (`d_conv`).
     pub d_conv: usize,
-    pub context_len: usize,
-    pub max_ep_len: usize,
 }
 
 impl DmambaConfig {
     pub fn new(c: &PolicyConfig) -> Result<DmambaConfig, LoadError> {
         Ok(DmambaConfig {
-            state_dim: c.state_dim,
-            act_dim: c.act_dim,
-            cond_dim: crate::cond_dim(c),
-            hidden: c.hidden_size,
-            n_layer: c.n_layer,
-            n_inner: c.n_inner,
-            e: crate::required(c.d_inner, "d_inner")?,
-            n: crate::required(c.d_state, "d_state")?,
-            r: crate::required(c.dt_rank, "dt_rank")?,
-            d_conv: crate::required(c.d_conv, "d_conv")?,
-            context_len: c.context_len,
-            max_ep_len: c.max_ep_len,
+            dims: Dims::new(c),
+            e: required(c.d_inner, "d_inner")?,
+            n: required(c.d_state, "d_state")?,
+            r: required(c.dt_rank, "dt_rank")?,
+            d_conv: required(c.d_conv, "d_conv")?,
         })
-    }
-
-    /// Tokens in a window as the step computes it, `3K - 1` (the newest action is read by none).
-    pub fn tokens(&self) -> usize {
-        3 * self.context_len - 1
     }
 
     /// The width of `x_proj`'s output per token: `dt (R)`, `B (N)`, `C (N)`.
@@ -145,11 +123,12 @@ impl DmambaScratch {
 impl Dmamba {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dmamba, LoadError> {
         let cfg = DmambaConfig::new(&common.config)?;
-        let (c, e, n, r) = (cfg.hidden, cfg.e, cfg.n, cfg.r);
-        let vb = Vb::root(file);
+        let dims = cfg.dims;
+        let (c, e, n, r) = (dims.hidden, cfg.e, cfg.n, cfg.r);
+        let vb = Vb::root(file, common.bf16_products);
         let tf = vb.pp("transformer");
-        let mut blocks = Vec::with_capacity(cfg.n_layer);
-        for i in 0..cfg.n_layer {
+        let mut blocks = Vec::with_capacity(dims.n_layer);
+        for i in 0..dims.n_layer {
             let b = tf.pp(&alloc::format!("h.{i}"));
             let m = b.pp("mamba");
             let a_log = m.get("A_log", &[e, n])?;
@@ -168,15 +147,15 @@ impl Dmamba {
                 out_proj: m.linear_no_bias("out_proj", e, c)?,
                 mlp: Mlp {
                     ln: b.layer_norm("ln_2", c)?,
-                    fc1: b.linear("mlp_channels.0", c, cfg.n_inner)?,
-                    fc2: b.linear("mlp_channels.2", cfg.n_inner, c)?,
+                    fc1: b.linear("mlp_channels.0", c, dims.n_inner)?,
+                    fc2: b.linear("mlp_channels.2", dims.n_inner, c)?,
                     act: Activation::Gelu,
                 },
             });
         }
         Ok(Dmamba {
-            embed: TokenEmbedding::from_config(&vb, &common.config)?,
-            head: ActionHead::load(&vb, &tf, c, cfg.act_dim)?,
+            embed: TokenEmbedding::load(&vb, &dims)?,
+            head: ActionHead::load(&vb, &tf, c, dims.act_dim)?,
             blocks,
             common,
             cfg,
@@ -193,9 +172,9 @@ impl Dmamba {
 
     pub fn scratch(&self) -> DmambaScratch {
         let cfg = &self.cfg;
-        let (c, e) = (cfg.hidden, cfg.e);
+        let (c, e) = (cfg.dims.hidden, cfg.e);
         DmambaScratch {
-            x: vec![0.0; cfg.tokens() * c],
+            x: vec![0.0; cfg.dims.step_tokens() * c],
             u: vec![0.0; ROWS * c],
             xh: vec![0.0; (cfg.d_conv - 1 + ROWS) * e],
             z: vec![0.0; ROWS * e],
@@ -204,7 +183,7 @@ impl Dmamba {
             delta: vec![0.0; ROWS * e],
             y: vec![0.0; ROWS * e],
             state: vec![0.0; cfg.n * e],
-            m: vec![0.0; ROWS * cfg.n_inner],
+            m: vec![0.0; ROWS * cfg.dims.n_inner],
             o: vec![0.0; ROWS * c],
         }
     }
@@ -229,8 +208,8 @@ impl Dmamba {
     /// `T = 3K - 1` tokens of `C` channels; `E` inner channels, `N` state size.
     fn forward_with(&self, ops: Ops, ctx: &Context, s: &mut DmambaScratch, action: &mut [f32]) {
         let cfg = &self.cfg;
-        let (c, e, n, r) = (cfg.hidden, cfg.e, cfg.n, cfg.r);
-        let (t, rn, w1) = (cfg.tokens(), cfg.x_proj_width(), cfg.d_conv - 1);
+        let (c, e, n, r) = (cfg.dims.hidden, cfg.e, cfg.n, cfg.r);
+        let (t, rn, w1) = (cfg.dims.step_tokens(), cfg.x_proj_width(), cfg.d_conv - 1);
         let DmambaScratch {
             x,
             u,
@@ -244,7 +223,8 @@ impl Dmamba {
             m,
             o,
         } = s;
-        self.embed.embed_padded(ops, ctx, cfg.context_len, t, x); // (T, C)
+        self.embed
+            .embed_padded(ops, ctx, cfg.dims.context_len, t, x); // (T, C)
         let last = self.blocks.len() - 1;
         for (li, blk) in self.blocks.iter().enumerate() {
             // the last block only needs the newest state token's row past its scan

@@ -24,49 +24,30 @@ use alloc::vec::Vec;
 
 use cedm_runtime::{Context, Slot};
 
+use crate::common::{Common, Dims, StepMode};
 use crate::format::{Activation, LoadError, PolicyConfig, PolicyFile};
 use crate::kernels::{Attend, Ops, add_assign};
-use crate::nn::{ActionHead, LayerNorm, Linear, Mlp, ROWS, RowBufs, TokenEmbedding, Vb};
-use crate::{Common, StepMode};
+use crate::layers::{LayerNorm, Linear};
+use crate::nn::{ActionHead, Mlp, ROWS, RowBufs, TokenEmbedding, TokenKind, Vb};
 
 /// The sizes of a DT/CEDT, made once from the policy config.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct DtConfig {
-    pub state_dim: usize,
-    pub act_dim: usize,
-    /// 1 for return-to-go, `B` for a histogram row.
-    pub cond_dim: usize,
-    pub hidden: usize,
-    pub n_layer: usize,
+    pub dims: Dims,
     pub n_head: usize,
     /// The width of one head, `C / heads`.
     pub head_dim: usize,
-    pub n_inner: usize,
-    pub context_len: usize,
-    pub max_ep_len: usize,
     pub activation: Activation,
 }
 
 impl DtConfig {
     pub fn new(c: &PolicyConfig) -> DtConfig {
         DtConfig {
-            state_dim: c.state_dim,
-            act_dim: c.act_dim,
-            cond_dim: crate::cond_dim(c),
-            hidden: c.hidden_size,
-            n_layer: c.n_layer,
+            dims: Dims::new(c),
             n_head: c.n_head,
             head_dim: c.hidden_size / c.n_head,
-            n_inner: c.n_inner,
-            context_len: c.context_len,
-            max_ep_len: c.max_ep_len,
             activation: c.activation,
         }
-    }
-
-    /// Tokens in a full window, `3K`.
-    pub fn tokens(&self) -> usize {
-        3 * self.context_len
     }
 }
 
@@ -136,15 +117,16 @@ struct Rows<'s> {
 impl Dt {
     pub fn new(common: Common, file: &PolicyFile<'_>) -> Result<Dt, LoadError> {
         let cfg = DtConfig::new(&common.config);
-        let (c, s, a) = (cfg.hidden, cfg.state_dim, cfg.act_dim);
-        let vb = Vb::root(file);
+        let dims = cfg.dims;
+        let (c, s, a) = (dims.hidden, dims.state_dim, dims.act_dim);
+        let vb = Vb::root(file, common.bf16_products);
         let tf = vb.pp("transformer");
         // present in every reference checkpoint though inference never reads them
         tf.get("wte.weight", &[1, c])?;
         vb.linear("predict_state", c, s)?;
         vb.linear("predict_return", c, 1)?;
-        let mut blocks = Vec::with_capacity(cfg.n_layer);
-        for i in 0..cfg.n_layer {
+        let mut blocks = Vec::with_capacity(dims.n_layer);
+        for i in 0..dims.n_layer {
             let b = tf.pp(&alloc::format!("h.{i}"));
             let (attn, mlp) = (b.pp("attn"), b.pp("mlp"));
             let c_attn = attn.conv1d_hf("c_attn", c, 3 * c)?;
@@ -155,14 +137,14 @@ impl Dt {
                 c_proj: attn.conv1d_hf("c_proj", c, c)?,
                 mlp: Mlp {
                     ln: b.layer_norm("ln_2", c)?,
-                    fc1: mlp.conv1d_hf("c_fc", c, cfg.n_inner)?,
-                    fc2: mlp.conv1d_hf("c_proj", cfg.n_inner, c)?,
+                    fc1: mlp.conv1d_hf("c_fc", c, dims.n_inner)?,
+                    fc2: mlp.conv1d_hf("c_proj", dims.n_inner, c)?,
                     act: cfg.activation,
                 },
             });
         }
         Ok(Dt {
-            embed: TokenEmbedding::from_config(&vb, &common.config)?,
+            embed: TokenEmbedding::load(&vb, &dims)?,
             head: ActionHead::load(&vb, &tf, c, a)?,
             blocks,
             common,
@@ -179,7 +161,8 @@ impl Dt {
     }
 
     pub fn scratch(&self, mode: StepMode) -> DtScratch {
-        let (t, c) = (self.cfg.tokens(), self.cfg.hidden);
+        // the padded window's 3K rows, though a step computes at most 3K - 1
+        let (t, c) = (self.cfg.dims.window_tokens(), self.cfg.dims.hidden);
         DtScratch {
             mode,
             valid: None,
@@ -197,7 +180,7 @@ impl Dt {
             q: vec![0.0; ROWS * c],
             att: vec![0.0; ROWS * c],
             o: vec![0.0; ROWS * c],
-            m: vec![0.0; ROWS * self.cfg.n_inner],
+            m: vec![0.0; ROWS * self.cfg.dims.n_inner],
             scores: vec![0.0; t],
         }
     }
@@ -215,7 +198,7 @@ impl Dt {
     /// newest state token's action, `(A)`.
     pub fn forward(&self, ctx: &Context, s: &mut DtScratch, action: &mut [f32]) {
         let cfg = &self.cfg;
-        let (c, n) = (cfg.hidden, ctx.len());
+        let (c, n) = (cfg.dims.hidden, ctx.len());
         let Some(cur) = ctx.current() else { return };
         let t = 3 * n - 1;
         let step = cur.timestep;
@@ -225,7 +208,7 @@ impl Dt {
         let kv_new = match s.valid {
             Some((_, pn)) if follows && pn + 1 == n => t - 3, // growing: rows keep their places
             // (a one-step window keeps nothing when it slides)
-            Some((_, pn)) if follows && pn == n && n == cfg.context_len && n >= 2 => {
+            Some((_, pn)) if follows && pn == n && n == cfg.dims.context_len && n >= 2 => {
                 s.kv0.copy_within(3 * 2 * c..t * 2 * c, 0); // sliding: one step older
                 t - 3
             }
@@ -244,8 +227,8 @@ impl Dt {
             ..
         } = s;
         for (i, slot) in ctx.steps().enumerate() {
-            for kind in 0..3 {
-                let row = 3 * i + kind;
+            for kind in TokenKind::ALL {
+                let row = 3 * i + kind.index();
                 if row < t {
                     self.embed
                         .embed(Ops::Fast, slot, kind, &mut x[row * c..(row + 1) * c]);
@@ -293,7 +276,7 @@ impl Dt {
         b: Rows<'_>,
     ) {
         let cfg = &self.cfg;
-        let (c, d) = (cfg.hidden, cfg.head_dim);
+        let (c, d) = (cfg.dims.hidden, cfg.head_dim);
         let scale = libm::sqrt(d as f64) as f32;
         for r0 in (kv_from.min(q_from)..t).step_by(ROWS) {
             let r1 = (r0 + ROWS).min(t);
@@ -347,9 +330,9 @@ impl Dt {
     pub fn forward_reference(&self, ctx: &Context, action: &mut [f32]) {
         let ops = Ops::Reference;
         let cfg = &self.cfg;
-        let (c, k) = (cfg.hidden, cfg.context_len);
+        let (c, k) = (cfg.dims.hidden, cfg.dims.context_len);
         let n = ctx.len();
-        let t = 3 * k;
+        let t = cfg.dims.window_tokens();
         let pad = Slot::ZERO;
         let slots: Vec<(&Slot, bool)> = core::iter::repeat_n((&pad, false), k - n)
             .chain(ctx.steps().map(|s| (s, true)))
@@ -357,8 +340,8 @@ impl Dt {
         let mut x = vec![0.0f32; t * c];
         let mut mask = vec![0.0f32; t];
         for (i, (slot, real)) in slots.iter().enumerate() {
-            for kind in 0..3 {
-                let row = 3 * i + kind;
+            for kind in TokenKind::ALL {
+                let row = 3 * i + kind.index();
                 self.embed
                     .embed(ops, slot, kind, &mut x[row * c..(row + 1) * c]);
                 mask[row] = if *real { 1.0 } else { 0.0 };
@@ -399,7 +382,7 @@ impl Dt {
             add_assign(&mut x, &o);
             let mut a2 = x.clone();
             ops.layer_norm(&mut a2, t, &blk.mlp.ln);
-            let mut m = vec![0.0f32; t * cfg.n_inner];
+            let mut m = vec![0.0f32; t * cfg.dims.n_inner];
             ops.linear(&a2, t, &blk.mlp.fc1, &mut m);
             ops.activate(&mut m, cfg.activation);
             ops.linear(&m, t, &blk.mlp.fc2, &mut o);

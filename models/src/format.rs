@@ -6,11 +6,9 @@
 use alloc::format;
 use alloc::string::{String, ToString};
 use alloc::vec::Vec;
-use cedm_runtime::{BINS_MAX, Bins, Spec};
+use cedm_runtime::{BINS_MAX, Spec};
 use cedm_tensorfile::{Dtype, File, Tensor};
 use serde::Deserialize;
-
-use crate::{Common, CondData, HeldOut, Measure};
 
 /// The format version this runtime reads.
 pub const FORMAT_VERSION: &str = "1";
@@ -238,7 +236,8 @@ pub struct PolicyFile<'a> {
     pub config: PolicyConfig,
 }
 
-fn cfg_err(field: &'static str, problem: impl ToString) -> LoadError {
+/// A [`LoadError::Config`] for `field`.
+pub(crate) fn cfg_err(field: &'static str, problem: impl ToString) -> LoadError {
     LoadError::Config {
         field,
         problem: problem.to_string(),
@@ -449,115 +448,17 @@ impl<'a> PolicyFile<'a> {
         })
     }
 
-    /// Normalisation and conditioning, shared by every architecture.
-    pub fn common(&self) -> Result<Common, LoadError> {
-        let c = &self.config;
-        let s = c.state_dim;
-        let state_mean = self.f32("cedm.state_mean", &[s])?;
-        let state_std = self.f32("cedm.state_std", &[s])?;
-        if let Some(i) = state_std.iter().position(|&v| v <= 0.0) {
-            return Err(LoadError::Config {
-                field: "cedm.state_std",
-                problem: format!("entry {i} is not positive"),
-            });
-        }
-        let cond = match c.conditioning {
-            ConditioningKind::ReturnToGo => CondData::ReturnToGo {
-                target: c.target_return.unwrap_or_default(),
-                scale: c.return_scale.unwrap_or(1.0),
-            },
-            ConditioningKind::Histogram => {
-                let n = c.n_bins.unwrap_or_default();
-                let edges = self.f64("cedm.bin_edges", &[n + 1])?;
-                Bins::from_edges(&edges).map_err(|e| cfg_err("cedm.bin_edges", format!("{e}")))?;
-                let t = self.rows_of("cedm.target_rows")?;
-                if t == 0 {
-                    return Err(cfg_err(
-                        "cedm.target_rows",
-                        "the target trajectory is empty",
-                    ));
-                }
-                let rows = self.f32("cedm.target_rows", &[t, n])?;
-                let target_hist = self.f64("cedm.target_hist", &[n])?;
-                CondData::Histogram {
-                    rows,
-                    n_bins: n,
-                    edges,
-                    target_hist,
-                }
-            }
-        };
-        let measure = self.measure()?;
-        Ok(Common {
-            config: c.clone(),
-            spec: self.spec(),
-            state_mean,
-            state_std,
-            cond,
-            measure,
-            bf16_products: crate::cpu::path() == crate::cpu::Path::Avx512Bf16
-                && self
-                    .st
-                    .tensors()
-                    .iter()
-                    .any(|(_, t)| t.dtype() == Dtype::BF16),
-        })
-    }
-
-    fn has(&self, name: &str) -> bool {
+    /// Whether the file holds tensor `name`.
+    pub fn has(&self, name: &str) -> bool {
         self.st.has(name)
     }
 
-    /// The feature, bins, target histogram and held-out targets, when the file carries them.
-    fn measure(&self) -> Result<Option<Measure>, LoadError> {
-        let c = &self.config;
-        if !self.has("cedm.bin_edges") {
-            return Ok(None);
-        }
-        let n = match c.n_bins {
-            Some(n) if (1..=BINS_MAX).contains(&n) => n,
-            _ => {
-                return Err(cfg_err(
-                    "n_bins",
-                    "missing or out of range beside cedm.bin_edges",
-                ));
-            }
-        };
-        let fi = c
-            .feature_index
-            .ok_or(cfg_err("feature_index", "missing beside cedm.bin_edges"))?;
-        if fi >= c.state_dim {
-            return Err(cfg_err(
-                "feature_index",
-                format!("{fi} is outside the observation (0..{})", c.state_dim),
-            ));
-        }
-        let edges = self.f64("cedm.bin_edges", &[n + 1])?;
-        let bins =
-            Bins::from_edges(&edges).map_err(|e| cfg_err("cedm.bin_edges", format!("{e}")))?;
-        let target_hist = self.f64("cedm.target_hist", &[n])?;
-        let mut heldout = Vec::new();
-        if !c.heldout.is_empty() {
-            let t_max = c.heldout.iter().map(|h| h.len).max().unwrap_or(0);
-            let all = self.f32("cedm.heldout_features", &[c.heldout.len(), t_max])?;
-            for (i, h) in c.heldout.iter().enumerate() {
-                if h.len == 0 {
-                    return Err(cfg_err("heldout", format!("held-out target {i} is empty")));
-                }
-                heldout.push(HeldOut {
-                    rank: h.rank.clone(),
-                    episode: h.episode,
-                    ret: h.ret,
-                    features: all[i * t_max..i * t_max + h.len].to_vec(),
-                });
-            }
-        }
-        Ok(Some(Measure {
-            feature_index: fi,
-            bins,
-            target_hist,
-            heldout,
-        }))
+    /// Whether any tensor of the file is stored as bf16.
+    pub fn has_bf16(&self) -> bool {
+        self.st
+            .tensors()
+            .iter()
+            .any(|(_, t)| t.dtype() == Dtype::BF16)
     }
 }
 
@@ -569,4 +470,13 @@ fn check_finite(name: &str, mut ok: impl Iterator<Item = bool>) -> Result<(), Lo
         }),
         None => Ok(()),
     }
+}
+
+/// A field this architecture needs; `PolicyFile::parse` has checked it is there, so this error
+/// only names it should a caller skip that check.
+pub(crate) fn required(v: Option<usize>, field: &'static str) -> Result<usize, LoadError> {
+    v.ok_or(LoadError::Config {
+        field,
+        problem: String::from("missing for this architecture"),
+    })
 }

@@ -11,13 +11,20 @@
 //! tokens (`t`), `C` channels of the residual stream (`c`), `S` state dim, `A` action dim, `B`
 //! bins; DMamba adds `E` inner channels (`e`), `N` SSM state size (`n`), `R` the rank of its
 //! step projection (`r`). Configs are `cfg`; an SSM state is `state`, never `h`.
+//!
+//! Modules, each importing only those above it: `cpu` (which kernel path), `format` (the file),
+//! `layers` (`Linear`, `LayerNorm`, packing), `kernels` (dispatch, reference twins, portable
+//! and x86 paths), `common` (what every architecture shares: `Common`, `Dims`, `StepMode`),
+//! `nn` (weight lookup and the shared blocks), then one file per architecture (`dt`, `dc`,
+//! `dmamba`) and, here, the [`Model`] that is any of them.
 #![cfg_attr(not(feature = "std"), no_std)]
-// unsafe only in the SIMD kernels and their dispatch (`kernels`, `simd`), each block with a
-// SAFETY comment; anywhere else it is an error
+// unsafe only in the SIMD kernels and their dispatch (`kernels`), each block with a SAFETY
+// comment; anywhere else it is an error
 #![deny(unsafe_code)]
 
 extern crate alloc;
 
+pub mod common;
 pub mod cpu;
 pub mod dc;
 pub mod dmamba;
@@ -25,113 +32,13 @@ pub mod dt;
 pub mod format;
 #[allow(unsafe_code)]
 pub mod kernels;
+pub mod layers;
 pub mod nn;
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-#[allow(unsafe_code)]
-pub mod simd;
-
-use alloc::vec::Vec;
 
 use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec};
 
+pub use common::{Common, CondData, Dims, HeldOut, Measure, StepMode};
 pub use format::{Arch, HeldOutCfg, LoadError, PolicyConfig, PolicyFile, TensorInfo};
-
-/// The width of the conditioning token: the bin count for the histogram kinds, 1 for a return.
-pub(crate) fn cond_dim(c: &PolicyConfig) -> usize {
-    if c.arch.is_histogram() {
-        c.n_bins.unwrap_or(1)
-    } else {
-        1
-    }
-}
-
-/// A field this architecture needs; [`PolicyFile::common`] has checked it is there, so this
-/// error only names it should a caller skip that check.
-pub(crate) fn required(v: Option<usize>, field: &'static str) -> Result<usize, LoadError> {
-    v.ok_or(LoadError::Config {
-        field,
-        problem: alloc::string::String::from("missing for this architecture"),
-    })
-}
-
-/// Conditioning data stored in the policy file.
-#[derive(Debug, Clone)]
-pub enum CondData {
-    ReturnToGo {
-        target: f64,
-        scale: f64,
-    },
-    Histogram {
-        rows: Vec<f32>,
-        n_bins: usize,
-        edges: Vec<f64>,
-        target_hist: Vec<f64>,
-    },
-}
-
-/// A held-out target episode of the training dataset, as the policy file carries it.
-#[derive(Debug, Clone)]
-pub struct HeldOut {
-    /// "best" or "median" (CDT's two groups of five).
-    pub rank: alloc::string::String,
-    /// The episode's index in the training dataset and its return.
-    pub episode: usize,
-    pub ret: f64,
-    /// The binned feature at every step.
-    pub features: Vec<f32>,
-}
-
-/// How a policy's behaviour is measured: the feature, its bins, the target's histogram and the
-/// held-out targets. Every kind trained by `cedm_export train` carries it, return-conditioned ones
-/// included; older files may not.
-#[derive(Debug, Clone)]
-pub struct Measure {
-    pub feature_index: usize,
-    pub bins: cedm_runtime::Bins,
-    /// The default target's whole-episode histogram, summing to 1.
-    pub target_hist: Vec<f64>,
-    pub heldout: Vec<HeldOut>,
-}
-
-/// What every architecture shares: dimensions, normalisation and conditioning.
-#[derive(Debug, Clone)]
-pub struct Common {
-    pub config: PolicyConfig,
-    pub spec: Spec,
-    pub state_mean: Vec<f32>,
-    pub state_std: Vec<f32>,
-    pub cond: CondData,
-    pub measure: Option<Measure>,
-    /// The bf16-stored layers were packed for the bf16 products: some tensor is stored as bf16
-    /// and [`cpu::Path::Avx512Bf16`] was the path at load.
-    pub bf16_products: bool,
-}
-
-impl Common {
-    fn conditioning(&self) -> Conditioning<'_> {
-        match &self.cond {
-            CondData::ReturnToGo { target, scale } => Conditioning::ReturnToGo {
-                target: *target,
-                scale: *scale,
-            },
-            CondData::Histogram { rows, n_bins, .. } => Conditioning::Histogram {
-                rows,
-                n_bins: *n_bins,
-            },
-        }
-    }
-}
-
-/// How a step is computed.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum StepMode {
-    /// The whole K-step window every step, as the references do.
-    Window,
-    /// Reuse what is exactly reusable from the last step: DC computes only the new tokens;
-    /// DT reuses its first block's keys and values (they depend on their own token only);
-    /// DMamba has nothing reusable and runs the window.
-    Stream,
-}
 
 /// A loaded policy of any architecture. Immutable and `Sync`: one model serves many episodes.
 #[derive(Debug)]
@@ -153,7 +60,7 @@ pub enum Scratch {
 }
 
 impl Scratch {
-    /// Bytes of the scratch buffers on the heap; with `size_of::<Policy<Model>>()` (rings,
+    /// Bytes of the scratch buffers on the heap; with `size_of::<Policy<'_, Model>>()` (rings,
     /// return-to-go, the last action) this is what one episode costs besides the shared weights.
     pub fn heap_bytes(&self) -> usize {
         match self {
@@ -192,7 +99,10 @@ impl Model {
     pub fn from_bytes(bytes: &[u8]) -> Result<Model, LoadError> {
         let file = PolicyFile::parse(bytes)?;
         check_sizes(&file, bytes.len())?;
-        let common = file.common()?;
+        // the one place the bf16 products are decided: on the bf16 path, for a file with
+        // bf16-stored weights (only those layers get the pair panels, `nn::Vb`)
+        let bf16_products = cpu::path() == cpu::Path::Avx512Bf16 && file.has_bf16();
+        let common = Common::read(&file, bf16_products)?;
         match common.config.arch {
             Arch::Dt | Arch::Cedt => Ok(Model::Dt(dt::Dt::new(common, &file)?)),
             Arch::Dc | Arch::Cedc => Ok(Model::Dc(dc::Dc::new(common, &file)?)),
@@ -255,6 +165,13 @@ impl Model {
     /// A fresh episode with a chosen step mode.
     pub fn policy_with(&self, mode: StepMode) -> Policy<'_, Model> {
         Policy::new(self, self.scratch_with(mode))
+    }
+
+    /// A fresh episode that owns this model (for a handle that keeps both, as the C ABI's):
+    /// it steps exactly as [`Model::policy`]'s.
+    pub fn into_policy(self) -> Policy<'static, Model, Model> {
+        let scratch = self.scratch();
+        Policy::holding(self, scratch)
     }
 
     /// The full-window forward with the plain reference kernels: the oracle the fast step is

@@ -1,4 +1,6 @@
-//! Layers and the one place where reference tensors become them.
+//! What the architectures share: the one place where reference tensors become layers ([`Vb`]),
+//! and the blocks built from them ([`TokenEmbedding`], [`Mlp`], [`DepthwiseConv`],
+//! [`ActionHead`]), each written once over [`Ops`].
 //!
 //! All matrices are kept `[in, out]` row-major so that one kernel serves every layer: HF GPT-2
 //! `Conv1D` weights are stored that way already, `nn.Linear` weights (`[out, in]`) are transposed
@@ -8,8 +10,12 @@ use alloc::format;
 use alloc::string::String;
 use alloc::vec::Vec;
 
+use cedm_runtime::{Context, Slot};
+
+use crate::common::Dims;
 use crate::format::{Activation, LoadError, PolicyFile};
 use crate::kernels::{Ops, add_assign};
+use crate::layers::{LayerNorm, Linear};
 
 /// Tensor lookup under a dotted prefix, as `VarBuilder::pp` in candle: one `pp` per nesting
 /// level, e.g. `vb.pp("transformer").pp("h.0").pp("attn")`.
@@ -17,13 +23,18 @@ use crate::kernels::{Ops, add_assign};
 pub struct Vb<'f, 'a> {
     file: &'f PolicyFile<'a>,
     prefix: String,
+    /// Pack bf16-stored weights for the bf16 products too (`Common::bf16_products`).
+    bf16_products: bool,
 }
 
 impl<'f, 'a> Vb<'f, 'a> {
-    pub fn root(file: &'f PolicyFile<'a>) -> Self {
+    /// The root scope of `file`; `bf16_products` is the load's decision (`Model::from_bytes`)
+    /// whether bf16-stored layers also get bf16 panels.
+    pub fn root(file: &'f PolicyFile<'a>, bf16_products: bool) -> Self {
         Vb {
             file,
             prefix: String::new(),
+            bf16_products,
         }
     }
 
@@ -32,6 +43,7 @@ impl<'f, 'a> Vb<'f, 'a> {
         Vb {
             file: self.file,
             prefix: self.full(name),
+            bf16_products: self.bf16_products,
         }
     }
 
@@ -54,11 +66,11 @@ impl<'f, 'a> Vb<'f, 'a> {
     }
 
     /// A layer from `w [in, out]` and `b`, also packed for the bf16 product when its weight
-    /// `weight` is stored as bf16 and the bf16 path was chosen before the load (elsewhere the
-    /// panels would only take memory).
+    /// `weight` is stored as bf16 and the load chose the bf16 products (elsewhere the panels
+    /// would only take memory).
     fn layer(&self, w: Vec<f32>, b: Vec<f32>, n_in: usize, n_out: usize) -> Linear {
         let l = Linear::new(w, b, n_in, n_out);
-        if self.is_bf16("weight") && crate::cpu::path() == crate::cpu::Path::Avx512Bf16 {
+        if self.bf16_products && self.is_bf16("weight") {
             l.with_bf16()
         } else {
             l
@@ -129,78 +141,6 @@ fn transpose(w: &[f32], rows: usize, cols: usize) -> Vec<f32> {
         }
     }
     t
-}
-
-/// `y = x W + b` with `W` `[in, out]`.
-#[derive(Debug, Clone)]
-pub struct Linear {
-    pub w: Vec<f32>, // (in, out)
-    pub b: Vec<f32>, // (out)
-    pub n_in: usize,
-    pub n_out: usize,
-    /// `W` and `b` in the SIMD kernels' panel layout (`simd::pack`), made once here; empty
-    /// where no SIMD path can run (no_std, other targets).
-    pub packed: Vec<f32>,
-    /// `W` as bf16 pair panels (`simd::pack_bf16`) for the AVX512-BF16 product: made only for
-    /// layers stored as bf16 (where rounding `W` to bf16 loses nothing), loaded on that path,
-    /// with `K` up to `simd::avx512::BF16_K_MAX`; empty otherwise.
-    pub bf16: Vec<u32>,
-}
-
-impl Linear {
-    /// A layer from `w (in, out)` and `b (out)`, packed for the SIMD kernels.
-    pub fn new(w: Vec<f32>, b: Vec<f32>, n_in: usize, n_out: usize) -> Linear {
-        assert!(w.len() == n_in * n_out && b.len() == n_out);
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        let packed = crate::simd::pack(&w, &b, n_in, n_out);
-        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
-        let packed = Vec::new();
-        Linear {
-            w,
-            b,
-            n_in,
-            n_out,
-            packed,
-            bf16: Vec::new(),
-        }
-    }
-
-    /// Also pack `W` for the bf16 product (a no-op where no SIMD path can run, or `K` is wider
-    /// than it takes).
-    pub fn with_bf16(self) -> Linear {
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
-        if self.n_in <= crate::simd::avx512::BF16_K_MAX {
-            let bf16 = crate::simd::pack_bf16(&self.w, self.n_in, self.n_out);
-            return Linear { bf16, ..self };
-        }
-        self
-    }
-}
-
-impl Linear {
-    /// Output columns `from..to` as a layer of their own (the query and key/value parts of a
-    /// fused `c_attn`): each output is computed exactly as in the whole layer.
-    pub fn columns(&self, from: usize, to: usize) -> Linear {
-        let n = to - from;
-        let mut w = Vec::with_capacity(self.n_in * n);
-        for row in self.w.chunks_exact(self.n_out) {
-            w.extend_from_slice(&row[from..to]);
-        }
-        let l = Linear::new(w, self.b[from..to].to_vec(), self.n_in, n);
-        if self.bf16.is_empty() {
-            l
-        } else {
-            l.with_bf16()
-        }
-    }
-}
-
-/// LayerNorm over the last axis: `(x - mean) / sqrt(var + eps) * w + b`, biased variance.
-#[derive(Debug, Clone)]
-pub struct LayerNorm {
-    pub w: Vec<f32>,
-    pub b: Vec<f32>,
-    pub eps: f32,
 }
 
 /// Depthwise 1-D convolution over the token axis (`nn.Conv1d(C, C, W, groups=C)`): weight
@@ -302,6 +242,31 @@ impl ActionHead {
     }
 }
 
+/// The three tokens of a step, in the order they enter the window: token `3 i + kind` of a
+/// window is step `i`'s `kind`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum TokenKind {
+    /// The return-to-go or the histogram row.
+    Conditioning = 0,
+    State = 1,
+    Action = 2,
+}
+
+impl TokenKind {
+    /// A step's tokens, in window order.
+    pub const ALL: [TokenKind; 3] = [TokenKind::Conditioning, TokenKind::State, TokenKind::Action];
+
+    /// The kind of window token `row`: `row mod 3`.
+    pub fn of_row(row: usize) -> TokenKind {
+        TokenKind::ALL[row % 3]
+    }
+
+    /// The token's place within its step, 0, 1 or 2.
+    pub fn index(self) -> usize {
+        self as usize
+    }
+}
+
 /// The per-step token embeddings every architecture shares: `Linear(x) + E_time[t]` for the
 /// conditioning, state and action of a step, then one LayerNorm over all tokens.
 #[derive(Debug, Clone)]
@@ -315,14 +280,14 @@ pub struct TokenEmbedding {
 }
 
 impl TokenEmbedding {
-    /// The embeddings as the policy's config sizes them.
-    pub fn from_config(vb: &Vb<'_, '_>, cfg: &crate::PolicyConfig) -> Result<Self, LoadError> {
-        let c = cfg.hidden_size;
+    /// The embeddings as the policy's sizes give them.
+    pub fn load(vb: &Vb<'_, '_>, dims: &Dims) -> Result<Self, LoadError> {
+        let c = dims.hidden;
         Ok(TokenEmbedding {
-            timestep: vb.get("embed_timestep.weight", &[cfg.max_ep_len, c])?,
-            ret: vb.linear("embed_return", crate::cond_dim(cfg), c)?,
-            state: vb.linear("embed_state", cfg.state_dim, c)?,
-            action: vb.linear("embed_action", cfg.act_dim, c)?,
+            timestep: vb.get("embed_timestep.weight", &[dims.max_ep_len, c])?,
+            ret: vb.linear("embed_return", dims.cond_dim, c)?,
+            state: vb.linear("embed_state", dims.state_dim, c)?,
+            action: vb.linear("embed_action", dims.act_dim, c)?,
             ln: vb.layer_norm("embed_ln", c)?,
             hidden: c,
         })
@@ -330,19 +295,12 @@ impl TokenEmbedding {
 
     /// The window as DC and DMamba see it: left-padded to `k` steps with zero steps (timestep
     /// 0), the first `rows` tokens embedded and normed into `out (rows, C)`.
-    pub fn embed_padded(
-        &self,
-        ops: Ops,
-        ctx: &cedm_runtime::Context,
-        k: usize,
-        rows: usize,
-        out: &mut [f32],
-    ) {
+    pub fn embed_padded(&self, ops: Ops, ctx: &Context, k: usize, rows: usize, out: &mut [f32]) {
         let c = self.hidden;
-        let pads = core::iter::repeat_n(&cedm_runtime::Slot::ZERO, k - ctx.len());
+        let pads = core::iter::repeat_n(&Slot::ZERO, k - ctx.len());
         for (i, slot) in pads.chain(ctx.steps()).enumerate() {
-            for kind in 0..3 {
-                let row = 3 * i + kind;
+            for kind in TokenKind::ALL {
+                let row = 3 * i + kind.index();
                 if row < rows {
                     self.embed(ops, slot, kind, &mut out[row * c..(row + 1) * c]);
                 }
@@ -351,13 +309,13 @@ impl TokenEmbedding {
         ops.layer_norm(out, rows, &self.ln);
     }
 
-    /// Token `kind` (0 conditioning, 1 state, 2 action) of `slot`, before the LayerNorm.
-    pub fn embed(&self, ops: Ops, slot: &cedm_runtime::Slot, kind: usize, out: &mut [f32]) {
+    /// Token `kind` of `slot`, before the LayerNorm.
+    pub fn embed(&self, ops: Ops, slot: &Slot, kind: TokenKind, out: &mut [f32]) {
         let c = self.hidden;
         let (x, lin): (&[f32], &Linear) = match kind {
-            0 => (&slot.cond[..self.ret.n_in], &self.ret),
-            1 => (&slot.state[..self.state.n_in], &self.state),
-            _ => (&slot.action[..self.action.n_in], &self.action),
+            TokenKind::Conditioning => (&slot.cond[..self.ret.n_in], &self.ret),
+            TokenKind::State => (&slot.state[..self.state.n_in], &self.state),
+            TokenKind::Action => (&slot.action[..self.action.n_in], &self.action),
         };
         ops.linear(x, 1, lin, &mut out[..c]);
         let ts = slot.timestep as usize;
