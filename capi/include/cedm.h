@@ -50,6 +50,11 @@
 
 // A loaded policy and one episode of it. Opaque to C: made by `cedm_policy_new`, freed by
 // `cedm_policy_free`.
+//
+// The episode owns its model (`Policy<_, Model, Model>`, the model held through `Borrow`), so
+// the handle is one plain value: no self-borrow, no unsafe code, and freeing it drops both.
+// `'static`: the policy borrows nothing (its conditioning is the file's own target or a
+// return, both owned).
 typedef struct cedm_policy cedm_policy;
 
 #ifdef __cplusplus

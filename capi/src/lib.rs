@@ -20,9 +20,8 @@
 
 use std::cell::RefCell;
 use std::ffi::{c_char, c_int};
-use std::mem::ManuallyDrop;
 use std::panic::{AssertUnwindSafe, catch_unwind};
-use std::ptr::{self, NonNull};
+use std::ptr;
 
 use cedm_models::{LoadError, Model};
 use cedm_runtime::{Conditioning, Policy, SequenceModel, StepError};
@@ -54,42 +53,25 @@ pub const CEDM_ERR_PANIC: c_int = -9;
 
 /// A loaded policy and one episode of it. Opaque to C: made by `cedm_policy_new`, freed by
 /// `cedm_policy_free`.
+///
+/// The episode owns its model (`Policy<_, Model, Model>`, the model held through `Borrow`), so
+/// the handle is one plain value: no self-borrow, no unsafe code, and freeing it drops both.
+/// `'static`: the policy borrows nothing (its conditioning is the file's own target or a
+/// return, both owned).
 #[derive(Debug)]
 pub struct CedmPolicy {
-    /// Borrows `*model`. Dropped by hand in `Drop`, before `model` is freed.
-    policy: ManuallyDrop<Policy<'static, Model>>,
-    /// From `Box::leak`: owned by this struct, never moved, mutated or freed before `Drop`.
-    model: NonNull<Model>,
+    policy: Policy<'static, Model, Model>,
 }
 
 impl CedmPolicy {
     fn new(model: Model) -> CedmPolicy {
-        let model = NonNull::from(Box::leak(Box::new(model)));
-        // SAFETY: `model` points to a live heap `Model` that this struct owns and frees only in
-        // `Drop`, after `policy` (the one holder of this reference) has been dropped. The box
-        // never moves and nothing takes `&mut` to it, so the shared reference stays valid for
-        // as long as it is used. The `'static` lifetime never leaves this struct: no method
-        // hands out the policy, the model or anything borrowed from them.
-        let model_ref: &'static Model = unsafe { model.as_ref() };
         CedmPolicy {
-            policy: ManuallyDrop::new(model_ref.policy()),
-            model,
+            policy: model.into_policy(),
         }
     }
 
     fn model(&self) -> &Model {
-        // reborrowed with the lifetime of `&self`, not `'static`
         self.policy.model()
-    }
-}
-
-impl Drop for CedmPolicy {
-    fn drop(&mut self) {
-        // SAFETY: `policy` is dropped exactly once, here, and not used afterwards.
-        unsafe { ManuallyDrop::drop(&mut self.policy) };
-        // SAFETY: `model` came from `Box::leak` in `new` and is freed exactly once, here; the
-        // policy that borrowed it was dropped on the line above, so nothing refers to it.
-        drop(unsafe { Box::from_raw(self.model.as_ptr()) });
     }
 }
 

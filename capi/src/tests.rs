@@ -6,6 +6,8 @@
 //! deliberately null / misaligned / short-length ones, which the functions must refuse without
 //! reading them), so each meets the function's safety contract.
 
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
 use std::ffi::c_char;
 use std::ptr;
 
@@ -17,6 +19,49 @@ use super::*;
 
 const DEMO: &[u8] = include_bytes!("../../zoo/dt-hopper-demo.f16.safetensors");
 const TRAJ: &[u8] = include_bytes!("../../zoo/hopper-demo.trajectory.safetensors");
+
+/// The system allocator, counting the bytes each thread holds: a test can then tell that
+/// freeing a policy gives back everything making it took, whatever other tests' threads do.
+struct ThreadCounting;
+
+thread_local! {
+    static HELD: Cell<isize> = const { Cell::new(0) };
+}
+
+fn held(delta: isize) {
+    // a const-initialised cell without a destructor: no allocation, nothing to reenter
+    let _ = HELD.try_with(|h| h.set(h.get() + delta));
+}
+
+// SAFETY: every call is passed to `System` unchanged; only the thread's count is added to.
+unsafe impl GlobalAlloc for ThreadCounting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        // SAFETY: the caller's contract, passed on.
+        let p = unsafe { System.alloc(layout) };
+        if !p.is_null() {
+            held(layout.size() as isize);
+        }
+        p
+    }
+
+    unsafe fn dealloc(&self, p: *mut u8, layout: Layout) {
+        // SAFETY: the caller's contract, passed on.
+        unsafe { System.dealloc(p, layout) };
+        held(-(layout.size() as isize));
+    }
+
+    unsafe fn realloc(&self, p: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        // SAFETY: the caller's contract, passed on.
+        let q = unsafe { System.realloc(p, layout, new_size) };
+        if !q.is_null() {
+            held(new_size as isize - layout.size() as isize);
+        }
+        q
+    }
+}
+
+#[global_allocator]
+static ALLOCATOR: ThreadCounting = ThreadCounting;
 
 /// The thread's last error as a Rust string, through the C call.
 fn last_error() -> String {
@@ -118,6 +163,32 @@ fn histogram_policy_bytes() -> Vec<u8> {
         )
         .f64("cedm.target_hist", &[4], &[0.25; 4]);
     w.to_bytes().expect("serialises")
+}
+
+/// A freed policy leaves nothing behind: the handle owns its model and episode together, and
+/// `cedm_policy_free` drops both (a `Box::leak`ed model, or a handle never dropped, would
+/// keep the model's bytes held).
+#[test]
+fn freeing_a_policy_gives_back_everything_it_made() {
+    let obs = [0.1f32; 11];
+    let mut act = [0.0f32; 3];
+    let held_now = || HELD.with(Cell::get);
+    let mut round = || {
+        let p = demo();
+        for t in 0..5 {
+            assert_eq!(step(&p, &obs, f64::from(t), &mut act), CEDM_OK);
+        }
+    };
+    round(); // anything made once per thread or process is made here
+    let before = held_now();
+    for _ in 0..3 {
+        round();
+    }
+    assert_eq!(
+        held_now() - before,
+        0,
+        "bytes left held after three policies were freed"
+    );
 }
 
 #[test]
