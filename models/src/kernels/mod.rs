@@ -1,29 +1,47 @@
-//! Kernels. Each takes its output buffer and allocates nothing. The `*_ref` versions are the
-//! plain loops that serve as the oracle for the fast ones (tests compare them on random input).
+//! Kernels, by operation: each takes its output buffer and allocates nothing.
 //!
-//! Each public kernel dispatches on [`cpu::path`] (chosen once): the x86-64 AVX-512 or AVX2
-//! kernels of [`crate::simd`] where the CPU has them, else the portable code here, which is
-//! also what `no_std` builds and other targets run. `*_on(path, ..)` runs a given path (tests
-//! compare every available path with the reference).
+//! - here (mod.rs): [`Ops`], which a forward pass is written over once (the fast kernels or
+//!   the reference), and the fast entry points: `linear`, `layer_norm`, ... dispatch on
+//!   [`cpu::path`] (chosen once); `*_on(path, ..)` runs a given path (tests compare every
+//!   available path with the reference);
+//! - [`reference`]: the plain twin of every kernel, the oracle (`forbid(unsafe_code)`);
+//! - [`portable`]: what runs where no SIMD path can (`no_std` builds, other targets, or
+//!   `--kernels portable`);
+//! - `x86.rs`: the x86-64 vector kernels, written once and expanded per ISA in `avx512.rs`
+//!   (AVX-512F, and the AVX512-BF16 product) and `avx2.rs` (AVX2 + FMA).
+//!
+//! Files import down this list only: mod.rs the others, the ISA files `x86.rs`, and all of
+//! them `reference` and `crate::layers`; nothing here imports `nn` or an architecture.
 
 use crate::cpu::{self, Path};
 use crate::format::Activation;
-use crate::nn::{LayerNorm, Linear};
+use crate::layers::{LayerNorm, Linear};
 
-/// Runs `$simd` (a `crate::simd::{avx512,avx2}::*` call, written with `$m` for the module) on
-/// the SIMD paths, `$portable` otherwise.
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub mod avx2;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+pub mod avx512;
+pub mod portable;
+pub mod reference;
+#[cfg(all(feature = "std", target_arch = "x86_64"))]
+mod x86;
+
+pub use reference::{Attend, Scan};
+
+/// Runs `$simd` (an `avx512::*` or `avx2::*` call, written with `$m` for the module) on the
+/// SIMD paths, `$portable` otherwise.
 macro_rules! dispatch {
     ($path:expr, $m:ident => $simd:expr, $portable:expr) => {
         match $path {
             #[cfg(all(feature = "std", target_arch = "x86_64"))]
             Path::Avx512 | Path::Avx512Bf16 if Path::Avx512.is_available() => {
-                use crate::simd::avx512 as $m;
+                use avx512 as $m;
                 // SAFETY: the CPU supports AVX-512F (checked by `is_available`).
                 unsafe { $simd }
             }
             #[cfg(all(feature = "std", target_arch = "x86_64"))]
             Path::Avx2 if Path::Avx2.is_available() => {
-                use crate::simd::avx2 as $m;
+                use avx2 as $m;
                 // SAFETY: the CPU supports AVX2 and FMA (checked by `is_available`).
                 unsafe { $simd }
             }
@@ -33,7 +51,7 @@ macro_rules! dispatch {
 }
 
 /// Which kernels a forward pass runs: the fast ones (dispatched on [`cpu::path`]) or the plain
-/// `*_ref` loops, the oracle. One forward pass written once serves both, so
+/// twins of [`reference`], the oracle. One forward pass written once serves both, so
 /// `Model::predict_reference` runs no fast kernel.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Ops {
@@ -46,7 +64,7 @@ impl Ops {
     pub fn linear(self, x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
         match self {
             Ops::Fast => linear(x, rows, l, out),
-            Ops::Reference => linear_ref(x, rows, l, out),
+            Ops::Reference => reference::linear_ref(x, rows, l, out),
         }
     }
 
@@ -62,7 +80,7 @@ impl Ops {
     pub fn layer_norm(self, x: &mut [f32], rows: usize, ln: &LayerNorm) {
         match self {
             Ops::Fast => layer_norm(x, rows, ln),
-            Ops::Reference => layer_norm_ref(x, rows, ln),
+            Ops::Reference => reference::layer_norm_ref(x, rows, ln),
         }
     }
 
@@ -70,7 +88,7 @@ impl Ops {
     pub fn activate(self, x: &mut [f32], act: Activation) {
         match self {
             Ops::Fast => activate(x, act),
-            Ops::Reference => activate_ref(x, act),
+            Ops::Reference => reference::activate_ref(x, act),
         }
     }
 
@@ -78,7 +96,7 @@ impl Ops {
     pub fn softmax(self, row: &mut [f32]) {
         match self {
             Ops::Fast => softmax(row),
-            Ops::Reference => softmax_ref(row),
+            Ops::Reference => reference::softmax_ref(row),
         }
     }
 
@@ -86,7 +104,7 @@ impl Ops {
     pub fn mul_add(self, y: &mut [f32], w: &[f32], u: &[f32]) {
         match self {
             Ops::Fast => mul_add(y, w, u),
-            Ops::Reference => mul_add_ref(y, w, u),
+            Ops::Reference => reference::mul_add_ref(y, w, u),
         }
     }
 
@@ -94,7 +112,7 @@ impl Ops {
     pub fn silu(self, x: &mut [f32]) {
         match self {
             Ops::Fast => silu_inplace(x),
-            Ops::Reference => x.iter_mut().for_each(|v| *v = silu(*v)),
+            Ops::Reference => reference::silu_ref(x),
         }
     }
 
@@ -102,7 +120,7 @@ impl Ops {
     pub fn softplus(self, x: &mut [f32]) {
         match self {
             Ops::Fast => softplus_inplace(x),
-            Ops::Reference => x.iter_mut().for_each(|v| *v = softplus(*v)),
+            Ops::Reference => reference::softplus_ref(x),
         }
     }
 
@@ -111,7 +129,7 @@ impl Ops {
     pub fn mul_silu(self, y: &mut [f32], z: &[f32]) {
         match self {
             Ops::Fast => mul_silu(y, z),
-            Ops::Reference => y.iter_mut().zip(z).for_each(|(a, &b)| *a *= silu(b)),
+            Ops::Reference => reference::mul_silu_ref(y, z),
         }
     }
 
@@ -119,7 +137,7 @@ impl Ops {
     pub fn attend(self, a: Attend<'_>) {
         match self {
             Ops::Fast => attend(a),
-            Ops::Reference => attend_ref(a),
+            Ops::Reference => reference::attend_ref(a),
         }
     }
 
@@ -127,34 +145,7 @@ impl Ops {
     pub fn scan(self, s: Scan<'_>) {
         match self {
             Ops::Fast => scan(s),
-            Ops::Reference => scan_ref(s),
-        }
-    }
-}
-
-/// Reference `out (R, N) = x (R, K) W (K, N) + b`, one dot product per output.
-pub fn linear_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
-    let (k, n) = (l.n_in, l.n_out);
-    for r in 0..rows {
-        for j in 0..n {
-            let mut acc = 0.0f32;
-            for i in 0..k {
-                acc += x[r * k + i] * l.w[i * n + j];
-            }
-            out[r * n + j] = l.b[j] + acc;
-        }
-    }
-}
-
-/// Reference for the bf16 product of [`Path::Avx512Bf16`]: `x` and `W` rounded to bf16 (round
-/// to nearest even), the exact products summed in f64, then the bias added.
-pub fn linear_bf16_ref(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
-    let (k, n) = (l.n_in, l.n_out);
-    let bf = |v: f32| f64::from(half::bf16::from_f32(v).to_f32());
-    for r in 0..rows {
-        for j in 0..n {
-            let acc: f64 = (0..k).map(|i| bf(x[r * k + i]) * bf(l.w[i * n + j])).sum();
-            out[r * n + j] = (f64::from(l.b[j]) + acc) as f32;
+            Ops::Reference => reference::scan_ref(s),
         }
     }
 }
@@ -166,78 +157,17 @@ pub fn linear(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
 }
 
 /// [`linear`] on a given path (the portable one where `path` cannot run here or `l` was not
-/// packed).
+/// packed); the bf16 product where the path is [`Path::Avx512Bf16`] and `l` has bf16 panels.
 pub fn linear_on(path: Path, x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     if l.packed.is_empty() {
-        return linear_portable(x, rows, l, out);
+        return portable::linear(x, rows, l, out);
     }
     #[cfg(all(feature = "std", target_arch = "x86_64"))]
     if path == Path::Avx512Bf16 && !l.bf16.is_empty() && path.is_available() {
         // SAFETY: the CPU supports AVX-512F and AVX512-BF16 (checked by `is_available`).
-        return unsafe { crate::simd::avx512::linear_bf16(x, rows, l, out) };
+        return unsafe { avx512::linear_bf16(x, rows, l, out) };
     }
-    dispatch!(path, m => m::linear(x, rows, l, out), linear_portable(x, rows, l, out))
-}
-
-/// The portable [`linear`]: four rows share each pass over a weight row, and the inner loop is
-/// a contiguous axpy the compiler vectorises.
-pub fn linear_portable(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
-    let (k, n) = (l.n_in, l.n_out);
-    debug_assert!(x.len() >= rows * k && out.len() >= rows * n);
-    let mut r = 0;
-    while r + 4 <= rows {
-        let (o0, rest) = out[r * n..(r + 4) * n].split_at_mut(n);
-        let (o1, rest) = rest.split_at_mut(n);
-        let (o2, o3) = rest.split_at_mut(n);
-        for o in [&mut *o0, &mut *o1, &mut *o2, &mut *o3] {
-            o.copy_from_slice(&l.b);
-        }
-        for i in 0..k {
-            let w = &l.w[i * n..(i + 1) * n];
-            let (x0, x1, x2, x3) = (
-                x[r * k + i],
-                x[(r + 1) * k + i],
-                x[(r + 2) * k + i],
-                x[(r + 3) * k + i],
-            );
-            for j in 0..n {
-                let wj = w[j];
-                o0[j] += x0 * wj;
-                o1[j] += x1 * wj;
-                o2[j] += x2 * wj;
-                o3[j] += x3 * wj;
-            }
-        }
-        r += 4;
-    }
-    while r < rows {
-        linear_row_portable(&x[r * k..(r + 1) * k], l, &mut out[r * n..(r + 1) * n]);
-        r += 1;
-    }
-}
-
-fn linear_row_portable(x: &[f32], l: &Linear, out: &mut [f32]) {
-    let n = l.n_out;
-    out[..n].copy_from_slice(&l.b);
-    for (i, &xi) in x[..l.n_in].iter().enumerate() {
-        let w = &l.w[i * n..(i + 1) * n];
-        for (o, &wj) in out[..n].iter_mut().zip(w) {
-            *o += xi * wj;
-        }
-    }
-}
-
-/// Reference LayerNorm of each of `rows` rows of width `C`, in place.
-pub fn layer_norm_ref(x: &mut [f32], rows: usize, ln: &LayerNorm) {
-    let c = ln.w.len();
-    for row in x[..rows * c].chunks_exact_mut(c) {
-        let mean = row.iter().sum::<f32>() / c as f32;
-        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / c as f32;
-        let inv = 1.0 / libm::sqrtf(var + ln.eps);
-        for ((v, w), b) in row.iter_mut().zip(&ln.w).zip(&ln.b) {
-            *v = (*v - mean) * inv * w + b;
-        }
-    }
+    dispatch!(path, m => m::linear(x, rows, l, out), portable::linear(x, rows, l, out))
 }
 
 /// LayerNorm of each of `rows` rows of width `C`, in place.
@@ -247,20 +177,7 @@ pub fn layer_norm(x: &mut [f32], rows: usize, ln: &LayerNorm) {
 }
 
 pub fn layer_norm_on(path: Path, x: &mut [f32], rows: usize, ln: &LayerNorm) {
-    dispatch!(path, m => m::layer_norm(x, rows, ln), layer_norm_ref(x, rows, ln))
-}
-
-/// Reference softmax of one row in place, the row maximum subtracted first.
-pub fn softmax_ref(row: &mut [f32]) {
-    let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0.0f32;
-    for v in row.iter_mut() {
-        *v = libm::expf(*v - max);
-        sum += *v;
-    }
-    for v in row.iter_mut() {
-        *v /= sum;
-    }
+    dispatch!(path, m => m::layer_norm(x, rows, ln), reference::layer_norm_ref(x, rows, ln))
 }
 
 /// Softmax of one row in place, the row maximum subtracted first.
@@ -270,16 +187,7 @@ pub fn softmax(row: &mut [f32]) {
 }
 
 pub fn softmax_on(path: Path, row: &mut [f32]) {
-    dispatch!(path, m => m::softmax(row), softmax_ref(row))
-}
-
-/// Reference activation in place.
-pub fn activate_ref(x: &mut [f32], act: Activation) {
-    match act {
-        Activation::Relu => x.iter_mut().for_each(|v| *v = v.max(0.0)),
-        Activation::Gelu => x.iter_mut().for_each(|v| *v = gelu_erf(*v)),
-        Activation::GeluNew => x.iter_mut().for_each(|v| *v = gelu_tanh(*v)),
-    }
+    dispatch!(path, m => m::softmax(row), reference::softmax_ref(row))
 }
 
 /// The activation in place.
@@ -289,51 +197,37 @@ pub fn activate(x: &mut [f32], act: Activation) {
 }
 
 pub fn activate_on(path: Path, x: &mut [f32], act: Activation) {
-    dispatch!(path, m => m::activate(x, act), activate_ref(x, act))
-}
-
-/// `0.5 x (1 + erf(x / sqrt 2))`, torch's exact GELU.
-pub fn gelu_erf(x: f32) -> f32 {
-    0.5 * x * (1.0 + libm::erff(x * core::f32::consts::FRAC_1_SQRT_2))
-}
-
-/// `0.5 x (1 + tanh(sqrt(2/pi) (x + 0.044715 x^3)))`, HF `gelu_new`.
-pub fn gelu_tanh(x: f32) -> f32 {
-    const C: f32 = 0.797_884_6; // sqrt(2 / pi)
-    0.5 * x * (1.0 + libm::tanhf(C * (x + 0.044715 * x * x * x)))
-}
-
-/// `x sigmoid(x)`.
-pub fn silu(v: f32) -> f32 {
-    v / (1.0 + libm::expf(-v))
-}
-
-/// torch's softplus (beta 1, threshold 20).
-pub fn softplus(v: f32) -> f32 {
-    if v > 20.0 {
-        v
-    } else {
-        libm::log1pf(libm::expf(v))
-    }
+    dispatch!(path, m => m::activate(x, act), reference::activate_ref(x, act))
 }
 
 /// SiLU in place.
+#[inline]
 pub fn silu_inplace(x: &mut [f32]) {
-    dispatch!(cpu::path(), m => m::silu_inplace(x), x.iter_mut().for_each(|v| *v = silu(*v)))
+    silu_inplace_on(cpu::path(), x)
+}
+
+pub fn silu_inplace_on(path: Path, x: &mut [f32]) {
+    dispatch!(path, m => m::silu_inplace(x), reference::silu_ref(x))
 }
 
 /// Softplus in place.
+#[inline]
 pub fn softplus_inplace(x: &mut [f32]) {
     softplus_inplace_on(cpu::path(), x)
 }
 
 pub fn softplus_inplace_on(path: Path, x: &mut [f32]) {
-    dispatch!(path, m => m::softplus_inplace(x), x.iter_mut().for_each(|v| *v = softplus(*v)))
+    dispatch!(path, m => m::softplus_inplace(x), reference::softplus_ref(x))
 }
 
 /// `y *= silu(z)` elementwise.
+#[inline]
 pub fn mul_silu(y: &mut [f32], z: &[f32]) {
-    dispatch!(cpu::path(), m => m::mul_silu(y, z), y.iter_mut().zip(z).for_each(|(a, &b)| *a *= silu(b)))
+    mul_silu_on(cpu::path(), y, z)
+}
+
+pub fn mul_silu_on(path: Path, y: &mut [f32], z: &[f32]) {
+    dispatch!(path, m => m::mul_silu(y, z), reference::mul_silu_ref(y, z))
 }
 
 /// `sum_i a_i b_i`.
@@ -343,7 +237,7 @@ pub fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 pub fn dot_on(path: Path, a: &[f32], b: &[f32]) -> f32 {
-    dispatch!(path, m => m::dot(a, b), a.iter().zip(b).map(|(x, y)| x * y).sum())
+    dispatch!(path, m => m::dot(a, b), reference::dot_ref(a, b))
 }
 
 /// `y += alpha x`.
@@ -353,7 +247,7 @@ pub fn axpy(y: &mut [f32], alpha: f32, x: &[f32]) {
 }
 
 pub fn axpy_on(path: Path, y: &mut [f32], alpha: f32, x: &[f32]) {
-    dispatch!(path, m => m::axpy(y, alpha, x), y.iter_mut().zip(x).for_each(|(o, &v)| *o += alpha * v))
+    dispatch!(path, m => m::axpy(y, alpha, x), reference::axpy_ref(y, alpha, x))
 }
 
 /// `y += w * u` elementwise: one tap of a depthwise convolution.
@@ -363,60 +257,7 @@ pub fn mul_add(y: &mut [f32], w: &[f32], u: &[f32]) {
 }
 
 pub fn mul_add_on(path: Path, y: &mut [f32], w: &[f32], u: &[f32]) {
-    dispatch!(path, m => m::mul_add(y, w, u), mul_add_ref(y, w, u))
-}
-
-/// Reference [`mul_add`].
-pub fn mul_add_ref(y: &mut [f32], w: &[f32], u: &[f32]) {
-    for ((o, &wv), &uv) in y.iter_mut().zip(w).zip(u) {
-        *o += wv * uv;
-    }
-}
-
-/// One query row's attention over the first `n` key/value rows of `kv`: `scores_j = q . k_j /
-/// scale`, a softmax, then `out = sum_j p_j v_j`. Row `j`'s key starts at `kv[j * stride + k_off]`
-/// and its value at `kv[j * stride + v_off]`, both `d` wide; `scores` holds at least `n`.
-#[derive(Debug)]
-pub struct Attend<'a> {
-    pub q: &'a [f32],
-    pub kv: &'a [f32],
-    pub stride: usize,
-    pub k_off: usize,
-    pub v_off: usize,
-    pub d: usize,
-    pub n: usize,
-    pub scale: f32,
-    pub scores: &'a mut [f32],
-    pub out: &'a mut [f32],
-}
-
-/// Reference [`attend`]: one plain dot product per key, the reference softmax, one plain
-/// weighted sum per value.
-pub fn attend_ref(a: Attend<'_>) {
-    let Attend {
-        q,
-        kv,
-        stride,
-        k_off,
-        v_off,
-        d,
-        n,
-        scale,
-        scores,
-        out,
-    } = a;
-    let sc = &mut scores[..n];
-    for (j, w) in sc.iter_mut().enumerate() {
-        let k = &kv[j * stride + k_off..][..d];
-        *w = q[..d].iter().zip(k).map(|(x, y)| x * y).sum::<f32>() / scale;
-    }
-    softmax_ref(sc);
-    let out = &mut out[..d];
-    out.fill(0.0);
-    for (j, &p) in sc.iter().enumerate() {
-        let v = &kv[j * stride + v_off..][..d];
-        out.iter_mut().zip(v).for_each(|(o, &x)| *o += p * x);
-    }
+    dispatch!(path, m => m::mul_add(y, w, u), reference::mul_add_ref(y, w, u))
 }
 
 /// [`Attend`]: DT's attention for one row and head, in one call (one dispatch per row, not
@@ -427,64 +268,7 @@ pub fn attend(a: Attend<'_>) {
 }
 
 pub fn attend_on(path: Path, a: Attend<'_>) {
-    dispatch!(path, m => m::attend(a), attend_ref(a))
-}
-
-/// `x + y` elementwise into `x`.
-pub fn add_assign(x: &mut [f32], y: &[f32]) {
-    for (a, b) in x.iter_mut().zip(y) {
-        *a += b;
-    }
-}
-
-/// The operands of DMamba's selective scan over `t` tokens, `e` channels, state size `n`.
-#[derive(Debug)]
-pub struct Scan<'a> {
-    pub t: usize,
-    pub e: usize,
-    pub n: usize,
-    pub delta: &'a [f32], // (T, E)
-    pub x: &'a [f32],     // (T, E)
-    /// per token, `B (N)` then `C (N)` at `bc[p * stride..]`
-    pub bc: &'a [f32],
-    pub stride: usize,
-    pub a_t: &'a [f32], // (N, E) = -exp(A_log) transposed
-    pub d: &'a [f32],   // (E)
-    /// `(N, E)`: the state before the first token on entry (zero for a fresh window), after the
-    /// last on return, so a window can be scanned in pieces.
-    pub h: &'a mut [f32],
-    pub y: &'a mut [f32], // (T, E)
-}
-
-/// Reference selective scan from the state in `h`: `h_l = exp(delta_l A) h_{l-1} + delta_l B_l x_l`,
-/// `y_l = C_l h_l + D x_l`, one channel and one state at a time.
-pub fn scan_ref(s: Scan<'_>) {
-    let Scan {
-        t,
-        e,
-        n,
-        delta,
-        x,
-        bc,
-        stride,
-        a_t,
-        d,
-        h,
-        y,
-    } = s;
-    for p in 0..t {
-        let (bv, cv) = (&bc[p * stride..][..n], &bc[p * stride + n..][..n]);
-        for ch in 0..e {
-            let (dl, xl) = (delta[p * e + ch], x[p * e + ch]);
-            let mut acc = 0.0f32;
-            for j in 0..n {
-                let hj = &mut h[j * e + ch];
-                *hj = libm::expf(dl * a_t[j * e + ch]) * *hj + dl * bv[j] * xl;
-                acc += *hj * cv[j];
-            }
-            y[p * e + ch] = acc + d[ch] * xl;
-        }
-    }
+    dispatch!(path, m => m::attend(a), reference::attend_ref(a))
 }
 
 /// The selective scan (see [`Scan`]).
@@ -494,11 +278,19 @@ pub fn scan(s: Scan<'_>) {
 }
 
 pub fn scan_on(path: Path, s: Scan<'_>) {
-    dispatch!(path, m => m::scan(s), scan_ref(s))
+    dispatch!(path, m => m::scan(s), reference::scan_ref(s))
+}
+
+/// `x + y` elementwise into `x`: the residual add, the same in every path.
+pub fn add_assign(x: &mut [f32], y: &[f32]) {
+    for (a, b) in x.iter_mut().zip(y) {
+        *a += b;
+    }
 }
 
 #[cfg(test)]
 mod tests {
+    use super::reference::*;
     use super::*;
     use alloc::vec;
     use alloc::vec::Vec;
@@ -633,7 +425,7 @@ mod tests {
         ] {
             let l = Linear::new(rand_vec(&mut s, k * n, 1.0), rand_vec(&mut s, n, 1.0), k, n);
             let lb = l.clone().with_bf16();
-            assert_eq!(lb.bf16.is_empty(), k > crate::simd::avx512::BF16_K_MAX);
+            assert_eq!(lb.bf16.is_empty(), k > crate::layers::BF16_K_MAX);
             let x = rand_vec(&mut s, rows * k, 1.0);
             let (mut a, mut b) = (vec![0.0; rows * n], vec![7.0; rows * n + 1]);
             if lb.bf16.is_empty() {
@@ -715,6 +507,35 @@ mod tests {
         }
     }
 
+    /// SiLU and the Mamba gate `y *= silu(z)` against their reference twins on every path, over
+    /// -30..30 and a ragged tail (the vector loop and the scalar remainder both run).
+    #[test]
+    fn silu_and_mul_silu_match_reference_on_every_path() {
+        let mut s = 17u64;
+        let z: Vec<f32> = (0..1003).map(|i| -30.0 + i as f32 * 0.06).collect();
+        let mut worst = 0.0f32;
+        for path in paths() {
+            let (mut a, mut b) = (z.clone(), z.clone());
+            silu_ref(&mut a);
+            silu_inplace_on(path, &mut b);
+            for ((p, q), v) in a.iter().zip(&b).zip(&z) {
+                let rel = (p - q).abs() / p.abs().max(1e-6);
+                worst = worst.max(rel);
+                assert!(rel <= 1e-6, "{path:?} silu({v}): {p} vs {q}");
+            }
+            let y = rand_vec(&mut s, z.len(), 2.0);
+            let (mut a, mut b) = (y.clone(), y.clone());
+            mul_silu_ref(&mut a, &z);
+            mul_silu_on(path, &mut b, &z);
+            for (((p, q), v), w) in a.iter().zip(&b).zip(&z).zip(&y) {
+                let rel = (p - q).abs() / p.abs().max(1e-6);
+                worst = worst.max(rel);
+                assert!(rel <= 1e-6, "{path:?} {w} * silu({v}): {p} vs {q}");
+            }
+        }
+        eprintln!("silu, mul_silu: worst relative difference {worst:e}");
+    }
+
     #[test]
     fn vector_exp_ln_erf_hold_to_libm() {
         #[cfg(all(feature = "std", target_arch = "x86_64"))]
@@ -722,8 +543,8 @@ mod tests {
             // SAFETY: each probe runs only on a path the CPU has.
             let f = |w: u8, v: f32| unsafe {
                 match path {
-                    Path::Avx512 | Path::Avx512Bf16 => crate::simd::avx512::probe::f(w, v),
-                    Path::Avx2 => crate::simd::avx2::probe::f(w, v),
+                    Path::Avx512 | Path::Avx512Bf16 => avx512::probe::f(w, v),
+                    Path::Avx2 => avx2::probe::f(w, v),
                     Path::Portable => f32::NAN,
                 }
             };
