@@ -12,11 +12,12 @@ report: docs/results.md from the study's results.
 import argparse
 import sys
 
+from . import archs
 from .envs import ENVS
 from .errors import CedmError
 from .limits import BINS_MAX, K_MAX
 
-ARCHS = ["dt", "cedt", "dc", "cedc", "dmamba", "cedmamba"]
+ARCHS = list(archs.NAMES)
 
 
 class DefaultsHelp(argparse.ArgumentDefaultsHelpFormatter):

@@ -11,6 +11,8 @@ on any device."""
 import torch
 import torch.nn as nn
 
+from .archs import MAX_EP_LEN
+
 
 class Convolution(nn.Module):
     def __init__(self, hidden, window):
@@ -109,7 +111,7 @@ class DecisionConvFormer(SequenceBase):
         n_layer=3,
         window=6,
         max_length=20,
-        max_ep_len=1000,
+        max_ep_len=MAX_EP_LEN,
         cond_dim=1,
         dropout=0.0,
     ):

@@ -13,6 +13,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .archs import MAX_EP_LEN
 from .dc import SequenceBase, channel_mlp
 
 
@@ -114,7 +115,15 @@ class Backbone(nn.Module):
 
 class DecisionMamba(SequenceBase):
     def __init__(
-        self, state_dim, act_dim, hidden_size=128, n_layer=3, max_length=20, max_ep_len=1000, cond_dim=1, dropout=0.0
+        self,
+        state_dim,
+        act_dim,
+        hidden_size=128,
+        n_layer=3,
+        max_length=20,
+        max_ep_len=MAX_EP_LEN,
+        cond_dim=1,
+        dropout=0.0,
     ):
         super().__init__()
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size

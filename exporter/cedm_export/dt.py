@@ -14,6 +14,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .archs import MAX_EP_LEN
+
 ACT = {
     "relu": F.relu,
     "gelu": F.gelu,
@@ -131,7 +133,7 @@ class DecisionTransformer(nn.Module):
         n_inner=None,
         activation="relu",
         max_length=20,
-        max_ep_len=1000,
+        max_ep_len=MAX_EP_LEN,
         cond_dim=1,
         dropout=0.0,
     ):

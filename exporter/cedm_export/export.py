@@ -11,7 +11,7 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
-from . import FORMAT_VERSION
+from . import FORMAT_VERSION, archs
 from .binning import dist_to_go_rows, edges_from_range, target_histogram
 from .data import episodes, load_dataset
 from .dt import BUFFER_SUFFIXES, expected_keys
@@ -20,7 +20,6 @@ from .errors import CedmError
 from .files import atomic, json_text
 from .limits import A_MAX, BINS_MAX, K_MAX, S_MAX
 
-ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 DTYPES = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}
 
 
@@ -51,10 +50,6 @@ def shape_of(sd, name, path):
             "(kzl/decision-transformer, generalized_dt, Decision-ConvFormer or decision-mamba)?"
         )
     return tuple(sd[name].shape)
-
-
-FAMILY = {"dt": "dt", "cedt": "dt", "dc": "dc", "cedc": "dc", "dmamba": "dmamba", "cedmamba": "dmamba"}
-HISTOGRAM_ARCHS = ("cedt", "cedc", "cedmamba")
 
 
 def embed_shapes(h, s, a, c, t_ep):
@@ -259,8 +254,9 @@ def export(
     Every kind carries the target's histogram and bin edges, so every kind is measured alike; the
     held-out episodes' feature sequences (`cedm.heldout_features`) let `cedm eval --target
     heldout:I` condition on them without the dataset."""
-    if arch not in ARCHS:
-        fail(f"--arch {arch} is not one of {', '.join(ARCHS)}")
+    kind = archs.get(arch)
+    if kind.histogram:
+        archs.check_bins(n_bins)
     if target_return is not None and not math.isfinite(target_return):
         fail(f"--target-return {target_return} is not a finite number; give the return to condition on")
     if return_scale is not None and not (math.isfinite(return_scale) and return_scale > 0):
@@ -277,7 +273,7 @@ def export(
         checkpoint = checkpoint or "(trained in memory)"
     else:
         sd = load_checkpoint(checkpoint)
-    family = FAMILY[arch]
+    family = kind.family
     dims = checked_dims(family, sd, checkpoint)
     if family != "dt":
         n_head, activation = 1, "gelu"  # DC and DMamba hard-code exact GELU and have no heads
@@ -359,7 +355,7 @@ def export(
             )
             for j, i in enumerate(held)
         ]
-    if arch not in HISTOGRAM_ARCHS:
+    if not kind.histogram:
         if dims["cond_dim"] != 1:
             fail(
                 f"embed_return takes {dims['cond_dim']} inputs: this is a histogram-conditioned checkpoint, "
@@ -397,5 +393,5 @@ def check_config(c):
         )
     if c.get("conv_window") is not None and c["conv_window"] < 2:
         fail(f"policy config field 'conv_window': {c['conv_window']} is below 2 (a window of 1 mixes no tokens)")
-    if c.get("n_bins") is not None and not 1 <= c["n_bins"] <= BINS_MAX:
-        fail(f"policy config field 'n_bins': {c['n_bins']} is outside 1..={BINS_MAX}")
+    if c.get("n_bins") is not None and not 2 <= c["n_bins"] <= BINS_MAX:
+        fail(f"policy config field 'n_bins': {c['n_bins']} is outside 2..={BINS_MAX}")

@@ -8,8 +8,8 @@ import numpy as np
 import torch
 from safetensors.numpy import save_file as save_np
 
+from . import archs
 from .data import episodes, save_dataset, synthetic_dataset
-from .dt import DecisionTransformer
 from .envs import env_info
 from .errors import CedmError
 from .export import export
@@ -45,18 +45,17 @@ def randomise(model, seed):
 
 
 def build_model(arch, env, hidden, layers, heads, context_len, activation, n_bins):
-    from .dc import DecisionConvFormer
-    from .dmamba import DecisionMamba
-
     info = env_info(env)
-    s, a = info["state_dim"], info["act_dim"]
-    cond_dim = n_bins if arch.startswith("ce") else 1
-    family = arch[2:] if arch.startswith("ce") else arch
-    if family == "dt":
-        return DecisionTransformer(s, a, hidden, layers, heads, 4 * hidden, activation, context_len, 1000, cond_dim)
-    if family == "dc":
-        return DecisionConvFormer(s, a, hidden, layers, 6, context_len, 1000, cond_dim)
-    return DecisionMamba(s, a, hidden, layers, context_len, 1000, cond_dim)
+    return archs.get(arch).build(
+        info["state_dim"],
+        info["act_dim"],
+        hidden=hidden,
+        layers=layers,
+        context_len=context_len,
+        n_bins=n_bins,
+        heads=heads,
+        activation=activation,
+    )
 
 
 def rollout(model, obs, act, rew, mean, std, cond_rows, target, scale, feed):
@@ -156,7 +155,7 @@ def make_golden(
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(seed)
-    stem = f"{arch}_{env}" + (f"_{hist_mode}" if arch.startswith("ce") and hist_mode != "cdt" else "")
+    stem = f"{arch}_{env}" + (f"_{hist_mode}" if archs.get(arch).histogram and hist_mode != "cdt" else "")
     existing = sorted(out_dir.glob(f"{stem}.*"))
     if existing and not force:
         raise CedmError(
@@ -195,7 +194,7 @@ def make_golden(
     from safetensors.numpy import load_file
 
     pol = load_file(str(out_dir / f"{stem}.{dtypes[0]}.policy.safetensors"))
-    hist = arch.startswith("ce")
+    hist = archs.get(arch).histogram
     mean, std, rows = conditioning_from_dataset(
         data, env, n_bins, hist_mode, cfg.get("target_episode") if hist else None
     )

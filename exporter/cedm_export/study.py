@@ -26,11 +26,11 @@ from pathlib import Path
 import tomllib
 from safetensors import safe_open
 
+from . import archs
 from .errors import CedmError
 from .files import json_text, write_text
 
 N_TARGETS = 10  # train.N_HELD best + N_HELD median
-KINDS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 
 
 class StudyError(CedmError):
@@ -87,8 +87,8 @@ def load_grid(path):
         extra["recipe"] = tuple(sorted(extra.get("recipe", {}).items()))
         for level in c["levels"]:
             for kind in c["kinds"]:
-                if kind not in KINDS:
-                    raise StudyError(f"{path}: cell {i}: kind '{kind}' is not one of {', '.join(KINDS)}")
+                if kind not in archs.NAMES:
+                    raise StudyError(f"{path}: cell {i}: kind '{kind}' is not one of {', '.join(archs.NAMES)}")
                 for seed in c["seeds"]:
                     t = Trial(kind=kind, env=c["env"], level=level, seed=int(seed), cell=i, **extra)
                     if t.steps < 1 or t.eval_every < 1 or t.episodes < 1:

@@ -33,15 +33,14 @@ import torch
 import torch.nn.functional as F
 from safetensors import safe_open
 
-from . import fastops
+from . import archs, fastops
 from .binning import edges_from_range
 from .data import episodes, load_dataset, save_dataset
 from .envs import env_info
 from .errors import CedmError
 from .files import atomic, json_text, write_text
-from .limits import BINS_MAX, K_MAX
+from .limits import K_MAX
 
-ARCHS = ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")
 N_HELD = 5
 
 
@@ -114,7 +113,7 @@ class Batches:
 
     def __init__(self, d, eps, train_idx, arch, cfg, scale, feature_index, edges):
         self.K = cfg["context_len"]
-        self.hist = arch.startswith("ce")
+        self.hist = archs.get(arch).histogram
         obs = d["observations"].astype(np.float32)
         all_obs = np.concatenate([obs[s:e] for s, e in eps], axis=0)
         self.mean = all_obs.mean(axis=0)
@@ -162,20 +161,19 @@ class Batches:
 
 
 def build(arch, cfg, state_dim, act_dim):
-    from .dc import DecisionConvFormer
-    from .dmamba import DecisionMamba
-    from .dt import DecisionTransformer
-
-    cond_dim = cfg["n_bins"] if arch.startswith("ce") else 1
-    family = arch[2:] if arch.startswith("ce") else arch
-    h, L, K, p = cfg["hidden"], cfg["layers"], cfg["context_len"], cfg["dropout"]
-    if family == "dt":
-        return DecisionTransformer(
-            state_dim, act_dim, h, L, cfg["heads"], 4 * h, cfg["activation"], K, 1000, cond_dim, dropout=p
-        )
-    if family == "dc":
-        return DecisionConvFormer(state_dim, act_dim, h, L, cfg["conv_window"], K, 1000, cond_dim, dropout=p)
-    model = DecisionMamba(state_dim, act_dim, h, L, K, 1000, cond_dim, dropout=p)
+    """The kind's reference module at the recipe's sizes, DMamba with the fused scan."""
+    model = archs.get(arch, TrainError).build(
+        state_dim,
+        act_dim,
+        hidden=cfg["hidden"],
+        layers=cfg["layers"],
+        context_len=cfg["context_len"],
+        n_bins=cfg["n_bins"],
+        heads=cfg["heads"],
+        activation=cfg["activation"],
+        conv_window=cfg["conv_window"],
+        dropout=cfg["dropout"],
+    )
     for m in model.modules():
         if hasattr(m, "scan"):
             m.scan = "fused"  # fastscan's C loop on CPU (equal to the sequential scan), else a torch loop
@@ -199,8 +197,7 @@ def gradient_step(model, opt, batch, *, with_mask, bf16, clip):
 
 
 def check_config(arch, cfg):
-    if arch not in ARCHS:
-        raise TrainError(f"--arch {arch} is not one of {', '.join(ARCHS)}")
+    kind = archs.get(arch, TrainError)
     for k in ("steps", "batch_size", "hidden", "layers", "heads", "context_len", "n_bins", "conv_window"):
         if int(cfg[k]) < 1:
             raise TrainError(f"--{k.replace('_', '-')} is {cfg[k]}; it must be at least 1")
@@ -208,8 +205,8 @@ def check_config(arch, cfg):
         raise TrainError(f"--context-len {cfg['context_len']} is above the runtime's limit of {K_MAX}")
     if cfg["hidden"] % cfg["heads"]:
         raise TrainError(f"--hidden {cfg['hidden']} is not divisible by --heads {cfg['heads']}")
-    if arch.startswith("ce") and not 2 <= cfg["n_bins"] <= BINS_MAX:
-        raise TrainError(f"--n-bins {cfg['n_bins']} is outside 2..{BINS_MAX} (the runtime's limit)")
+    if kind.histogram:
+        archs.check_bins(cfg["n_bins"], TrainError)
     if cfg["conv_window"] < 2:
         raise TrainError(f"--conv-window {cfg['conv_window']} must be at least 2")
     for flag, ok, want in [
@@ -422,7 +419,7 @@ def _train(
 
     bar = Progress(cfg["steps"], step, enabled=progress)
     model.train()
-    family_has_mask = arch in ("dt", "cedt")
+    family_has_mask = archs.get(arch).takes_mask()
     t_log, loss_acc, n_acc = time.perf_counter(), 0.0, 0
     with open(log_path, "a") as log:
         while step < cfg["steps"]:
