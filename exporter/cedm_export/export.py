@@ -235,6 +235,7 @@ def export(
     dataset,
     env,
     out,
+    *,
     target_return=None,
     return_scale=None,
     context_len=20,

@@ -140,6 +140,7 @@ def make_golden(
     arch,
     env,
     out_dir,
+    *,
     steps=240,
     seed=0,
     hidden=128,

@@ -32,6 +32,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors import safe_open
+from tqdm import tqdm
 
 from . import archs, fastops
 from .binning import edges_from_range
@@ -417,7 +418,14 @@ def _train(
         )
         saved_step = step
 
-    bar = Progress(cfg["steps"], step, enabled=progress)
+    # a progress bar on a terminal only (the log file is the record)
+    bar = tqdm(
+        total=cfg["steps"],
+        initial=step,
+        disable=not (progress and sys.stderr.isatty()),
+        unit="step",
+        dynamic_ncols=True,
+    )
     model.train()
     family_has_mask = archs.get(arch).takes_mask()
     t_log, loss_acc, n_acc = time.perf_counter(), 0.0, 0
@@ -446,7 +454,8 @@ def _train(
                 )
                 log.write(json_text(rec, "training log line") + "\n")
                 log.flush()
-                bar.update(step, rec["loss"])
+                bar.update(step - bar.n)
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", refresh=False)
                 t_log, loss_acc, n_acc = now, 0.0, 0
             if step % checkpoint_every == 0 or step == cfg["steps"]:
                 save_ckpt()
@@ -573,25 +582,3 @@ def check_writable(folder):
     folder.mkdir(parents=True, exist_ok=True)
     if not os.access(folder, os.W_OK):
         raise TrainError(f"cannot write into {folder}; choose a folder you can write")
-
-
-class Progress:
-    """A one-line progress bar on stderr (only on a terminal unless forced)."""
-
-    def __init__(self, total, start, enabled=True):
-        self.total, self.t0, self.s0 = total, time.perf_counter(), start
-        self.on = enabled and sys.stderr.isatty()
-
-    def update(self, step, loss):
-        if not self.on:
-            return
-        done = step / self.total
-        rate = (step - self.s0) / max(time.perf_counter() - self.t0, 1e-9)
-        eta = (self.total - step) / max(rate, 1e-9)
-        bar = "#" * int(30 * done)
-        sys.stderr.write(f"\r[{bar:<30}] {step}/{self.total} loss {loss:.4f} {rate:.1f} it/s eta {eta / 60:.1f} min")
-        sys.stderr.flush()
-
-    def close(self):
-        if self.on:
-            sys.stderr.write("\n")
