@@ -125,14 +125,15 @@ bench-train: setup
 	$(PY) bench/train_step.py --core $(CORE) --kinds dt,cedt,dc,cedc,dmamba
 
 # the study (issue #19, docs/results.md): the grid's trials on a local Ray runtime, one training
-# lane pinned to core CORE (default 1), from a frozen copy of the exporter at HEAD (target/study-code),
-# so that edits to the tree never reach a running sweep; results in study/results/ (commit them as
+# lane pinned to core CORE (default 1), from a frozen copy of the exporter at HEAD and of the cedm
+# binary (target/study-code), so that edits and rebuilds never reach a running sweep; results in study/results/ (commit them as
 # they come), checkpoints in runs/study/ (ignored). Stop it at any time: it resumes. Then the report.
 GRID ?= study/grid.toml
 study: build
 	rm -rf target/study-code && mkdir -p target/study-code && git archive HEAD exporter | tar -x -C target/study-code
+	cp target/release/cedm target/study-code/cedm
 	CEDM_STUDY_COMMIT=$$(git rev-parse --short=12 HEAD) PYTHONPATH=target/study-code/exporter \
-	    taskset -c $(CORE) $(PY) -m cedm_export sweep --grid $(GRID)
+	    taskset -c $(CORE) $(PY) -m cedm_export sweep --grid $(GRID) --cedm $(CURDIR)/target/study-code/cedm
 	$(MAKE) study-report
 
 study-report: setup

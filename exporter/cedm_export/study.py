@@ -235,7 +235,8 @@ def run_segment(study, trial, threads=1):
 
 
 def evaluate(study, policy, heldout, index, episodes, eace, threads=1):
-    """`cedm eval --json` against held-out target `index`, reduced to a result line's metrics."""
+    """`cedm eval --json` against held-out target `index`, reduced to a result line's metrics
+    (docs/json.md; an episode's and a target's length is `steps`, `length` before that vocabulary)."""
     cmd = [study.cedm, "eval", "--policy", str(policy), "--target", f"heldout:{index}", "--episodes", str(episodes)]
     cmd += ["--json", "--threads", str(threads)]
     if eace:
@@ -251,13 +252,13 @@ def evaluate(study, policy, heldout, index, episodes, eace, threads=1):
         target_index=index,
         target=r["target"]["name"],
         target_return=r["target"]["return"],
-        target_length=r["target"]["length"],
+        target_length=r["target"].get("steps", r["target"].get("length")),
         episodes=len(eps),
         return_mean=r["return_mean"],
         return_std=r["return_std"],
         normalized_mean=r["normalized_mean"],
         normalized_std=r["normalized_std"],
-        length_mean=sum(e["length"] for e in eps) / len(eps),
+        length_mean=sum(e.get("steps", e.get("length", 0)) for e in eps) / len(eps),
         w1=m["w1"],
         w1_episode_mean=m["w1_episode_mean"],
         w1_episode_std=m["w1_episode_std"],
