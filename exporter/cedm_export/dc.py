@@ -53,10 +53,13 @@ class Block(nn.Module):
 
 
 class Backbone(nn.Module):
-    def __init__(self, hidden, n_layer, window, dropout=0.0):
+    """DC's and DMamba's stack (`transformer.*` in their checkpoints): embedding dropout, the
+    blocks in order, the final LayerNorm."""
+
+    def __init__(self, hidden, blocks, dropout=0.0):
         super().__init__()
         self.drop = nn.Dropout(dropout)
-        self.h = nn.ModuleList([Block(hidden, window, dropout) for _ in range(n_layer)])
+        self.h = nn.ModuleList(blocks)
         self.ln_f = nn.LayerNorm(hidden)
 
     def forward(self, x):
@@ -119,5 +122,5 @@ class DecisionConvFormer(SequenceBase):
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size
         self.max_length, self.cond_dim = max_length, cond_dim
         self._embed(hidden_size, state_dim, act_dim, max_ep_len, cond_dim)
-        self.transformer = Backbone(hidden_size, n_layer, window, dropout)
+        self.transformer = Backbone(hidden_size, [Block(hidden_size, window, dropout) for _ in range(n_layer)], dropout)
         self.predict_action = nn.Sequential(nn.Linear(hidden_size, act_dim), nn.Tanh())

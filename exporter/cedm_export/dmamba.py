@@ -14,7 +14,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .archs import MAX_EP_LEN
-from .dc import SequenceBase, channel_mlp
+from .dc import Backbone, SequenceBase, channel_mlp
 
 
 def selective_scan(x, delta, A, B, C, D, mode="sequential"):
@@ -99,20 +99,6 @@ class Block(nn.Module):
         return x + self.mlp_channels(self.ln_2(x))
 
 
-class Backbone(nn.Module):
-    def __init__(self, hidden, n_layer, dropout=0.0):
-        super().__init__()
-        self.drop = nn.Dropout(dropout)
-        self.h = nn.ModuleList([Block(hidden, dropout) for _ in range(n_layer)])
-        self.ln_f = nn.LayerNorm(hidden)
-
-    def forward(self, x):
-        x = self.drop(x)
-        for b in self.h:
-            x = b(x)
-        return self.ln_f(x)
-
-
 class DecisionMamba(SequenceBase):
     def __init__(
         self,
@@ -129,5 +115,5 @@ class DecisionMamba(SequenceBase):
         self.state_dim, self.act_dim, self.hidden_size = state_dim, act_dim, hidden_size
         self.max_length, self.cond_dim = max_length, cond_dim
         self._embed(hidden_size, state_dim, act_dim, max_ep_len, cond_dim)
-        self.transformer = Backbone(hidden_size, n_layer, dropout)
+        self.transformer = Backbone(hidden_size, [Block(hidden_size, dropout) for _ in range(n_layer)], dropout)
         self.predict_action = nn.Sequential(nn.Linear(hidden_size, act_dim), nn.Tanh())
