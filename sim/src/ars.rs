@@ -11,10 +11,18 @@
 //! Deterministic for a seed on any number of threads: directions come from one generator, each
 //! rollout resets with a seed derived from (seed, iteration, direction, sign), and the
 //! per-rollout state statistics are merged in direction order.
+//!
+//! The algebra is nalgebra's (`W` a `DMatrix` (A, S), `mu`, `sigma` and the statistics
+//! `DVector`s (S)), written so that every float operation and every sum's order is that of the
+//! index loops it replaced: `W x` is `gemv`, column by column from +0.0 (never `dot`, which sums
+//! in 8 lanes, nor a matrix product, which may take matrixmultiply's FMA kernels); scalar
+//! factors keep their association (`d * n_o / n`, not `d * (n_o / n)`). So `cedm datagen` and
+//! the ARS caches keep their bytes (`tests::act_is_the_plain_loop_bit_for_bit`).
 
 use std::sync::Arc;
 
 use mujoco_rs::prelude::MjModel;
+use nalgebra::{DMatrix, DVector, DVectorViewMut};
 use rand::SeedableRng;
 use rand::rngs::StdRng;
 use rand_distr::{Distribution, StandardNormal};
@@ -56,43 +64,78 @@ impl ArsConfig {
 /// A linear policy with its observation normalisation.
 #[derive(Debug, Clone, PartialEq)]
 pub struct LinearPolicy {
-    pub w: Vec<f64>, // (A, S)
-    pub mu: Vec<f64>,
-    pub sigma: Vec<f64>,
-    pub act_dim: usize,
-    pub obs_dim: usize,
+    pub w: DMatrix<f64>,     // (A, S)
+    pub mu: DVector<f64>,    // (S)
+    pub sigma: DVector<f64>, // (S)
 }
 
 impl LinearPolicy {
     pub fn zeros(obs_dim: usize, act_dim: usize) -> Self {
         LinearPolicy {
-            w: vec![0.0; act_dim * obs_dim],
-            mu: vec![0.0; obs_dim],
-            sigma: vec![1.0; obs_dim],
-            act_dim,
-            obs_dim,
+            w: DMatrix::zeros(act_dim, obs_dim),
+            mu: DVector::zeros(obs_dim),
+            sigma: DVector::from_element(obs_dim, 1.0),
         }
     }
 
-    /// `clip(W (s - mu) / sigma + delta, -1, 1)`, with `delta` an optional perturbation of `W`.
-    pub fn act(&self, obs: &[f64], perturb: Option<(&[f64], f64)>, out: &mut [f64]) {
-        let s = self.obs_dim;
-        for (i, o) in out.iter_mut().enumerate().take(self.act_dim) {
-            let mut acc = 0.0;
-            for j in 0..s {
-                let x = if self.sigma[j] < 1e-7 {
-                    0.0
-                } else {
-                    (obs[j] - self.mu[j]) / self.sigma[j]
-                };
-                let mut w = self.w[i * s + j];
-                if let Some((d, nu)) = perturb {
-                    w += nu * d[i * s + j];
-                }
-                acc += w * x;
-            }
-            *o = acc.clamp(-1.0, 1.0);
+    /// From `w` row by row, (A, S) as the ARS cache stores it, and `mu`, `sigma` (S).
+    ///
+    /// # Panics
+    /// If `w` does not hold `A * S` values or `mu`, `sigma` not `S` (the cache reader checks).
+    pub fn from_rows(act_dim: usize, obs_dim: usize, w: &[f64], mu: &[f64], sigma: &[f64]) -> Self {
+        assert!(
+            mu.len() == obs_dim && sigma.len() == obs_dim,
+            "mu, sigma are not (S)"
+        );
+        LinearPolicy {
+            w: DMatrix::from_row_slice(act_dim, obs_dim, w),
+            mu: DVector::from_column_slice(mu),
+            sigma: DVector::from_column_slice(sigma),
         }
+    }
+
+    /// `W` row by row, (A * S): the ARS cache's layout (nalgebra stores columns).
+    pub fn w_rows(&self) -> Vec<f64> {
+        self.w.transpose().as_slice().to_vec()
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.w.ncols()
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.w.nrows()
+    }
+
+    /// The policy of a training rollout: `W + nu delta`, the same normalisation.
+    pub fn perturbed(&self, delta: &DMatrix<f64>, nu: f64) -> LinearPolicy {
+        LinearPolicy {
+            w: &self.w + delta * nu,
+            mu: self.mu.clone(),
+            sigma: self.sigma.clone(),
+        }
+    }
+
+    /// `out = clip(W x, -1, 1)`, `x = (s - mu) / sigma` (0 where `sigma < 1e-7`) written into
+    /// the scratch `x` (S); `out` (A). Allocates nothing.
+    pub fn act(&self, obs: &[f64], x: &mut DVector<f64>, out: &mut [f64]) {
+        x.copy_from_slice(obs);
+        x.zip_zip_apply(&self.mu, &self.sigma, |x, mu, sd| {
+            *x = if sd < 1e-7 { 0.0 } else { (*x - mu) / sd }
+        });
+        let a = self.act_dim();
+        let mut out = DVectorViewMut::from_slice(&mut out[..a], a);
+        // beta 1 over zeros, not beta 0: each sum starts from +0.0 as the loop it replaced did
+        // (with beta 0 an all-zero row would give -0.0 where the datasets hold +0.0)
+        out.fill(0.0);
+        out.gemv(1.0, &self.w, x, 1.0);
+        out.apply(|v| *v = v.clamp(-1.0, 1.0));
+    }
+
+    /// [`LinearPolicy::act`] as [`rollout`] takes it, its scratch made once.
+    pub fn actor(&self) -> impl FnMut(&[f64], &mut [f64]) + '_ {
+        let mut x = DVector::zeros(self.obs_dim());
+        move |obs, out| self.act(obs, &mut x, out)
     }
 }
 
@@ -100,52 +143,49 @@ impl LinearPolicy {
 #[derive(Debug, Clone, PartialEq)]
 pub struct RunningStat {
     pub n: f64,
-    pub mean: Vec<f64>,
-    pub m2: Vec<f64>,
+    pub mean: DVector<f64>, // (S)
+    pub m2: DVector<f64>,   // (S)
 }
 
 impl RunningStat {
     pub fn new(dim: usize) -> Self {
         RunningStat {
             n: 0.0,
-            mean: vec![0.0; dim],
-            m2: vec![0.0; dim],
+            mean: DVector::zeros(dim),
+            m2: DVector::zeros(dim),
         }
     }
 
+    /// One observation, in place (every step of every rollout): `d = x - mean`,
+    /// `mean += d / n`, `m2 += d (x - mean)`, per component.
     pub fn push(&mut self, x: &[f64]) {
         self.n += 1.0;
-        for ((m, m2), &v) in self.mean.iter_mut().zip(&mut self.m2).zip(x) {
+        for ((m, m2), &v) in self.mean.iter_mut().zip(self.m2.iter_mut()).zip(x) {
             let d = v - *m;
             *m += d / self.n;
             *m2 += d * (v - *m);
         }
     }
 
+    /// Chan et al.: `d = mean_o - mean`, `mean += d n_o / n`, `m2 += m2_o + d^2 n n_o / n`.
     pub fn merge(&mut self, o: &RunningStat) {
         if o.n == 0.0 {
             return;
         }
         let n = self.n + o.n;
-        for i in 0..self.mean.len() {
-            let d = o.mean[i] - self.mean[i];
-            self.mean[i] += d * o.n / n;
-            self.m2[i] += o.m2[i] + d * d * self.n * o.n / n;
-        }
+        let d = &o.mean - &self.mean;
+        self.mean += &d * o.n / n;
+        self.m2 += &o.m2 + d.component_mul(&d) * self.n * o.n / n;
         self.n = n;
     }
 
-    pub fn std(&self) -> Vec<f64> {
-        self.m2
-            .iter()
-            .map(|m2| {
-                if self.n > 1.0 {
-                    (m2 / (self.n - 1.0)).sqrt()
-                } else {
-                    1.0
-                }
-            })
-            .collect()
+    /// The sample std (S), 1 until two observations.
+    pub fn std(&self) -> DVector<f64> {
+        if self.n > 1.0 {
+            self.m2.map(|m2| (m2 / (self.n - 1.0)).sqrt())
+        } else {
+            DVector::from_element(self.m2.len(), 1.0)
+        }
     }
 }
 
@@ -276,8 +316,12 @@ pub fn train(
     let mut env_steps = 0u64;
     let n_w = sp.obs_dim * sp.act_dim;
     for it in 0..iterations {
-        let deltas: Vec<Vec<f64>> = (0..cfg.directions)
-            .map(|_| (0..n_w).map(|_| StandardNormal.sample(&mut rng)).collect())
+        // each direction drawn row by row, (A, S)
+        let deltas: Vec<DMatrix<f64>> = (0..cfg.directions)
+            .map(|_| {
+                let draws = (0..n_w).map(|_| StandardNormal.sample(&mut rng));
+                DMatrix::from_row_iterator(sp.act_dim, sp.obs_dim, draws)
+            })
             .collect();
         let record = it < record_until;
         // (direction, sign) jobs split over threads; results land in job order
@@ -297,13 +341,13 @@ pub fn train(
                 scope.spawn(move || {
                     for (&(k, sign), slot) in jobs.iter().zip(out.iter_mut()) {
                         let nu = if sign == 0 { cfg.noise } else { -cfg.noise };
-                        let d = &deltas[k];
+                        let perturbed = policy.perturbed(&deltas[k], nu);
                         *slot = Some(rollout(
                             env,
                             rollout_seed(seed, it, k, sign),
                             cfg.rollout_len,
                             record,
-                            |o, a| policy.act(o, Some((d, nu)), a),
+                            perturbed.actor(),
                         ));
                     }
                 });
@@ -329,9 +373,7 @@ pub fn train(
             let scale = cfg.step_size / (top.len() as f64 * sd);
             for &k in top {
                 let diff = shifted(&eps[2 * k]) - shifted(&eps[2 * k + 1]);
-                for (w, d) in policy.w.iter_mut().zip(&deltas[k]) {
-                    *w += scale * diff * d;
-                }
+                policy.w += &deltas[k] * (scale * diff);
             }
         }
         for e in &eps {
@@ -348,7 +390,7 @@ pub fn train(
                 seed ^ (0xE7A1 << 16) ^ j,
                 cfg.rollout_len,
                 false,
-                |o, a| policy.act(o, None, a),
+                policy.actor(),
             )?;
             eval += e.ret / 2.0;
         }
@@ -374,6 +416,129 @@ pub fn train(
 mod tests {
     use super::*;
 
+    /// The index loops `act`, `perturbed`, `merge` and `std` replaced, kept as their oracle:
+    /// every dataset and ARS cache made before nalgebra came from these.
+    mod plain {
+        pub fn act(w: &[f64], mu: &[f64], sigma: &[f64], obs: &[f64], out: &mut [f64]) {
+            let s = mu.len();
+            for (i, o) in out.iter_mut().enumerate() {
+                let mut acc = 0.0;
+                for j in 0..s {
+                    let x = if sigma[j] < 1e-7 {
+                        0.0
+                    } else {
+                        (obs[j] - mu[j]) / sigma[j]
+                    };
+                    acc += w[i * s + j] * x;
+                }
+                *o = acc.clamp(-1.0, 1.0);
+            }
+        }
+
+        /// `(n, mean, m2)` after merging `o` into `a`.
+        pub fn merge(
+            a: (f64, &[f64], &[f64]),
+            o: (f64, &[f64], &[f64]),
+        ) -> (f64, Vec<f64>, Vec<f64>) {
+            let (mut mean, mut m2) = (a.1.to_vec(), a.2.to_vec());
+            let n = a.0 + o.0;
+            for i in 0..mean.len() {
+                let d = o.1[i] - mean[i];
+                mean[i] += d * o.0 / n;
+                m2[i] += o.2[i] + d * d * a.0 * o.0 / n;
+            }
+            (n, mean, m2)
+        }
+    }
+
+    fn bits(v: &[f64]) -> Vec<u64> {
+        v.iter().map(|x| x.to_bits()).collect()
+    }
+
+    /// Hopper-, Walker2d-sized policies with unit-scale weights, inputs and perturbations, one
+    /// input dimension switched off by a tiny sigma, and, at `obs = mu`, rows whose every product
+    /// is 0 or -0 (all -0 in the negative policy), whose sum is +0 from the plain loop's `0.0 + ...`.
+    #[test]
+    fn act_is_the_plain_loop_bit_for_bit() {
+        let mut rng = StdRng::seed_from_u64(7);
+        let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+        for (a, s, negative) in [(3, 11, false), (6, 17, false), (2, 3, true)] {
+            let rows: Vec<f64> = (0..a * s)
+                .map(|_| if negative { -normal().abs() } else { normal() })
+                .collect();
+            let delta: Vec<f64> = (0..a * s).map(|_| normal()).collect();
+            let mu: Vec<f64> = (0..s).map(|_| normal()).collect();
+            let mut sigma: Vec<f64> = (0..s).map(|_| normal().abs() + 0.1).collect();
+            sigma[s / 2] = 1e-9;
+            let nu = -0.025;
+            let pert: Vec<f64> = rows.iter().zip(&delta).map(|(w, d)| w + nu * d).collect();
+            let p = LinearPolicy::from_rows(a, s, &rows, &mu, &sigma);
+            let pp = p.perturbed(&DMatrix::from_row_slice(a, s, &delta), nu);
+            assert_eq!(bits(&pp.w_rows()), bits(&pert), "W + nu delta, ({a}, {s})");
+            let (mut act, mut act_pert) = (p.actor(), pp.actor());
+            for t in 0..50 {
+                let obs: Vec<f64> = if t == 0 {
+                    mu.clone() // x = 0: every product is 0 or -0
+                } else {
+                    (0..s)
+                        .map(|j| mu[j] + 3.0 * normal() * sigma[j].max(0.1))
+                        .collect()
+                };
+                let (mut got, mut want) = (vec![0.0; a], vec![0.0; a]);
+                for (policy, w, act) in [(&p, &rows, &mut act), (&pp, &pert, &mut act_pert)] {
+                    act(&obs, &mut got);
+                    plain::act(
+                        w,
+                        policy.mu.as_slice(),
+                        policy.sigma.as_slice(),
+                        &obs,
+                        &mut want,
+                    );
+                    assert_eq!(
+                        bits(&got),
+                        bits(&want),
+                        "({a}, {s}) step {t}: {got:?} vs {want:?}"
+                    );
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn merge_and_std_are_the_plain_loop_bit_for_bit() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let (mut a, mut b) = (RunningStat::new(17), RunningStat::new(17));
+        for k in 0..300 {
+            let x: Vec<f64> = (0..17)
+                .map(|j| {
+                    let z: f64 = StandardNormal.sample(&mut rng);
+                    (j as f64 + 1.0) * z + j as f64
+                })
+                .collect();
+            if k % 3 == 0 { b.push(&x) } else { a.push(&x) }
+        }
+        let (n, mean, m2) = plain::merge(
+            (a.n, a.mean.as_slice(), a.m2.as_slice()),
+            (b.n, b.mean.as_slice(), b.m2.as_slice()),
+        );
+        a.merge(&b);
+        assert_eq!(a.n, n);
+        assert_eq!(bits(a.mean.as_slice()), bits(&mean));
+        assert_eq!(bits(a.m2.as_slice()), bits(&m2));
+        let sd: Vec<f64> = m2.iter().map(|m2| (m2 / (n - 1.0)).sqrt()).collect();
+        assert_eq!(bits(a.std().as_slice()), bits(&sd));
+    }
+
+    #[test]
+    fn w_rows_is_the_cache_layout() {
+        let p =
+            LinearPolicy::from_rows(2, 3, &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0], &[0.0; 3], &[1.0; 3]);
+        assert_eq!((p.act_dim(), p.obs_dim()), (2, 3));
+        assert_eq!(p.w[(0, 1)], 2.0);
+        assert_eq!(p.w[(1, 0)], 4.0);
+        assert_eq!(p.w_rows(), [1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+    }
+
     #[test]
     fn running_stat_merge_equals_one_pass() {
         let xs: Vec<Vec<f64>> = (0..50)
@@ -393,13 +558,12 @@ mod tests {
 
     #[test]
     fn tiny_sigma_zeroes_the_input_and_actions_are_clipped() {
-        let mut p = LinearPolicy::zeros(2, 1);
-        p.w = vec![5.0, 100.0];
-        p.sigma = vec![1.0, 1e-9];
+        let p = LinearPolicy::from_rows(1, 2, &[5.0, 100.0], &[0.0, 0.0], &[1.0, 1e-9]);
+        let mut act = p.actor();
         let mut a = [0.0];
-        p.act(&[0.1, 3.0], None, &mut a);
+        act(&[0.1, 3.0], &mut a);
         assert!((a[0] - 0.5).abs() < 1e-12);
-        p.act(&[1.0, 3.0], None, &mut a);
+        act(&[1.0, 3.0], &mut a);
         assert_eq!(a[0], 1.0);
     }
 }

@@ -102,9 +102,10 @@ pub fn noisy_return(task: Task, policy: &LinearPolicy, episodes: u64) -> Result<
     let noise = behaviour_noise()?;
     let mut rng = StdRng::seed_from_u64(0x0E7A_1000);
     let mut total = 0.0;
+    let mut act = policy.actor();
     for ep in 0..episodes {
         let e = rollout(&mut env, 0x0E7A_0000 + ep, 1000, false, |o, a| {
-            policy.act(o, None, a);
+            act(o, a);
             a.iter_mut()
                 .for_each(|v| *v = (*v + noise.sample(&mut rng)).clamp(-1.0, 1.0));
         })?;
@@ -365,8 +366,9 @@ pub fn sample(
         threads,
         |env, k| {
             let mut rng = episode_rng(seed ^ 0xBE4A_0000, k);
+            let mut act = policy.actor();
             rollout(env, seed.wrapping_add(1_000_000 + k), 1000, true, |o, a| {
-                policy.act(o, None, a);
+                act(o, a);
                 a.iter_mut()
                     .for_each(|v| *v = (*v + noise.sample(&mut rng)).clamp(-1.0, 1.0));
             })
@@ -419,14 +421,15 @@ pub fn snapshots_to_bytes(task: Task, seed: u64, snaps: &[Snapshot]) -> Result<V
     let Some(first) = snaps.first() else {
         return Err(SimError::NoSnapshots);
     };
-    let (a, s, i) = (first.policy.act_dim, first.policy.obs_dim, snaps.len());
+    let (a, s, i) = (first.policy.act_dim(), first.policy.obs_dim(), snaps.len());
     let cat = |f: fn(&Snapshot) -> &[f64]| snaps.iter().flat_map(f).copied().collect::<Vec<_>>();
+    let w_rows: Vec<f64> = snaps.iter().flat_map(|p| p.policy.w_rows()).collect();
     let each = |f: fn(&Snapshot) -> f64| snaps.iter().map(f).collect::<Vec<_>>();
     let meta = serde_json::json!({"env": task.name(), "seed": seed, "iterations": i, "generator": GENERATOR, "algorithm": "ARS V2-t"});
     let mut w = Writer::new();
-    w.f64("w", &[i, a, s], &cat(|p| &p.policy.w))
-        .f64("mu", &[i, s], &cat(|p| &p.policy.mu))
-        .f64("sigma", &[i, s], &cat(|p| &p.policy.sigma))
+    w.f64("w", &[i, a, s], &w_rows)
+        .f64("mu", &[i, s], &cat(|p| p.policy.mu.as_slice()))
+        .f64("sigma", &[i, s], &cat(|p| p.policy.sigma.as_slice()))
         .f64("eval_return", &[i], &each(|p| p.eval_return))
         .f64("env_steps", &[i], &each(|p| p.env_steps as f64))
         .meta("ars", meta);
@@ -443,12 +446,12 @@ pub fn snapshots_for_task(task: Task, bytes: &[u8]) -> Result<Vec<Snapshot>, Str
     let snaps = snapshots_from_bytes(bytes)?;
     let sp = Locomotion::new(task).map_err(|e| format!("{e}"))?.spec();
     if let Some(p) = snaps.first().map(|s| &s.policy)
-        && (p.obs_dim, p.act_dim) != (sp.obs_dim, sp.act_dim)
+        && (p.obs_dim(), p.act_dim()) != (sp.obs_dim, sp.act_dim)
     {
         return Err(format!(
             "its policies map {}-dim observations to {} actions; {} has {} and {}",
-            p.obs_dim,
-            p.act_dim,
+            p.obs_dim(),
+            p.act_dim(),
             task.name(),
             sp.obs_dim,
             sp.act_dim
@@ -495,13 +498,13 @@ pub fn snapshots_from_bytes(bytes: &[u8]) -> Result<Vec<Snapshot>, String> {
     Ok((0..i)
         .map(|k| Snapshot {
             iteration: k,
-            policy: LinearPolicy {
-                w: w[k * a * s..(k + 1) * a * s].to_vec(),
-                mu: mu[k * s..(k + 1) * s].to_vec(),
-                sigma: sd[k * s..(k + 1) * s].to_vec(),
-                act_dim: a,
-                obs_dim: s,
-            },
+            policy: LinearPolicy::from_rows(
+                a,
+                s,
+                &w[k * a * s..(k + 1) * a * s],
+                &mu[k * s..(k + 1) * s],
+                &sd[k * s..(k + 1) * s],
+            ),
             eval_return: ev[k],
             env_steps: steps[k] as u64,
         })
