@@ -9,13 +9,14 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers lint fmt clean fuzz soak
+.PHONY: help setup setup-mujoco build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers lint fmt clean fuzz soak
 
 help:
 	@echo "make run         - set up, build, and evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
 	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi"
-	@echo "make setup       - the Python venv (.venv) and the MuJoCo 3.17.0 library (idempotent)"
-	@echo "make build       - cargo build --release of the workspace"
+	@echo "make setup       - the Python venv (.venv, PyTorch) and the MuJoCo 3.17.0 library (idempotent)"
+	@echo "make setup-mujoco - the MuJoCo 3.17.0 library alone, from the mujoco wheel (what build and run need)"
+	@echo "make build       - cargo build --release of the workspace (sets up the MuJoCo library, no venv)"
 	@echo "make golden      - golden files for the parity tests into target/golden (remade when the exporter changes)"
 	@echo "make test-rust   - cargo test of the workspace (needs golden)"
 	@echo "make nostd       - build the no_std check crate and run its C driver"
@@ -35,8 +36,18 @@ help:
 setup:
 	@scripts/setup.sh
 
-build: setup
+# the Rust build needs only the MuJoCo library: the wheel alone (scripts/setup_mujoco.sh), no venv
+MUJOCO_LIB := .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0
+$(MUJOCO_LIB):
+	@scripts/setup_mujoco.sh
+
+setup-mujoco: $(MUJOCO_LIB)
+
+build: $(MUJOCO_LIB)
 	$(CARGO) build --release --workspace
+
+# targets that run .venv's python after `build` (which no longer makes the venv) name it here
+data zoo bench-sim bench-peers: .venv/.cedm-setup
 
 # remade when the exporter or the venv changes (not on every run: `setup` is phony)
 $(GOLDEN)/.stamp: .venv/.cedm-setup $(wildcard exporter/cedm_export/*.py)
@@ -78,7 +89,8 @@ capi: setup
 test: setup golden test-rust nostd test-py capi
 
 # the main job: the bundled Hopper CEDT and DT closed loop against their target, with the paper's
-# metrics, EACE over the held-out targets, step latency, and Figure 2 (target/figure2-*.svg)
+# metrics, EACE over the held-out targets, step latency, and Figure 2 (target/figure2-*.svg).
+# Only the Rust build and the MuJoCo library: no python, no venv (README.md's set-up section).
 RUN_ZOO := zoo/hopper-medium
 run: build
 	target/release/cedm eval --policy $(RUN_ZOO)/cedt.safetensors --episodes 20 \

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Idempotent set-up of a fresh machine: the Python venv (.venv) with the exporter installed, and
-# the MuJoCo 3.17.0 library from the mujoco==3.17.0 wheel in .mujoco-installed-by-make-setup/lib for mujoco-rs to link.
+# Idempotent set-up of a fresh machine for `make test`, the exporter, training and the study: the
+# Python venv (.venv, PyTorch included) with the exporter installed, and the MuJoCo 3.17.0 library
+# from its mujoco==3.17.0 wheel in .mujoco-installed-by-make-setup/lib for mujoco-rs to link
+# (scripts/setup_mujoco.sh; `make run` needs only that, and runs that alone).
 # Quick when already done: a stamp records the requirements it was made from.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -18,15 +20,5 @@ if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "$want" > "$stamp"
 fi
 
-lib=$(.venv/bin/python - <<'PY'
-import pathlib, mujoco
-assert mujoco.__version__ == "3.17.0", f"mujoco {mujoco.__version__} in .venv, need 3.17.0"
-print(pathlib.Path(mujoco.__file__).parent / "libmujoco.so.3.17.0")
-PY
-)
-if [ ! -f .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0 ] || ! cmp -s "$lib" .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0; then
-    echo "setup: installing libmujoco.so.3.17.0 into .mujoco-installed-by-make-setup/lib"
-    mkdir -p .mujoco-installed-by-make-setup/lib
-    cp "$lib" .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0
-    ln -sf libmujoco.so.3.17.0 .mujoco-installed-by-make-setup/lib/libmujoco.so
-fi
+# the library from the wheel just installed (.venv's mujoco), one script for `make build` and this
+exec scripts/setup_mujoco.sh --from-venv
