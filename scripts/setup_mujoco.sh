@@ -40,14 +40,16 @@ fi
 
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-# pip from $PY, or from a throwaway venv where $PY has none (Debian's python3 without python3-pip)
+# pip from $PY, or from a throwaway venv where $PY has none (Debian's python3 without python3-pip);
+# --no-cache-dir: nothing left outside the repository
 pip=("$PY" -m pip)
 if ! "$PY" -m pip --version > /dev/null 2>&1; then
     "$PY" -m venv "$tmp/venv"
     pip=("$tmp/venv/bin/python" -m pip)
 fi
 echo "setup: downloading the mujoco==3.17.0 wheel alone (no PyTorch: that is make test's .venv)"
-"${pip[@]}" download -q --no-deps --only-binary=:all: --disable-pip-version-check -d "$tmp" mujoco==3.17.0
+"${pip[@]}" download -q --no-deps --only-binary=:all: --no-cache-dir --disable-pip-version-check \
+    -d "$tmp" mujoco==3.17.0
 wheel=$(ls "$tmp"/mujoco-3.17.0-*.whl)
 "$PY" - "$wheel" "$tmp/libmujoco.so.3.17.0" <<'PY'
 import shutil, sys, zipfile
