@@ -12,7 +12,7 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
 .PHONY: help setup setup-mujoco build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers lint fmt clean fuzz soak
 
 help:
-	@echo "make run         - set up, build, and evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
+	@echo "make run         - set up MuJoCo (no venv), build, evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
 	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi"
 	@echo "make setup       - the Python venv (.venv, PyTorch) and the MuJoCo 3.17.0 library (idempotent)"
 	@echo "make setup-mujoco - the MuJoCo 3.17.0 library alone, from the mujoco wheel (what build and run need)"
