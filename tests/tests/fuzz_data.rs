@@ -23,7 +23,7 @@ fn fuzz_ars_cache() {
                     let obs = vec![0.3f64; sp.obs_dim];
                     let mut a = vec![0.0f64; sp.act_dim];
                     for s in &snaps {
-                        s.policy.act(&obs, None, &mut a);
+                        s.policy.actor()(&obs, &mut a);
                         prop_assert!(a.iter().all(|v| v.is_finite() && v.abs() <= 1.0), "{a:?}");
                     }
                 }
