@@ -102,6 +102,7 @@ def plot_curves(cs, path):
     import matplotlib
 
     matplotlib.use("Agg")
+    matplotlib.rcParams["svg.hashsalt"] = "cedm"  # the same SVG bytes for the same results
     import matplotlib.pyplot as plt
 
     groups = sorted({(e, lv) for e, lv, *_ in cs})
