@@ -1,35 +1,11 @@
 //! Zero heap allocations per step after construction, counted by a global allocator.
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
-
+use cedm_count_alloc::{Counting, allocations};
 use cedm_models::{Model, StepMode};
 use cedm_runtime::{Policy, SequenceModel};
 use cedm_tests::Golden;
 
-struct Counting;
-
-static ALLOCS: AtomicUsize = AtomicUsize::new(0);
-
-// SAFETY: every call is forwarded unchanged to `System`, which upholds the contract; the
-// counter is an atomic, so the allocator stays thread-safe.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: forwarded unchanged to the system allocator
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::SeqCst);
-        // SAFETY: forwarded unchanged to the system allocator
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
-
+// the allocator `cedm bench` counts with (count-alloc/), so the two measure the same thing
 #[global_allocator]
 static GLOBAL: Counting = Counting;
 
@@ -56,7 +32,7 @@ fn steps_allocate_nothing_after_construction() {
             let (s, a) = (spec.state_dim, spec.act_dim);
             let mut policy = model.policy_with(mode);
             let mut checksum = 0.0f32;
-            let before = ALLOCS.load(Ordering::SeqCst);
+            let before = allocations();
             for episode in 0..2 {
                 policy.reset();
                 for t in 0..rew.len() {
@@ -68,7 +44,7 @@ fn steps_allocate_nothing_after_construction() {
                     }
                 }
             }
-            let during = ALLOCS.load(Ordering::SeqCst) - before;
+            let during = allocations() - before;
             assert!(checksum.is_finite());
             assert_eq!(
                 during,
