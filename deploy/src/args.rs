@@ -3,8 +3,7 @@
 
 use std::path::PathBuf;
 
-use anyhow::Result;
-use cedm_models::Model;
+use anyhow::{Result, bail};
 use cedm_sim::Task;
 use cedm_sim::datagen::Level;
 use clap::{Args, ValueEnum};
@@ -61,8 +60,20 @@ impl LevelArg {
     }
 }
 
-/// The largest `--seed`: seed + i must not wrap for the most episodes a command runs (100,000).
-const SEED_MAX: u64 = u64::MAX - 100_000;
+/// The most episodes one `rollout`, `eval` or `run` takes: beyond it a run is a typo, not a
+/// plan (and `--seed` leaves room for it).
+pub const MAX_EPISODES: usize = 100_000;
+
+/// The largest `--seed`: seed + i must not wrap for the most episodes a command runs.
+const SEED_MAX: u64 = u64::MAX - MAX_EPISODES as u64;
+
+/// Refuse an `--episodes` outside 1 to [`MAX_EPISODES`] (`rollout`, `run`).
+pub fn check_episodes(episodes: usize) -> Result<()> {
+    if !(1..=MAX_EPISODES).contains(&episodes) {
+        bail!("--episodes {episodes}: give 1 to {MAX_EPISODES} episodes");
+    }
+    Ok(())
+}
 
 /// The policy and the task of a closed loop (`rollout`, `eval`, `run`).
 #[derive(Args, Debug, Clone)]
@@ -85,13 +96,6 @@ pub struct ClosedLoopArgs {
     pub json: bool,
 }
 
-impl ClosedLoopArgs {
-    /// The task to run `model` in: `--env`, or the policy's own, checked against the policy.
-    pub fn task(&self, model: &Model) -> Result<Task> {
-        crate::sim::check_env(model, self.env, self.force_env)
-    }
-}
-
 /// `--threads`, wherever work is spread over threads (`eval`'s episodes, `datagen`'s episodes and
 /// ARS rollouts): each piece of work depends on its index alone, so the result is the same for
 /// any number, and the default is every core.
@@ -107,18 +111,9 @@ impl Threads {
     /// The number asked for, or every available core; 0 is refused.
     pub fn get(self) -> Result<usize> {
         match self.threads {
-            Some(0) => anyhow::bail!("--threads 0: use at least one thread"),
+            Some(0) => bail!("--threads 0: use at least one thread"),
             Some(n) => Ok(n),
             None => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
         }
-    }
-}
-
-/// `n` and its noun, singular for one: "1 episode", "3 episodes".
-pub fn count(n: usize, noun: &str) -> String {
-    if n == 1 {
-        format!("1 {noun}")
-    } else {
-        format!("{n} {noun}s")
     }
 }

@@ -3,47 +3,20 @@
 //! Pinning uses `sched_setaffinity` through `libc` (already in the dependency graph; one call,
 //! no extra crate). The thread is pinned to `--core`, or else to the first CPU of the mask it
 //! was started with, so `taskset -c N cedm bench ...` pins it to `N`. Allocations are counted
-//! by this binary's global allocator ([`Counting`]), over every step of the timed loop
-//! (the refills after a reset included).
+//! by this binary's global allocator (`cedm_count_alloc::Counting`, the one the allocation
+//! tests use), over every step of the timed loop (the refills after a reset included).
 
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Instant;
 
 use anyhow::{Context as _, Result, bail};
+use cedm_count_alloc::{Counting, allocations};
 use cedm_models::cpu;
 use cedm_models::{Model, StepMode};
 use cedm_runtime::SequenceModel;
 use clap::ValueEnum;
 
-/// Counts allocations for `allocations_per_step`; forwards everything to the system allocator.
-#[derive(Debug)]
-pub struct Counting;
-
-static ALLOCS: AtomicU64 = AtomicU64::new(0);
-
-// SAFETY: every call is forwarded unchanged to `System`, which upholds the contract.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: forwarded unchanged to the system allocator
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: forwarded unchanged to the system allocator
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: forwarded unchanged to the system allocator
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        ALLOCS.fetch_add(1, Ordering::Relaxed);
-        // SAFETY: forwarded unchanged to the system allocator
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use crate::files::load_model;
+use crate::stats::Latency;
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -77,7 +50,7 @@ const MAX_STEPS: usize = 10_000_000;
 
 /// The arguments of `cedm bench`.
 #[derive(clap::Args, Debug)]
-pub struct BenchArgs {
+pub struct Args {
     /// The policy .safetensors.
     #[arg(long)]
     pub policy: std::path::PathBuf,
@@ -136,13 +109,7 @@ fn pin(want: Option<usize>) -> Result<usize> {
     Ok(core)
 }
 
-/// The `q` quantile of sorted `v` (nearest rank).
-fn quantile(v: &[f64], q: f64) -> f64 {
-    let i = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len()) - 1;
-    v[i]
-}
-
-pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
+pub fn run(a: &Args) -> Result<()> {
     if a.steps == 0 {
         bail!("--steps must be at least 1");
     }
@@ -165,7 +132,7 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         bail!("this CPU cannot run the {} kernels", p.name());
     }
     let core = pin(a.core)?;
-    let model = crate::load_model(&a.policy)?;
+    let model = load_model(&a.policy)?;
     let cfg = model.config();
     let k = cfg.context_len;
     let mode = match a.mode {
@@ -206,7 +173,7 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         }
         sink += step(&mut policy)?;
     }
-    let before = ALLOCS.load(Ordering::Relaxed);
+    let before = allocations();
     for _ in 0..a.steps {
         if policy.t() >= horizon {
             refill(&mut policy, &mut step)?;
@@ -215,18 +182,17 @@ pub fn bench_cmd(a: &BenchArgs) -> Result<()> {
         sink += std::hint::black_box(step(&mut policy)?);
         lat.push(t0.elapsed().as_secs_f64() * 1e6);
     }
-    let allocs = ALLOCS.load(Ordering::Relaxed) - before;
+    let allocs = allocations() - before;
     if !sink.is_finite() {
         bail!("the policy produced a non-finite action");
     }
-    let mean = lat.iter().sum::<f64>() / lat.len() as f64;
-    lat.sort_by(f64::total_cmp);
-    let (p50, p99, p999, max) = (
-        quantile(&lat, 0.5),
-        quantile(&lat, 0.99),
-        quantile(&lat, 0.999),
-        lat[lat.len() - 1],
-    );
+    let Latency {
+        p50_us: p50,
+        p99_us: p99,
+        p999_us: p999,
+        max_us: max,
+        mean_us: mean,
+    } = Latency::of_us(&mut lat);
     let per_step = allocs as f64 / a.steps as f64;
     // what ran: DMamba has only the window (its stream mode runs the window too)
     let (mode_name, mode_note) = match (a.mode, &model) {

@@ -1,10 +1,31 @@
-//! Reading trajectory and state files given on the command line.
+//! The files given on the command line: loading a policy (and saying what a file given in its
+//! place is instead), reading trajectories, states and datasets, and writing outputs
+//! (`check_writable` before the work, `write_atomic` after it).
 
 use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{Context as _, Result, bail};
+use cedm_models::Model;
 use cedm_tensorfile::File;
+
+/// Load the policy at `path`, its error saying what the file is when it is no policy.
+pub fn load_model(path: &Path) -> Result<Model> {
+    Model::from_path(path).with_context(|| policy_error(path))
+}
+
+/// The context of a policy that failed to load: what the file is instead, when it is another
+/// of the project's kinds (a dataset, a trajectory, ...).
+pub fn policy_error(path: &Path) -> String {
+    match kind_of(path) {
+        Some((kind, hint)) if kind != "a policy file" => format!(
+            "loading policy {}: it is {kind}, not a policy; {hint}, and give --policy a file of \
+             python -m cedm_export export or train",
+            path.display()
+        ),
+        _ => format!("loading policy {}", path.display()),
+    }
+}
 
 /// A float tensor of any float dtype, widened to f64, with its shape.
 pub struct Array {
@@ -29,19 +50,30 @@ pub fn read_arrays(path: &Path) -> Result<HashMap<String, Array>> {
 }
 
 /// The `__metadata__` entry `key` of a safetensors file (`None` when the file or key is absent).
-/// Only the header is read: a dataset is hundreds of MB, and commands ask for its env before
-/// they load it.
+/// Only the header is read (`cedm_tensorfile::header` says when a prefix holds it all): a
+/// dataset is hundreds of MB, and commands ask for its env before they load it.
 pub fn metadata(path: &Path, key: &str) -> Option<String> {
     use std::io::Read as _;
+    // safetensors' own limit on a header (its MAX_HEADER_SIZE), and the length prefix
+    const MAX: usize = 8 + 100_000_000;
     let mut f = std::fs::File::open(path).ok()?;
-    let mut head = [0u8; 8];
-    f.read_exact(&mut head).ok()?;
-    // safetensors' own limit on a header (its MAX_HEADER_SIZE)
-    let n = usize::try_from(u64::from_le_bytes(head))
-        .ok()?
-        .min(100_000_000);
-    let mut bytes = head.to_vec();
-    f.take(n as u64).read_to_end(&mut bytes).ok()?;
+    let mut bytes = Vec::new();
+    let mut want = 64 * 1024;
+    loop {
+        let have = bytes.len();
+        (&mut f)
+            .take((want - have) as u64)
+            .read_to_end(&mut bytes)
+            .ok()?;
+        if cedm_tensorfile::header(&bytes).is_some() {
+            break;
+        }
+        // the file ended inside its header, or the header is beyond the limit
+        if bytes.len() < want || want == MAX {
+            return None;
+        }
+        want = (want * 4).min(MAX);
+    }
     cedm_tensorfile::header_metadata(&bytes)?.remove(key)
 }
 
@@ -334,6 +366,16 @@ mod tests {
             assert_eq!(metadata(f, "other"), None);
         }
         assert_eq!(metadata(&dir.join("absent.safetensors"), "dataset"), None);
+        // a header longer than the first read (64 KiB), whole and cut inside it
+        let long = "x".repeat(300_000);
+        let mut w = cedm_tensorfile::Writer::new();
+        w.f32("rewards", &[4], &[1.0; 4]).meta("dataset", &long);
+        let bytes = w.to_bytes().expect("bytes");
+        let big = dir.join("big.safetensors");
+        std::fs::write(&big, &bytes).expect("write");
+        assert_eq!(metadata(&big, "dataset").as_deref(), Some(long.as_str()));
+        std::fs::write(&big, &bytes[..200_000]).expect("write");
+        assert_eq!(metadata(&big, "dataset"), None);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

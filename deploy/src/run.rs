@@ -13,15 +13,17 @@ use anyhow::{Context as _, Result, bail};
 use cedm_models::{Model, PolicyFile};
 use cedm_runtime::{Policy, StepError};
 use cedm_sim::{Env, Locomotion};
-use clap::{Args, ValueEnum};
+use clap::ValueEnum;
 use serde::Serialize;
 
-use crate::args::{ClosedLoopArgs, count};
-use crate::emit;
-use crate::sim::{action_to_f64, obs_to_f32};
+use crate::args::{ClosedLoopArgs, check_episodes};
+use crate::episode::{self, End, action_to_f64, obs_to_f32};
+use crate::files::policy_error;
+use crate::out::{count, emit, emit_json};
+use crate::stats::Latency;
 
-/// The largest values the flags accept: beyond them a run is a typo, not a plan.
-const MAX_EPISODES: usize = 100_000;
+/// The largest values the flags accept: beyond them a run is a typo, not a plan (the episodes'
+/// is `args::MAX_EPISODES`).
 const MAX_HZ: f64 = 10_000.0;
 const MAX_BUDGET_US: u64 = 10_000_000;
 const MAX_FAULTS: usize = 1_000_000;
@@ -29,8 +31,9 @@ const MAX_FAULTS: usize = 1_000_000;
 /// microseconds on an idle Linux machine and by more on a loaded one.
 const SPIN: Duration = Duration::from_micros(500);
 
-#[derive(Args, Debug)]
-pub struct RunArgs {
+/// `cedm run`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
     #[command(flatten)]
     common: ClosedLoopArgs,
     /// Episodes to run.
@@ -95,44 +98,16 @@ impl Faults {
 #[derive(Serialize)]
 struct Episode {
     #[serde(flatten)]
-    episode: crate::sim::Episode,
+    episode: episode::Episode,
     faults: Faults,
     missed_deadlines: usize,
 }
 
-/// Percentiles of a set of durations, in microseconds.
-#[derive(Serialize, Default)]
-struct Stats {
-    p50_us: f64,
-    p99_us: f64,
-    p999_us: f64,
-    max_us: f64,
-    mean_us: f64,
-}
-
-impl Stats {
-    fn of(ns: &mut [u64]) -> Stats {
-        if ns.is_empty() {
-            return Stats::default();
-        }
-        ns.sort_unstable();
-        // nearest rank: the smallest value with at least q of the samples at or below it
-        let q = |p: f64| ns[((p * ns.len() as f64).ceil() as usize).clamp(1, ns.len()) - 1] as f64;
-        Stats {
-            p50_us: q(0.5) / 1e3,
-            p99_us: q(0.99) / 1e3,
-            p999_us: q(0.999) / 1e3,
-            max_us: *ns.last().unwrap_or(&0) as f64 / 1e3,
-            mean_us: ns.iter().sum::<u64>() as f64 / ns.len() as f64 / 1e3,
-        }
-    }
-}
-
-/// What the run measured.
+/// What the run measured (docs/json.md).
 #[derive(Serialize)]
 struct Report {
     env: &'static str,
-    policy_arch: &'static str,
+    arch: &'static str,
     realtime: bool,
     hz: f64,
     budget_us: f64,
@@ -142,9 +117,9 @@ struct Report {
     steps: usize,
     return_mean: f64,
     /// Observation in to action out, every step.
-    step_latency: Stats,
+    step_latency: Latency,
     /// How late each step began against its deadline (--realtime only).
-    jitter: Option<Stats>,
+    jitter: Option<Latency>,
     missed_deadlines: usize,
     faults: Faults,
     /// VmRSS and VmHWM of this process at the end, from /proc/self/status.
@@ -158,13 +133,8 @@ struct Report {
     scratch_bytes: usize,
 }
 
-fn validate(a: &RunArgs) -> Result<()> {
-    if !(1..=MAX_EPISODES).contains(&a.episodes) {
-        bail!(
-            "--episodes {}: give 1 to {MAX_EPISODES} episodes",
-            a.episodes
-        );
-    }
+fn validate(a: &Args) -> Result<()> {
+    check_episodes(a.episodes)?;
     if let Some(hz) = a.hz {
         if !(hz.is_finite() && hz > 0.0 && hz <= MAX_HZ) {
             bail!("--hz {hz}: give a control rate above 0 and at most {MAX_HZ} Hz");
@@ -222,13 +192,13 @@ fn wait_until(deadline: Instant) {
     }
 }
 
-pub fn run_cmd(a: &RunArgs) -> Result<()> {
+pub fn run(a: &Args) -> Result<()> {
     validate(a)?;
     let path = &a.common.policy;
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let model = Model::from_bytes(&bytes).with_context(|| crate::policy_error(path))?;
+    let model = Model::from_bytes(&bytes).with_context(|| policy_error(path))?;
     let file = PolicyFile::parse(&bytes)?;
-    let task = a.common.task(&model)?;
+    let task = episode::task(&model, &a.common)?;
     let mut e = Locomotion::new(task)?;
     let sp = e.spec();
     let hz = a.hz.unwrap_or(1.0 / sp.dt);
@@ -293,8 +263,8 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
                     }
                     owed_reward = 0.0;
                 }
-                Err(StepError::TargetExhausted { .. }) => break "target_exhausted",
-                Err(StepError::EpisodeOver { .. }) => break "max_ep_len",
+                Err(StepError::TargetExhausted { .. }) => break End::TargetExhausted,
+                Err(StepError::EpisodeOver { .. }) => break End::MaxEpLen,
                 Err(StepError::ModelOutput { .. }) => faults.model_output += 1,
                 // a wrong-length or non-finite observation (or reward): the policy is unchanged
                 Err(_) => faults.observation += 1,
@@ -325,13 +295,13 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
             warnings_before = warnings;
             in_a_row = if fault { in_a_row + 1 } else { 0 };
             if terminated {
-                break "terminated";
+                break End::Terminated;
             }
             if truncated {
-                break "truncated";
+                break End::Truncated;
             }
             if in_a_row >= a.max_faults {
-                break "faults";
+                break End::Faults;
             }
             tick += 1;
             if a.realtime {
@@ -347,7 +317,7 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
         };
         total_steps += steps;
         episodes.push(Episode {
-            episode: crate::sim::Episode::new(task, seed, steps, ret, end),
+            episode: episode::Episode::new(task, seed, steps, ret, end),
             faults,
             missed_deadlines: missed,
         });
@@ -358,22 +328,18 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
     let (rss, peak) = rss_kib();
     let report = Report {
         env: task.name(),
-        policy_arch: model.config().arch.name(),
+        arch: model.config().arch.name(),
         realtime: a.realtime,
         hz,
         budget_us: budget.as_secs_f64() * 1e6,
         safe_action: a.safe_action,
         max_faults: a.max_faults,
         steps: total_steps,
-        return_mean: episodes
-            .iter()
-            .map(|e| e.episode.episode_return)
-            .sum::<f64>()
-            / episodes.len() as f64,
+        return_mean: episodes.iter().map(|e| e.episode.ret).sum::<f64>() / episodes.len() as f64,
         missed_deadlines: episodes.iter().map(|e| e.missed_deadlines).sum(),
         episodes,
-        step_latency: Stats::of(&mut latency_ns),
-        jitter: a.realtime.then(|| Stats::of(&mut jitter_ns)),
+        step_latency: Latency::of_ns(&mut latency_ns),
+        jitter: a.realtime.then(|| Latency::of_ns(&mut jitter_ns)),
         faults,
         rss_kib: rss,
         peak_rss_kib: peak,
@@ -386,7 +352,7 @@ pub fn run_cmd(a: &RunArgs) -> Result<()> {
 
 fn print_report(r: &Report, json: bool) -> Result<()> {
     if json {
-        return emit(&serde_json::to_string_pretty(r)?);
+        return emit_json(r);
     }
     let mut o = String::new();
     for ep in &r.episodes {
@@ -396,7 +362,7 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
             ep.episode.seed,
             ep.episode.steps,
             ep.episode.end,
-            ep.episode.episode_return,
+            ep.episode.ret,
             ep.faults.total(),
             ep.missed_deadlines
         )?;
@@ -407,7 +373,7 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
         "{} of {} ({}), {}{}",
         count(r.episodes.len(), "episode"),
         r.env,
-        r.policy_arch,
+        r.arch,
         count(r.steps, "step"),
         if r.realtime {
             format!(" paced at {:.1} Hz", r.hz)

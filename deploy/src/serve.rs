@@ -17,8 +17,8 @@ use std::time::{Duration, Instant};
 use anyhow::{Context as _, Result, bail};
 use cedm_models::{CondData, Model};
 use cedm_runtime::{Conditioning, Policy, SequenceModel, StepError};
-use clap::Args;
 
+use crate::files::load_model;
 use crate::protocol::{self, Code, MAX_MESSAGE, Request, kind};
 
 /// Unix connections served at once; one more is told `Busy` and closed.
@@ -26,8 +26,9 @@ const MAX_CONNECTIONS: usize = 64;
 /// UDP peers with a live session; a new peer beyond this takes the least recently seen one's.
 const MAX_PEERS: usize = 256;
 
-#[derive(Args, Debug)]
-pub struct ServeArgs {
+/// `cedm serve`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
     /// The policy .safetensors.
     #[arg(long)]
     policy: PathBuf,
@@ -161,8 +162,8 @@ impl<'m> Session<'m> {
     }
 }
 
-pub fn serve_cmd(a: &ServeArgs) -> Result<()> {
-    let model = crate::load_model(&a.policy)?;
+pub fn run(a: &Args) -> Result<()> {
+    let model = load_model(&a.policy)?;
     if a.stdio {
         let mut r = io::stdin().lock();
         let mut w = io::stdout().lock();

@@ -1,32 +1,20 @@
-//! `cedm sim` (open-loop MuJoCo) and `cedm rollout` (a policy closed loop in MuJoCo).
+//! `cedm sim`: MuJoCo open loop, from a given state through given actions, or from a dataset
+//! row's recorded state through its recorded actions, measuring the drift (`Recording`).
 
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, Result, bail};
-use cedm_models::Model;
-use cedm_runtime::{SequenceModel, StepError};
 use cedm_sim::{Env, Locomotion, Task, score};
 use serde::Serialize;
 
-use crate::args::{ClosedLoopArgs, EnvArg, count};
-use crate::emit;
-use crate::eval::mean_std;
-use crate::files::{read_arrays, take};
-
-/// `cedm rollout`.
-#[derive(clap::Args, Debug)]
-pub struct RolloutArgs {
-    #[command(flatten)]
-    pub common: ClosedLoopArgs,
-    /// Episodes to run.
-    #[arg(long, default_value_t = 3)]
-    pub episodes: usize,
-}
+use crate::args::EnvArg;
+use crate::files::{metadata, read_arrays, take, unless_dataset};
+use crate::out::{count, emit};
 
 /// `cedm sim`.
 #[derive(clap::Args, Debug)]
-pub struct SimArgs {
+pub struct Args {
     /// The task; with --dataset, defaults to the env the dataset was made for.
     #[arg(long, value_enum, required_unless_present = "dataset")]
     pub env: Option<EnvArg>,
@@ -119,7 +107,7 @@ struct Recording {
 impl Recording {
     fn read(path: &Path, env: Option<EnvArg>) -> Result<Recording> {
         let meta: Option<serde_json::Value> =
-            crate::files::metadata(path, "dataset").and_then(|m| serde_json::from_str(&m).ok());
+            metadata(path, "dataset").and_then(|m| serde_json::from_str(&m).ok());
         let recorded = meta
             .as_ref()
             .and_then(|m| m["env"].as_str().map(String::from));
@@ -131,7 +119,7 @@ impl Recording {
             ),
             (Some(e), _) => e.task(),
             (None, Some(r)) => Task::from_name(r)?,
-            (None, None) => match crate::files::unless_dataset(path) {
+            (None, None) => match unless_dataset(path) {
                 other if !other.is_empty() => bail!("{} is no dataset{other}", path.display()),
                 _ => bail!(
                     "{} does not say its env (no cedm metadata); pass --env \
@@ -234,7 +222,7 @@ impl Recording {
     }
 }
 
-pub fn sim_cmd(a: &SimArgs) -> Result<()> {
+pub fn run(a: &Args) -> Result<()> {
     let recording = a
         .dataset
         .as_deref()
@@ -381,210 +369,4 @@ pub fn sim_cmd(a: &SimArgs) -> Result<()> {
         )?;
     }
     emit(&o)
-}
-
-/// One closed-loop episode, as `cedm rollout` and `cedm run` report it.
-#[derive(Serialize, Debug, Clone)]
-pub struct Episode {
-    pub seed: u64,
-    pub steps: usize,
-    pub episode_return: f64,
-    pub normalized_score: f64,
-    /// Why the episode ended: terminated, truncated, target_exhausted or max_ep_len (and, in
-    /// `cedm run`, faults).
-    pub end: &'static str,
-}
-
-impl Episode {
-    pub fn new(task: Task, seed: u64, steps: usize, ret: f64, end: &'static str) -> Episode {
-        Episode {
-            seed,
-            steps,
-            episode_return: ret,
-            normalized_score: score::normalized_score(task.name(), ret).unwrap_or(f64::NAN),
-            end,
-        }
-    }
-}
-
-/// The task a policy runs in: `env`, or the env the policy was exported for. The policy and the
-/// task must agree in dims (nothing runs across them); in name too, unless `force_env`.
-pub fn check_env(model: &Model, env: Option<EnvArg>, force_env: bool) -> Result<Task> {
-    let own = model.config().env.as_str();
-    let task = match env {
-        Some(e) => e.task(),
-        None => Task::from_name(own)?,
-    };
-    let spec = model.spec();
-    let sp = Locomotion::new(task)?.spec();
-    if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
-        bail!(
-            "the policy acts on {}-dim observations with {} actions, {} has {} and {}; choose --env {own}",
-            spec.state_dim,
-            spec.act_dim,
-            task.name(),
-            sp.obs_dim,
-            sp.act_dim,
-        );
-    }
-    if own != task.name() && !force_env {
-        bail!(
-            "the policy was made for {own}, not {}; pass --force-env to run it there anyway",
-            task.name()
-        );
-    }
-    Ok(task)
-}
-
-/// The simulator's f64 observation into the policy's f32 buffer.
-pub fn obs_to_f32(dst: &mut [f32], obs: &[f64]) {
-    dst.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
-}
-
-/// The policy's f32 action into the simulator's f64 buffer.
-pub fn action_to_f64(dst: &mut [f64], action: &[f32]) {
-    dst.iter_mut().zip(action).for_each(|(o, &v)| *o = v as f64);
-}
-
-/// How a closed-loop episode ended.
-pub struct EpisodeEnd {
-    pub steps: usize,
-    pub ret: f64,
-    /// terminated, truncated, target_exhausted or max_ep_len.
-    pub end: &'static str,
-}
-
-/// One closed-loop episode of `policy` (already conditioned and reset) in `env`, from reset seed
-/// `seed`, until the env terminates or truncates, or the policy's target or timestep embedding
-/// runs out. `after_step` sees each new observation and the policy step's time in microseconds.
-pub fn closed_loop<M: SequenceModel>(
-    policy: &mut cedm_runtime::Policy<'_, M>,
-    env: &mut Locomotion,
-    seed: u64,
-    mut after_step: impl FnMut(&[f32], f32),
-) -> Result<EpisodeEnd> {
-    let sp = env.spec();
-    let mut obs32 = vec![0.0f32; sp.obs_dim];
-    let mut act64 = vec![0.0f64; sp.act_dim];
-    let obs = env.reset(seed);
-    obs_to_f32(&mut obs32, obs);
-    let (mut ret, mut last_reward, mut steps) = (0.0f64, 0.0f64, 0usize);
-    let end = loop {
-        let t0 = std::time::Instant::now();
-        let action = match policy.step(&obs32, last_reward) {
-            Ok(a) => a,
-            Err(StepError::TargetExhausted { .. }) => break "target_exhausted",
-            Err(StepError::EpisodeOver { .. }) => break "max_ep_len",
-            Err(err) => {
-                return Err(err)
-                    .with_context(|| format!("policy step {steps} of episode seed {seed}"));
-            }
-        };
-        let step_us = t0.elapsed().as_secs_f32() * 1e6;
-        action_to_f64(&mut act64, action);
-        let s = env
-            .step(&act64)
-            .with_context(|| format!("env step {steps} of episode seed {seed}"))?;
-        ret += s.reward;
-        last_reward = s.reward;
-        steps += 1;
-        obs_to_f32(&mut obs32, s.obs);
-        let (terminated, truncated) = (s.terminated, s.truncated);
-        after_step(&obs32, step_us);
-        if terminated {
-            break "terminated";
-        }
-        if truncated {
-            break "truncated";
-        }
-    };
-    Ok(EpisodeEnd { steps, ret, end })
-}
-
-pub fn rollout_cmd(a: &RolloutArgs) -> Result<()> {
-    let episodes = a.episodes;
-    if episodes == 0 || episodes > 100_000 {
-        bail!("--episodes {episodes}: give 1 to 100000 episodes");
-    }
-    let model = crate::load_model(&a.common.policy)?;
-    let task = a.common.task(&model)?;
-    let seed = a.common.seed;
-    let mut e = Locomotion::new(task)?;
-    let mut policy = model.policy();
-    let mut results = Vec::with_capacity(episodes);
-    for i in 0..episodes as u64 {
-        policy.reset();
-        let EpisodeEnd { steps, ret, end } = closed_loop(&mut policy, &mut e, seed + i, |_, _| {})?;
-        results.push(Episode::new(task, seed + i, steps, ret, end));
-    }
-    let (rm, rs) = mean_std(results.iter().map(|e| e.episode_return));
-    let (nm, ns) = mean_std(results.iter().map(|e| e.normalized_score));
-    if a.common.json {
-        let out = serde_json::json!({
-            "env": task.name(),
-            "policy_arch": model.config().arch.name(),
-            "episodes": results,
-            "return_mean": rm,
-            "return_std": rs,
-            "normalized_mean": nm,
-            "normalized_std": ns,
-        });
-        return emit(&serde_json::to_string_pretty(&out)?);
-    }
-    let mut o = String::new();
-    for r in &results {
-        writeln!(
-            o,
-            "episode seed {:>3}: {:>4} steps ({}), return {:>9.2}, D4RL-normalised {:>6.2}",
-            r.seed, r.steps, r.end, r.episode_return, r.normalized_score
-        )?;
-    }
-    writeln!(
-        o,
-        "{} of {}: return {rm:.2} ± {rs:.2}, D4RL-normalised score {nm:.2} ± {ns:.2} (mean ± std)",
-        count(results.len(), "episode"),
-        task.name(),
-    )?;
-    emit(&o)
-}
-
-/// The action the step benchmarks apply at step `t`: smooth, saturating now and then, the same
-/// sequence in Rust and in bench/sim_vs_gym.py.
-pub fn bench_action(t: usize, i: usize) -> f64 {
-    1.2 * (0.05 * t as f64 + 0.7 * i as f64).sin()
-}
-
-pub fn bench_sim(env: EnvArg, steps: usize, json: bool) -> Result<()> {
-    if steps == 0 {
-        bail!("--steps must be at least 1");
-    }
-    let task = env.task();
-    let mut e = Locomotion::new(task)?;
-    let a = e.spec().act_dim;
-    let mut act = vec![0.0f64; a];
-    let (mut resets, mut seed) = (0usize, 0u64);
-    e.reset(seed);
-    let start = std::time::Instant::now();
-    for t in 0..steps {
-        act.iter_mut()
-            .enumerate()
-            .for_each(|(i, v)| *v = bench_action(t, i));
-        let s = e.step(&act)?;
-        if s.terminated || s.truncated {
-            seed += 1;
-            resets += 1;
-            e.reset(seed);
-        }
-    }
-    let secs = start.elapsed().as_secs_f64();
-    let out = serde_json::json!({"env": task.name(), "steps": steps, "resets": resets, "seconds": secs,
-                                 "steps_per_s": steps as f64 / secs});
-    if json {
-        return emit(&out.to_string());
-    }
-    emit(&format!(
-        "{}: {steps} steps in {secs:.3} s = {:.0} steps/s ({resets} resets)",
-        task.name(),
-        steps as f64 / secs
-    ))
 }

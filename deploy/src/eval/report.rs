@@ -1,0 +1,123 @@
+//! What `cedm eval` reports: one struct that both the text and `--json` read (docs/json.md).
+
+use std::fmt::Write as _;
+
+use anyhow::Result;
+use serde::Serialize;
+
+use crate::eval::eace::EaceReport;
+use crate::eval::rollouts::EvalEpisode;
+use crate::out::{count, emit, emit_json};
+use crate::stats::Latency;
+
+/// Everything `cedm eval` reports.
+#[derive(Serialize)]
+pub struct Report {
+    pub env: &'static str,
+    pub policy: String,
+    pub arch: &'static str,
+    pub target: TargetSummary,
+    pub episodes: Vec<EvalEpisode>,
+    pub return_mean: f64,
+    pub return_std: f64,
+    pub normalized_mean: f64,
+    pub normalized_std: f64,
+    pub metrics: Metrics,
+    pub histogram: Histogram,
+    /// Environment steps over all episodes (each timed in `step_latency`).
+    pub steps: usize,
+    /// Threads the episodes ran on.
+    pub threads: usize,
+    /// The policy's step, observation in to action out, every step of every episode.
+    pub step_latency: Latency,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub eace: Option<EaceReport>,
+}
+
+/// The target the policy was given.
+#[derive(Serialize)]
+pub struct TargetSummary {
+    pub name: String,
+    /// Its length in steps.
+    pub steps: usize,
+    /// Its return, where it has one.
+    #[serde(rename = "return")]
+    pub ret: Option<f64>,
+}
+
+/// The rollout's feature histogram against the target's.
+#[derive(Serialize)]
+pub struct Metrics {
+    pub w1: f64,
+    pub kl: f64,
+    pub tv: f64,
+    pub kl_direction: &'static str,
+    pub kl_eps: f64,
+    pub w1_episode_mean: f64,
+    pub w1_episode_std: f64,
+    /// What was compared with what.
+    pub pooled: &'static str,
+}
+
+/// The histograms the metrics are of, on the policy's bins.
+#[derive(Serialize)]
+pub struct Histogram {
+    pub feature_index: usize,
+    pub edges: Vec<f64>,
+    /// Counts of every episode's features, pooled.
+    pub rollout: Vec<u64>,
+    /// The target episode's whole feature histogram, summing to 1.
+    pub target: Vec<f64>,
+}
+
+pub fn print(r: &Report, json: bool) -> Result<()> {
+    if json {
+        return emit_json(r);
+    }
+    let mut o = String::new();
+    writeln!(
+        o,
+        "{} ({}) in {}, target {}",
+        r.policy, r.arch, r.env, r.target.name
+    )?;
+    for e in &r.episodes {
+        let ep = &e.episode;
+        writeln!(
+            o,
+            "  episode seed {:>3}: {:>4} steps ({}), return {:>8.1}, normalised {:>6.1}, W1 {:.3}",
+            ep.seed, ep.steps, ep.end, ep.ret, ep.normalized, e.w1
+        )?;
+    }
+    writeln!(
+        o,
+        "{}: return {:.1} ± {:.1}, D4RL-normalised {:.1} ± {:.1} (mean ± std)",
+        count(r.episodes.len(), "episode"),
+        r.return_mean,
+        r.return_std,
+        r.normalized_mean,
+        r.normalized_std
+    )?;
+    let mt = &r.metrics;
+    writeln!(
+        o,
+        "x-velocity histogram vs target (pooled): W1 {:.4}  KL {:.4}  TV {:.4}   (per episode W1 {:.3} ± {:.3})",
+        mt.w1, mt.kl, mt.tv, mt.w1_episode_mean, mt.w1_episode_std,
+    )?;
+    if let Some(e) = &r.eace {
+        writeln!(
+            o,
+            "EACE {:.4} over {} teacher-forced steps of {} (mean action error {:.4})",
+            e.eace,
+            e.steps,
+            count(e.episodes, "episode"),
+            e.mean_error
+        )?;
+    }
+    let l = &r.step_latency;
+    writeln!(
+        o,
+        "step latency: p50 {:.0} us, p99 {:.0} us, max {:.0} us over {} steps",
+        l.p50_us, l.p99_us, l.max_us, r.steps
+    )?;
+    emit(&o)
+}

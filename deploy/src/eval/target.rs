@@ -1,0 +1,256 @@
+//! `cedm eval --target`: what the policy is asked to do (`TargetArg`, as parsed), and the
+//! `Target` it resolves to: what conditions the policy and what its rollout is measured against.
+
+use std::collections::HashMap;
+use std::path::PathBuf;
+
+use anyhow::{Context as _, Result, bail};
+use cedm_models::{Measure, Model};
+use cedm_runtime::metrics::normalise;
+use cedm_runtime::{FeatureHistogram, HistMode, SequenceModel};
+
+use crate::files::{Array, read_arrays};
+
+/// What the policy is asked to do (`--target`).
+#[derive(Clone, Debug, PartialEq)]
+pub enum TargetArg {
+    /// The target the policy was exported with (the training dataset's best episode).
+    Best,
+    /// One of the held-out targets the policy file carries (0-4 best, 5-9 median).
+    Heldout(usize),
+    /// A recorded episode: a .safetensors with observations [T, S] (and rewards [T]).
+    File(PathBuf),
+    /// A synthetic feature sequence: constant MEAN, or MEAN + STD * N(0, 1) drawn from --seed.
+    Velocity { mean: f64, std: f64 },
+}
+
+impl std::str::FromStr for TargetArg {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        let num = |v: &str, what: &str| {
+            v.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite())
+                .ok_or(format!("{what} '{v}' is not a finite number"))
+        };
+        if s == "best" {
+            return Ok(TargetArg::Best);
+        }
+        if let Some(i) = s.strip_prefix("heldout:") {
+            return i.parse().map(TargetArg::Heldout).map_err(|_| {
+                format!("heldout:{i}: give the index of a held-out target, 0..9 (`cedm inspect`)")
+            });
+        }
+        if let Some(v) = s.strip_prefix("velocity:") {
+            let mut it = v.splitn(2, ':');
+            let mean = num(it.next().unwrap_or_default(), "velocity mean")?;
+            let std = it
+                .next()
+                .map(|x| num(x, "velocity std"))
+                .transpose()?
+                .unwrap_or(0.0);
+            if std < 0.0 {
+                return Err(format!("velocity std {std} is negative"));
+            }
+            return Ok(TargetArg::Velocity { mean, std });
+        }
+        if s.is_empty() {
+            return Err("empty target; use best, heldout:I, FILE or velocity:MEAN[:STD]".into());
+        }
+        let path = PathBuf::from(s);
+        if !path.exists() {
+            return Err(format!(
+                "{s} is no file; a target is best, heldout:I, velocity:MEAN[:STD] or the path \
+                 of a recorded episode (.safetensors)"
+            ));
+        }
+        Ok(TargetArg::File(path))
+    }
+}
+
+/// A resolved target: what conditions the policy and what its rollout is measured against.
+pub struct Target {
+    pub name: String,
+    /// Distribution-to-go rows for histogram kinds (None: the policy's own).
+    pub rows: Option<Vec<f32>>,
+    /// Initial return for return-conditioned kinds (None: the policy's own).
+    pub ret: Option<f64>,
+    /// The target episode's whole feature histogram, summing to 1.
+    pub hist: Vec<f64>,
+    pub len: usize,
+    /// The target episode's return, where it has one (reported, whatever the kind).
+    pub episode_return: Option<f64>,
+}
+
+/// The bins and targets a policy file carries to measure its behaviour by.
+pub fn measure_of(model: &Model) -> Result<&Measure> {
+    model.common().measure.as_ref().context(
+        "this policy file carries no bins or target histogram, so its behaviour cannot be \
+         measured; re-export it with a current `python -m cedm_export export` or `train`",
+    )
+}
+
+fn hist_of(bins: &cedm_runtime::Bins, features: &[f32]) -> Vec<f64> {
+    let mut h = FeatureHistogram::new(*bins);
+    features.iter().for_each(|&x| h.add(x));
+    normalise(h.counts())
+}
+
+/// How the policy's distribution-to-go rows are made.
+pub fn hist_mode(model: &Model) -> HistMode {
+    match model.config().hist_mode {
+        Some(cedm_models::format::HistModeCfg::Normalized) => HistMode::Normalized,
+        _ => HistMode::Cdt,
+    }
+}
+
+/// Features and return of a target made from features: rows for histogram kinds, the return for
+/// return-conditioned ones.
+fn from_features(
+    model: &Model,
+    name: String,
+    features: &[f32],
+    ret: Option<f64>,
+) -> Result<Target> {
+    let m = measure_of(model)?;
+    let max = model.spec().max_ep_len;
+    if features.is_empty() {
+        bail!("target {name} is empty");
+    }
+    if features.len() > max {
+        bail!(
+            "target {name} has {} steps; the policy's episodes end at max_ep_len = {max}",
+            features.len()
+        );
+    }
+    if let Some(i) = features.iter().position(|v| !v.is_finite()) {
+        bail!("target {name}: feature at step {i} is NaN or infinite");
+    }
+    let hist = hist_of(&m.bins, features);
+    let (rows, ret_cond) = if model.config().arch.is_histogram() {
+        let mut rows = vec![0.0f32; features.len() * m.bins.len()];
+        m.bins.dist_to_go(features, hist_mode(model), &mut rows)?;
+        (Some(rows), None)
+    } else {
+        let r = ret.with_context(|| {
+            format!(
+                "target {name} gives no return, and a {} policy is conditioned on a return; \
+                 use a histogram kind (cedt, cedc, cedmamba) for a velocity target",
+                model.config().arch.name()
+            )
+        })?;
+        (None, Some(r))
+    };
+    Ok(Target {
+        name,
+        rows,
+        ret: ret_cond,
+        hist,
+        len: features.len(),
+        episode_return: ret,
+    })
+}
+
+/// What `arg` asks of `model` (a velocity target drawn from `seed`).
+pub fn resolve(model: &Model, arg: &TargetArg, seed: u64) -> Result<Target> {
+    let m = measure_of(model)?;
+    let cfg = model.config();
+    match arg {
+        TargetArg::Best => Ok(Target {
+            name: format!(
+                "best (training episode {})",
+                cfg.target_episode.unwrap_or_default()
+            ),
+            rows: None,
+            ret: None,
+            hist: m.target_hist.clone(),
+            len: cfg.target_len.unwrap_or(model.spec().max_ep_len),
+            episode_return: cfg.target_return,
+        }),
+        TargetArg::Heldout(i) => {
+            let h = m.heldout.get(*i).with_context(|| {
+                format!(
+                    "heldout:{i}: the policy carries {} held-out targets (0..{})",
+                    m.heldout.len(),
+                    m.heldout.len().saturating_sub(1)
+                )
+            })?;
+            let name = format!("heldout:{i} ({} {}, episode {})", h.rank, i % 5, h.episode);
+            from_features(model, name, &h.features, Some(h.ret))
+        }
+        TargetArg::File(path) => {
+            let mut a = read_arrays(path)?;
+            let obs = a.remove("observations").with_context(|| {
+                format!(
+                    "{} has no 'observations' tensor; a target file is one recorded episode",
+                    path.display()
+                )
+            })?;
+            let s = model.spec().state_dim;
+            if obs.shape.len() != 2 || obs.shape[1] != s {
+                bail!(
+                    "{}: observations have shape {:?}, the policy needs [T, {s}]",
+                    path.display(),
+                    obs.shape
+                );
+            }
+            let t = obs.shape[0];
+            if let Some(n) = episode_count(&a, t)
+                && n > 1
+            {
+                bail!(
+                    "{} holds {n} episodes; a target is one episode: use heldout:I, or save one episode",
+                    path.display()
+                );
+            }
+            let fi = m.feature_index;
+            let features: Vec<f32> = (0..t).map(|r| obs.data[r * s + fi] as f32).collect();
+            let ret = a.get("rewards").map(|r| r.data.iter().sum::<f64>());
+            from_features(model, path.display().to_string(), &features, ret)
+        }
+        TargetArg::Velocity { mean, std } => {
+            use rand::SeedableRng;
+            use rand_distr::{Distribution, Normal};
+            // a mean outside the bins puts the whole target in an edge bin: not what was meant
+            let edges = measure_of(model)?.bins.edges().to_vec();
+            let (lo, hi) = (edges[0], edges[edges.len() - 1]);
+            if !(lo..=hi).contains(mean) {
+                bail!(
+                    "--target velocity:{mean} lies outside the policy's x-velocity bins \
+                     [{lo:.2}, {hi:.2}] (the range of its training data): every target step \
+                     would fall in an edge bin; give a velocity within them"
+                );
+            }
+            let len = cfg.target_len.unwrap_or(1000).min(model.spec().max_ep_len);
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+            let normal = Normal::new(*mean, *std).context("velocity target")?;
+            let features: Vec<f32> = (0..len)
+                .map(|_| {
+                    if *std > 0.0 {
+                        normal.sample(&mut rng) as f32
+                    } else {
+                        *mean as f32
+                    }
+                })
+                .collect();
+            from_features(
+                model,
+                format!("velocity {mean} m/s (std {std})"),
+                &features,
+                None,
+            )
+        }
+    }
+}
+
+/// Complete episodes (terminal or timeout) in a file that has the flags, None if it has none.
+fn episode_count(a: &HashMap<String, Array>, rows: usize) -> Option<usize> {
+    let term = a.get("terminals")?;
+    let tout = a.get("timeouts");
+    let n = (0..rows.min(term.data.len()))
+        .filter(|&i| {
+            term.data[i] > 0.0 || tout.is_some_and(|t| t.data.get(i).is_some_and(|v| *v > 0.0))
+        })
+        .count();
+    Some(n.max(1))
+}

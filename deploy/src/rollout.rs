@@ -1,0 +1,83 @@
+//! `cedm rollout`: a policy closed loop in its MuJoCo task, returns and D4RL scores over the
+//! episodes.
+
+use std::fmt::Write as _;
+
+use anyhow::Result;
+use cedm_sim::Locomotion;
+use serde::Serialize;
+
+use crate::args::{ClosedLoopArgs, check_episodes};
+use crate::episode::{self, Episode, closed_loop};
+use crate::files::load_model;
+use crate::out::{count, emit, emit_json};
+use crate::stats::mean_std;
+
+/// `cedm rollout`.
+#[derive(clap::Args, Debug)]
+pub struct Args {
+    #[command(flatten)]
+    pub common: ClosedLoopArgs,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 3)]
+    pub episodes: usize,
+}
+
+/// What `cedm rollout --json` prints (docs/json.md).
+#[derive(Serialize)]
+struct Report {
+    env: &'static str,
+    arch: &'static str,
+    episodes: Vec<Episode>,
+    return_mean: f64,
+    return_std: f64,
+    normalized_mean: f64,
+    normalized_std: f64,
+}
+
+pub fn run(a: &Args) -> Result<()> {
+    check_episodes(a.episodes)?;
+    let model = load_model(&a.common.policy)?;
+    let task = episode::task(&model, &a.common)?;
+    let seed = a.common.seed;
+    let mut e = Locomotion::new(task)?;
+    let mut policy = model.policy();
+    let mut episodes = Vec::with_capacity(a.episodes);
+    for i in 0..a.episodes as u64 {
+        policy.reset();
+        episodes.push(closed_loop(&mut policy, &mut e, seed + i, |_, _| {})?);
+    }
+    let (return_mean, return_std) = mean_std(episodes.iter().map(|e| e.ret));
+    let (normalized_mean, normalized_std) = mean_std(episodes.iter().map(|e| e.normalized));
+    let r = Report {
+        env: task.name(),
+        arch: model.config().arch.name(),
+        episodes,
+        return_mean,
+        return_std,
+        normalized_mean,
+        normalized_std,
+    };
+    if a.common.json {
+        return emit_json(&r);
+    }
+    let mut o = String::new();
+    for e in &r.episodes {
+        writeln!(
+            o,
+            "episode seed {:>3}: {:>4} steps ({}), return {:>9.2}, D4RL-normalised {:>6.2}",
+            e.seed, e.steps, e.end, e.ret, e.normalized
+        )?;
+    }
+    writeln!(
+        o,
+        "{} of {}: return {:.2} ± {:.2}, D4RL-normalised score {:.2} ± {:.2} (mean ± std)",
+        count(r.episodes.len(), "episode"),
+        r.env,
+        r.return_mean,
+        r.return_std,
+        r.normalized_mean,
+        r.normalized_std,
+    )?;
+    emit(&o)
+}

@@ -1,0 +1,112 @@
+//! The statistics the reports share: mean and standard deviation over episodes, and the
+//! percentiles of step latencies.
+
+use serde::Serialize;
+
+/// Mean and population standard deviation (numpy's `std`, ddof 0), as D4RL reports returns.
+pub fn mean_std(v: impl Iterator<Item = f64> + Clone) -> (f64, f64) {
+    let n = v.clone().count().max(1) as f64;
+    let m = v.clone().sum::<f64>() / n;
+    let var = v.map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    (m, var.sqrt())
+}
+
+/// The `q` quantile (0 < q <= 1) of `sorted` (ascending), by nearest rank: the smallest value
+/// with at least a fraction `q` of the samples at or below it, always one of the samples (no
+/// interpolation). The one estimator of every percentile `cedm` reports (`eval`, `run`,
+/// `bench`). `None` for no samples.
+pub fn percentile<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
+    let n = sorted.len();
+    let rank = (q * n as f64).ceil() as usize;
+    sorted.get(rank.clamp(1, n.max(1)) - 1).copied()
+}
+
+/// Percentiles of a set of durations, in microseconds (all 0 for none).
+#[derive(Serialize, Default, Debug, Clone, Copy, PartialEq)]
+pub struct Latency {
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub p999_us: f64,
+    pub max_us: f64,
+    pub mean_us: f64,
+}
+
+impl Latency {
+    /// From durations in microseconds (sorted here).
+    pub fn of_us(us: &mut [f64]) -> Latency {
+        if us.is_empty() {
+            return Latency::default();
+        }
+        // summed in the order measured, before the sort
+        let mean_us = us.iter().sum::<f64>() / us.len() as f64;
+        us.sort_by(f64::total_cmp);
+        let q = |p: f64| percentile(us, p).unwrap_or(0.0);
+        Latency {
+            p50_us: q(0.5),
+            p99_us: q(0.99),
+            p999_us: q(0.999),
+            max_us: us[us.len() - 1],
+            mean_us,
+        }
+    }
+
+    /// From durations in nanoseconds (sorted here).
+    pub fn of_ns(ns: &mut [u64]) -> Latency {
+        if ns.is_empty() {
+            return Latency::default();
+        }
+        ns.sort_unstable();
+        let q = |p: f64| percentile(ns, p).unwrap_or(0) as f64 / 1e3;
+        Latency {
+            p50_us: q(0.5),
+            p99_us: q(0.99),
+            p999_us: q(0.999),
+            max_us: ns[ns.len() - 1] as f64 / 1e3,
+            mean_us: ns.iter().sum::<u64>() as f64 / ns.len() as f64 / 1e3,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::{Latency, mean_std, percentile};
+
+    /// Nearest rank: of 1..=100 the p50 is 50 and the p99 is 99 (round((n-1)q), the estimator
+    /// `eval` used to have, gives 51 and 99; interpolation 50.5 and 99.01); of 1..=1000 the
+    /// p99.9 is 999, not the maximum.
+    #[test]
+    fn percentiles_are_nearest_rank() {
+        let v: Vec<u32> = (1..=100).collect();
+        assert_eq!(percentile(&v, 0.5), Some(50));
+        assert_eq!(percentile(&v, 0.99), Some(99));
+        assert_eq!(percentile(&v, 0.01), Some(1));
+        assert_eq!(percentile(&v, 1.0), Some(100));
+        let w: Vec<u32> = (1..=1000).collect();
+        assert_eq!(percentile(&w, 0.999), Some(999));
+        assert_eq!(percentile(&[7u8], 0.5), Some(7));
+        assert_eq!(percentile::<u8>(&[], 0.5), None);
+        // two samples: the median is the lower one
+        assert_eq!(percentile(&[1.0f64, 3.0], 0.5), Some(1.0));
+    }
+
+    /// Nanoseconds and microseconds give the same figures, and no samples give zeros.
+    #[test]
+    fn latency_in_either_unit() {
+        let mut ns: Vec<u64> = (1..=1000).rev().map(|i| i * 1000).collect();
+        let mut us: Vec<f64> = (1..=1000).map(|i| i as f64).collect();
+        let (a, b) = (Latency::of_ns(&mut ns), Latency::of_us(&mut us));
+        assert_eq!(a, b);
+        assert_eq!(
+            (a.p50_us, a.p99_us, a.p999_us, a.max_us),
+            (500.0, 990.0, 999.0, 1000.0)
+        );
+        assert_eq!(a.mean_us, 500.5);
+        assert_eq!(Latency::of_ns(&mut []), Latency::default());
+    }
+
+    #[test]
+    fn mean_and_population_std() {
+        let (m, s) = mean_std([1.0, 3.0].into_iter());
+        assert_eq!((m, s), (2.0, 1.0));
+    }
+}
