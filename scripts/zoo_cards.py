@@ -113,8 +113,8 @@ def main(argv=None):
                 kl=full["metrics"]["kl"],
                 tv=full["metrics"]["tv"],
                 eace=full["eace"]["eace"],
-                mean_length=sum(e["length"] for e in full["episodes"]) / len(full["episodes"]),
-                step_p50_us=full["latency_us"]["p50"],
+                mean_length=sum(e["steps"] for e in full["episodes"]) / len(full["episodes"]),
+                step_p50_us=full["step_latency"]["p50_us"],
                 target_return=full["target"]["return"],
             ),
             check=dict(

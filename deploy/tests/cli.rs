@@ -139,15 +139,15 @@ fn rollout_runs_a_policy_closed_loop_and_reports_d4rl_scores() {
     assert_eq!(eps.len(), 2);
     let rets: Vec<f64> = eps
         .iter()
-        .map(|e| e["episode_return"].as_f64().expect("return"))
+        .map(|e| e["return"].as_f64().expect("return"))
         .collect();
     let mean = (rets[0] + rets[1]) / 2.0;
     let std = ((rets[0] - mean).powi(2) + (rets[1] - mean).powi(2)) / 2.0;
     assert!((v["return_mean"].as_f64().expect("mean") - mean).abs() < 1e-9);
     assert!((v["return_std"].as_f64().expect("std") - std.sqrt()).abs() < 1e-9);
     for e in eps {
-        let ret = e["episode_return"].as_f64().expect("return");
-        let norm = e["normalized_score"].as_f64().expect("score");
+        let ret = e["return"].as_f64().expect("return");
+        let norm = e["normalized"].as_f64().expect("score");
         assert!((norm - 100.0 * (ret + 20.272305) / (3234.3 + 20.272305)).abs() < 1e-9);
         assert!(e["steps"].as_u64().expect("steps") >= 1);
     }

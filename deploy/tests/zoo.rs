@@ -84,16 +84,19 @@ fn every_bundled_policy_reaches_its_card() {
             .as_array()
             .expect("episodes")
             .iter()
-            .map(|e| f(&e["length"]))
+            .map(|e| f(&e["steps"]))
             .sum::<f64>()
             / f(&check["episodes"]);
         assert!(mean_len > 50.0, "{key}: episodes last {mean_len} steps");
     }
 }
 
+/// A report less what depends on the machine and the thread count: the step latencies, and the
+/// threads themselves.
 fn without_latency(mut v: Value) -> Value {
     if let Value::Object(m) = &mut v {
-        m.remove("latency_us");
+        m.remove("step_latency");
+        m.remove("threads");
     }
     v
 }
