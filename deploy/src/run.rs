@@ -96,7 +96,7 @@ impl Faults {
 
 /// An episode of `cedm run`: what `cedm rollout` reports, and the faults and missed deadlines.
 #[derive(Serialize)]
-struct Episode {
+struct RunEpisode {
     #[serde(flatten)]
     episode: episode::Episode,
     faults: Faults,
@@ -113,7 +113,7 @@ struct Report {
     budget_us: f64,
     safe_action: SafeAction,
     max_faults: usize,
-    episodes: Vec<Episode>,
+    episodes: Vec<RunEpisode>,
     steps: usize,
     return_mean: f64,
     /// Observation in to action out, every step.
@@ -316,7 +316,7 @@ pub fn run(a: &Args) -> Result<()> {
             }
         };
         total_steps += steps;
-        episodes.push(Episode {
+        episodes.push(RunEpisode {
             episode: episode::Episode::new(task, seed, steps, ret, end),
             faults,
             missed_deadlines: missed,
