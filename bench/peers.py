@@ -12,7 +12,6 @@ helpers) the same weights are stepped in PyTorch eager (inference_mode, one thre
 import argparse
 import json
 import os
-import platform
 import re
 import subprocess
 import sys
@@ -22,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from cedm_export.cbuild import cpu_model
 from cedm_export.data import save_dataset, synthetic_dataset
 from cedm_export.envs import env_info
 from cedm_export.export import export
@@ -44,13 +44,6 @@ class Step(torch.nn.Module):
         if self.dt:
             return self.model(states, actions, cond, timesteps, self.mask)[0, -1]
         return self.model(states, actions, cond, timesteps)[0, -1]
-
-
-def cpu_model():
-    for line in Path("/proc/cpuinfo").read_text().splitlines():
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor()
 
 
 def time_calls(fn, steps):

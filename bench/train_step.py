@@ -21,8 +21,8 @@ from pathlib import Path
 
 import torch
 from cedm_export import fastops
+from cedm_export.cbuild import cpu_model
 from cedm_export.envs import env_info
-from cedm_export.study import cpu_model
 from cedm_export.train import build, gradient_step, recipe
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -9,25 +9,16 @@ usage: python scripts/zoo_cards.py [--cedm target/release/cedm] [--only ENV-DATA
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
 from pathlib import Path
+
+from cedm_export.cbuild import cpu_model
 
 ROOT = Path(__file__).resolve().parents[1]
 ZOO = ROOT / "zoo"
 CHECK = dict(episodes=5, seed=100)  # the check run the tests repeat
 FULL = dict(episodes=20, seed=0)
-
-
-def cpu_model():
-    try:
-        for ln in Path("/proc/cpuinfo").read_text().splitlines():
-            if ln.startswith("model name"):
-                return ln.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def eval_args(policy, episodes, seed, eace=None):

@@ -7,6 +7,7 @@ None and the caller falls back to PyTorch."""
 import ctypes
 import hashlib
 import os
+import platform
 import subprocess
 from pathlib import Path
 
@@ -14,10 +15,14 @@ FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 
 
 def cpu_model():
+    """The CPU's model name (/proc/cpuinfo), as every figure and result line quotes it."""
     try:
-        return next(ln for ln in Path("/proc/cpuinfo").read_text().splitlines() if ln.startswith("model name"))
-    except (OSError, StopIteration):
-        return ""
+        for ln in Path("/proc/cpuinfo").read_text().splitlines():
+            if ln.startswith("model name"):
+                return ln.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def load(name, source, extra_flags=()):

@@ -17,7 +17,6 @@ best and the 5 around the median) and EACE over the held-out episodes. The sweep
 
 import json
 import os
-import platform
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
@@ -27,6 +26,7 @@ import tomllib
 from safetensors import safe_open
 
 from . import archs
+from .cbuild import cpu_model
 from .errors import CedmError
 from .files import json_text, write_text
 
@@ -146,16 +146,6 @@ class Study:
         old = self.results_path(trial).read_text() if self.results_path(trial).exists() else ""
         add = "".join(json_text(ln, "study result line", sort_keys=True) + "\n" for ln in new)
         write_text(self.results_path(trial), old + add)
-
-
-def cpu_model():
-    try:
-        for ln in Path("/proc/cpuinfo").read_text().splitlines():
-            if ln.startswith("model name"):
-                return ln.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def commit(root):
