@@ -170,17 +170,20 @@ def generator(dataset):
 
 def run_segment(study, trial, threads=1):
     """Train `trial` to its next evaluation point (resuming its checkpoint), export, evaluate, and
-    append the results. Returns (trial id, steps now done, seconds spent); a finished trial
-    returns at once."""
+    append the results. Returns (trial id, steps now done, seconds spent, steps trained (about:
+    from the last log line, within --log-every of the checkpoint)); a finished trial returns at
+    once."""
     from .train import train
 
     done = study.done_steps(trial)
     if done == trial.steps:
-        return trial.id, done, 0.0
+        return trial.id, done, 0.0, 0
     end = next(s for s in trial.segments() if s > done)
     dataset = study.dataset(trial)
     run = study.runs / trial.id
     policy = run / "policy.safetensors"
+    logged = (run / "log.jsonl").read_text().splitlines() if (run / "log.jsonl").exists() else []
+    start = json.loads(logged[-1])["step"] if logged and (run / "checkpoint.pt").exists() else 0
     t0 = time.perf_counter()
     summary = train(
         trial.kind,
@@ -221,7 +224,7 @@ def run_segment(study, trial, threads=1):
         ev = evaluate(study, policy, run / "heldout.safetensors", i, trial.episodes, eace=(i == 0), threads=threads)
         new.append({**base, **ev})
     study.append(trial, new)
-    return trial.id, end, time.perf_counter() - t0
+    return trial.id, end, time.perf_counter() - t0, end - min(start, end)
 
 
 def evaluate(study, policy, heldout, index, episodes, eace, threads=1):

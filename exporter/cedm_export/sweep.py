@@ -71,12 +71,10 @@ def _drive(ray, study, trials, out, max_segments):
             break
         ready, _ = ray.wait(list(in_flight), num_returns=1)
         tid = in_flight.pop(ready[0])
-        trial_id, steps, seconds = ray.get(ready[0])
+        _, steps, seconds, trained = ray.get(ready[0])
         ran += 1
-        t = next(t for t in trials if t.id == trial_id)
-        seg = steps - max([s for s in t.segments() if s < steps], default=0)
-        if seconds > 0 and seg > 0:
-            seconds_per_step.append(seconds / seg)
+        if seconds > 0 and trained > 0:
+            seconds_per_step.append(seconds / trained)
         report(f" (last: {tid} to {steps} steps in {seconds / 60:.1f} min)")
     out.write(f"sweep: done in {(time.perf_counter() - t_start) / 60:.1f} min, {ran} segments run\n")
     return ran
