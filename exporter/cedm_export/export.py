@@ -14,7 +14,9 @@ from safetensors.torch import save_file
 from . import FORMAT_VERSION, archs
 from .binning import dist_to_go_rows, edges_from_range, target_histogram
 from .data import episodes, load_dataset
-from .dt import BUFFER_SUFFIXES, expected_keys
+from .dc import DecisionConvFormer
+from .dmamba import DecisionMamba
+from .dt import BUFFER_SUFFIXES, DecisionTransformer
 from .envs import env_info
 from .errors import CedmError
 from .files import atomic, json_text
@@ -52,26 +54,10 @@ def shape_of(sd, name, path):
     return tuple(sd[name].shape)
 
 
-def embed_shapes(h, s, a, c, t_ep):
-    return {
-        "embed_timestep.weight": (t_ep, h),
-        "embed_return.weight": (h, c),
-        "embed_return.bias": (h,),
-        "embed_state.weight": (h, s),
-        "embed_state.bias": (h,),
-        "embed_action.weight": (h, a),
-        "embed_action.bias": (h,),
-        "embed_ln.weight": (h,),
-        "embed_ln.bias": (h,),
-        "predict_action.0.weight": (a, h),
-        "predict_action.0.bias": (a,),
-        "transformer.ln_f.weight": (h,),
-        "transformer.ln_f.bias": (h,),
-    }
-
-
 def family_shapes(family, sd, path):
-    """Dims read from tensor shapes, and the shape every tensor of that family must have."""
+    """Dims read from a few tensors' shapes, and the shape every tensor must then have: the
+    state dict of the reference module built at those dims (on the meta device: no memory),
+    buffers aside, so the expected names and shapes are the module's own."""
     h, s = shape_of(sd, "embed_state.weight", path)
     _, a = shape_of(sd, "embed_action.weight", path)
     _, c = shape_of(sd, "embed_return.weight", path)
@@ -86,92 +72,29 @@ def family_shapes(family, sd, path):
             f"not a {family.upper()} checkpoint in the reference layout"
         )
     dims = dict(hidden_size=h, state_dim=s, act_dim=a, cond_dim=c, max_ep_len=t_ep, n_layer=n_layer)
-    want = embed_shapes(h, s, a, c, t_ep)
-    if family == "dt":
-        _, inner = shape_of(sd, "transformer.h.0.mlp.c_fc.weight", path)
-        dims["n_inner"] = inner
-        want.update(
-            {
-                "transformer.wte.weight": (1, h),
-                "predict_state.weight": (s, h),
-                "predict_state.bias": (s,),
-                "predict_return.weight": (1, h),
-                "predict_return.bias": (1,),
-            }
-        )
-        for i in range(n_layer):
-            p = f"transformer.h.{i}."
-            want.update(
-                {
-                    p + "ln_1.weight": (h,),
-                    p + "ln_1.bias": (h,),
-                    p + "attn.c_attn.weight": (h, 3 * h),
-                    p + "attn.c_attn.bias": (3 * h,),
-                    p + "attn.c_proj.weight": (h, h),
-                    p + "attn.c_proj.bias": (h,),
-                    p + "ln_2.weight": (h,),
-                    p + "ln_2.bias": (h,),
-                    p + "mlp.c_fc.weight": (h, inner),
-                    p + "mlp.c_fc.bias": (inner,),
-                    p + "mlp.c_proj.weight": (inner, h),
-                    p + "mlp.c_proj.bias": (h,),
-                }
-            )
-        assert set(want) == set(expected_keys(n_layer))
-    elif family == "dc":
-        _, _, w = shape_of(sd, "transformer.h.0.conv.rtg_conv1d.weight", path)
-        if "transformer.h.0.conv.act_conv1d.weight" not in sd:
-            fail(
-                f"checkpoint {path} has no act_conv1d: "
-                "remove_act_embs checkpoints (2 tokens per step) are not supported"
-            )
-        dims.update(n_inner=4 * h, conv_window=w)
-        for i in range(n_layer):
-            p = f"transformer.h.{i}."
-            want.update(
-                {
-                    p + "ln_1.weight": (h,),
-                    p + "ln_1.bias": (h,),
-                    p + "ln_2.weight": (h,),
-                    p + "ln_2.bias": (h,),
-                    p + "mlp.0.weight": (4 * h, h),
-                    p + "mlp.0.bias": (4 * h,),
-                    p + "mlp.2.weight": (h, 4 * h),
-                    p + "mlp.2.bias": (h,),
-                }
-            )
-            for m in ("rtg", "obs", "act"):
-                want.update({p + f"conv.{m}_conv1d.weight": (h, 1, w), p + f"conv.{m}_conv1d.bias": (h,)})
-    else:
-        e, n = shape_of(sd, "transformer.h.0.mamba.A_log", path)
-        _, _, d_conv = shape_of(sd, "transformer.h.0.mamba.conv1d.weight", path)
-        rn, _ = shape_of(sd, "transformer.h.0.mamba.x_proj.weight", path)
-        r = rn - 2 * n
-        _, inner = shape_of(sd, "transformer.h.0.mlp_channels.0.weight", path)[::-1]
-        dims.update(n_inner=inner, d_inner=e, d_state=n, d_conv=d_conv, dt_rank=r)
-        for i in range(n_layer):
-            p = f"transformer.h.{i}."
-            want.update(
-                {
-                    p + "norm_mamba.weight": (h,),
-                    p + "norm_mamba.bias": (h,),
-                    p + "mamba.A_log": (e, n),
-                    p + "mamba.D": (e,),
-                    p + "mamba.in_proj.weight": (2 * e, h),
-                    p + "mamba.conv1d.weight": (e, 1, d_conv),
-                    p + "mamba.conv1d.bias": (e,),
-                    p + "mamba.x_proj.weight": (r + 2 * n, e),
-                    p + "mamba.dt_proj.weight": (e, r),
-                    p + "mamba.dt_proj.bias": (e,),
-                    p + "mamba.out_proj.weight": (h, e),
-                    p + "ln_2.weight": (h,),
-                    p + "ln_2.bias": (h,),
-                    p + "mlp_channels.0.weight": (inner, h),
-                    p + "mlp_channels.0.bias": (inner,),
-                    p + "mlp_channels.2.weight": (h, inner),
-                    p + "mlp_channels.2.bias": (h,),
-                }
-            )
+    with torch.device("meta"):
+        if family == "dt":
+            _, inner = shape_of(sd, "transformer.h.0.mlp.c_fc.weight", path)
+            dims["n_inner"] = inner
+            ref = DecisionTransformer(s, a, h, n_layer, 1, inner, "relu", 20, t_ep, c)
+        elif family == "dc":
+            _, _, w = shape_of(sd, "transformer.h.0.conv.rtg_conv1d.weight", path)
+            if "transformer.h.0.conv.act_conv1d.weight" not in sd:
+                fail(
+                    f"checkpoint {path} has no act_conv1d: "
+                    "remove_act_embs checkpoints (2 tokens per step) are not supported"
+                )
+            dims.update(n_inner=4 * h, conv_window=w)
+            ref = DecisionConvFormer(s, a, h, n_layer, w, 20, t_ep, c)
+        else:
+            e, n = shape_of(sd, "transformer.h.0.mamba.A_log", path)
+            _, _, d_conv = shape_of(sd, "transformer.h.0.mamba.conv1d.weight", path)
+            rn, _ = shape_of(sd, "transformer.h.0.mamba.x_proj.weight", path)
+            inner, _ = shape_of(sd, "transformer.h.0.mlp_channels.0.weight", path)
+            dims.update(n_inner=inner, d_inner=e, d_state=n, d_conv=d_conv, dt_rank=rn - 2 * n)
+            ref = DecisionMamba(s, a, h, n_layer, 20, t_ep, c)
+    buffers = {name for name, _ in ref.named_buffers()}
+    want = {k: tuple(v.shape) for k, v in ref.state_dict().items() if k not in buffers}
     return dims, want
 
 

@@ -7,11 +7,57 @@ import pytest
 import torch
 from cedm_export.binning import dist_to_go_rows, edges_from_range
 from cedm_export.data import save_dataset, synthetic_dataset
-from cedm_export.dt import DecisionTransformer, expected_keys
+from cedm_export.dt import DecisionTransformer
 from cedm_export.errors import CedmError
 from cedm_export.export import export
 from safetensors import safe_open
 from safetensors.numpy import load_file
+
+
+def expected_keys(n_layer):
+    """Parameter names of a DT/CEDT state_dict (buffers excluded), in registration order: written
+    out by hand from the reference (kzl trajectory_gpt2), independent of the module the exporter
+    now takes its expected names from."""
+    keys = ["transformer.wte.weight"]
+    for i in range(n_layer):
+        p = f"transformer.h.{i}."
+        keys += [
+            p + n
+            for n in (
+                "ln_1.weight",
+                "ln_1.bias",
+                "attn.c_attn.weight",
+                "attn.c_attn.bias",
+                "attn.c_proj.weight",
+                "attn.c_proj.bias",
+                "ln_2.weight",
+                "ln_2.bias",
+                "mlp.c_fc.weight",
+                "mlp.c_fc.bias",
+                "mlp.c_proj.weight",
+                "mlp.c_proj.bias",
+            )
+        ]
+    keys += [
+        "transformer.ln_f.weight",
+        "transformer.ln_f.bias",
+        "embed_timestep.weight",
+        "embed_return.weight",
+        "embed_return.bias",
+        "embed_state.weight",
+        "embed_state.bias",
+        "embed_action.weight",
+        "embed_action.bias",
+        "embed_ln.weight",
+        "embed_ln.bias",
+        "predict_state.weight",
+        "predict_state.bias",
+        "predict_action.0.weight",
+        "predict_action.0.bias",
+        "predict_return.weight",
+        "predict_return.bias",
+    ]
+    return keys
 
 
 @pytest.fixture
