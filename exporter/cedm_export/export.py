@@ -30,18 +30,22 @@ def fail(msg):
 
 
 def load_checkpoint(path):
-    """A torch state_dict as the references save it: plain, or under 'state_dict'/'model_state'."""
+    """A torch state_dict as the references save it (plain, or under 'state_dict'/'model_state'),
+    or a `train` checkpoint.pt (under 'model')."""
     try:
         obj = torch.load(str(path), map_location="cpu", weights_only=True)
     except Exception as e:
         fail(f"cannot load checkpoint {path}: {e}. Expected a file written by torch.save(model.state_dict()).")
     if isinstance(obj, dict):
-        for wrapper in ("state_dict", "model_state"):
+        for wrapper in ("state_dict", "model_state", "model"):
             if wrapper in obj and isinstance(obj[wrapper], dict):
                 obj = obj[wrapper]
                 break
     if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
-        fail(f"checkpoint {path} is not a state_dict (a dict of tensors), plain or under 'state_dict' / 'model_state'")
+        fail(
+            f"checkpoint {path} is not a state_dict (a dict of tensors), plain or under 'state_dict' / "
+            "'model_state' / 'model' (a train checkpoint.pt)"
+        )
     return {k: v for k, v in obj.items() if not k.endswith(BUFFER_SUFFIXES)}
 
 

@@ -76,11 +76,14 @@ def targets(returns):
     the median, by ascending argsort of the return. Both are removed from training."""
     order = np.argsort(returns, kind="stable")
     n = len(order)
-    if n < 2 * N_HELD + 1:
+    # the 5 around the median (n//2 - 2 .. n//2 + 2) stay clear of the 5 best (n - 5 ..) only
+    # from 15 episodes on; below that the two sets share episodes and fewer than 10 are distinct
+    need = 3 * N_HELD
+    if n < need:
         raise TrainError(
-            f"the dataset has {n} complete episodes; CDT's protocol holds {2 * N_HELD} out as "
-            f"targets, so it needs at least {2 * N_HELD + 1}. Generate more with "
-            "`cedm datagen --transitions N`"
+            f"the dataset has {n} complete episodes; CDT's protocol holds out the {N_HELD} best and the "
+            f"{N_HELD} around the median as distinct targets, which needs at least {need} (and some left to "
+            "train on). Generate more with `cedm datagen --transitions N`"
         )
     best = [int(i) for i in order[::-1][:N_HELD]]
     mid = [int(i) for i in order[n // 2 - 2 : n // 2 + 3]]
@@ -315,9 +318,11 @@ def _train(
     progress=True,
     amp="auto",
     kernels="fast",
+    resume_or_start=False,
     **overrides,
 ):
-    """`train`'s work."""
+    """`train`'s work. `resume_or_start`: with `resume`, start afresh when there is no checkpoint
+    (the study's segments; the CLI's --resume refuses instead)."""
     cfg = recipe(arch)
     unknown = set(overrides) - set(cfg)
     if unknown:
@@ -329,6 +334,10 @@ def _train(
     ckpt_path = run_dir / "checkpoint.pt"
     if ckpt_path.exists() and not resume:
         raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, or choose another --out-dir")
+    if resume and not ckpt_path.exists() and not resume_or_start:
+        raise TrainError(
+            f"--resume: {run_dir} holds no checkpoint.pt to continue; check --out-dir, or drop --resume to start a run"
+        )
     if export_out is not None:
         export_out = Path(export_out)
         if export_out.exists() and not force:
@@ -374,6 +383,12 @@ def _train(
             raise TrainError(
                 f"{ckpt_path} is from another run (arch, recipe or dataset differ); "
                 "resume with the same arguments and dataset or choose another --out-dir"
+            )
+        if ck["step"] > cfg["steps"]:
+            raise TrainError(
+                f"{ckpt_path} is at step {ck['step']}, past --steps {cfg['steps']}: resuming cannot train backwards; "
+                f"give --steps {ck['step']} or more, or export that checkpoint (`python -m cedm_export export "
+                f"--checkpoint {ckpt_path} ...`)"
             )
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["opt"])

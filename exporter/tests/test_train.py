@@ -210,8 +210,38 @@ def test_bad_training_inputs_are_refused(tmp_path, data):
     with pytest.raises(TrainError, match="--context-len"):
         train("dt", data, "hopper", tmp_path / "b", steps=1, **{**TINY, "context_len": 0})
     small = dataset(tmp_path / "small.safetensors", n_episodes=6)
-    with pytest.raises(TrainError, match="at least 11"):
+    with pytest.raises(TrainError, match="at least 15"):
         train("dt", small, "hopper", tmp_path / "c", steps=1, **TINY)
+
+
+@pytest.mark.parametrize("n", [11, 14, 15, 16])
+def test_the_held_out_targets_are_ten_distinct_episodes_or_refused(n):
+    """Below 15 episodes the 5 best and the 5 around the median overlap (at 11, heldout:3 was
+    heldout:9): refused, not ten targets of which fewer are distinct."""
+    returns = np.arange(n, dtype=float)[::-1].copy()
+    if n < 15:
+        with pytest.raises(TrainError, match=f"has {n} complete episodes.*at least 15"):
+            targets(returns)
+        return
+    best, mid = targets(returns)
+    assert len(set(best + mid)) == 10
+
+
+def test_resume_refuses_a_missing_checkpoint_and_fewer_steps(tmp_path, data):
+    with pytest.raises(TrainError, match="holds no checkpoint.pt"):
+        train("dt", data, "hopper", tmp_path / "empty", steps=10, resume=True, **TINY)
+    assert not (tmp_path / "empty").exists()  # refused before it made the folder
+    train("dt", data, "hopper", tmp_path / "r", steps=20, **TINY)
+    with pytest.raises(TrainError, match="step 20, past --steps 10"):
+        train("dt", data, "hopper", tmp_path / "r", steps=10, resume=True, **TINY)
+
+
+def test_export_reads_trains_own_checkpoint(tmp_path, data):
+    from cedm_export.export import export
+
+    train("dt", data, "hopper", tmp_path / "r", steps=10, **TINY)
+    cfg = export("dt", tmp_path / "r" / "checkpoint.pt", data, "hopper", tmp_path / "p.safetensors")
+    assert cfg["n_layer"] == 1 and cfg["hidden_size"] == 16
 
 
 @pytest.mark.parametrize("key, at", [("observations", (100, 3)), ("actions", (200, 1)), ("rewards", (50,))])
