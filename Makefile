@@ -9,7 +9,7 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup setup-mujoco build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train study study-report study-tiny lint fmt clean fuzz soak
+.PHONY: help setup setup-mujoco build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train study study-save study-report study-tiny lint fmt clean fuzz soak
 
 help:
 	@echo "make run         - set up MuJoCo (no venv), build, evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
@@ -31,6 +31,7 @@ help:
 	@echo "make data        - D4RL-style datasets for every env and level (slow; TRANSITIONS=N, THREADS=N)"
 	@echo "make zoo         - retrain the bundled policies from make data (hours on CPU), remake their cards"
 	@echo "make study       - the study's grid on Ray (GRID=study/grid.toml, CORE=1; resumable), then study-report"
+	@echo "make study-save  - the unfinished trials' checkpoints into study/checkpoints/ (commit them)"
 	@echo "make study-report - docs/results.md from the committed study/results"
 	@echo "make study-tiny  - the sweep end to end on a two-trial grid of 4 steps (into target/study-tiny)"
 	@echo "make lint        - cargo fmt --check, clippy -D warnings (workspace and nostd-check), ruff check and ruff format --check"
@@ -147,6 +148,11 @@ study: build
 	CEDM_STUDY_COMMIT=$$(git rev-parse --short=12 HEAD) PYTHONPATH=target/study-code/exporter \
 	    taskset -c $(CORE) $(PY) -m cedm_export sweep --grid $(GRID) --cedm $(CURDIR)/target/study-code/cedm
 	$(MAKE) study-report
+
+# copy the unfinished trials' checkpoints into study/checkpoints/ to commit: the next machine's
+# make study resumes them (runs/ is not kept between machines)
+study-save: setup
+	$(PY) -m cedm_export sweep --grid $(GRID) --save
 
 study-report: setup
 	$(PY) -m cedm_export report

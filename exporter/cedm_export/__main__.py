@@ -176,6 +176,11 @@ def main(argv=None):
     w.add_argument("--root", default=".", help="the repository: study/results, runs/study, data/")
     w.add_argument("--cedm", default="target/release/cedm", help="the cedm binary that evaluates")
     w.add_argument("--max-segments", type=int, help="stop after this many segments (default: all)")
+    w.add_argument(
+        "--save",
+        action="store_true",
+        help="copy the unfinished trials' checkpoints into study/checkpoints/ (to commit) and exit",
+    )
 
     rp = sub.add_parser(
         "report", help="docs/results.md from the study's results (study/results/*.jsonl)", formatter_class=DefaultsHelp
@@ -311,6 +316,13 @@ def run(a):
         from .sweep import sweep
 
         positive("--lanes", a.lanes)
+        if a.save:
+            from .study import Study, load_grid, save
+
+            trials, data = load_grid(a.grid)
+            for p in save(Study(a.root, data=data, cedm=a.cedm), trials):
+                print(f"saved {p}")
+            return 0
         sweep(a.grid, root=a.root, address=a.address, lanes=a.lanes, cedm=a.cedm, max_segments=a.max_segments)
     elif a.cmd == "report":
         from .report import write_report

@@ -17,6 +17,7 @@ best and the 5 around the median) and EACE over the held-out episodes. The sweep
 
 import json
 import os
+import shutil
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
@@ -182,6 +183,7 @@ def run_segment(study, trial, threads=1):
     dataset = study.dataset(trial)
     run = study.runs / trial.id
     policy = run / "policy.safetensors"
+    restore(study, trial)
     logged = (run / "log.jsonl").read_text().splitlines() if (run / "log.jsonl").exists() else []
     start = json.loads(logged[-1])["step"] if logged and (run / "checkpoint.pt").exists() else 0
     t0 = time.perf_counter()
@@ -226,6 +228,36 @@ def run_segment(study, trial, threads=1):
         new.append({**base, **ev})
     study.append(trial, new)
     return trial.id, end, time.perf_counter() - t0, end - min(start, end)
+
+
+def saved_path(study, trial):
+    return study.root / "study" / "checkpoints" / f"{trial.id}.pt"
+
+
+def restore(study, trial):
+    """A trial with no checkpoint in runs/ (a fresh machine) continues from the one `save`
+    committed, if there is one."""
+    run, saved = study.runs / trial.id, saved_path(study, trial)
+    if not (run / "checkpoint.pt").exists() and saved.exists():
+        run.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(saved, run / "checkpoint.pt")
+
+
+def save(study, trials):
+    """Copy each unfinished trial's checkpoint into study/checkpoints/ (committed, so that the
+    next machine resumes it); a finished trial's is removed. Returns the paths written."""
+    out = []
+    for t in trials:
+        ck, saved = study.runs / t.id / "checkpoint.pt", saved_path(study, t)
+        if study.finished(t):
+            saved.unlink(missing_ok=True)
+        elif ck.exists():
+            saved.parent.mkdir(parents=True, exist_ok=True)
+            tmp = saved.with_name(f".{saved.name}.tmp")
+            shutil.copyfile(ck, tmp)
+            os.replace(tmp, saved)
+            out.append(saved)
+    return out
 
 
 def evaluate(study, policy, heldout, index, episodes, eace, threads=1):

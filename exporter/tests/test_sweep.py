@@ -3,9 +3,11 @@ and 4) trains, exports and evaluates with the real `cedm eval`; a stopped sweep 
 stopped, and a finished one runs nothing again."""
 
 import io
+import shutil
 
 import pytest
-from cedm_export.study import N_TARGETS, Study, StudyError, load_grid
+import torch
+from cedm_export.study import N_TARGETS, Study, StudyError, load_grid, restore, save
 from cedm_export.sweep import sweep
 from commands import cedm_bin
 from test_train import dataset
@@ -36,11 +38,17 @@ def root(tmp_path):
 
 def test_a_tiny_grid_runs_on_local_ray_and_is_never_rerun(root):
     log = io.StringIO()
-    # stopped after one segment, as a killed sweep would be; the next run finishes the rest
+    # stopped after one segment, as a killed sweep would be; its checkpoint saved for the next
+    # machine, whose runs/ is empty; the next run there finishes the rest from that checkpoint
     assert sweep(root / "grid.toml", root=root, cedm=cedm_bin(), out=log, max_segments=1) == 1
-    assert sweep(root / "grid.toml", root=root, cedm=cedm_bin(), out=log) == 3
     trials, _ = load_grid(root / "grid.toml")
     study = Study(root, cedm=cedm_bin())
+    saved = save(study, trials)
+    assert [p.name for p in saved] == [f"{trials[0].id}.pt"]
+    shutil.rmtree(root / "runs")
+    restore(study, trials[0])
+    assert torch.load(root / "runs" / "study" / trials[0].id / "checkpoint.pt", weights_only=False)["step"] == 2
+    assert sweep(root / "grid.toml", root=root, cedm=cedm_bin(), out=log) == 3
     for t in trials:
         lines = study.lines(t)
         # the learning curve's point (best target) after step 2, every held-out target after 4
@@ -53,6 +61,7 @@ def test_a_tiny_grid_runs_on_local_ray_and_is_never_rerun(root):
                 assert k in ln, k
         assert "eace" in lines[0] and "mean_action_error" in lines[0]
         assert study.finished(t)
+    assert save(study, trials) == [] and not list((root / "study" / "checkpoints").glob("*.pt"))
     before = {t.id: study.results_path(t).read_text() for t in trials}
     assert sweep(root / "grid.toml", root=root, cedm=cedm_bin(), out=log) == 0
     assert before == {t.id: study.results_path(t).read_text() for t in trials}
