@@ -31,7 +31,7 @@ import torch.nn as nn
 from torch.func import functional_call, stack_module_state
 
 from . import fastops, train
-from .files import json_text, write_text
+from .files import json_text
 
 M32 = 0xFFFFFFFF
 
@@ -372,26 +372,10 @@ def train_many(
         for log in logs:
             log.close()
     save_checkpoints()
-    summaries = []
-    for seed, p in zip(seeds, out_dirs, strict=True):
-        summary = dict(
-            arch=arch,
-            env=env,
-            dataset=str(dataset),
-            seed=seed,
-            steps=runs.step_count,
-            device=device,
-            threads=torch.get_num_threads(),
-            bf16_autocast=bf16,
-            kernels=f"multirun x{len(seeds)}",
-            wall_seconds=round(wall, 1),
-            final_loss=train.last_loss(p / "log.jsonl"),
-            heldout_best=prep.best,
-            heldout_median=prep.mid,
-            target_episode=prep.best[0],
-            target_return=float(prep.returns[prep.best[0]]),
-            recipe=cfg,
+    summaries = [
+        train.write_summary(
+            p, arch, env, dataset, seed, runs.step_count, device, bf16, f"multirun x{len(seeds)}", wall, prep, cfg
         )
-        write_text(p / "summary.json", json_text(summary, "training summary", indent=1) + "\n")
-        summaries.append(summary)
+        for seed, p in zip(seeds, out_dirs, strict=True)
+    ]
     return summaries

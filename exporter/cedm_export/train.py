@@ -475,27 +475,35 @@ def _train(
             if step % checkpoint_every == 0 or step == cfg["steps"]:
                 save_ckpt()
     bar.close()
+    summary = write_summary(
+        run_dir, arch, env, dataset, seed, step, device, use_bf16, "fast" if fast else "torch", wall, prep, cfg
+    )
+    if export_out is not None:
+        export_trained(arch, model, cfg, dataset, env, export_out, dtype, summary, fi, hist_mode)
+    return summary
+
+
+def write_summary(run_dir, arch, env, dataset, seed, steps, device, bf16, kernels, wall, prep, cfg):
+    """The run's summary.json (train and multirun write the same record); returns it."""
     summary = dict(
         arch=arch,
         env=env,
         dataset=str(dataset),
         seed=seed,
-        steps=step,
+        steps=steps,
         device=device,
         threads=torch.get_num_threads(),
-        bf16_autocast=use_bf16,
-        kernels="fast" if fast else "torch",
+        bf16_autocast=bf16,
+        kernels=kernels,
         wall_seconds=round(wall, 1),
-        final_loss=last_loss(log_path),
-        heldout_best=best,
-        heldout_median=mid,
-        target_episode=best[0],
-        target_return=float(returns[best[0]]),
+        final_loss=last_loss(Path(run_dir) / "log.jsonl"),
+        heldout_best=prep.best,
+        heldout_median=prep.mid,
+        target_episode=prep.best[0],
+        target_return=float(prep.returns[prep.best[0]]),
         recipe=cfg,
     )
-    write_text(run_dir / "summary.json", json_text(summary, "training summary", indent=1) + "\n")
-    if export_out is not None:
-        export_trained(arch, model, cfg, dataset, env, export_out, dtype, summary, fi, hist_mode)
+    write_text(Path(run_dir) / "summary.json", json_text(summary, "training summary", indent=1) + "\n")
     return summary
 
 
