@@ -20,6 +20,7 @@ import os
 import shutil
 import subprocess
 import time
+from collections import Counter
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -123,13 +124,10 @@ class Study:
 
     def done_steps(self, trial):
         """The last segment whose evaluation is complete (0 before any)."""
-        steps = {ln["steps"] for ln in self.lines(trial)}
-        done = [s for s in trial.segments() if s in steps and self._complete(trial, s)]
+        lines_at = Counter(ln["steps"] for ln in self.lines(trial))  # the file read once
+        # a segment is complete with its learning-curve line, the last one with all N_TARGETS
+        done = [s for s in trial.segments() if lines_at[s] >= (N_TARGETS if s == trial.steps else 1)]
         return max(done, default=0)
-
-    def _complete(self, trial, s):
-        want = N_TARGETS if s == trial.steps else 1
-        return sum(1 for ln in self.lines(trial) if ln["steps"] == s) >= want
 
     def finished(self, trial):
         return self.done_steps(trial) == trial.steps
