@@ -67,7 +67,9 @@ class Trial:
 
 def load_grid(path):
     """Trials of a grid file (TOML): `[defaults]` and one `[[cell]]` per block of trials, each with
-    `env`, `levels`, `kinds`, `seeds` and optionally any Trial field. Cells expand in order."""
+    `env`, `levels`, `kinds`, `seeds` and optionally any Trial field. Cells expand in order.
+    `hist_modes = ["cdt", "normalized"]` in place of `hist_mode` gives each histogram kind one trial
+    per mode, in the same cell (so their curves advance together); return-conditioned kinds get one."""
     path = Path(path)
     try:
         g = tomllib.loads(path.read_text())
@@ -82,23 +84,32 @@ def load_grid(path):
         for key in ("env", "levels", "kinds", "seeds"):
             if key not in c:
                 raise StudyError(f"{path}: cell {i} has no '{key}'")
-        extra = {k: v for k, v in c.items() if k not in ("env", "levels", "kinds", "seeds", "data")}
+        extra = {k: v for k, v in c.items() if k not in ("env", "levels", "kinds", "seeds", "data", "hist_modes")}
         unknown = set(extra) - {"steps", "eval_every", "episodes", "hist_mode", "recipe"}
         if unknown:
             raise StudyError(f"{path}: cell {i} has unknown keys {', '.join(sorted(unknown))}")
+        modes = cell.get("hist_modes", [c.get("hist_mode", "cdt")])
+        if "hist_modes" in cell and "hist_mode" in cell:
+            raise StudyError(f"{path}: cell {i} has both 'hist_mode' and 'hist_modes'; keep one")
+        for m in modes:
+            if m not in ("cdt", "normalized"):
+                raise StudyError(f"{path}: cell {i}: hist mode '{m}' is not one of cdt, normalized")
+        extra.pop("hist_mode", None)
         extra["recipe"] = tuple(sorted(extra.get("recipe", {}).items()))
         for level in c["levels"]:
             for kind in c["kinds"]:
                 if kind not in archs.NAMES:
                     raise StudyError(f"{path}: cell {i}: kind '{kind}' is not one of {', '.join(archs.NAMES)}")
-                for seed in c["seeds"]:
-                    t = Trial(kind=kind, env=c["env"], level=level, seed=int(seed), cell=i, **extra)
-                    if t.steps < 1 or t.eval_every < 1 or t.episodes < 1:
-                        raise StudyError(f"{path}: trial {t.id}: steps, eval_every and episodes must be >= 1")
-                    if t.id in seen:
-                        raise StudyError(f"{path}: trial {t.id} appears twice")
-                    seen.add(t.id)
-                    trials.append(t)
+                # a return-conditioned kind has no histogram: one trial, whatever the modes
+                for mode in modes if archs.get(kind).histogram else ["cdt"]:
+                    for seed in c["seeds"]:
+                        t = Trial(kind=kind, env=c["env"], level=level, seed=int(seed), cell=i, hist_mode=mode, **extra)
+                        if t.steps < 1 or t.eval_every < 1 or t.episodes < 1:
+                            raise StudyError(f"{path}: trial {t.id}: steps, eval_every and episodes must be >= 1")
+                        if t.id in seen:
+                            raise StudyError(f"{path}: trial {t.id} appears twice")
+                        seen.add(t.id)
+                        trials.append(t)
     if not trials:
         raise StudyError(f"grid file {path} has no [[cell]] with trials")
     return trials, defaults.get("data", "data")

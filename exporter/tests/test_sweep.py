@@ -68,6 +68,25 @@ def test_a_tiny_grid_runs_on_local_ray_and_is_never_rerun(root):
     assert "2/2 trials finished" in log.getvalue()
 
 
+def test_hist_modes_give_each_histogram_kind_one_trial_per_mode_in_one_cell(tmp_path):
+    g = tmp_path / "g.toml"
+    g.write_text(
+        "[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0]\n"
+        "[[cell]]\nenv = 'hopper'\nlevels = ['medium-replay']\nkinds = ['dt', 'cedt']\nseeds = [0, 1]\n"
+        "hist_modes = ['cdt', 'normalized']\n"
+    )
+    trials, _ = load_grid(g)
+    assert [(t.id, t.cell, t.hist_mode) for t in trials] == [
+        ("hopper-medium-dt-s0", 0, "cdt"),
+        ("hopper-medium-replay-dt-s0", 1, "cdt"),
+        ("hopper-medium-replay-dt-s1", 1, "cdt"),
+        ("hopper-medium-replay-cedt-s0", 1, "cdt"),
+        ("hopper-medium-replay-cedt-s1", 1, "cdt"),
+        ("hopper-medium-replay-cedt-normalized-s0", 1, "normalized"),
+        ("hopper-medium-replay-cedt-normalized-s1", 1, "normalized"),
+    ]
+
+
 def test_grid_mistakes_are_named(tmp_path):
     g = tmp_path / "g.toml"
     with pytest.raises(StudyError, match="does not exist"):
@@ -83,6 +102,9 @@ def test_grid_mistakes_are_named(tmp_path):
         load_grid(g)
     g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0]\nstep = 5\n")
     with pytest.raises(StudyError, match="unknown keys step"):
+        load_grid(g)
+    g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0]\nhist_modes = ['cdf']\n")
+    with pytest.raises(StudyError, match="hist mode 'cdf'"):
         load_grid(g)
     g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['nope']\nkinds = ['dt']\nseeds = [0]\n")
     with pytest.raises(StudyError, match="make data"):
