@@ -304,7 +304,7 @@ pub fn train(
     mut sink: impl FnMut(Episode),
 ) -> Result<Vec<Snapshot>, SimError> {
     let cfg = ArsConfig::for_task(task);
-    let model: Arc<MjModel> = Locomotion::new(task)?.model();
+    let model: Arc<MjModel> = Locomotion::compile(task)?;
     let mut envs: Vec<Locomotion> = (0..threads.max(1))
         .map(|_| Locomotion::with_model(task, model.clone()))
         .collect();

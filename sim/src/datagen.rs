@@ -287,7 +287,7 @@ fn collect(
     episode: impl Fn(&mut Locomotion, u64) -> Result<Episode, SimError> + Sync,
     mut tick: impl FnMut(usize),
 ) -> Result<Dataset, SimError> {
-    let model = Locomotion::new(task)?.model();
+    let model = Locomotion::compile(task)?;
     let mut ds = Dataset::new(&Locomotion::with_model(task, model.clone()));
     let (next, stop) = (AtomicU64::new(0), AtomicBool::new(false));
     std::thread::scope(|scope| {

@@ -47,6 +47,22 @@ pub enum SimError {
         ver = crate::MUJOCO_VERSION
     )]
     MujocoVersion { found: i32 },
+    /// `--mujoco` named neither library.
+    #[error("unknown MuJoCo version '{name}'; choose 3.17 (the default) or 2.2")]
+    UnknownMujoco { name: String },
+    /// MuJoCo 2.2 was asked of a build without the `mujoco22` feature.
+    #[error(
+        "this cedm was built without MuJoCo 2.2 support; run `make setup MUJOCO22=1` (installs \
+         Debian's libmujoco2.2.2 and libmujoco-dev) and `make build MUJOCO22=1` (cargo build \
+         --release --features mujoco22), or use --mujoco 3.17"
+    )]
+    MujocoNotBuilt,
+    /// The MuJoCo 2.2.2 library could not be opened, or lacks a function the tasks call.
+    #[error(
+        "MuJoCo 2.2.2 could not be loaded from {path}: {message}; install it with `make setup \
+         MUJOCO22=1` (Debian's libmujoco2.2.2), or point CEDM_MUJOCO22_LIB at libmujoco.so.2.2.2"
+    )]
+    MujocoLoad { path: String, message: String },
     /// The bundled MJCF failed to compile (a build defect).
     #[error("the bundled MJCF did not compile: {message}")]
     Mjcf { message: String },

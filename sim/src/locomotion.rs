@@ -3,12 +3,14 @@
 
 use std::sync::Arc;
 
-use mujoco_rs::prelude::*;
+use mujoco_rs::prelude::MjModel;
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
 use rand_distr::StandardNormal;
 
 use crate::env::{Env, EnvSpec, SimError, Step, StepInfo};
+use crate::physics::mj317::{self, Mj317};
+use crate::physics::{self, Mujoco, Physics};
 
 /// Which task.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -47,7 +49,8 @@ impl Task {
         }
     }
 
-    fn mjcf(self) -> &'static str {
+    /// The task's MJCF, compiled into the binary (the same file on both MuJoCo libraries).
+    pub fn mjcf(self) -> &'static str {
         match self {
             Task::HalfCheetah => include_str!("../assets/half_cheetah.xml"),
             Task::Hopper => include_str!("../assets/hopper.xml"),
@@ -58,7 +61,7 @@ impl Task {
     /// The total mass the compiled model is scaled to, where Gymnasium's MJCF asks for one with
     /// the deprecated `<compiler settotalmass>`: HalfCheetah's 14 (its geoms have the default
     /// density 1000 before scaling). Hopper and Walker2d set their densities and keep them.
-    fn total_mass(self) -> Option<f64> {
+    pub(crate) fn total_mass(self) -> Option<f64> {
         match self {
             Task::HalfCheetah => Some(14.0),
             Task::Hopper | Task::Walker2d => None,
@@ -108,40 +111,48 @@ impl Task {
     }
 }
 
-/// One task on MuJoCo: the compiled model (shared, immutable) and this episode's data.
+/// One task on MuJoCo: this episode's physics (on either library, [`Mujoco`]), its observation
+/// buffer and its step count.
 #[derive(Debug)]
 pub struct Locomotion {
     task: Task,
     spec: EnvSpec,
-    model: Arc<MjModel>,
-    data: MjData<Arc<MjModel>>,
+    phys: Box<dyn Physics>,
     obs: Vec<f64>,
     steps: usize,
     done: bool,
 }
 
 impl Locomotion {
-    /// Compile the task's MJCF (checking the MuJoCo version first), and scale it to the task's
-    /// total mass where it has one; after this the model is never changed again.
+    /// The task on MuJoCo 3.17 (the default library).
     pub fn new(task: Task) -> Result<Locomotion, SimError> {
-        crate::check_mujoco()?;
-        let mut model = MjModel::from_xml_string(task.mjcf()).map_err(|e| SimError::Mjcf {
-            message: format!("{e}"),
-        })?;
-        if let Some(total) = task.total_mass() {
-            set_total_mass(&mut model, total);
-        }
-        Ok(Locomotion::with_model(task, Arc::new(model)))
+        Locomotion::on(task, Mujoco::V317)
     }
 
-    /// A second episode on an already compiled model (for parallel rollouts).
+    /// The task on the chosen MuJoCo: its MJCF compiled there (checking the library's version
+    /// first), and scaled to the task's total mass where it has one; after this the model is
+    /// never changed again. The same MJCF files load on 3.17 and 2.2.2.
+    pub fn on(task: Task, mujoco: Mujoco) -> Result<Locomotion, SimError> {
+        Ok(Locomotion::with_physics(
+            task,
+            physics::open(mujoco, task.mjcf(), task.total_mass())?,
+        ))
+    }
+
+    /// The task's model compiled on MuJoCo 3.17, to share between episodes
+    /// ([`Locomotion::with_model`]; ARS and the data generation run many in parallel).
+    pub fn compile(task: Task) -> Result<Arc<MjModel>, SimError> {
+        mj317::compile(task.mjcf(), task.total_mass())
+    }
+
+    /// A second episode on an already compiled 3.17 model (for parallel rollouts).
     pub fn with_model(task: Task, model: Arc<MjModel>) -> Locomotion {
-        let (nq, nv, nu) = (
-            model.ffi().nq as usize,
-            model.ffi().nv as usize,
-            model.ffi().nu as usize,
-        );
-        let dt = model.opt().timestep * task.frame_skip() as f64;
+        Locomotion::with_physics(task, Box::new(Mj317::new(model)))
+    }
+
+    fn with_physics(task: Task, phys: Box<dyn Physics>) -> Locomotion {
+        let (nq, nv, nu) = phys.dims();
+        let dt = phys.timestep() * task.frame_skip() as f64;
         let obs_dim = (nq - 1) + nv;
         let spec = EnvSpec {
             name: task.name(),
@@ -153,17 +164,15 @@ impl Locomotion {
             x_velocity_index: nq - 1,
             max_steps: 1000,
         };
-        let data = MjData::new(model.clone());
         let mut env = Locomotion {
             task,
             spec,
-            model,
-            data,
+            phys,
             obs: vec![0.0; obs_dim],
             steps: 0,
             done: false,
         };
-        env.data.forward();
+        env.phys.forward();
         env.write_obs();
         env
     }
@@ -172,19 +181,15 @@ impl Locomotion {
         self.task
     }
 
-    /// The compiled model, to share with [`Locomotion::with_model`].
-    pub fn model(&self) -> Arc<MjModel> {
-        self.model.clone()
+    /// The MuJoCo this episode steps on.
+    pub fn mujoco(&self) -> Mujoco {
+        self.phys.library()
     }
 
     /// MuJoCo's warnings since the last reset (instability, contact or constraint overflow,
     /// bad qacc: MuJoCo then resets the state itself), summed over the warning kinds.
     pub fn warnings(&self) -> u64 {
-        self.data
-            .warning()
-            .iter()
-            .map(|w| w.number.max(0) as u64)
-            .sum()
+        self.phys.warnings()
     }
 
     /// Steps taken since the last reset.
@@ -192,10 +197,31 @@ impl Locomotion {
         self.steps
     }
 
+    /// One control period of physics alone, whatever the task's health says: `action` into
+    /// `ctrl`, the frame skip of `mj_step`s and `mj_rnePostConstraint`, as [`Env::step`] does, but
+    /// no reward, no termination and no step count. For open-loop comparisons that run past the
+    /// point where an episode would end (the two MuJoCo versions against each other,
+    /// [`crate::versions`]); a finite action of the task's length, or an error.
+    pub fn advance(&mut self, action: &[f64]) -> Result<(), SimError> {
+        check_action(action, self.spec.act_dim)?;
+        self.period(action);
+        self.write_obs();
+        Ok(())
+    }
+
+    /// `ctrl`, the frame skip, `mj_rnePostConstraint`: one control period, the action checked.
+    fn period(&mut self, action: &[f64]) {
+        self.phys.ctrl_mut().copy_from_slice(action); // MuJoCo clamps to ctrlrange
+        for _ in 0..self.task.frame_skip() {
+            self.phys.step();
+        }
+        self.phys.rne_post_constraint();
+    }
+
     fn write_obs(&mut self) {
         let nq = self.spec.nq;
         let clip = self.task.clips_velocity();
-        let (qpos, qvel) = (self.data.qpos(), self.data.qvel());
+        let (qpos, qvel) = (self.phys.qpos(), self.phys.qvel());
         self.obs[..nq - 1].copy_from_slice(&qpos[1..]);
         for (o, &v) in self.obs[nq - 1..].iter_mut().zip(qvel) {
             *o = if clip { v.clamp(-10.0, 10.0) } else { v };
@@ -203,26 +229,21 @@ impl Locomotion {
     }
 }
 
-/// What MuJoCo's compiler did for the deprecated `settotalmass` attribute, done the way its
-/// deprecation message says: `mj_setTotalmass` scales every body's mass and inertia, then
-/// `mj_setConst` recomputes the constants derived from them (subtree masses, `dof_M0`, the
-/// inverse weights, `actuator_acc0`). In MuJoCo 3.17 `mj_setConst` leaves the model statistics
-/// alone, so `meanmass` and `meaninertia` (the second scales the constraint solver's
-/// convergence test) are set here as the compiler computes them: the mean mass of the bodies
-/// other than the world, and the mean diagonal of the inertia matrix at `qpos0` (`dof_M0`).
-/// Everything then equals Gymnasium's compiled model bit for bit (`tests/tests/sim.rs`,
-/// `exporter/tests/test_mjcf.py`). No `unsafe` is needed: mujoco-rs wraps both calls.
-fn set_total_mass(model: &mut MjModel, total: f64) {
-    model.set_totalmass(total);
-    // mj_setConst works in a scratch mjData, which borrows the model and is dropped here
-    MjData::new(&mut *model).set_const();
-    // summed in index order and divided once, as the compiler does
-    let mean = |v: &[f64]| v.iter().fold(0.0, |s, x| s + x) / v.len() as f64;
-    let meanmass = mean(&model.body_mass()[1..]);
-    let meaninertia = mean(model.dof_m0());
-    let stat = model.stat_mut();
-    stat.meanmass = meanmass;
-    stat.meaninertia = meaninertia;
+/// A step's action: `act_dim` finite values.
+fn check_action(action: &[f64], act_dim: usize) -> Result<(), SimError> {
+    if action.len() != act_dim {
+        return Err(SimError::ActionLength {
+            expected: act_dim,
+            found: action.len(),
+        });
+    }
+    if let Some(index) = action.iter().position(|x| !x.is_finite()) {
+        return Err(SimError::NonFinite {
+            what: "action",
+            index,
+        });
+    }
+    Ok(())
 }
 
 impl Env for Locomotion {
@@ -232,23 +253,23 @@ impl Env for Locomotion {
 
     fn reset(&mut self, seed: u64) -> &[f64] {
         let mut rng = StdRng::seed_from_u64(seed);
-        self.data.reset();
-        let qpos0: Vec<f64> = self.data.qpos().to_vec();
+        self.phys.reset();
+        let qpos0: Vec<f64> = self.phys.qpos().to_vec();
         let (scale, gaussian_qvel) = match self.task {
             Task::HalfCheetah => (0.1, true),
             Task::Hopper | Task::Walker2d => (5e-3, false),
         };
-        for (q, q0) in self.data.qpos_mut().iter_mut().zip(&qpos0) {
+        for (q, q0) in self.phys.qpos_mut().iter_mut().zip(&qpos0) {
             *q = q0 + rng.random_range(-scale..scale);
         }
-        for v in self.data.qvel_mut().iter_mut() {
+        for v in self.phys.qvel_mut().iter_mut() {
             *v = if gaussian_qvel {
                 scale * rng.sample::<f64, _>(StandardNormal)
             } else {
                 rng.random_range(-scale..scale)
             };
         }
-        self.data.forward();
+        self.phys.forward();
         self.steps = 0;
         self.done = false;
         self.write_obs();
@@ -276,10 +297,10 @@ impl Env for Locomotion {
                 return Err(SimError::NonFinite { what, index });
             }
         }
-        self.data.reset();
-        self.data.qpos_mut().copy_from_slice(qpos);
-        self.data.qvel_mut().copy_from_slice(qvel);
-        self.data.forward();
+        self.phys.reset();
+        self.phys.qpos_mut().copy_from_slice(qpos);
+        self.phys.qvel_mut().copy_from_slice(qvel);
+        self.phys.forward();
         self.steps = 0;
         self.done = false;
         self.write_obs();
@@ -293,33 +314,18 @@ impl Env for Locomotion {
             max_steps,
             ..
         } = self.spec;
-        if action.len() != act_dim {
-            return Err(SimError::ActionLength {
-                expected: act_dim,
-                found: action.len(),
-            });
-        }
-        if let Some(index) = action.iter().position(|x| !x.is_finite()) {
-            return Err(SimError::NonFinite {
-                what: "action",
-                index,
-            });
-        }
+        check_action(action, act_dim)?;
         if self.done {
             return Err(SimError::EpisodeOver);
         }
-        let x_before = self.data.qpos()[0];
-        self.data.ctrl_mut().copy_from_slice(action); // MuJoCo clamps to ctrlrange
-        for _ in 0..self.task.frame_skip() {
-            self.data.step();
-        }
-        self.data.rne_post_constraint();
-        let x_after = self.data.qpos()[0];
+        let x_before = self.phys.qpos()[0];
+        self.period(action);
+        let x_after = self.phys.qpos()[0];
         let x_velocity = (x_after - x_before) / dt;
         // the control cost sees the action as given, before MuJoCo's clamp
         let ctrl_cost = self.task.ctrl_cost_weight() * action.iter().map(|a| a * a).sum::<f64>();
         let reward = (x_velocity + self.task.healthy_reward()) - ctrl_cost;
-        let terminated = !self.task.is_healthy(self.data.qpos(), self.data.qvel());
+        let terminated = !self.task.is_healthy(self.phys.qpos(), self.phys.qvel());
         self.steps += 1;
         let truncated = self.steps >= max_steps;
         self.done = terminated || truncated;
@@ -341,10 +347,10 @@ impl Env for Locomotion {
     }
 
     fn qpos(&self) -> &[f64] {
-        self.data.qpos()
+        self.phys.qpos()
     }
 
     fn qvel(&self) -> &[f64] {
-        self.data.qvel()
+        self.phys.qvel()
     }
 }

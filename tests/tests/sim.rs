@@ -153,7 +153,7 @@ fn compiled_model_constants_equal_gymnasium_v4() {
     for task in Task::ALL {
         let bytes = golden_bytes(&format!("sim_{}_model.safetensors", task.name()));
         let st = read_arrays_f64(&bytes);
-        let m = Locomotion::new(task).expect("env").model();
+        let m = Locomotion::compile(task).expect("env");
         let s = m.stat();
         let ours: [(&str, Vec<f64>); 15] = [
             ("body_mass", m.body_mass().to_vec()),
@@ -220,7 +220,11 @@ fn specs_and_compiled_masses_match_the_v4_models() {
             "{task:?}"
         );
         assert!((sp.dt - dt).abs() < 1e-15, "{task:?} dt {}", sp.dt);
-        let total: f64 = env.model().body_mass().iter().sum();
+        let total: f64 = Locomotion::compile(task)
+            .expect("model")
+            .body_mass()
+            .iter()
+            .sum();
         assert!((total - mass).abs() < 1e-5, "{task:?}: total mass {total}");
     }
 }
@@ -234,7 +238,7 @@ fn reset_noise_has_the_v4_distribution() {
     ] {
         let mut env = Locomotion::new(task).expect("env");
         let qpos0: Vec<f64> = {
-            let m = env.model();
+            let m = Locomotion::compile(task).expect("model");
             m.qpos0().to_vec()
         };
         let n = 3000usize;
