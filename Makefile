@@ -9,12 +9,23 @@ GOLDEN_KINDS := "dt --env hopper" "cedt --env hopper" "dt --env halfcheetah" "ce
                 "cedt --env hopper --hist-mode normalized" "dc --env hopper" "cedc --env walker2d" \
                 "dmamba --env hopper" "cedmamba --env halfcheetah"
 
-.PHONY: help setup setup-mujoco build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train study study-save study-report study-tiny lint fmt clean fuzz soak
+# MuJoCo 2.2.2, the second physics backend (issue #18, docs/physics-versions.md): `make setup
+# MUJOCO22=1` installs Debian's packages; every build and test turns the mujoco22 feature on where
+# 2.2.2's headers are (MUJOCO22=0 turns it off), so that CI, without them, builds as before
+MUJOCO22_HEADER := /usr/include/mujoco/mujoco.h
+MUJOCO22 ?= $(if $(wildcard $(MUJOCO22_HEADER)),1,0)
+comma := ,
+# for cargo invocations of the workspace, and of cedm-deploy alone
+FEATURES := $(if $(filter 1,$(MUJOCO22)),--features cedm-deploy/mujoco22$(comma)cedm-tests/mujoco22,)
+DEPLOY_FEATURES := $(if $(filter 1,$(MUJOCO22)),--features mujoco22,)
+
+.PHONY: help setup setup-mujoco build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train study study-save study-report study-tiny physics-versions lint fmt clean fuzz soak
 
 help:
 	@echo "make run         - set up MuJoCo (no venv), build, evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
 	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi"
-	@echo "make setup       - the Python venv (.venv, PyTorch) and the MuJoCo 3.17.0 library (idempotent)"
+	@echo "make setup       - the Python venv (.venv, PyTorch) and the MuJoCo 3.17.0 library (idempotent);"
+	@echo "                   MUJOCO22=1 also installs MuJoCo 2.2.2 (Debian's libmujoco2.2.2, for --mujoco 2.2)"
 	@echo "make setup-mujoco - the MuJoCo 3.17.0 library alone, from the mujoco wheel (what build and run need)"
 	@echo "make build       - cargo build --release of the workspace (sets up the MuJoCo library, no venv)"
 	@echo "make golden      - golden files for the parity tests into target/golden (remade when the exporter changes)"
@@ -33,6 +44,7 @@ help:
 	@echo "make study       - the study's grid on Ray (GRID=study/grid.toml, CORE=1; resumable), then study-report"
 	@echo "make study-save  - the unfinished trials' checkpoints into study/checkpoints/ (commit them)"
 	@echo "make study-report - docs/results.md from the committed study/results"
+	@echo "make physics-versions - docs/physics-versions.md: MuJoCo 2.2.2 against 3.17 (needs make setup MUJOCO22=1)"
 	@echo "make study-tiny  - the sweep end to end on a two-trial grid of 4 steps (into target/study-tiny)"
 	@echo "make lint        - cargo fmt --check, clippy -D warnings (workspace and nostd-check), ruff check and ruff format --check"
 	@echo "make fmt         - cargo fmt (workspace and nostd-check) and ruff format"
@@ -40,6 +52,7 @@ help:
 
 setup:
 	@scripts/setup.sh
+	@if [ "$(MUJOCO22)" = 1 ]; then scripts/setup_mujoco22.sh; fi
 
 # the Rust build needs only the MuJoCo library: the wheel alone (scripts/setup_mujoco.sh), no venv
 MUJOCO_LIB := .mujoco-installed-by-make-setup/lib/libmujoco.so.3.17.0
@@ -49,7 +62,7 @@ $(MUJOCO_LIB):
 setup-mujoco: $(MUJOCO_LIB)
 
 build: $(MUJOCO_LIB)
-	$(CARGO) build --release --workspace
+	$(CARGO) build --release --workspace $(FEATURES)
 
 # targets that run .venv's python after `build` (which no longer makes the venv) name it here
 data zoo bench-sim bench-peers study study-tiny: .venv/.cedm-setup
@@ -72,10 +85,10 @@ nostd: golden
 	nostd-check/target/driver
 
 test-rust: golden
-	$(CARGO) test --workspace
+	$(CARGO) test --workspace $(FEATURES)
 
 test-py: golden
-	$(CARGO) build --release -p cedm-deploy
+	$(CARGO) build --release -p cedm-deploy $(DEPLOY_FEATURES)
 	CEDM_BIN=$(CURDIR)/target/release/cedm $(PY) -m pytest -q exporter/tests
 
 # the C ABI (capi/, header capi/include/cedm.h written by its build): examples/c/replay.c linked
@@ -83,7 +96,7 @@ test-py: golden
 CAPI_OUT := target/capi
 CAPI_CFLAGS := -std=c11 -O2 -Wall -Wextra -Werror -Icapi/include
 capi: setup
-	$(CARGO) build --release -p cedm-deploy
+	$(CARGO) build --release -p cedm-deploy $(DEPLOY_FEATURES)
 	$(CARGO) build --release -p cedm-capi
 	@mkdir -p $(CAPI_OUT)
 	$(CC) $(CAPI_CFLAGS) -o $(CAPI_OUT)/replay examples/c/replay.c -Ltarget/release -lcedm -Wl,-rpath,'$$ORIGIN/../release'
@@ -167,11 +180,16 @@ study-tiny: build
 	$(PY) -m cedm_export report --results target/study-tiny/study/results --out target/study-tiny/results.md \
 	    --figures target/study-tiny/figures
 
+# MuJoCo 2.2.2 against 3.17: the open-loop gap per task and the bundled policies under each
+physics-versions: build .venv/.cedm-setup
+	@[ "$(MUJOCO22)" = 1 ] || { echo "physics-versions needs MuJoCo 2.2.2: run make setup MUJOCO22=1 first"; exit 1; }
+	$(PY) scripts/physics_versions.py --cedm target/release/cedm
+
 # ruff is pinned in exporter/requirements.txt (installed by setup); its settings are in ruff.toml
 RUFF ?= $(PY) -m ruff
 lint: setup
 	$(CARGO) fmt --all --check
-	$(CARGO) clippy --workspace --all-targets -- -D warnings
+	$(CARGO) clippy --workspace --all-targets $(FEATURES) -- -D warnings
 	cd nostd-check && $(CARGO) fmt --check
 	cd nostd-check && $(CARGO) clippy --release -- -D warnings
 	$(RUFF) check .

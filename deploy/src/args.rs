@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use anyhow::{Result, bail};
-use cedm_sim::Task;
 use cedm_sim::datagen::Level;
+use cedm_sim::{Mujoco, Task};
 use clap::{Args, ValueEnum};
 
 /// A MuJoCo task, by the names Gymnasium, D4RL and `python -m cedm_export --env` use.
@@ -60,6 +60,24 @@ impl LevelArg {
     }
 }
 
+/// `--mujoco 3.17|2.2`: which MuJoCo a task steps on (`sim`, `rollout`, `eval`, `run`,
+/// `bench-sim`). 2.2 needs a build with the `mujoco22` feature, and says how to get one.
+#[derive(Args, Debug, Clone, Copy)]
+pub struct MujocoArg {
+    /// The MuJoCo library to step on: 3.17 (linked, the default) or 2.2 (Debian's 2.2.2, opened
+    /// at run time; a build with `make build MUJOCO22=1`). Reported in every JSON output.
+    #[arg(long = "mujoco", default_value = "3.17", value_parser = parse_mujoco)]
+    pub mujoco: Mujoco,
+}
+
+fn parse_mujoco(s: &str) -> Result<Mujoco, String> {
+    let m = Mujoco::from_name(s).map_err(|e| e.to_string())?;
+    if !m.built() {
+        return Err(cedm_sim::SimError::MujocoNotBuilt.to_string());
+    }
+    Ok(m)
+}
+
 /// The most episodes one `rollout`, `eval` or `run` takes: beyond it a run is a typo, not a
 /// plan (and `--seed` leaves room for it).
 pub const MAX_EPISODES: usize = 100_000;
@@ -87,6 +105,8 @@ pub struct ClosedLoopArgs {
     /// Run a policy in another env than its own (dims must still match).
     #[arg(long)]
     pub force_env: bool,
+    #[command(flatten)]
+    pub mujoco: MujocoArg,
     /// Seed of the first episode's reset noise; episode i uses seed + i (so the seed leaves
     /// room for 100,000 episodes below 2^64).
     #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(..=SEED_MAX))]

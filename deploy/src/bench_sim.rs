@@ -3,8 +3,11 @@
 
 use anyhow::{Result, bail};
 use cedm_sim::{Env, Locomotion};
+// the action the step benchmarks apply at step t: smooth, saturating now and then, the same
+// sequence in Rust and in bench/sim_vs_gym.py
+use cedm_sim::versions::sine;
 
-use crate::args::EnvArg;
+use crate::args::{EnvArg, MujocoArg};
 use crate::out::emit;
 
 /// `cedm bench-sim`.
@@ -16,15 +19,11 @@ pub struct Args {
     /// Environment steps to time (the env is reset whenever an episode ends).
     #[arg(long, default_value_t = 20_000)]
     steps: usize,
+    #[command(flatten)]
+    mujoco: MujocoArg,
     /// Print one JSON object instead of text.
     #[arg(long)]
     json: bool,
-}
-
-/// The action the step benchmarks apply at step `t`: smooth, saturating now and then, the same
-/// sequence in Rust and in bench/sim_vs_gym.py.
-fn bench_action(t: usize, i: usize) -> f64 {
-    1.2 * (0.05 * t as f64 + 0.7 * i as f64).sin()
 }
 
 pub fn run(a: &Args) -> Result<()> {
@@ -33,7 +32,7 @@ pub fn run(a: &Args) -> Result<()> {
         bail!("--steps must be at least 1");
     }
     let task = env.task();
-    let mut e = Locomotion::new(task)?;
+    let mut e = Locomotion::on(task, a.mujoco.mujoco)?;
     let a = e.spec().act_dim;
     let mut act = vec![0.0f64; a];
     let (mut resets, mut seed) = (0usize, 0u64);
@@ -42,7 +41,7 @@ pub fn run(a: &Args) -> Result<()> {
     for t in 0..steps {
         act.iter_mut()
             .enumerate()
-            .for_each(|(i, v)| *v = bench_action(t, i));
+            .for_each(|(i, v)| *v = sine(t, i));
         let s = e.step(&act)?;
         if s.terminated || s.truncated {
             seed += 1;
@@ -51,13 +50,14 @@ pub fn run(a: &Args) -> Result<()> {
         }
     }
     let secs = start.elapsed().as_secs_f64();
-    let out = serde_json::json!({"env": task.name(), "steps": steps, "resets": resets, "seconds": secs,
+    let mujoco = e.mujoco().version();
+    let out = serde_json::json!({"env": task.name(), "mujoco": mujoco, "steps": steps, "resets": resets, "seconds": secs,
                                  "steps_per_s": steps as f64 / secs});
     if json {
         return emit(&out.to_string());
     }
     emit(&format!(
-        "{}: {steps} steps in {secs:.3} s = {:.0} steps/s ({resets} resets)",
+        "{} on MuJoCo {mujoco}: {steps} steps in {secs:.3} s = {:.0} steps/s ({resets} resets)",
         task.name(),
         steps as f64 / secs
     ))

@@ -15,6 +15,7 @@ mod eval;
 mod files;
 mod inspect;
 mod metrics;
+mod mujoco_diff;
 mod out;
 mod plot;
 mod protocol;
@@ -69,6 +70,9 @@ enum Cmd {
     Bench(bench::Args),
     /// Time environment steps (for the Gymnasium comparison in bench/sim_vs_gym.py).
     BenchSim(bench_sim::Args),
+    /// MuJoCo 2.2.2 against 3.17 on one task: the gap between their states from the same state
+    /// through the same fixed actions, open loop (a build with the mujoco22 feature).
+    MujocoDiff(mujoco_diff::Args),
     /// Run a policy over a recorded episode and print the actions it predicts at every step.
     Replay(replay::Args),
     /// Run a policy closed loop as a controller: optionally paced in real time, with latency,
@@ -109,6 +113,7 @@ fn dispatch(cli: Cli) -> Result<()> {
         } => data_info::run(&a),
         Cmd::Bench(a) => bench::run(&a),
         Cmd::BenchSim(a) => bench_sim::run(&a),
+        Cmd::MujocoDiff(a) => mujoco_diff::run(&a),
         Cmd::Replay(a) => replay::run(&a),
         Cmd::Run(a) => run::run(&a),
         Cmd::Serve(a) => serve::run(&a),

@@ -27,6 +27,8 @@ pub struct Args {
 #[derive(Serialize)]
 struct Report {
     env: &'static str,
+    /// The MuJoCo the episodes ran on: `3.17.0` or `2.2.2`.
+    mujoco: &'static str,
     arch: &'static str,
     episodes: Vec<Episode>,
     return_mean: f64,
@@ -40,7 +42,7 @@ pub fn run(a: &Args) -> Result<()> {
     let model = load_model(&a.common.policy)?;
     let task = episode::task(&model, &a.common)?;
     let seed = a.common.seed;
-    let mut e = Locomotion::new(task)?;
+    let mut e = Locomotion::on(task, a.common.mujoco.mujoco)?;
     let mut policy = model.policy();
     let mut episodes = Vec::with_capacity(a.episodes);
     for i in 0..a.episodes as u64 {
@@ -51,6 +53,7 @@ pub fn run(a: &Args) -> Result<()> {
     let (normalized_mean, normalized_std) = mean_std(episodes.iter().map(|e| e.normalized));
     let r = Report {
         env: task.name(),
+        mujoco: e.mujoco().version(),
         arch: model.config().arch.name(),
         episodes,
         return_mean,
@@ -71,9 +74,10 @@ pub fn run(a: &Args) -> Result<()> {
     }
     writeln!(
         o,
-        "{} of {}: return {:.2} ± {:.2}, D4RL-normalised score {:.2} ± {:.2} (mean ± std)",
+        "{} of {} (MuJoCo {}): return {:.2} ± {:.2}, D4RL-normalised score {:.2} ± {:.2} (mean ± std)",
         count(r.episodes.len(), "episode"),
         r.env,
+        r.mujoco,
         r.return_mean,
         r.return_std,
         r.normalized_mean,

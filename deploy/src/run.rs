@@ -107,6 +107,8 @@ struct RunEpisode {
 #[derive(Serialize)]
 struct Report {
     env: &'static str,
+    /// The MuJoCo the episodes ran on: `3.17.0` or `2.2.2`.
+    mujoco: &'static str,
     arch: &'static str,
     realtime: bool,
     hz: f64,
@@ -199,7 +201,7 @@ pub fn run(a: &Args) -> Result<()> {
     let model = Model::from_bytes(&bytes).with_context(|| policy_error(path))?;
     let file = PolicyFile::parse(&bytes)?;
     let task = episode::task(&model, &a.common)?;
-    let mut e = Locomotion::new(task)?;
+    let mut e = Locomotion::on(task, a.common.mujoco.mujoco)?;
     let sp = e.spec();
     let hz = a.hz.unwrap_or(1.0 / sp.dt);
     let period = Duration::from_secs_f64(1.0 / hz);
@@ -328,6 +330,7 @@ pub fn run(a: &Args) -> Result<()> {
     let (rss, peak) = rss_kib();
     let report = Report {
         env: task.name(),
+        mujoco: e.mujoco().version(),
         arch: model.config().arch.name(),
         realtime: a.realtime,
         hz,
@@ -370,10 +373,11 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
     let l = &r.step_latency;
     writeln!(
         o,
-        "{} of {} ({}), {}{}",
+        "{} of {} ({}, MuJoCo {}), {}{}",
         count(r.episodes.len(), "episode"),
         r.env,
         r.arch,
+        r.mujoco,
         count(r.steps, "step"),
         if r.realtime {
             format!(" paced at {:.1} Hz", r.hz)

@@ -8,7 +8,7 @@ use anyhow::{Context as _, Result, bail};
 use cedm_sim::{Env, Locomotion, Task, score};
 use serde::Serialize;
 
-use crate::args::EnvArg;
+use crate::args::{EnvArg, MujocoArg};
 use crate::files::{metadata, read_arrays, take, unless_dataset};
 use crate::out::{count, emit};
 
@@ -42,6 +42,8 @@ pub struct Args {
     /// in Hopper's and Walker2d's states, which HalfCheetah's contacts can grow to order 1.
     #[arg(long, requires = "dataset")]
     pub row: Option<usize>,
+    #[command(flatten)]
+    pub mujoco: MujocoArg,
     /// Print {"observations", "rewards", "terminated", "x_velocity"} (and "drift" with
     /// --dataset).
     #[arg(long)]
@@ -50,6 +52,8 @@ pub struct Args {
 
 #[derive(Serialize)]
 struct SimOut {
+    /// The MuJoCo the steps ran on: `3.17.0` or `2.2.2`.
+    mujoco: &'static str,
     observations: Vec<Vec<f64>>,
     rewards: Vec<f64>,
     terminated: Vec<bool>,
@@ -234,7 +238,7 @@ pub fn run(a: &Args) -> Result<()> {
         (None, None) => bail!("give --env, or --dataset to start from one of its rows"),
     };
     let env = task.name();
-    let mut e = Locomotion::new(task)?;
+    let mut e = Locomotion::on(task, a.mujoco.mujoco)?;
     let sp = e.spec();
     let (nq, nv, s, na) = (sp.nq, sp.nv, sp.obs_dim, sp.act_dim);
     let replay = match &recording {
@@ -288,6 +292,7 @@ pub fn run(a: &Args) -> Result<()> {
         ..Drift::default()
     });
     let mut out = SimOut {
+        mujoco: a.mujoco.mujoco.version(),
         observations: vec![obs0.to_vec()],
         rewards: vec![],
         terminated: vec![],

@@ -38,13 +38,18 @@ impl Actions {
             for i in 0..act_dim {
                 out.push(match self {
                     Actions::Zero => 0.0,
-                    Actions::Sine => 1.2 * (0.05 * t as f64 + 0.7 * i as f64).sin(),
+                    Actions::Sine => sine(t, i),
                     Actions::Uniform => rng.random_range(-1.0..=1.0),
                 });
             }
         }
         out
     }
+}
+
+/// Actuator `i`'s action at step `t` of [`Actions::Sine`] (and of `cedm bench-sim`).
+pub fn sine(t: usize, i: usize) -> f64 {
+    1.2 * (0.05 * t as f64 + 0.7 * i as f64).sin()
 }
 
 /// The gap after one control period: the largest absolute difference over `qpos` and over `qvel`.

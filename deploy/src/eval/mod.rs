@@ -15,7 +15,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Result, bail};
 use cedm_models::Model;
 use cedm_runtime::metrics::{Distances, KL_EPS, normalise};
-use cedm_sim::Task;
+use cedm_sim::{Mujoco, Task};
 
 use crate::args::{ClosedLoopArgs, MAX_EPISODES, Threads};
 use crate::episode;
@@ -68,6 +68,7 @@ pub fn run(a: &Args) -> Result<()> {
         &model,
         &a.common.policy,
         task,
+        a.common.mujoco.mujoco,
         &a.target,
         a.episodes,
         a.common.seed,
@@ -107,6 +108,7 @@ pub fn evaluate(
     model: &Model,
     policy_path: &Path,
     task: Task,
+    mujoco: Mujoco,
     target_arg: &TargetArg,
     episodes: usize,
     seed: u64,
@@ -122,7 +124,9 @@ pub fn evaluate(
     }
     let m = measure_of(model)?;
     let target = resolve(model, target_arg, seed)?;
-    let results = rollouts(model, task, &target, episodes, seed, threads, progress)?;
+    let results = rollouts(
+        model, task, mujoco, &target, episodes, seed, threads, progress,
+    )?;
     let mut pooled = vec![0u64; m.bins.len()];
     for r in &results {
         pooled.iter_mut().zip(&r.counts).for_each(|(p, c)| *p += c);
@@ -141,6 +145,7 @@ pub fn evaluate(
         .transpose()?;
     Ok(Report {
         env: task.name(),
+        mujoco: mujoco.version(),
         policy: policy_path.display().to_string(),
         arch: model.config().arch.name(),
         target: TargetSummary {

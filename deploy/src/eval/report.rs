@@ -14,6 +14,8 @@ use crate::stats::Latency;
 #[derive(Serialize)]
 pub struct Report {
     pub env: &'static str,
+    /// The MuJoCo the episodes ran on: `3.17.0` or `2.2.2`.
+    pub mujoco: &'static str,
     pub policy: String,
     pub arch: &'static str,
     pub target: TargetSummary,
@@ -77,8 +79,8 @@ pub fn print(r: &Report, json: bool) -> Result<()> {
     let mut o = String::new();
     writeln!(
         o,
-        "{} ({}) in {}, target {}",
-        r.policy, r.arch, r.env, r.target.name
+        "{} ({}) in {} on MuJoCo {}, target {}",
+        r.policy, r.arch, r.env, r.mujoco, r.target.name
     )?;
     for e in &r.episodes {
         let ep = &e.episode;

@@ -6,7 +6,7 @@ use anyhow::Result;
 use cedm_models::Model;
 use cedm_runtime::metrics::{Distances, normalise};
 use cedm_runtime::{Conditioning, FeatureHistogram, SequenceModel};
-use cedm_sim::{Locomotion, Task};
+use cedm_sim::{Locomotion, Mujoco, Task};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
@@ -64,9 +64,11 @@ fn run_episode(
 }
 
 /// Run `episodes` closed-loop episodes on `threads` threads; results in episode order.
+#[allow(clippy::too_many_arguments)]
 pub fn rollouts(
     model: &Model,
     task: Task,
+    mujoco: Mujoco,
     target: &Target,
     episodes: usize,
     seed: u64,
@@ -91,7 +93,7 @@ pub fn rollouts(
             .map(|j| {
                 let bar = &bar;
                 sc.spawn(move || -> Vec<(usize, Result<EvalEpisode>)> {
-                    let mut env = match Locomotion::new(task) {
+                    let mut env = match Locomotion::on(task, mujoco) {
                         Ok(e) => e,
                         Err(e) => return vec![(j, Err(e.into()))],
                     };
