@@ -117,7 +117,11 @@ def main(argv=None):
     )
     d.add_argument("--d4rl", help="a D4RL .hdf5 file")
     d.add_argument("--minari", help="a Minari dataset folder (with data/main_data.hdf5)")
-    d.add_argument("--env", choices=sorted(ENVS), help="record the env (for `cedm data info`)")
+    d.add_argument(
+        "--env",
+        choices=sorted(ENVS),
+        help="record the env (for `cedm data info`); a Minari folder's metadata names its own (env_spec)",
+    )
     d.add_argument("--out", required=True, help="the dataset .safetensors to write (D4RL keys)")
     d.add_argument("--force", action="store_true", help="overwrite --out if it exists")
 
@@ -311,7 +315,8 @@ def run(a):
         from .dataset import import_dataset
 
         n, meta = import_dataset(a.out, a.d4rl, a.minari, a.env, a.force)
-        print(f"wrote {a.out}: {n} transitions from {meta['source']}")
+        env = f", env {meta['env']}" if "env" in meta else ""
+        print(f"wrote {a.out}: {n} transitions from {meta['source']}{env}")
     elif a.cmd == "sweep":
         from .sweep import sweep
 

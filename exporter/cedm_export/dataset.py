@@ -98,10 +98,53 @@ def from_minari(directory):
         try:
             m = json.loads(md.read_text())
             meta.update({k: str(m[k]) for k in ("dataset_id", "env_spec") if k in m})
+            gym_id = gym_id_of(m.get("env_spec"))
+            if gym_id:
+                meta["env_id"] = gym_id
         except ValueError:
             pass
     check_lengths(out, main)
     return out, meta
+
+
+# Gymnasium's names of the envs known here
+GYM_NAMES = {"Hopper": "hopper", "HalfCheetah": "halfcheetah", "Walker2d": "walker2d"}
+
+
+def gym_id_of(spec):
+    """The Gymnasium id a Minari `env_spec` names ("Hopper-v4"): Minari writes the spec as a JSON
+    string, an object or (older files) the id alone. None where it names none."""
+    if isinstance(spec, str):
+        try:
+            spec = json.loads(spec)
+        except ValueError:
+            pass
+    gym_id = spec.get("id") if isinstance(spec, dict) else spec
+    return gym_id if isinstance(gym_id, str) and gym_id else None
+
+
+def env_of_gym_id(gym_id):
+    """This project's name of a Gymnasium id ("Hopper-v4" -> "hopper"), None for an env not here."""
+    return GYM_NAMES.get(gym_id.split("/")[-1].split("-v")[0])
+
+
+def env_from_metadata(meta, directory, env):
+    """The env of a Minari dataset: the one its metadata names, refusing an --env that differs."""
+    gym_id = meta.get("env_id")
+    if gym_id is None:
+        return env
+    named = env_of_gym_id(gym_id)
+    if named is None:
+        fail(
+            f"{directory}'s metadata names the env {gym_id}, which is none of the envs known here "
+            f"({', '.join(sorted(ENVS))}); this dataset cannot be run by cedm"
+        )
+    if env is not None and env != named:
+        fail(
+            f"{directory}'s metadata names the env {gym_id} ({named}), but --env {env} was given: "
+            f"drop --env (the metadata's env is taken), or import the dataset of {env}"
+        )
+    return named
 
 
 def check_lengths(out, path):
@@ -136,6 +179,8 @@ def import_dataset(out_path, d4rl=None, minari=None, env=None, overwrite=False):
     if (d4rl is None) == (minari is None):
         fail("give exactly one of --d4rl FILE.hdf5 or --minari DIR")
     arrays, meta = from_d4rl(d4rl) if d4rl else from_minari(minari)
+    if minari:
+        env = env_from_metadata(meta, minari, env)
     if env:
         check_env(arrays, d4rl or minari, env)
         meta["env"] = env

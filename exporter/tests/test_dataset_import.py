@@ -148,3 +148,42 @@ def test_nan_or_inf_is_refused_by_key_and_row(tmp_path):
     with pytest.raises(CedmError, match=r"'rewards' holds Inf at row 4, in episode 0; fix or drop that episode"):
         import_dataset(out, d4rl=src, env="hopper")
     assert not out.exists()
+
+
+def minari_folder(root, env_spec):
+    """A two-episode Hopper Minari folder whose metadata names `env_spec`."""
+    (root / "data").mkdir(parents=True)
+    rng = np.random.default_rng(2)
+    with h5py.File(root / "data" / "main_data.hdf5", "w") as f:
+        for i, T in enumerate([5, 3]):
+            g = f.create_group(f"episode_{i}")
+            g["observations"] = rng.normal(size=(T + 1, 11))
+            g["actions"] = rng.uniform(-1, 1, (T, 3))
+            g["rewards"] = rng.normal(size=T)
+            g["terminations"], g["truncations"] = np.zeros(T, bool), np.ones(T, bool)
+    (root / "metadata.json").write_text(json.dumps({"dataset_id": "mujoco/hopper/medium-v0", "env_spec": env_spec}))
+    return root
+
+
+@pytest.mark.parametrize(
+    "spec",
+    [json.dumps({"id": "Hopper-v4", "entry_point": "gymnasium.envs.mujoco.hopper_v4:HopperEnv"}), {"id": "Hopper-v5"}],
+)
+def test_minari_takes_the_env_from_its_metadata(tmp_path, spec):
+    root = minari_folder(tmp_path / "d", spec)
+    out = tmp_path / "m.safetensors"
+    _, meta = import_dataset(out, minari=root)
+    with safe_open(str(out), "np") as f:
+        assert json.loads(f.metadata()["dataset"])["env"] == "hopper"
+    assert meta["env_id"] in ("Hopper-v4", "Hopper-v5")
+    # the same env said again is fine; another is refused, naming both and the fix
+    import_dataset(out, minari=root, env="hopper", overwrite=True)
+    refused = r"names the env Hopper-v\d \(hopper\), but --env walker2d was given: drop --env"
+    with pytest.raises(CedmError, match=refused):
+        import_dataset(out, minari=root, env="walker2d", overwrite=True)
+
+
+def test_minari_of_an_env_not_known_here_is_refused(tmp_path):
+    root = minari_folder(tmp_path / "d", json.dumps({"id": "Ant-v4"}))
+    with pytest.raises(CedmError, match="names the env Ant-v4, which is none of the envs known here"):
+        import_dataset(tmp_path / "m.safetensors", minari=root)
