@@ -301,3 +301,18 @@ def test_cli_trains_and_the_runtime_loads_the_export(tmp_path, data):
         assert ins.returncode == 0, ins.stderr
         cfg = json.loads(ins.stdout)["config"]
         assert cfg["arch"] == "cedmamba" and cfg["provenance"]["training"]["steps"] == 10
+
+
+def test_the_warm_up_starts_at_lr_over_warmup(tmp_path, data, monkeypatch):
+    """Step s (from 0) of the linear warm-up trains at lr * (s + 1) / warmup: the first at
+    lr / warmup, not at 0 (a step at lr 0 would be wasted)."""
+    used = []
+    real = train_module.gradient_step
+
+    def record(model, opt, *args, **kwargs):
+        used.append(opt.param_groups[0]["lr"])
+        return real(model, opt, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "gradient_step", record)
+    train("dt", data, "hopper", tmp_path / "r", steps=3, lr=1e-3, **TINY)
+    assert used == pytest.approx([1e-3 / 20, 2e-3 / 20, 3e-3 / 20], rel=1e-12)
