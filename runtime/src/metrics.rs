@@ -194,6 +194,19 @@ mod tests {
         assert!(k.is_finite() && k > 5.0, "{k}");
     }
 
+    /// The smoothing is 1e-6, by value (docs/training.md and the zoo's cards say so): the KL
+    /// of two disjoint one-bin histograms depends on it alone, about 13.8 nats at 1e-6 (20.7
+    /// at 1e-9).
+    #[test]
+    fn kl_smoothing_is_one_in_a_million() {
+        let e = 1e-6f64;
+        let (big, small): (f64, f64) = ((1.0 + e) / (1.0 + 2.0 * e), e / (1.0 + 2.0 * e));
+        let want = big * (big / small).ln() + small * (small / big).ln();
+        let d = Distances::between(&[1.0, 0.0], &[0.0, 1.0], 1.0);
+        assert!((d.kl - want).abs() < 1e-9, "{} vs {want}", d.kl);
+        assert!((13.8..13.9).contains(&want));
+    }
+
     #[test]
     fn eace_by_hand() {
         let mut e = Eace::new(EaceParams::default());

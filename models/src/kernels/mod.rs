@@ -302,6 +302,26 @@ mod tests {
         ((*seed >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
     }
 
+    /// `detect()` picks the widest f32 path the CPU has, read here from the CPU's features at
+    /// run time (not through `Path::is_available`): AVX-512F where it exists (the Sapphire
+    /// Rapids Xeon), AVX2 + FMA where that is the widest, the portable path otherwise; never
+    /// AVX512-BF16, which only `set_path` chooses.
+    #[cfg(all(feature = "std", target_arch = "x86_64"))]
+    #[test]
+    fn detect_picks_the_widest_path_the_cpu_has() {
+        let want = if std::arch::is_x86_feature_detected!("avx512f") {
+            Path::Avx512
+        } else if std::arch::is_x86_feature_detected!("avx2")
+            && std::arch::is_x86_feature_detected!("fma")
+        {
+            Path::Avx2
+        } else {
+            Path::Portable
+        };
+        std::eprintln!("this CPU: {}", want.name());
+        assert_eq!(cpu::detect(), want);
+    }
+
     #[test]
     fn fast_linear_matches_reference() {
         let mut s = 7u64;
