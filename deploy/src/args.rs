@@ -107,11 +107,19 @@ pub struct Threads {
     pub threads: Option<usize>,
 }
 
+/// The most `--threads`: beyond it the number is a typo (a command also runs no more threads
+/// than it has pieces of work, and says how many ran).
+pub const MAX_THREADS: usize = 1024;
+
 impl Threads {
-    /// The number asked for, or every available core; 0 is refused.
+    /// The number asked for, or every available core; 0 and more than [`MAX_THREADS`] are
+    /// refused.
     pub fn get(self) -> Result<usize> {
         match self.threads {
             Some(0) => bail!("--threads 0: use at least one thread"),
+            Some(n) if n > MAX_THREADS => {
+                bail!("--threads {n}: give 1 to {MAX_THREADS} threads")
+            }
             Some(n) => Ok(n),
             None => Ok(std::thread::available_parallelism().map_or(1, |n| n.get())),
         }

@@ -16,7 +16,7 @@ use cedm_runtime::SequenceModel;
 use clap::ValueEnum;
 
 use crate::files::load_model;
-use crate::stats::Latency;
+use crate::stats::{Latency, p999_note};
 
 #[global_allocator]
 static GLOBAL: Counting = Counting;
@@ -133,6 +133,14 @@ pub fn run(a: &Args) -> Result<()> {
     }
     let core = pin(a.core)?;
     let model = load_model(&a.policy)?;
+    if chosen == cpu::Path::Avx512Bf16 && model.kernels() != chosen {
+        eprintln!(
+            "note: --kernels avx512-bf16 changes only bf16-stored weights, and {} stores none: \
+             it runs the {} kernels",
+            a.policy.display(),
+            model.kernels().name()
+        );
+    }
     let cfg = model.config();
     let k = cfg.context_len;
     let mode = match a.mode {
@@ -231,8 +239,9 @@ pub fn run(a: &Args) -> Result<()> {
             a.steps
         );
         println!(
-            "p50 {p50:.1} us  p99 {p99:.1} us  p99.9 {p999:.1} us  max {max:.1} us  \
-             mean {mean:.1} us  allocations/step {per_step}"
+            "p50 {p50:.1} us  p99 {p99:.1} us  p99.9 {p999:.1} us{}  max {max:.1} us  \
+             mean {mean:.1} us  allocations/step {per_step}",
+            p999_note(a.steps)
         );
     }
     Ok(())

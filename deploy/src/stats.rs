@@ -21,6 +21,16 @@ pub fn percentile<T: Copy>(sorted: &[T], q: f64) -> Option<T> {
     sorted.get(rank.clamp(1, n.max(1)) - 1).copied()
 }
 
+/// What a reported p99.9 of `n` samples needs said: below 1000 samples the nearest rank is the
+/// last one, so the p99.9 is the maximum.
+pub fn p999_note(n: usize) -> &'static str {
+    if n < 1000 {
+        " (the max: under 1000 samples)"
+    } else {
+        ""
+    }
+}
+
 /// Percentiles of a set of durations, in microseconds (all 0 for none).
 #[derive(Serialize, Default, Debug, Clone, Copy, PartialEq)]
 pub struct Latency {
@@ -69,7 +79,7 @@ impl Latency {
 
 #[cfg(test)]
 mod tests {
-    use super::{Latency, mean_std, percentile};
+    use super::{Latency, mean_std, p999_note, percentile};
 
     /// Nearest rank: of 1..=100 the p50 is 50 and the p99 is 99 (round((n-1)q), the estimator
     /// `eval` used to have, gives 51 and 99; interpolation 50.5 and 99.01); of 1..=1000 the
@@ -102,6 +112,16 @@ mod tests {
         );
         assert_eq!(a.mean_us, 500.5);
         assert_eq!(Latency::of_ns(&mut []), Latency::default());
+    }
+
+    /// The p99.9 note is said exactly where the nearest-rank p99.9 is the maximum.
+    #[test]
+    fn the_p999_note_is_said_where_p999_is_the_max() {
+        for n in [1usize, 200, 999, 1000, 1001, 5000] {
+            let v: Vec<usize> = (1..=n).collect();
+            let is_max = percentile(&v, 0.999) == Some(n);
+            assert_eq!(!p999_note(n).is_empty(), is_max, "{n} samples");
+        }
     }
 
     #[test]

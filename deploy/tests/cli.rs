@@ -491,3 +491,160 @@ fn a_broken_trajectory_is_refused_naming_the_tensor() {
     }
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+// ---- issue #17's messages: each says what is true and what to do ----
+
+/// The messages a new user met that named the wrong fix, or said nothing: each now names the
+/// problem and what works.
+#[test]
+fn messages_name_the_problem_and_what_works() {
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    let cedt = zoo("hopper-medium-replay/cedt.safetensors");
+    let dt = zoo("hopper-medium/dt.safetensors");
+    let exported = g("dt_hopper.f32.policy.safetensors");
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-msgs-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    // one recorded episode without rewards
+    let no_rewards = tmp.join("no-rewards.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    w.f32("observations", &[50, 11], &vec![0.1; 50 * 11]);
+    std::fs::write(&no_rewards, w.to_bytes().expect("bytes")).expect("write");
+    let no_rewards = no_rewards.display().to_string();
+    // 3000 two-step episodes: the zoo policy's held-out indices exist, its episodes do not
+    let many = tmp.join("many.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    let n = 3000;
+    let ends: Vec<u8> = (0..n).map(|i| (i % 2) as u8).collect();
+    w.f32("observations", &[n, 11], &vec![0.1; n * 11])
+        .f32("actions", &[n, 3], &vec![0.0; n * 3])
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &ends)
+        .u8("timeouts", &[n], &vec![0; n])
+        .meta("dataset", serde_json::json!({"env": "hopper"}));
+    std::fs::write(&many, w.to_bytes().expect("bytes")).expect("write");
+    let many = many.display().to_string();
+    for (args, says, not) in [
+        // the bundled demo has no bins: eval says what runs it instead
+        (
+            vec!["eval", "--policy", &demo],
+            "`cedm rollout` and `cedm run` run it and report its returns",
+            "re-export",
+        ),
+        // an exported policy has no held-out targets (it said "0 held-out targets (0..0)")
+        (
+            vec!["eval", "--policy", &exported, "--target", "heldout:0"],
+            "heldout:0: this policy carries no held-out targets (only `python -m cedm_export train` writes them",
+            "0..0",
+        ),
+        // a FILE target without rewards for a DT: the rewards are missing, not a velocity
+        (
+            vec!["eval", "--policy", &dt, "--target", &no_rewards],
+            "the file has no 'rewards' tensor to sum: give a recorded episode with its rewards",
+            "for a velocity target",
+        ),
+        (
+            vec!["eval", "--policy", &dt, "--target", "velocity:1"],
+            "a velocity target has none: use a histogram kind",
+            "rewards' tensor",
+        ),
+        // eval has no --episodes all: it names the command that has
+        (
+            vec![
+                "eval",
+                "--policy",
+                &cedt,
+                "--eace-dataset",
+                &many,
+                "--episodes",
+                "1",
+            ],
+            "or `cedm eace --episodes all` (eval's --eace-dataset takes the held-out episodes only)",
+            "or --episodes all",
+        ),
+        (
+            vec!["eace", "--policy", &cedt, "--dataset", &many],
+            "or --episodes all",
+            "`cedm eace",
+        ),
+        (
+            vec!["eval", "--policy", &cedt, "--threads", "5000"],
+            "--threads 5000: give 1 to 1024 threads",
+            "panicked",
+        ),
+    ] {
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok, "{args:?} was accepted");
+        assert!(err.contains(says), "{args:?}: {err}");
+        assert!(!err.contains(not), "{args:?}: {err}");
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+}
+
+/// eval reports the threads that ran (no more than its episodes), and a target mostly outside
+/// the policy's bins gets a note in the text and the JSON.
+#[test]
+fn eval_reports_its_threads_and_a_target_outside_the_bins() {
+    let cedt = zoo("hopper-medium-replay/cedt.safetensors");
+    let base = ["eval", "--policy", &cedt, "--episodes", "2"];
+    let with = |extra: &[&str]| {
+        let mut a = base.to_vec();
+        a.extend_from_slice(extra);
+        let (ok, out, err) = cedm(&a);
+        assert!(ok, "{a:?}: {err}");
+        out
+    };
+    let out = with(&["--threads", "1000", "--target", "velocity:0:1000", "--json"]);
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    assert_eq!(v["threads"].as_u64(), Some(2), "{}", v["threads"]);
+    let note = v["target"]["note"].as_str().expect("a note");
+    assert!(
+        note.contains("of the 1000 steps of target velocity 0 m/s (std 1000) have an x-velocity outside the policy's bins"),
+        "{note}"
+    );
+    let text = with(&["--threads", "1000", "--target", "velocity:0:1000"]);
+    assert!(
+        text.contains("\nnote: ") && text.contains(" steps on 2 threads\n"),
+        "{text}"
+    );
+    // the policy's own target lies inside its bins: no note
+    let v: serde_json::Value = serde_json::from_str(&with(&["--json"])).expect("json");
+    assert!(v["target"].get("note").is_none(), "{}", v["target"]);
+}
+
+/// `bench` says when the kernels asked for are not the ones that ran, and when its p99.9 is the
+/// maximum for lack of samples.
+#[test]
+fn bench_says_which_kernels_ran_and_when_p999_is_the_max() {
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    let (ok, out, err) = cedm(&[
+        "bench",
+        "--policy",
+        &demo,
+        "--steps",
+        "50",
+        "--warmup",
+        "0",
+        "--kernels",
+        "avx512-bf16",
+    ]);
+    if err.contains("this CPU cannot run the avx512-bf16 kernels") {
+        eprintln!("note: no AVX512-BF16 here; the kernel note is not checked");
+    } else {
+        assert!(ok, "{err}");
+        assert!(
+            err.contains("--kernels avx512-bf16 changes only bf16-stored weights")
+                && err.contains("it runs the avx512 kernels"),
+            "{err}"
+        );
+        assert!(out.contains("avx512 kernels"), "{out}");
+    }
+    let (ok, out, err) = cedm(&["bench", "--policy", &demo, "--steps", "50", "--warmup", "0"]);
+    assert!(ok, "{err}");
+    assert!(out.contains("(the max: under 1000 samples)"), "{out}");
+    let (ok, out, err) = cedm(&[
+        "bench", "--policy", &demo, "--steps", "1000", "--warmup", "0",
+    ]);
+    assert!(ok, "{err}");
+    assert!(!out.contains("the max: under"), "{out}");
+    assert!(!err.contains("note:"), "{err}");
+}

@@ -37,19 +37,27 @@ pub struct Args {
 pub fn run(a: &Args) -> Result<()> {
     let model = load_model(&a.policy)?;
     check_dataset_env(&model, &a.dataset, a.force_env)?;
-    let r = eace_over(&model, &a.dataset, a.episodes)?;
+    let r = eace_over(&model, &a.dataset, a.episodes, ALL_HERE)?;
     if a.json {
         return emit_json(&r.report());
     }
     emit(&format!(
-        "EACE {:.4} over {} teacher-forced steps of {} of {} (alpha 10, delta 0.1, 10 bins); mean action error {:.4}",
+        "EACE {:.4}, mean action error {:.4}, over {} teacher-forced steps of {} of {} (alpha \
+         10, delta 0.1, 10 bins; EACE alone rewards a policy that is wrong with low confidence: \
+         read the two together)",
         r.eace.value(),
+        r.eace.mean_error(),
         r.eace.steps(),
         count(r.episodes, "episode"),
         a.dataset.display(),
-        r.eace.mean_error()
     ))
 }
+
+/// How `cedm eace` asks for every episode of a file (the fix its errors name).
+pub const ALL_HERE: &str = "--episodes all";
+/// The same from `cedm eval --eace-dataset`, which has no `--episodes all`.
+pub const ALL_FROM_EVAL: &str =
+    "`cedm eace --episodes all` (eval's --eace-dataset takes the held-out episodes only)";
 
 /// Which episodes of a dataset EACE covers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -209,14 +217,14 @@ pub fn check_dataset_env(model: &Model, path: &Path, force_env: bool) -> Result<
 
 /// Episode `i` of `eps` must be the held-out episode `h` the policy recorded: its length and
 /// return (to 1e-3 of it), or the EACE would be of other episodes than the policy held out.
-fn same_episode(eps: &Recorded, path: &Path, i: usize, h: &HeldOutCfg) -> Result<()> {
+fn same_episode(eps: &Recorded, path: &Path, i: usize, h: &HeldOutCfg, all: &str) -> Result<()> {
     let (b0, b1) = eps.bounds[i];
     let ret: f64 = eps.rewards[b0..b1].iter().map(|&r| r as f64).sum();
     if b1 - b0 != h.len || (ret - h.ret).abs() > 1e-3 * h.ret.abs().max(1.0) {
         bail!(
             "episode {i} of {} has {} steps and return {ret:.1}, but the policy's held-out \
              episode {} had {} steps and return {:.1}: the file is not the dataset (or held-out \
-             file) this policy was trained with; pass that one, or --episodes all",
+             file) this policy was trained with; pass that one, or {all}",
             path.display(),
             b1 - b0,
             h.episode,
@@ -230,7 +238,8 @@ fn same_episode(eps: &Recorded, path: &Path, i: usize, h: &HeldOutCfg) -> Result
 /// EACE over recorded episodes with teacher forcing: each episode is its own target (its
 /// distribution-to-go rows, or its return), the recorded actions fill the context, and each
 /// step's prediction is compared with the recorded action.
-pub fn eace_over(model: &Model, path: &Path, set: EpisodeSet) -> Result<EaceResult> {
+/// `all` is how the caller's user asks for every episode ([`ALL_HERE`], [`ALL_FROM_EVAL`]).
+pub fn eace_over(model: &Model, path: &Path, set: EpisodeSet, all: &str) -> Result<EaceResult> {
     let spec = model.spec();
     let (s, a) = (spec.state_dim, spec.act_dim);
     let eps = read_episodes(path, s, a)?;
@@ -248,13 +257,13 @@ pub fn eace_over(model: &Model, path: &Path, set: EpisodeSet) -> Result<EaceResu
                     bail!(
                         "{} holds the held-out episodes {of:?} of another run, but this policy \
                          held out {mine:?} of its training dataset: pass the heldout.safetensors \
-                         written with this policy, or --episodes all",
+                         written with this policy, or {all}",
                         path.display()
                     );
                 }
                 for (i, e) in of.iter().enumerate() {
                     if let Some(h) = held.iter().find(|h| h.episode == *e) {
-                        same_episode(&eps, path, i, h)?;
+                        same_episode(&eps, path, i, h, all)?;
                     }
                 }
             }
@@ -262,19 +271,22 @@ pub fn eace_over(model: &Model, path: &Path, set: EpisodeSet) -> Result<EaceResu
         }
         (EpisodeSet::Heldout, None) => {
             if held.is_empty() {
-                bail!("the policy lists no held-out episodes; pass --episodes all");
+                bail!(
+                    "the policy lists no held-out episodes (it was not written by `train`); \
+                     measure over every episode of the file with {all}"
+                );
             }
             for h in held {
                 if h.episode >= eps.bounds.len() {
                     bail!(
                         "{} has {} episodes but the policy's held-out episode {} is beyond them: \
-                         is it the training dataset? pass its heldout.safetensors, or --episodes all",
+                         is it the training dataset? pass its heldout.safetensors, or {all}",
                         path.display(),
                         eps.bounds.len(),
                         h.episode
                     );
                 }
-                same_episode(&eps, path, h.episode, h)?;
+                same_episode(&eps, path, h.episode, h, all)?;
             }
             held.iter().map(|h| h.episode).collect()
         }

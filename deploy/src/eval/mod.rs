@@ -19,7 +19,7 @@ use cedm_sim::Task;
 
 use crate::args::{ClosedLoopArgs, MAX_EPISODES, Threads};
 use crate::episode;
-use crate::eval::eace::{EpisodeSet, check_dataset_env, eace_over};
+use crate::eval::eace::{ALL_FROM_EVAL, EpisodeSet, check_dataset_env, eace_over};
 use crate::eval::report::{Histogram, Metrics, Report, TargetSummary};
 use crate::eval::rollouts::rollouts;
 use crate::eval::target::{TargetArg, measure_of, resolve};
@@ -90,6 +90,7 @@ fn figure2(r: &Report) -> plot::Figure2<'_> {
     plot::Figure2 {
         arch: r.arch,
         env: r.env,
+        target_name: &r.target.name,
         edges: &r.histogram.edges,
         rollout: &r.histogram.rollout,
         target: &r.histogram.target,
@@ -122,6 +123,12 @@ pub fn evaluate(
     }
     let m = measure_of(model)?;
     let target = resolve(model, target_arg, seed)?;
+    // before the episodes, so that a wrong --eace-dataset is refused before the long work
+    let eace = eace_dataset
+        .map(|path| eace_over(model, path, EpisodeSet::Heldout, ALL_FROM_EVAL))
+        .transpose()?;
+    // no more threads than episodes run: the report says how many did
+    let threads = threads.clamp(1, episodes);
     let results = rollouts(model, task, &target, episodes, seed, threads, progress)?;
     let mut pooled = vec![0u64; m.bins.len()];
     for r in &results {
@@ -136,9 +143,6 @@ pub fn evaluate(
         .iter()
         .flat_map(|r| r.step_us.iter().map(|&us| us as f64))
         .collect();
-    let eace = eace_dataset
-        .map(|path| eace_over(model, path, EpisodeSet::Heldout))
-        .transpose()?;
     Ok(Report {
         env: task.name(),
         policy: policy_path.display().to_string(),
@@ -147,6 +151,7 @@ pub fn evaluate(
             name: target.name,
             steps: target.len,
             ret: target.episode_return,
+            note: target.note,
         },
         return_mean: rm,
         return_std: rs,

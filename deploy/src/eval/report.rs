@@ -43,6 +43,9 @@ pub struct TargetSummary {
     /// Its return, where it has one.
     #[serde(rename = "return")]
     pub ret: Option<f64>,
+    /// What to know about the target (most of its steps outside the bins), where there is any.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub note: Option<String>,
 }
 
 /// The rollout's feature histogram against the target's.
@@ -80,6 +83,9 @@ pub fn print(r: &Report, json: bool) -> Result<()> {
         "{} ({}) in {}, target {}",
         r.policy, r.arch, r.env, r.target.name
     )?;
+    if let Some(n) = &r.target.note {
+        writeln!(o, "note: {n}")?;
+    }
     for e in &r.episodes {
         let ep = &e.episode;
         writeln!(
@@ -106,18 +112,23 @@ pub fn print(r: &Report, json: bool) -> Result<()> {
     if let Some(e) = &r.eace {
         writeln!(
             o,
-            "EACE {:.4} over {} teacher-forced steps of {} (mean action error {:.4})",
+            "EACE {:.4}, mean action error {:.4}, over {} teacher-forced steps of {} (EACE \
+             alone rewards a policy that is wrong with low confidence: read the two together)",
             e.eace,
+            e.mean_error,
             e.steps,
             count(e.episodes, "episode"),
-            e.mean_error
         )?;
     }
     let l = &r.step_latency;
     writeln!(
         o,
-        "step latency: p50 {:.0} us, p99 {:.0} us, max {:.0} us over {} steps",
-        l.p50_us, l.p99_us, l.max_us, r.steps
+        "step latency: p50 {:.0} us, p99 {:.0} us, max {:.0} us over {} steps on {}",
+        l.p50_us,
+        l.p99_us,
+        l.max_us,
+        r.steps,
+        count(r.threads, "thread")
     )?;
     emit(&o)
 }

@@ -80,13 +80,18 @@ pub struct Target {
     pub len: usize,
     /// The target episode's return, where it has one (reported, whatever the kind).
     pub episode_return: Option<f64>,
+    /// What the user should know about the target (most of it outside the bins).
+    pub note: Option<String>,
 }
 
 /// The bins and targets a policy file carries to measure its behaviour by.
 pub fn measure_of(model: &Model) -> Result<&Measure> {
     model.common().measure.as_ref().context(
-        "this policy file carries no bins or target histogram, so its behaviour cannot be \
-         measured; re-export it with a current `python -m cedm_export export` or `train`",
+        "this policy file carries no bins or target histogram (the zoo's untrained \
+         dt-hopper-demo is such a file), so its behaviour cannot be measured: `cedm rollout` \
+         and `cedm run` run it and report its returns; to measure a policy, use one that \
+         `python -m cedm_export train` or `export` wrote (each carries its dataset's bins), \
+         such as zoo/hopper-medium/dt.safetensors",
     )
 }
 
@@ -110,7 +115,7 @@ fn from_features(
     model: &Model,
     name: String,
     features: &[f32],
-    ret: Option<f64>,
+    ret: Result<f64, &str>,
 ) -> Result<Target> {
     let m = measure_of(model)?;
     let max = model.spec().max_ep_len;
@@ -132,22 +137,40 @@ fn from_features(
         m.bins.dist_to_go(features, hist_mode(model), &mut rows)?;
         (Some(rows), None)
     } else {
-        let r = ret.with_context(|| {
-            format!(
-                "target {name} gives no return, and a {} policy is conditioned on a return; \
-                 use a histogram kind (cedt, cedc, cedmamba) for a velocity target",
+        let r = ret.map_err(|fix| {
+            anyhow::anyhow!(
+                "target {name} gives no return, and a {} policy is conditioned on a return; {fix}",
                 model.config().arch.name()
             )
         })?;
         (None, Some(r))
     };
     Ok(Target {
+        note: outside_note(&m.bins, &name, features),
         name,
         rows,
         ret: ret_cond,
         hist,
         len: features.len(),
-        episode_return: ret,
+        episode_return: ret.ok(),
+    })
+}
+
+/// A note when more than half of a target's features lie outside the bins: they all count in
+/// the two edge bins, so the histogram the rollout is measured against is mostly those.
+fn outside_note(bins: &cedm_runtime::Bins, name: &str, features: &[f32]) -> Option<String> {
+    let (lo, hi) = (bins.edges()[0], bins.edges()[bins.len()]);
+    let out = features
+        .iter()
+        .filter(|&&x| !(lo..=hi).contains(&(x as f64)))
+        .count();
+    (2 * out > features.len()).then(|| {
+        format!(
+            "{out} of the {} steps of target {name} have an x-velocity outside the policy's \
+             bins [{lo:.2}, {hi:.2}] (the range of its training data); each counts in an edge \
+             bin, so the target's histogram is mostly its edge bins",
+            features.len()
+        )
     })
 }
 
@@ -166,17 +189,26 @@ pub fn resolve(model: &Model, arg: &TargetArg, seed: u64) -> Result<Target> {
             hist: m.target_hist.clone(),
             len: cfg.target_len.unwrap_or(model.spec().max_ep_len),
             episode_return: cfg.target_return,
+            note: None,
         }),
         TargetArg::Heldout(i) => {
+            if m.heldout.is_empty() {
+                bail!(
+                    "heldout:{i}: this policy carries no held-out targets (only `python -m \
+                     cedm_export train` writes them; `export` does not know which episodes \
+                     training held out): use --target best, a recorded episode FILE (one \
+                     episode of the run's heldout.safetensors), or velocity:MEAN"
+                );
+            }
             let h = m.heldout.get(*i).with_context(|| {
                 format!(
-                    "heldout:{i}: the policy carries {} held-out targets (0..{})",
+                    "heldout:{i}: the policy carries {} held-out targets, heldout:0 to heldout:{}",
                     m.heldout.len(),
-                    m.heldout.len().saturating_sub(1)
+                    m.heldout.len() - 1
                 )
             })?;
             let name = format!("heldout:{i} ({} {}, episode {})", h.rank, i % 5, h.episode);
-            from_features(model, name, &h.features, Some(h.ret))
+            from_features(model, name, &h.features, Ok(h.ret))
         }
         TargetArg::File(path) => {
             let mut a = read_arrays(path)?;
@@ -205,7 +237,10 @@ pub fn resolve(model: &Model, arg: &TargetArg, seed: u64) -> Result<Target> {
             }
             let fi = m.feature_index;
             let features: Vec<f32> = (0..t).map(|r| obs.data[r * s + fi] as f32).collect();
-            let ret = a.get("rewards").map(|r| r.data.iter().sum::<f64>());
+            let ret = a.get("rewards").map(|r| r.data.iter().sum::<f64>()).ok_or(
+                "the file has no 'rewards' tensor to sum: give a recorded episode with its \
+                 rewards, or use a histogram kind (cedt, cedc, cedmamba), which needs none",
+            );
             from_features(model, path.display().to_string(), &features, ret)
         }
         TargetArg::Velocity { mean, std } => {
@@ -237,7 +272,10 @@ pub fn resolve(model: &Model, arg: &TargetArg, seed: u64) -> Result<Target> {
                 model,
                 format!("velocity {mean} m/s (std {std})"),
                 &features,
-                None,
+                Err(
+                    "a velocity target has none: use a histogram kind (cedt, cedc, cedmamba) \
+                     for a velocity target, or a recorded episode FILE with rewards",
+                ),
             )
         }
     }
