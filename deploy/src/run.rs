@@ -20,11 +20,13 @@ use crate::args::{ClosedLoopArgs, check_episodes};
 use crate::episode::{self, End, action_to_f64, obs_to_f32};
 use crate::files::policy_error;
 use crate::out::{count, emit, emit_json};
-use crate::stats::Latency;
+use crate::stats::{Latency, p999_note};
 
 /// The largest values the flags accept: beyond them a run is a typo, not a plan (the episodes'
 /// is `args::MAX_EPISODES`).
 const MAX_HZ: f64 = 10_000.0;
+/// Below 1 Hz a 1000-step episode takes over 16 minutes: a typo, not a controller.
+const MIN_HZ: f64 = 1.0;
 const MAX_BUDGET_US: u64 = 10_000_000;
 const MAX_FAULTS: usize = 1_000_000;
 /// Sleep until this long before a deadline, then spin: `thread::sleep` overshoots by tens of
@@ -58,6 +60,10 @@ pub struct Args {
     /// Testing: make every Nth observation NaN before the policy sees it.
     #[arg(long, hide = true)]
     inject_nan_every: Option<usize>,
+    /// Testing: stall this many microseconds after each policy step (a slow simulator), so
+    /// that a paced run misses deadlines for certain.
+    #[arg(long, hide = true)]
+    inject_stall_us: Option<u64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
@@ -136,8 +142,8 @@ struct Report {
 fn validate(a: &Args) -> Result<()> {
     check_episodes(a.episodes)?;
     if let Some(hz) = a.hz {
-        if !(hz.is_finite() && hz > 0.0 && hz <= MAX_HZ) {
-            bail!("--hz {hz}: give a control rate above 0 and at most {MAX_HZ} Hz");
+        if !(hz.is_finite() && (MIN_HZ..=MAX_HZ).contains(&hz)) {
+            bail!("--hz {hz}: give a control rate of {MIN_HZ} to {MAX_HZ} Hz");
         }
         if !a.realtime {
             bail!("--hz paces a --realtime run; add --realtime or drop --hz");
@@ -153,6 +159,9 @@ fn validate(a: &Args) -> Result<()> {
             "--max-faults {}: give 1 to {MAX_FAULTS} consecutive faults",
             a.max_faults
         );
+    }
+    if a.inject_stall_us.is_some_and(|us| us > MAX_BUDGET_US) {
+        bail!("--inject-stall-us: give at most {MAX_BUDGET_US} microseconds");
     }
     if a.inject_nan_every == Some(0) {
         bail!("--inject-nan-every 0: give N >= 1 (every Nth observation becomes NaN)");
@@ -208,6 +217,14 @@ pub fn run(a: &Args) -> Result<()> {
         .map_or(period * 3 / 4, Duration::from_micros)
         .max(Duration::from_nanos(1));
 
+    if a.realtime {
+        eprintln!(
+            "pacing at {hz} Hz: one step every {:.1} ms, up to {:.0} s an episode of {} steps",
+            1e3 / hz,
+            sp.max_steps as f64 / hz,
+            sp.max_steps
+        );
+    }
     let mut policy = model.policy();
     let scratch_bytes = model.scratch().heap_bytes();
     let episode_state_bytes = size_of::<Policy<'_, Model>>() + scratch_bytes;
@@ -280,6 +297,9 @@ pub fn run(a: &Args) -> Result<()> {
                     .context("recording the safe action")?;
             }
             latency_ns.push(t0.elapsed().as_nanos() as u64);
+            if let Some(us) = a.inject_stall_us {
+                std::thread::sleep(Duration::from_micros(us));
+            }
             action_to_f64(&mut act64, &action);
             let s = e.step(&act64).context("simulator step")?;
             ret += s.reward;
@@ -383,14 +403,24 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
     )?;
     writeln!(
         o,
-        "step latency (observation to action): p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us (budget {:.0} us)",
-        l.p50_us, l.p99_us, l.p999_us, l.max_us, r.budget_us
+        "step latency (observation to action): p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us{}, max {:.1} us (budget {:.0} us)",
+        l.p50_us,
+        l.p99_us,
+        l.p999_us,
+        p999_note(r.steps),
+        l.max_us,
+        r.budget_us
     )?;
     if let Some(j) = &r.jitter {
         writeln!(
             o,
-            "jitter against the schedule: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us, max {:.1} us; missed deadlines {}",
-            j.p50_us, j.p99_us, j.p999_us, j.max_us, r.missed_deadlines
+            "jitter against the schedule: p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us{}, max {:.1} us; missed deadlines {}",
+            j.p50_us,
+            j.p99_us,
+            j.p999_us,
+            p999_note(r.steps),
+            j.max_us,
+            r.missed_deadlines
         )?;
     }
     let f = &r.faults;

@@ -14,12 +14,17 @@ fn demo() -> String {
 }
 
 fn run_json(extra: &[&str]) -> serde_json::Value {
+    run_json_err(extra).0
+}
+
+/// The report, and what the run said on stderr.
+fn run_json_err(extra: &[&str]) -> (serde_json::Value, String) {
     let p = demo();
     let mut args = vec!["run", "--policy", &p, "--json"];
     args.extend_from_slice(extra);
     let (ok, out, err) = cedm(&args);
     assert!(ok, "{err}");
-    serde_json::from_str(&out).expect("json")
+    (serde_json::from_str(&out).expect("json"), err)
 }
 
 #[test]
@@ -59,9 +64,64 @@ fn realtime_paces_at_the_control_period() {
     );
     assert!(v["missed_deadlines"].as_u64().is_some());
     assert!(v["jitter"]["p50_us"].as_f64().is_some());
-    // a faster rate is taken from --hz
-    let v = run_json(&["--realtime", "--hz", "500", "--budget-us", "1000000"]);
+    // a faster rate is taken from --hz, and the run says what it paces at before it starts
+    let (v, err) = run_json_err(&["--realtime", "--hz", "500", "--budget-us", "1000000"]);
     assert_eq!(v["hz"].as_f64(), Some(500.0));
+    assert!(
+        err.contains("pacing at 500 Hz: one step every 2.0 ms"),
+        "{err}"
+    );
+}
+
+/// A step that overruns the next deadline is a missed one: with a 2.5 ms stall after every
+/// policy step at 1000 Hz, each step but an episode's last (which ends it) misses the next.
+#[test]
+fn every_overrun_is_a_missed_deadline() {
+    let v = run_json(&[
+        "--realtime",
+        "--hz",
+        "1000",
+        "--inject-stall-us",
+        "2500",
+        "--budget-us",
+        "1000000",
+        "--episodes",
+        "2",
+    ]);
+    let mut total = 0;
+    for e in v["episodes"].as_array().expect("episodes") {
+        assert_ne!(e["end"], "faults", "{e}");
+        let steps = e["steps"].as_u64().expect("steps");
+        assert!(steps > 1, "{e}");
+        assert_eq!(e["missed_deadlines"].as_u64(), Some(steps - 1), "{e}");
+        total += steps - 1;
+    }
+    assert_eq!(v["missed_deadlines"].as_u64(), Some(total));
+}
+
+/// `--safe-action zero` applies zeros where `hold` applies the last action again: with a fault
+/// every third step (after real actions) the two runs part ways.
+#[test]
+fn the_safe_action_is_the_one_asked_for() {
+    let with = |safe: &str| {
+        run_json(&[
+            "--inject-nan-every",
+            "3",
+            "--max-faults",
+            "2",
+            "--budget-us",
+            "1000000",
+            "--safe-action",
+            safe,
+        ])
+    };
+    let (hold, zero) = (with("hold"), with("zero"));
+    assert_eq!(hold["safe_action"], "hold");
+    assert_eq!(zero["safe_action"], "zero");
+    let (h, z) = (&hold["episodes"][0], &zero["episodes"][0]);
+    assert!(h["faults"]["observation"].as_u64() > Some(0), "{h}");
+    // the first fault is at step 3, so both episodes are the same until then and differ after
+    assert_ne!(h["return"], z["return"], "hold {h}\nzero {z}");
 }
 
 #[test]
@@ -108,7 +168,11 @@ fn bad_flags_are_refused_with_what_to_give() {
     for (flags, says) in [
         (vec!["--realtime", "--hz", "0"], "--hz 0"),
         (vec!["--realtime", "--hz", "NaN"], "--hz NaN"),
-        (vec!["--realtime", "--hz", "1e9"], "at most 10000 Hz"),
+        (vec!["--realtime", "--hz", "1e9"], "1 to 10000 Hz"),
+        (
+            vec!["--realtime", "--hz", "0.01"],
+            "--hz 0.01: give a control rate of 1 to 10000 Hz",
+        ),
         (vec!["--hz", "100"], "add --realtime"),
         (vec!["--episodes", "0"], "--episodes 0"),
         (vec!["--episodes", "1000000000"], "give 1 to 100000"),
