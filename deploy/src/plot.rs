@@ -14,6 +14,8 @@ use crate::files::write_atomic;
 pub struct Figure2<'a> {
     pub arch: &'a str,
     pub env: &'a str,
+    /// The target's name, as the report gives it ("best (training episode 223)").
+    pub target_name: &'a str,
     /// The bins' edges (one more than bins).
     pub edges: &'a [f64],
     /// The rollout's feature counts, pooled over the episodes.
@@ -54,19 +56,25 @@ impl Figure2<'_> {
             .cloned()
             .fold(0.0, f64::max)
             .max(1e-3)
-            * 1.1;
+            // headroom above the tallest bar for the legend, drawn in the upper right
+            * 1.35;
 
         let mut svg = String::new();
         {
             let root = SVGBackend::with_string(&mut svg, (1100, 420)).into_drawing_area();
             root.fill(&WHITE)?;
-            let (left, right) = root.split_horizontally(700);
+            let (top, body) = root.split_vertically(28);
+            top.titled(
+                &format!("{} in {}, target {}", self.arch, self.env, self.target_name),
+                ("sans-serif", 18),
+            )?;
+            let (left, right) = body.split_horizontally(700);
             let title = format!(
-                "{} {}: x-velocity, W1 {:.3}  KL {:.3}  TV {:.3}",
-                self.arch, self.env, self.w1, self.kl, self.tv
+                "x-velocity: W1 {:.3}  KL {:.3}  TV {:.3}",
+                self.w1, self.kl, self.tv
             );
             let mut c = ChartBuilder::on(&left)
-                .caption(title, ("sans-serif", 18))
+                .caption(title, ("sans-serif", 16))
                 .margin(12)
                 .x_label_area_size(36)
                 .y_label_area_size(50)
@@ -90,6 +98,7 @@ impl Figure2<'_> {
             .label("target")
             .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], RED.mix(0.6).filled()));
             c.configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
                 .border_style(BLACK)
                 .background_style(WHITE.mix(0.8))
                 .draw()?;
@@ -109,17 +118,80 @@ impl Figure2<'_> {
                 .margin(12)
                 .x_label_area_size(36)
                 .y_label_area_size(56)
-                .build_cartesian_2d(0.0..rets.len() as f64, lo..hi * 1.05)?;
+                // one segment per episode, labelled by its index at its centre (a segmented
+                // 0..n holds n + 1 segments)
+                .build_cartesian_2d(
+                    (0..rets.len().saturating_sub(1)).into_segmented(),
+                    lo..hi * 1.05,
+                )?;
             c2.configure_mesh()
                 .x_desc("episode")
                 .y_desc("return")
+                .x_labels(rets.len().min(20))
+                .disable_x_mesh()
                 .draw()?;
-            c2.draw_series(rets.iter().enumerate().map(|(i, &r)| {
-                let x = i as f64;
-                Rectangle::new([(x + 0.15, lo), (x + 0.85, r)], GREEN.mix(0.6).filled())
-            }))?;
+            c2.draw_series(
+                Histogram::vertical(&c2)
+                    .style(GREEN.mix(0.6).filled())
+                    .margin(3)
+                    .data(rets.iter().enumerate().map(|(i, &r)| (i, r))),
+            )?;
             root.present()?;
         }
         write_atomic(path, svg.as_bytes())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Figure2;
+
+    /// The texts of an SVG's `<text>` elements.
+    fn texts(svg: &str) -> Vec<String> {
+        svg.split("<text")
+            .skip(1)
+            .filter_map(|t| {
+                let t = &t[t.find('>')? + 1..];
+                Some(t[..t.find("</text>")?].trim().to_string())
+            })
+            .collect()
+    }
+
+    /// The title names the target, and the episode axis is labelled by whole episodes (it had
+    /// ticks at 0.5, 1.5, ...).
+    #[test]
+    fn the_title_names_the_target_and_episodes_are_whole() {
+        let edges: Vec<f64> = (0..=4).map(|i| -1.0 + 0.5 * i as f64).collect();
+        let f = Figure2 {
+            arch: "cedt",
+            env: "hopper",
+            target_name: "heldout:3 (best 3, episode 41)",
+            edges: &edges,
+            rollout: &[1, 2, 3, 4],
+            target: &[0.1, 0.2, 0.3, 0.4],
+            w1: 0.1,
+            kl: 0.2,
+            tv: 0.3,
+            returns: vec![100.0, 300.0, 200.0],
+            return_mean: 200.0,
+            return_std: 81.6,
+        };
+        let dir = std::env::temp_dir().join(format!("cedm-plot-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("fig2.svg");
+        f.write(&path).expect("written");
+        let t = texts(&std::fs::read_to_string(&path).expect("read"));
+        std::fs::remove_dir_all(&dir).ok();
+        assert!(
+            t.iter()
+                .any(|s| s.contains("target heldout:3 (best 3, episode 41)")),
+            "{t:?}"
+        );
+        for whole in ["0", "1", "2"] {
+            assert!(t.iter().any(|s| s == whole), "no tick {whole}: {t:?}");
+        }
+        for half in ["1.5", "2.5", "3"] {
+            assert!(!t.iter().any(|s| s == half), "a tick {half}: {t:?}");
+        }
     }
 }
