@@ -269,10 +269,17 @@ fn a_velocity_target_and_the_plot() {
 
 /// EACE recomputed here, from its definition (alpha 10, delta 0.1, 10 bins), over the
 /// teacher-forced `cedm replay` actions of one held-out episode, equals what `cedm eace` reports
-/// for a file holding that episode alone.
+/// for a file holding that episode alone: for a CEDT (conditioned on rows) and for a DT, whose
+/// return-to-go follows the rewards (replay feeds `rewards[t-1]` before step `t`; EACE feeding
+/// `rewards[t]` moves it by 1e-4, far beyond this test's 1e-9).
 #[test]
 fn eace_is_its_definition_over_replayed_actions() {
-    let p = path("zoo/hopper-medium-replay/cedt.safetensors");
+    eace_by_definition("zoo/hopper-medium-replay/cedt.safetensors");
+    eace_by_definition("zoo/hopper-medium-replay/dt.safetensors");
+}
+
+fn eace_by_definition(policy: &str) {
+    let p = path(policy);
     let bytes =
         std::fs::read(path("zoo/hopper-medium-replay/heldout.safetensors")).expect("heldout");
     let a = cedm_tests::read_arrays(&bytes);
@@ -295,7 +302,7 @@ fn eace_is_its_definition_over_replayed_actions() {
         .u8("terminals", &[end], &vec![0u8; end]);
     std::fs::write(&file, w.to_bytes().expect("serialises")).expect("write");
     let f_ = file.display().to_string();
-    // the CEDT's own target is held-out episode 0 (the best), so replay conditions on it too
+    // the policy's own target is held-out episode 0 (the best), so replay conditions on it too
     let (ok, out, err) = cedm(&[
         "replay",
         "--policy",
@@ -361,4 +368,50 @@ fn eace_is_its_definition_over_replayed_actions() {
     ]);
     assert!(!ok && err.contains("terminals"), "{err}");
     std::fs::remove_dir_all(&dir).ok();
+}
+
+/// `--target heldout:I` is held-out episode I: the length and return `eval` reports for it are
+/// those of episode I of the `heldout.safetensors` that training wrote beside the policy (the
+/// same order), for a best one and a median one at either end (an index off by one gives the
+/// neighbour's, or the range check at heldout:9).
+#[test]
+fn heldout_i_is_episode_i_of_the_heldout_file() {
+    let p = path("zoo/hopper-medium-replay/cedt.safetensors");
+    let bytes =
+        std::fs::read(path("zoo/hopper-medium-replay/heldout.safetensors")).expect("heldout");
+    let a = cedm_tests::read_arrays(&bytes);
+    let (term, tout, rew) = (&a["terminals"].0, &a["timeouts"].0, &a["rewards"].0);
+    let mut bounds = Vec::new();
+    let mut start = 0;
+    for i in 0..rew.len() {
+        if term[i] > 0.0 || tout[i] > 0.0 {
+            bounds.push((start, i + 1));
+            start = i + 1;
+        }
+    }
+    assert_eq!(bounds.len(), 10);
+    for i in [1, 5, 9] {
+        let v = eval(&[
+            "--policy",
+            &p,
+            "--target",
+            &format!("heldout:{i}"),
+            "--episodes",
+            "1",
+            "--threads",
+            "1",
+        ]);
+        let (b0, b1) = bounds[i];
+        let ret: f64 = rew[b0..b1].iter().map(|&r| r as f64).sum();
+        let t = &v["target"];
+        assert_eq!(
+            t["steps"].as_u64(),
+            Some((b1 - b0) as u64),
+            "heldout:{i}: {t}"
+        );
+        assert!(
+            (f(&t["return"]) - ret).abs() < 1e-3,
+            "heldout:{i}: {t}, episode {i} of the file returns {ret}"
+        );
+    }
 }
