@@ -104,6 +104,7 @@ def main(argv=None):
                 kl=full["metrics"]["kl"],
                 tv=full["metrics"]["tv"],
                 eace=full["eace"]["eace"],
+                mean_action_error=full["eace"]["mean_error"],
                 mean_length=sum(e["steps"] for e in full["episodes"]) / len(full["episodes"]),
                 step_p50_us=full["step_latency"]["p50_us"],
                 target_return=full["target"]["return"],
@@ -118,7 +119,8 @@ def main(argv=None):
         )
         print(
             f"{key}: normalised {full['normalized_mean']:.1f} ± {full['normalized_std']:.1f}, "
-            f"W1 {full['metrics']['w1']:.3f}, EACE {full['eace']['eace']:.3f}",
+            f"W1 {full['metrics']['w1']:.3f}, EACE {full['eace']['eace']:.3f} "
+            f"(mean action error {full['eace']['mean_error']:.3f})",
             file=sys.stderr,
         )
     from cedm_export.files import json_text, write_text  # atomic: written whole, then renamed
@@ -144,11 +146,14 @@ def readme(cards):
         "training dataset's best episode): D4RL-normalised return (mean ± std over episodes), and W1 / KL /",
         "TV between the pooled rollout x-velocity histogram and the target's (KL is KL(rollout || target)",
         "with 1e-6 added to every bin); EACE is teacher-forced over the 10 held-out targets",
-        "(`heldout.safetensors` beside each policy). Return-conditioned kinds (dt, dc, dmamba) are conditioned",
+        "(`heldout.safetensors` beside each policy), with the mean action error over the same steps beside",
+        "it: EACE alone rewards a policy that is wrong with low confidence (docs/training.md), so a low EACE",
+        "means something only with a low error. Return-conditioned kinds (dt, dc, dmamba) are conditioned",
         "on the target's return.",
         "",
-        "| policy | dataset (seed) | steps | wall (s) | device | normalised | W1 | KL | TV | EACE |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| policy | dataset (seed) | steps | wall (s) | device | normalised | W1 | KL | TV | EACE "
+        "| mean action error |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _key, c in sorted(cards.items()):
         e = c["eval"]
@@ -157,7 +162,7 @@ def readme(cards):
             f"{c['training_steps']:,} / "
             f"{c['recipe_steps']:,} | {c['wall_seconds']:.0f} | {c['device']}, {c['threads']} thread | "
             f"{e['normalized_mean']:.1f} ± {e['normalized_std']:.1f} | {e['w1']:.3f} | {e['kl']:.3f} | {e['tv']:.3f} | "
-            f"{e['eace']:.3f} |"
+            f"{e['eace']:.3f} | {e['mean_action_error']:.3f} |"
         )
     required = [f"hopper-medium-replay/{k}" for k in ("dt", "cedt", "dc", "cedc", "dmamba", "cedmamba")] + [
         "hopper-medium/dt",

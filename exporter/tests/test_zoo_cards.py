@@ -56,11 +56,14 @@ def test_each_card_eval_command_is_what_the_script_builds(key):
 
 
 def test_a_card_eval_command_runs_and_gives_its_eace():
-    """The card's command as printed (one episode instead of 20, to be quick) reproduces its EACE."""
+    """The card's command as printed (one episode instead of 20, to be quick) reproduces its EACE
+    and the mean action error printed beside it."""
     cedm = cedm_or_skip()
     c = CARDS["hopper-medium/dt"]
     args = shlex.split(c["eval"]["command"])[1:]
     args[args.index("--episodes") + 1] = "1"
     r = subprocess.run([cedm, *args, "--json", "--threads", "1"], capture_output=True, text=True, cwd=ROOT)
     assert r.returncode == 0, r.stderr
-    assert json.loads(r.stdout)["eace"]["eace"] == pytest.approx(c["eval"]["eace"], abs=1e-3)
+    e = json.loads(r.stdout)["eace"]
+    assert e["eace"] == pytest.approx(c["eval"]["eace"], abs=1e-3)
+    assert e["mean_error"] == pytest.approx(c["eval"]["mean_action_error"], abs=1e-3)
