@@ -157,6 +157,76 @@ mod tests {
             .collect()
     }
 
+    /// `(x, y, width, height, fill, opacity)` of an SVG's `<rect>` elements.
+    fn rects(svg: &str) -> Vec<(i64, i64, i64, i64, String, String)> {
+        svg.split("<rect")
+            .skip(1)
+            .map(|r| {
+                let r = &r[..r.find('>').unwrap_or(r.len())];
+                let attr = |name: &str| {
+                    let k = format!(" {name}=\"");
+                    r.find(&k)
+                        .map(|i| &r[i + k.len()..])
+                        .and_then(|v| v.split('"').next())
+                        .unwrap_or_default()
+                        .to_string()
+                };
+                let n = |name: &str| attr(name).parse::<i64>().unwrap_or(-1);
+                (
+                    n("x"),
+                    n("y"),
+                    n("width"),
+                    n("height"),
+                    attr("fill"),
+                    attr("opacity"),
+                )
+            })
+            .collect()
+    }
+
+    /// The legend (upper right) covers no bar, even where the tallest bars are in the last bins,
+    /// under it (with 10% headroom they reached into it).
+    #[test]
+    fn the_legend_covers_no_bar() {
+        let edges: Vec<f64> = (0..=4).map(|i| -1.0 + 0.5 * i as f64).collect();
+        let f = Figure2 {
+            arch: "cedt",
+            env: "hopper",
+            target_name: "best",
+            edges: &edges,
+            rollout: &[0, 0, 1, 9],
+            target: &[0.0, 0.0, 0.1, 0.9],
+            w1: 0.0,
+            kl: 0.0,
+            tv: 0.0,
+            returns: vec![100.0],
+            return_mean: 100.0,
+            return_std: 0.0,
+        };
+        let dir = std::env::temp_dir().join(format!("cedm-plot-legend-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("fig2.svg");
+        f.write(&path).expect("written");
+        let r = rects(&std::fs::read_to_string(&path).expect("read"));
+        std::fs::remove_dir_all(&dir).ok();
+        let legend = r
+            .iter()
+            .find(|q| q.4 == "#FFFFFF" && q.5 == "0.8")
+            .expect("the legend's box");
+        let (lx0, ly0, lx1, ly1) = (legend.0, legend.1, legend.0 + legend.2, legend.1 + legend.3);
+        let bars: Vec<_> = r
+            .iter()
+            .filter(|q| q.4 == "#0000FF" || q.4 == "#FF0000")
+            // the legend's own two swatches lie inside its box
+            .filter(|q| !(q.0 >= lx0 && q.0 + q.2 <= lx1 && q.1 >= ly0 && q.1 + q.3 <= ly1))
+            .collect();
+        assert_eq!(bars.len(), 8, "{r:?}");
+        for b in bars {
+            let apart = b.0 + b.2 <= lx0 || b.0 >= lx1 || b.1 >= ly1 || b.1 + b.3 <= ly0;
+            assert!(apart, "bar {b:?} under the legend {legend:?}");
+        }
+    }
+
     /// The title names the target, and the episode axis is labelled by whole episodes (it had
     /// ticks at 0.5, 1.5, ...).
     #[test]

@@ -609,6 +609,23 @@ fn eval_reports_its_threads_and_a_target_outside_the_bins() {
     // the policy's own target lies inside its bins: no note
     let v: serde_json::Value = serde_json::from_str(&with(&["--json"])).expect("json");
     assert!(v["target"].get("note").is_none(), "{}", v["target"]);
+    // a recorded episode with half its x-velocities (observation 5) far outside: a note too
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-outside-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let file = tmp.join("half-outside.safetensors");
+    let mut obs = vec![0.1f32; 40 * 11];
+    (0..40).for_each(|t| obs[t * 11 + 5] = if t % 2 == 0 { 100.0 } else { 0.5 });
+    let mut w = cedm_tensorfile::Writer::new();
+    w.f32("observations", &[40, 11], &obs)
+        .f32("rewards", &[40], &[1.0; 40]);
+    std::fs::write(&file, w.to_bytes().expect("bytes")).expect("write");
+    let out = with(&["--target", file.to_str().expect("utf8"), "--json"]);
+    std::fs::remove_dir_all(&tmp).ok();
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    let note = v["target"]["note"]
+        .as_str()
+        .expect("a note for a FILE target");
+    assert!(note.starts_with("20 of the 40 steps of target "), "{note}");
 }
 
 /// `bench` says when the kernels asked for are not the ones that ran, and when its p99.9 is the

@@ -156,7 +156,7 @@ fn from_features(
     })
 }
 
-/// A note when more than half of a target's features lie outside the bins: they all count in
+/// A note when half or more of a target's features lie outside the bins: they all count in
 /// the two edge bins, so the histogram the rollout is measured against is mostly those.
 fn outside_note(bins: &cedm_runtime::Bins, name: &str, features: &[f32]) -> Option<String> {
     let (lo, hi) = (bins.edges()[0], bins.edges()[bins.len()]);
@@ -164,7 +164,7 @@ fn outside_note(bins: &cedm_runtime::Bins, name: &str, features: &[f32]) -> Opti
         .iter()
         .filter(|&&x| !(lo..=hi).contains(&(x as f64)))
         .count();
-    (2 * out > features.len()).then(|| {
+    (2 * out >= features.len()).then(|| {
         format!(
             "{out} of the {} steps of target {name} have an x-velocity outside the policy's \
              bins [{lo:.2}, {hi:.2}] (the range of its training data); each counts in an edge \
