@@ -14,6 +14,8 @@ use crate::files::write_atomic;
 pub struct Figure2<'a> {
     pub arch: &'a str,
     pub env: &'a str,
+    /// The target's name, as the report gives it ("best (training episode 223)").
+    pub target_name: &'a str,
     /// The bins' edges (one more than bins).
     pub edges: &'a [f64],
     /// The rollout's feature counts, pooled over the episodes.
@@ -54,19 +56,25 @@ impl Figure2<'_> {
             .cloned()
             .fold(0.0, f64::max)
             .max(1e-3)
-            * 1.1;
+            // headroom above the tallest bar for the legend, drawn in the upper right
+            * 1.35;
 
         let mut svg = String::new();
         {
             let root = SVGBackend::with_string(&mut svg, (1100, 420)).into_drawing_area();
             root.fill(&WHITE)?;
-            let (left, right) = root.split_horizontally(700);
+            let (top, body) = root.split_vertically(28);
+            top.titled(
+                &format!("{} in {}, target {}", self.arch, self.env, self.target_name),
+                ("sans-serif", 18),
+            )?;
+            let (left, right) = body.split_horizontally(700);
             let title = format!(
-                "{} {}: x-velocity, W1 {:.3}  KL {:.3}  TV {:.3}",
-                self.arch, self.env, self.w1, self.kl, self.tv
+                "x-velocity: W1 {:.3}  KL {:.3}  TV {:.3}",
+                self.w1, self.kl, self.tv
             );
             let mut c = ChartBuilder::on(&left)
-                .caption(title, ("sans-serif", 18))
+                .caption(title, ("sans-serif", 16))
                 .margin(12)
                 .x_label_area_size(36)
                 .y_label_area_size(50)
@@ -90,6 +98,7 @@ impl Figure2<'_> {
             .label("target")
             .legend(|(x, y)| Rectangle::new([(x, y - 5), (x + 12, y + 5)], RED.mix(0.6).filled()));
             c.configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
                 .border_style(BLACK)
                 .background_style(WHITE.mix(0.8))
                 .draw()?;
@@ -109,17 +118,150 @@ impl Figure2<'_> {
                 .margin(12)
                 .x_label_area_size(36)
                 .y_label_area_size(56)
-                .build_cartesian_2d(0.0..rets.len() as f64, lo..hi * 1.05)?;
+                // one segment per episode, labelled by its index at its centre (a segmented
+                // 0..n holds n + 1 segments)
+                .build_cartesian_2d(
+                    (0..rets.len().saturating_sub(1)).into_segmented(),
+                    lo..hi * 1.05,
+                )?;
             c2.configure_mesh()
                 .x_desc("episode")
                 .y_desc("return")
+                .x_labels(rets.len().min(20))
+                .disable_x_mesh()
                 .draw()?;
-            c2.draw_series(rets.iter().enumerate().map(|(i, &r)| {
-                let x = i as f64;
-                Rectangle::new([(x + 0.15, lo), (x + 0.85, r)], GREEN.mix(0.6).filled())
-            }))?;
+            c2.draw_series(
+                Histogram::vertical(&c2)
+                    .style(GREEN.mix(0.6).filled())
+                    .margin(3)
+                    .data(rets.iter().enumerate().map(|(i, &r)| (i, r))),
+            )?;
             root.present()?;
         }
         write_atomic(path, svg.as_bytes())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Figure2;
+
+    /// The texts of an SVG's `<text>` elements.
+    fn texts(svg: &str) -> Vec<String> {
+        svg.split("<text")
+            .skip(1)
+            .filter_map(|t| {
+                let t = &t[t.find('>')? + 1..];
+                Some(t[..t.find("</text>")?].trim().to_string())
+            })
+            .collect()
+    }
+
+    /// `(x, y, width, height, fill, opacity)` of an SVG's `<rect>` elements.
+    fn rects(svg: &str) -> Vec<(i64, i64, i64, i64, String, String)> {
+        svg.split("<rect")
+            .skip(1)
+            .map(|r| {
+                let r = &r[..r.find('>').unwrap_or(r.len())];
+                let attr = |name: &str| {
+                    let k = format!(" {name}=\"");
+                    r.find(&k)
+                        .map(|i| &r[i + k.len()..])
+                        .and_then(|v| v.split('"').next())
+                        .unwrap_or_default()
+                        .to_string()
+                };
+                let n = |name: &str| attr(name).parse::<i64>().unwrap_or(-1);
+                (
+                    n("x"),
+                    n("y"),
+                    n("width"),
+                    n("height"),
+                    attr("fill"),
+                    attr("opacity"),
+                )
+            })
+            .collect()
+    }
+
+    /// The legend (upper right) covers no bar, even where the tallest bars are in the last bins,
+    /// under it (with 10% headroom they reached into it).
+    #[test]
+    fn the_legend_covers_no_bar() {
+        let edges: Vec<f64> = (0..=4).map(|i| -1.0 + 0.5 * i as f64).collect();
+        let f = Figure2 {
+            arch: "cedt",
+            env: "hopper",
+            target_name: "best",
+            edges: &edges,
+            rollout: &[0, 0, 1, 9],
+            target: &[0.0, 0.0, 0.1, 0.9],
+            w1: 0.0,
+            kl: 0.0,
+            tv: 0.0,
+            returns: vec![100.0],
+            return_mean: 100.0,
+            return_std: 0.0,
+        };
+        let dir = std::env::temp_dir().join(format!("cedm-plot-legend-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("fig2.svg");
+        f.write(&path).expect("written");
+        let r = rects(&std::fs::read_to_string(&path).expect("read"));
+        std::fs::remove_dir_all(&dir).ok();
+        let legend = r
+            .iter()
+            .find(|q| q.4 == "#FFFFFF" && q.5 == "0.8")
+            .expect("the legend's box");
+        let (lx0, ly0, lx1, ly1) = (legend.0, legend.1, legend.0 + legend.2, legend.1 + legend.3);
+        let bars: Vec<_> = r
+            .iter()
+            .filter(|q| q.4 == "#0000FF" || q.4 == "#FF0000")
+            // the legend's own two swatches lie inside its box
+            .filter(|q| !(q.0 >= lx0 && q.0 + q.2 <= lx1 && q.1 >= ly0 && q.1 + q.3 <= ly1))
+            .collect();
+        assert_eq!(bars.len(), 8, "{r:?}");
+        for b in bars {
+            let apart = b.0 + b.2 <= lx0 || b.0 >= lx1 || b.1 >= ly1 || b.1 + b.3 <= ly0;
+            assert!(apart, "bar {b:?} under the legend {legend:?}");
+        }
+    }
+
+    /// The title names the target, and the episode axis is labelled by whole episodes (it had
+    /// ticks at 0.5, 1.5, ...).
+    #[test]
+    fn the_title_names_the_target_and_episodes_are_whole() {
+        let edges: Vec<f64> = (0..=4).map(|i| -1.0 + 0.5 * i as f64).collect();
+        let f = Figure2 {
+            arch: "cedt",
+            env: "hopper",
+            target_name: "heldout:3 (best 3, episode 41)",
+            edges: &edges,
+            rollout: &[1, 2, 3, 4],
+            target: &[0.1, 0.2, 0.3, 0.4],
+            w1: 0.1,
+            kl: 0.2,
+            tv: 0.3,
+            returns: vec![100.0, 300.0, 200.0],
+            return_mean: 200.0,
+            return_std: 81.6,
+        };
+        let dir = std::env::temp_dir().join(format!("cedm-plot-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("temp dir");
+        let path = dir.join("fig2.svg");
+        f.write(&path).expect("written");
+        let t = texts(&std::fs::read_to_string(&path).expect("read"));
+        std::fs::remove_dir_all(&dir).ok();
+        assert!(
+            t.iter()
+                .any(|s| s.contains("target heldout:3 (best 3, episode 41)")),
+            "{t:?}"
+        );
+        for whole in ["0", "1", "2"] {
+            assert!(t.iter().any(|s| s == whole), "no tick {whole}: {t:?}");
+        }
+        for half in ["1.5", "2.5", "3"] {
+            assert!(!t.iter().any(|s| s == half), "a tick {half}: {t:?}");
+        }
     }
 }
