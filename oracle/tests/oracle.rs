@@ -265,17 +265,19 @@ fn f32_policies_match_the_oracle_on_every_path_and_mode() {
 
 /// f16 and bf16 storage: the weights are rounded once at load and the compute is float32, so
 /// the oracle on the same rounded weights is held to the f32 bound, on every path whose
-/// products are float32 (all but AVX512-BF16's bf16 products, below).
+/// products are float32: all of them for f16 files (AVX512-BF16 runs an f16 file as AVX-512),
+/// all but AVX512-BF16 for bf16 files (its bf16 products are the test below).
 #[test]
 fn f16_and_bf16_policies_match_the_oracle_on_their_rounded_weights() {
-    let f32_paths = paths(&[Path::Portable, Path::Avx2, Path::Avx512]);
+    let all = paths(&Path::ALL);
     run("f16 and bf16", 32, |case| {
         let ep = Episode::random(case);
         let mut worst = 0.0f32;
         for storage in [Storage::F16, Storage::Bf16] {
             let want = oracle_actions(case, storage, &ep);
             let bytes = case.policy_file(&case.state_dict(), storage, &ep);
-            for &path in &f32_paths {
+            let f32_products = |p: &&Path| !(storage == Storage::Bf16 && **p == Path::Avx512Bf16);
+            for &path in all.iter().filter(f32_products) {
                 for &mode in modes(case) {
                     worst = worst.max(lean_vs_oracle(case, &bytes, &ep, &want, path, mode, TOL)?);
                 }

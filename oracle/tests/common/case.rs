@@ -54,8 +54,6 @@ pub enum Storage {
 }
 
 impl Storage {
-    pub const ALL: [Storage; 3] = [Storage::F32, Storage::F16, Storage::Bf16];
-
     /// The value the runtime reads back: rounded to the stored type, widened to float32.
     pub fn round(self, v: f32) -> f32 {
         match self {
