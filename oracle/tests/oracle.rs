@@ -321,7 +321,8 @@ fn bf16_products_stay_within_their_measured_bound() {
 /// Found by this oracle: DC's streaming step (`StepMode::Stream`, what `Model::policy` gives)
 /// is not exact when the window is shorter than the receptive field (`3K - 2 < L (W - 1)`, here
 /// K 2, W 3, 3 layers): from step 1 it differs from the reference by 1.2e-2, while the window
-/// mode agrees to 1e-7. `models/src/dc.rs` replays the window from a padded state that such a
+/// mode agrees to 1e-7 (with the references' W 6 and 3 layers, every K up to 5: 9.6e-3 at K 5,
+/// 2.5e-2 at K 4). `models/src/dc.rs` replays the window from a padded state that such a
 /// window does not reproduce; the fix is for `cedm-models` (fall back to the window, or refuse
 /// the stream, below that size). Ignored until then: `cargo test -p cedm-oracle -- --ignored`.
 #[test]
