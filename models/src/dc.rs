@@ -16,6 +16,13 @@
 //! tokens), each layer keeping the LN_1 outputs of its last `W - 1` tokens. The padded start is
 //! reproduced by starting every episode from the stream state after `K - 1` padding steps,
 //! computed once at load. [`Dc::forward_window`] keeps the reference's full-window form.
+//!
+//! That holds only where the newest state token (window position `3K - 2`) reaches no further
+//! back than the window's start: `3K - 2 >= L (W - 1)`, or `K = 1` (where a step replays the
+//! whole one-step window). A shorter window shows the newest token the window's zero rows, which
+//! a stream that remembers the tokens before the window does not; there
+//! [`Dc::streams_exactly`] is false and [`Dc::scratch`] gives the window form for either mode
+//! (found by the candle oracle, `oracle/tests/oracle.rs`: 1.2e-2 off at K 2, W 3, 3 layers).
 
 use alloc::vec;
 use alloc::vec::Vec;
@@ -188,7 +195,24 @@ impl Dc {
         }
     }
 
+    /// Whether the streaming step equals the window form for this config (the module's header):
+    /// `3K - 2 >= L (W - 1)`, or `K = 1`.
+    pub fn streams_exactly(&self) -> bool {
+        let (k, l, w) = (
+            self.cfg.dims.context_len,
+            self.cfg.dims.n_layer,
+            self.cfg.window,
+        );
+        k == 1 || 3 * k - 2 >= l * (w - 1)
+    }
+
+    /// Per-episode buffers for `mode`; a stream that would not be exact
+    /// ([`Dc::streams_exactly`]) is the window form instead.
     pub fn scratch(&self, mode: StepMode) -> DcScratch {
+        let mode = match mode {
+            StepMode::Stream if !self.streams_exactly() => StepMode::Window,
+            m => m,
+        };
         let (window, stream) = match mode {
             StepMode::Window => (
                 self.window_bufs(self.cfg.dims.step_tokens()),

@@ -131,11 +131,12 @@ fn paths(want: &[Path]) -> Vec<Path> {
 }
 
 /// DC's stream is exact only where the newest state token's receptive field, `L (W - 1) + 1`
-/// tokens, fits in the window after its first `L (W - 1)` positions: `3K - 2 >= L (W - 1)`
-/// (`models/src/dc.rs` assumes it and checks nothing), or at `K = 1`, where the stream replays
-/// its one-step window every step. Measured over K 1..=6, W 2..=7, L 1..=3: exactly those
-/// agree with the oracle. The other windows are a bug of the lean runtime, kept out of the
-/// comparison here and shown by the ignored `dc_stream_with_a_window_shorter_than_its_receptive_field`.
+/// tokens, fits in the window after its first `L (W - 1)` positions: `3K - 2 >= L (W - 1)`, or
+/// at `K = 1`, where the stream replays its one-step window every step. Measured over K 1..=6,
+/// W 2..=7, L 1..=3: exactly those agreed with the oracle, and the others were off by up to
+/// 2.5e-2, a bug this oracle found; `Dc::scratch` now gives the window form there, so every
+/// case is compared in both modes (and `dc_stream_with_a_window_shorter_than_its_receptive_field`
+/// holds the smallest failing one).
 fn dc_stream_is_exact(case: &Case) -> bool {
     case.context_len == 1 || 3 * case.context_len - 2 >= case.n_layer * (case.conv_window - 1)
 }
@@ -143,7 +144,6 @@ fn dc_stream_is_exact(case: &Case) -> bool {
 fn modes(case: &Case) -> &'static [StepMode] {
     match case.family {
         Family::Dmamba => &[StepMode::Window], // its one mode
-        Family::Dc if !dc_stream_is_exact(case) => &[StepMode::Window],
         _ => &[StepMode::Window, StepMode::Stream],
     }
 }
@@ -319,14 +319,11 @@ fn bf16_products_stay_within_their_measured_bound() {
 }
 
 /// Found by this oracle: DC's streaming step (`StepMode::Stream`, what `Model::policy` gives)
-/// is not exact when the window is shorter than the receptive field (`3K - 2 < L (W - 1)`, here
-/// K 2, W 3, 3 layers): from step 1 it differs from the reference by 1.2e-2, while the window
-/// mode agrees to 1e-7 (with the references' W 6 and 3 layers, every K up to 5: 9.6e-3 at K 5,
-/// 2.5e-2 at K 4). `models/src/dc.rs` replays the window from a padded state that such a
-/// window does not reproduce; the fix is for `cedm-models` (fall back to the window, or refuse
-/// the stream, below that size). Ignored until then: `cargo test -p cedm-oracle -- --ignored`.
+/// was not exact when the window is shorter than the receptive field (`3K - 2 < L (W - 1)`, here
+/// K 2, W 3, 3 layers): from step 1 it differed from the reference by 1.2e-2, while the window
+/// mode agreed to 1e-7 (with the references' W 6 and 3 layers, every K up to 5: 9.6e-3 at K 5,
+/// 2.5e-2 at K 4). `Dc::scratch` now gives the window form for such a config in either mode.
 #[test]
-#[ignore = "a known bug of cedm-models' DC stream; see the comment"]
 fn dc_stream_with_a_window_shorter_than_its_receptive_field() {
     let case = Case {
         family: Family::Dc,
