@@ -159,7 +159,10 @@ fn rollout_text_says_mean_and_std() {
     let p = g("dt_hopper.f16.policy.safetensors");
     let (ok, out, err) = cedm(&["rollout", "--policy", &p, "--episodes", "1"]);
     assert!(ok, "{err}");
-    assert!(out.contains("1 episode of hopper (MuJoCo 3.17.0): return "), "{out}");
+    assert!(
+        out.contains("1 episode of hopper (MuJoCo 3.17.0): return "),
+        "{out}"
+    );
     assert!(out.contains(" ± 0.00, D4RL-normalised score "), "{out}");
 }
 
