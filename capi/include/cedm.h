@@ -32,7 +32,8 @@
 #define CEDM_ERR_NON_FINITE -4
 
 // The episode is over: `max_ep_len` steps, or every row of a histogram policy's target, were
-// used. Call `cedm_policy_reset`.
+// used. Call `cedm_policy_reset`. Until then `cedm_policy_feed_action` is refused with it too
+// (the rule of the runtime's `feed_action`, which `cedm serve` answers `no_episode`).
 #define CEDM_ERR_EPISODE_END -5
 
 // `cedm_policy_feed_action` was called before any step of the episode.
@@ -47,6 +48,10 @@
 
 // An internal panic was caught (a bug in cedm); free the policy it happened in.
 #define CEDM_ERR_PANIC -9
+
+// An action given to `cedm_policy_feed_action` is outside `[-1, 1]`, the range of the
+// policy's (tanh) actions; the message names the first such value. Nothing changed.
+#define CEDM_ERR_ACTION_RANGE -10
 
 // A loaded policy and one episode of it. Opaque to C: made by `cedm_policy_new`, freed by
 // `cedm_policy_free`.
@@ -113,7 +118,10 @@ int cedm_policy_reset_with_return(cedm_policy *policy, double target_return);
 int cedm_policy_step(cedm_policy *policy, const float *obs, size_t obs_len, double last_reward, float *action_out, size_t action_len);
 
 // Replace the action of the newest step in the context with the one actually taken: a
-// recorded action (teacher forcing) or a clipped or filtered one. `len` must be `act_dim`.
+// recorded action (teacher forcing) or a clipped or filtered one. `len` must be `act_dim`, every
+// value within `[-1, 1]` (`CEDM_ERR_ACTION_RANGE`). Before the episode's first step it is
+// `CEDM_ERR_NO_PENDING_STEP`; after a step returned `CEDM_ERR_EPISODE_END`, that again until
+// `cedm_policy_reset`.
 //
 // # Safety
 // `policy` must be a live policy not used by another call; `action` must point to `len`

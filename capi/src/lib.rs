@@ -39,7 +39,8 @@ pub const CEDM_ERR_LOAD: c_int = -3;
 /// once normalised; nothing changed.
 pub const CEDM_ERR_NON_FINITE: c_int = -4;
 /// The episode is over: `max_ep_len` steps, or every row of a histogram policy's target, were
-/// used. Call `cedm_policy_reset`.
+/// used. Call `cedm_policy_reset`. Until then `cedm_policy_feed_action` is refused with it too
+/// (the rule of the runtime's `feed_action`, which `cedm serve` answers `no_episode`).
 pub const CEDM_ERR_EPISODE_END: c_int = -5;
 /// `cedm_policy_feed_action` was called before any step of the episode.
 pub const CEDM_ERR_NO_PENDING_STEP: c_int = -6;
@@ -50,6 +51,9 @@ pub const CEDM_ERR_MODEL_OUTPUT: c_int = -7;
 pub const CEDM_ERR_CONDITIONING: c_int = -8;
 /// An internal panic was caught (a bug in cedm); free the policy it happened in.
 pub const CEDM_ERR_PANIC: c_int = -9;
+/// An action given to `cedm_policy_feed_action` is outside `[-1, 1]`, the range of the
+/// policy's (tanh) actions; the message names the first such value. Nothing changed.
+pub const CEDM_ERR_ACTION_RANGE: c_int = -10;
 
 /// A loaded policy and one episode of it. Opaque to C: made by `cedm_policy_new`, freed by
 /// `cedm_policy_free`.
@@ -112,9 +116,10 @@ impl Failure {
         let code = match e {
             StepError::ObservationLength { .. } | StepError::ActionLength { .. } => CEDM_ERR_LENGTH,
             StepError::NonFinite { .. } | StepError::OutOfRange { .. } => CEDM_ERR_NON_FINITE,
-            StepError::EpisodeOver { .. } | StepError::TargetExhausted { .. } => {
-                CEDM_ERR_EPISODE_END
-            }
+            StepError::EpisodeOver { .. }
+            | StepError::TargetExhausted { .. }
+            | StepError::EpisodeEnded => CEDM_ERR_EPISODE_END,
+            StepError::ActionOutOfRange { .. } => CEDM_ERR_ACTION_RANGE,
             StepError::NoPendingStep => CEDM_ERR_NO_PENDING_STEP,
             StepError::ModelOutput { .. } => CEDM_ERR_MODEL_OUTPUT,
             StepError::Conditioning { .. } => CEDM_ERR_CONDITIONING,
@@ -414,7 +419,10 @@ pub unsafe extern "C" fn cedm_policy_step(
 }
 
 /// Replace the action of the newest step in the context with the one actually taken: a
-/// recorded action (teacher forcing) or a clipped or filtered one. `len` must be `act_dim`.
+/// recorded action (teacher forcing) or a clipped or filtered one. `len` must be `act_dim`, every
+/// value within `[-1, 1]` (`CEDM_ERR_ACTION_RANGE`). Before the episode's first step it is
+/// `CEDM_ERR_NO_PENDING_STEP`; after a step returned `CEDM_ERR_EPISODE_END`, that again until
+/// `cedm_policy_reset`.
 ///
 /// # Safety
 /// `policy` must be a live policy not used by another call; `action` must point to `len`

@@ -433,6 +433,16 @@ fn error_paths_return_codes_and_never_panic() {
     assert_eq!(step(&p, &obs, 0.0, &mut out), CEDM_OK);
     assert_eq!(step(&p, &obs, f64::INFINITY, &mut out), CEDM_ERR_NON_FINITE);
     assert_eq!(feed(&p, &[0.0, f32::NAN, 0.0]), CEDM_ERR_NON_FINITE);
+    // a finite fed action outside the tanh range is refused where it is fed, named
+    for v in [3e38f32, 1e30, -1.5] {
+        assert_eq!(feed(&p, &[0.0, 0.0, v]), CEDM_ERR_ACTION_RANGE, "{v}");
+        assert!(
+            last_error().contains(&format!("action[2] = {v} is outside [-1, 1]")),
+            "{}",
+            last_error()
+        );
+    }
+    assert_eq!(feed(&p, &[1.0, -1.0, 0.0]), CEDM_OK);
     // SAFETY: live policy.
     let rc = unsafe { cedm_policy_reset_with_return(p.0, f64::NAN) };
     assert_eq!(rc, CEDM_ERR_CONDITIONING);
@@ -446,6 +456,14 @@ fn error_paths_return_codes_and_never_panic() {
     }
     assert_eq!(step(&p, &obs, 0.0, &mut out), CEDM_ERR_EPISODE_END);
     assert!(last_error().contains("max_ep_len = 1000"));
+    // no feed to an ended episode (serve's `no_episode`), until a reset and a step
+    assert_eq!(feed(&p, &[0.0; 3]), CEDM_ERR_EPISODE_END);
+    assert!(last_error().contains("the episode is over"), "{}", last_error());
+    // SAFETY: live policy.
+    assert_eq!(unsafe { cedm_policy_reset(p.0) }, CEDM_OK);
+    assert_eq!(feed(&p, &[0.0; 3]), CEDM_ERR_NO_PENDING_STEP);
+    assert_eq!(step(&p, &obs, 0.0, &mut out), CEDM_OK);
+    assert_eq!(feed(&p, &[0.0; 3]), CEDM_OK);
 }
 
 #[test]

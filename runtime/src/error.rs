@@ -38,6 +38,23 @@ pub enum StepError {
          call reset() or export the policy with a longer target (`--target N`)"
     )]
     TargetExhausted { target_len: usize },
+    /// An action given to `feed_action` is outside `[-1, 1]`, the range of the policy's
+    /// actions (every head ends in tanh) and of the data it was trained on; a value far out of
+    /// it (1e30, 3e38) would overflow or drown the action embedding of the next K steps.
+    #[error(
+        "the fed action[{index}] = {value} is outside [-1, 1], the range of the policy's \
+         actions (a tanh output) and of its training data; it was refused and the episode \
+         state is unchanged (feed the action actually applied, in the policy's units: clip \
+         it to [-1, 1])"
+    )]
+    ActionOutOfRange { index: usize, value: f32 },
+    /// `feed_action` after a step was refused because the episode is over ([`Self::EpisodeOver`]
+    /// or [`Self::TargetExhausted`]): there is no episode to feed until `reset()`.
+    #[error(
+        "the episode is over (its last step was refused at its end), so there is no step to \
+         feed an action to; call reset() to start a new episode"
+    )]
+    EpisodeEnded,
     /// `feed_action` was called before any step of the episode.
     #[error("feed_action needs a step() first in this episode")]
     NoPendingStep,

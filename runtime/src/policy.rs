@@ -11,6 +11,10 @@ use crate::context::{Context, Slot};
 use crate::error::StepError;
 use crate::{A_MAX, COND_MAX, K_MAX, S_MAX};
 
+/// The bound of every action, served or fed: each architecture's head ends in tanh, so the
+/// policy acts in `[-ACTION_BOUND, ACTION_BOUND]`, as its (D4RL-clipped) training data does.
+pub const ACTION_BOUND: f32 = 1.0;
+
 /// The dimensions a policy was exported with.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Spec {
@@ -66,6 +70,8 @@ pub struct Policy<'c, M: SequenceModel, P: Borrow<M> = &'c M> {
     rtg: Option<ReturnToGo>,
     t: usize,
     action: [f32; A_MAX],
+    /// A step was refused because the episode is over; `feed_action` is refused until `reset`.
+    ended: bool,
 }
 
 impl<'c, M: SequenceModel> Policy<'c, M> {
@@ -96,6 +102,7 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
             rtg,
             t: 0,
             action: [0.0; A_MAX],
+            ended: false,
         }
     }
 
@@ -138,6 +145,7 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
         }
         self.t = 0;
         self.action = [0.0; A_MAX];
+        self.ended = false;
     }
 
     /// Condition on another target than the model's own, from the next step on (call before
@@ -283,6 +291,7 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
             });
         }
         if self.t >= max_ep_len {
+            self.ended = true;
             return Err(StepError::EpisodeOver { max_ep_len });
         }
 
@@ -308,6 +317,7 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
                 let (rows, n_bins) = self.given_rows.unwrap_or((rows, n_bins));
                 let target_len = rows.len() / n_bins;
                 if self.t >= target_len {
+                    self.ended = true;
                     return Err(StepError::TargetExhausted { target_len });
                 }
                 let row = &rows[self.t * n_bins..(self.t + 1) * n_bins];
@@ -343,6 +353,12 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
 
     /// Replace the action of the newest step in the context with the one actually taken (a
     /// recorded action for teacher forcing, or a clipped or filtered one).
+    ///
+    /// The action must be within [`ACTION_BOUND`] ([`StepError::ActionOutOfRange`] names the
+    /// first value outside), and there must be a step of a live episode to feed it to: none
+    /// before the first step ([`StepError::NoPendingStep`]), none after a step was refused at
+    /// the episode's end until `reset` ([`StepError::EpisodeEnded`]). Every transport (`cedm
+    /// serve`, the C ABI) takes its rule from here; on an error nothing changes.
     pub fn feed_action(&mut self, action: &[f32]) -> Result<(), StepError> {
         let act_dim = self.spec.act_dim;
         if action.len() != act_dim {
@@ -356,6 +372,15 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
                 what: "action",
                 index,
             });
+        }
+        if let Some(index) = action.iter().position(|v| v.abs() > ACTION_BOUND) {
+            return Err(StepError::ActionOutOfRange {
+                index,
+                value: action[index],
+            });
+        }
+        if self.ended {
+            return Err(StepError::EpisodeEnded);
         }
         if self.ctx.current().is_none() {
             return Err(StepError::NoPendingStep);
@@ -570,6 +595,52 @@ mod tests {
             })
         );
         assert_eq!(p.t(), 1);
+    }
+
+    /// A fed action outside the tanh range is refused where it is fed, naming it (1e30 would
+    /// give finite actions that mean nothing, 3e38 infinite embeddings); the bound itself is
+    /// taken, and the refused feed changes nothing.
+    #[test]
+    fn a_fed_action_outside_the_action_range_is_refused() {
+        let m = Probe {
+            rows: [0.0; 6],
+            hist: false,
+        };
+        let mut p = Policy::new(&m, ());
+        assert_eq!(p.step(&[3.0, 0.0], 0.0).unwrap(), &[2.0]);
+        for v in [3e38, -1e30, 1.0001] {
+            assert_eq!(
+                p.feed_action(&[v]),
+                Err(StepError::ActionOutOfRange { index: 0, value: v })
+            );
+        }
+        // the served 2.0 is still the newest action: R1 = 0.5, s = 0, previous action 2
+        let mut q = Policy::new(&m, ());
+        q.step(&[3.0, 0.0], 0.0).unwrap();
+        assert_eq!(p.step(&[1.0, 0.0], 5.0), q.step(&[1.0, 0.0], 5.0));
+        p.feed_action(&[-ACTION_BOUND]).unwrap();
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[-0.5]);
+    }
+
+    /// After a step refused at the episode's end, a feed is refused too until `reset` (what
+    /// `cedm serve` answers `no_episode`); the last step's own feed, before that, is taken.
+    #[test]
+    fn no_feed_after_the_episode_ended_until_reset() {
+        for hist in [false, true] {
+            let m = Probe {
+                rows: [7.0, 0.0, 0.0, 9.0, 0.0, 0.0],
+                hist,
+            };
+            let mut p = Policy::new(&m, ());
+            while p.step(&[1.0, 0.0], 0.0).is_ok() {
+                assert_eq!(p.feed_action(&[0.5]), Ok(()), "a live step takes its feed");
+            }
+            assert_eq!(p.feed_action(&[0.5]), Err(StepError::EpisodeEnded));
+            p.reset();
+            assert_eq!(p.feed_action(&[0.5]), Err(StepError::NoPendingStep));
+            p.step(&[1.0, 0.0], 0.0).unwrap();
+            assert_eq!(p.feed_action(&[0.5]), Ok(()));
+        }
     }
 
     /// Finite inputs that overflow float32 once normalised (an observation, the return-to-go
