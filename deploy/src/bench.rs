@@ -16,6 +16,7 @@ use cedm_runtime::SequenceModel;
 use clap::ValueEnum;
 
 use crate::files::load_model;
+use crate::out::emit;
 use crate::stats::Latency;
 
 #[global_allocator]
@@ -218,22 +219,20 @@ pub fn run(a: &Args) -> Result<()> {
             "mean_us": mean,
             "allocations_per_step": per_step,
         });
-        println!("{v}");
+        emit(&v.to_string())?;
     } else {
-        println!(
+        emit(&format!(
             "{} ({}, K {k}, H {}, {} layers), {mode_name}{mode_note}, {} kernels, core {core}, \
-             {} steps",
+             {} steps\n\
+             p50 {p50:.1} us  p99 {p99:.1} us  p99.9 {p999:.1} us  max {max:.1} us  \
+             mean {mean:.1} us  allocations/step {per_step}",
             a.policy.display(),
             cfg.arch.name(),
             cfg.hidden_size,
             cfg.n_layer,
             model.kernels().name(),
             a.steps
-        );
-        println!(
-            "p50 {p50:.1} us  p99 {p99:.1} us  p99.9 {p999:.1} us  max {max:.1} us  \
-             mean {mean:.1} us  allocations/step {per_step}"
-        );
+        ))?;
     }
     Ok(())
 }

@@ -491,3 +491,105 @@ fn a_broken_trajectory_is_refused_naming_the_tensor() {
     }
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+// ---- every subcommand into a closed pipe (`cedm ... | head -c1`) -------------------------------
+
+/// Runs `cedm args` with its stdout a pipe whose reading end is closed before the command
+/// writes (as `| head -c1` leaves it once it has its byte), `stdin` on its standard input; the
+/// status and stderr.
+fn into_closed_pipe(args: &[&str], stdin: &[u8]) -> (std::process::ExitStatus, String) {
+    use std::io::Write as _;
+    use std::process::{Command, Stdio};
+    let mut child = Command::new(env!("CARGO_BIN_EXE_cedm"))
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cedm starts");
+    drop(child.stdout.take()); // the reader is gone
+    let mut w = child.stdin.take().expect("stdin");
+    // a command that reads no input may have exited already: its stdin is then closed too
+    let _ = w.write_all(stdin);
+    drop(w);
+    let out = child.wait_with_output().expect("cedm ends");
+    (
+        out.status,
+        String::from_utf8_lossy(&out.stderr).into_owned(),
+    )
+}
+
+/// Every subcommand, text and JSON, exits 0 when its reader has gone: a closed pipe is not an
+/// error, never a panic (`bench` printed with `println!` and died with exit 101).
+#[test]
+fn every_subcommand_into_a_closed_pipe_exits_cleanly() {
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-pipe-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    let traj = zoo("hopper-demo.trajectory.safetensors");
+    let cedt = zoo("hopper-medium-replay/cedt.safetensors");
+    let held = zoo("hopper-medium-replay/heldout.safetensors");
+    let sim = g("sim_hopper_long.safetensors");
+    let out_file = tmp.join("random.safetensors").display().to_string();
+    let mut hello = 4u32.to_le_bytes().to_vec();
+    hello.extend_from_slice(&[1, 1, 0, 0]);
+    let cases: Vec<(Vec<&str>, &[u8])> = vec![
+        (vec!["--help"], b""),
+        (vec!["--version"], b""),
+        (vec!["inspect", &demo], b""),
+        (vec!["inspect", &demo, "--json"], b""),
+        (
+            vec![
+                "sim",
+                "--env",
+                "hopper",
+                "--init-state",
+                &sim,
+                "--actions",
+                &sim,
+            ],
+            b"",
+        ),
+        (vec!["rollout", "--policy", &demo, "--episodes", "1"], b""),
+        (vec!["eval", "--policy", &cedt, "--episodes", "1"], b""),
+        (vec!["eace", "--policy", &cedt, "--dataset", &held], b""),
+        (vec!["metrics", "--p", "1,2", "--q", "2,1"], b""),
+        (vec!["metrics", "--p", "1,2", "--q", "2,1", "--json"], b""),
+        (
+            vec![
+                "datagen",
+                "--env",
+                "hopper",
+                "--level",
+                "random",
+                "--transitions",
+                "50",
+                "--out",
+                &out_file,
+            ],
+            b"",
+        ),
+        (vec!["data", "info", &held], b""),
+        (vec!["bench", "--policy", &demo, "--steps", "50"], b""),
+        (
+            vec!["bench", "--policy", &demo, "--steps", "50", "--json"],
+            b"",
+        ),
+        (vec!["bench-sim", "--env", "hopper", "--steps", "10"], b""),
+        (
+            vec!["replay", "--policy", &demo, "--trajectory", &traj],
+            b"",
+        ),
+        (vec!["run", "--policy", &demo, "--episodes", "1"], b""),
+        (vec!["serve", "--policy", &demo, "--stdio"], &hello),
+    ];
+    for (args, stdin) in cases {
+        let (status, err) = into_closed_pipe(&args, stdin);
+        assert!(status.success(), "{args:?}: {status}: {err}");
+        assert!(
+            !err.contains("panicked") && !err.contains("Broken pipe"),
+            "{args:?}: {err}"
+        );
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+}
