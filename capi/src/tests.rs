@@ -458,7 +458,11 @@ fn error_paths_return_codes_and_never_panic() {
     assert!(last_error().contains("max_ep_len = 1000"));
     // no feed to an ended episode (serve's `no_episode`), until a reset and a step
     assert_eq!(feed(&p, &[0.0; 3]), CEDM_ERR_EPISODE_END);
-    assert!(last_error().contains("the episode is over"), "{}", last_error());
+    assert!(
+        last_error().contains("the episode is over"),
+        "{}",
+        last_error()
+    );
     // SAFETY: live policy.
     assert_eq!(unsafe { cedm_policy_reset(p.0) }, CEDM_OK);
     assert_eq!(feed(&p, &[0.0; 3]), CEDM_ERR_NO_PENDING_STEP);
