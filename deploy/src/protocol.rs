@@ -4,7 +4,8 @@
 
 /// The protocol version this server speaks.
 pub const VERSION: u8 = 1;
-/// `version u8, kind u8, reserved u16` (sent as 0, ignored).
+/// `version u8, kind u8, id u16`: the id is the client's (0, or a number it counts up); the
+/// reply carries the request's. Over UDP a repeat of the id last answered is a retry.
 pub const HEADER: usize = 4;
 /// The longest message accepted (header included), far above the largest a policy within the
 /// runtime's capacities needs (STEP: 4 + 8 + 4 * 64 bytes) and below a UDP datagram's limit.
@@ -79,6 +80,18 @@ pub fn decode(msg: &[u8]) -> Result<Request<'_>, (Code, String)> {
         ));
     }
     if msg[0] != VERSION {
+        // a stream's u32 length prefix sent over UDP (or framed twice) reads as a version
+        let prefix = u32::from_le_bytes([msg[0], msg[1], msg[2], msg[3]]) as usize;
+        if prefix == msg.len() - 4 && msg.len() > HEADER {
+            return Err((
+                Code::Version,
+                format!(
+                    "this message starts with a length prefix ({prefix}, the bytes after it): \
+                     a UDP datagram is one message without a prefix, and a stream frames each \
+                     message once; send the message alone"
+                ),
+            ));
+        }
         return Err((
             Code::Version,
             format!(
@@ -89,7 +102,11 @@ pub fn decode(msg: &[u8]) -> Result<Request<'_>, (Code, String)> {
     }
     let p = &msg[HEADER..];
     match msg[1] {
-        kind::HELLO => Ok(Request::Hello),
+        kind::HELLO if p.is_empty() => Ok(Request::Hello),
+        kind::HELLO => Err((
+            Code::Length,
+            format!("HELLO takes no payload, not {} bytes", p.len()),
+        )),
         kind::RESET => match p.len() {
             0 => Ok(Request::Reset { target: None }),
             8 => Ok(Request::Reset {
@@ -140,7 +157,20 @@ pub fn read_f32s(bytes: &[u8], out: &mut [f32], what: &str) -> Result<(), (Code,
     Ok(())
 }
 
-/// Start a reply of `kind` in `out` (cleared first).
+/// The id of a request (bytes 2 and 3 of its header; 0 if it has no header).
+pub fn request_id(msg: &[u8]) -> u16 {
+    match msg {
+        [_, _, a, b, ..] => u16::from_le_bytes([*a, *b]),
+        _ => 0,
+    }
+}
+
+/// Put a request's id into its reply (begun by [`begin`] or [`error`]).
+pub fn set_id(out: &mut [u8], id: u16) {
+    out[2..HEADER].copy_from_slice(&id.to_le_bytes());
+}
+
+/// Start a reply of `kind` in `out` (cleared first), its id 0 until [`set_id`].
 pub fn begin(out: &mut Vec<u8>, kind: u8) {
     out.clear();
     out.extend_from_slice(&[VERSION, kind, 0, 0]);
@@ -155,6 +185,22 @@ pub fn error(out: &mut Vec<u8>, code: Code, text: &str) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The limit itself is a message (a HELLO of that size then has a payload it does not
+    /// take); one byte more is too long.
+    #[test]
+    fn the_limit_is_inclusive() {
+        let mut m = vec![1, 1, 0, 0];
+        m.resize(MAX_MESSAGE, 0);
+        assert_eq!(decode(&m).unwrap_err().0, Code::Length);
+        m.push(0);
+        let (code, text) = decode(&m).unwrap_err();
+        assert_eq!(code, Code::TooLong);
+        assert!(
+            text.contains(&format!("{} bytes", MAX_MESSAGE + 1)),
+            "{text}"
+        );
+    }
 
     #[test]
     fn decodes_and_refuses() {
@@ -173,6 +219,14 @@ mod tests {
         assert_eq!(decode(&[1, 0x81, 0, 0]).unwrap_err().0, Code::Kind);
         assert_eq!(decode(&[1, 3, 0, 0, 1]).unwrap_err().0, Code::Length);
         assert_eq!(decode(&[1, 2, 0, 0, 1]).unwrap_err().0, Code::Length);
+        // HELLO takes nothing; a length prefix is named as one, not read as a version
+        assert_eq!(decode(&[1, 1, 0, 0, 9]).unwrap_err().0, Code::Length);
+        let (code, text) = decode(&[4, 0, 0, 0, 1, 1, 0, 0]).unwrap_err();
+        assert_eq!(code, Code::Version);
+        assert!(text.contains("starts with a length prefix (4"), "{text}");
+        assert!(decode(&[4, 1, 0, 0]).unwrap_err().1.contains("version 4"));
+        assert_eq!(request_id(&[1, 1, 0x34, 0x12]), 0x1234);
+        assert_eq!(request_id(&[1]), 0);
         let mut f = [0.0f32; 2];
         assert_eq!(read_f32s(&[0; 7], &mut f, "x").unwrap_err().0, Code::Length);
         read_f32s(&[0, 0, 128, 63, 0, 0, 0, 64], &mut f, "x").unwrap();
