@@ -9,11 +9,17 @@
 Transports: `Client.stdio(argv)` starts the server as a child and talks over its stdin/stdout,
 `Client.unix(path)` connects to `cedm serve --unix PATH`, `Client.udp(port)` to
 `cedm serve --udp 127.0.0.1:PORT`. Stream transports put a little-endian u32 length before each
-message; a UDP datagram is one message. An ERROR reply raises `ServerError(code, text)`.
+message; a UDP datagram is one message. An ERROR reply raises `ServerError(code, text)`, a
+server that is gone or silent `ConnectionError` / `TimeoutError` saying so.
+
+Each request carries an id (the header's u16, counted up from 1) that the reply echoes. Over UDP
+a request without a reply in `timeout` seconds is sent again with the same id, up to `tries`
+times: the server answers a repeated id with its last reply, without stepping twice.
 """
 
 from __future__ import annotations
 
+import select
 import socket
 import struct
 import subprocess
@@ -76,22 +82,51 @@ def parse_reply(msg: bytes) -> tuple[int, bytes]:
     return kind, payload
 
 
+def with_id(msg: bytes, request_id: int) -> bytes:
+    """`msg` with its header's id set."""
+    return msg[:2] + struct.pack("<H", request_id) + msg[4:] if len(msg) >= 4 else msg
+
+
+def reply_id(msg: bytes) -> int:
+    return struct.unpack_from("<H", msg, 2)[0] if len(msg) >= 4 else 0
+
+
 class _Stream:
-    """Length-prefixed messages over a pair of byte streams."""
+    """Length-prefixed messages over a pair of byte streams. `sock`: the socket under them, to
+    read a reply the server sent unasked (`busy`) before writing; `gone`: what to say when the
+    other end is gone (a server process that exited says its status)."""
 
-    def __init__(self, reader, writer):
-        self.reader, self.writer = reader, writer
+    def __init__(self, reader, writer, sock=None, gone=None):
+        self.reader, self.writer, self.sock = reader, writer, sock
+        self.gone = gone or (lambda: "the server closed the connection")
 
-    def send(self, msg: bytes) -> None:
-        self.writer.write(struct.pack("<I", len(msg)) + msg)
-        self.writer.flush()
+    def exchange(self, msg: bytes, request_id: int) -> bytes:
+        # a server that will not serve this connection says so unasked, then closes it
+        if self.sock is not None and select.select([self.sock], [], [], 0)[0]:
+            self._unasked()
+        try:
+            self.writer.write(struct.pack("<I", len(msg)) + msg)
+            self.writer.flush()
+        except (BrokenPipeError, ConnectionResetError):
+            if self.sock is not None:
+                self._unasked()
+            raise ConnectionError(self.gone()) from None
+        return self.recv()
+
+    def _unasked(self) -> None:
+        """Read the reply waiting before any request: the server's ERROR is raised."""
+        try:
+            parse_reply(self.recv())
+        except (BrokenPipeError, ConnectionResetError):
+            raise ConnectionError(self.gone()) from None
+        raise ConnectionError("the server sent a reply before any request")
 
     def _read(self, n: int) -> bytes:
         out = b""
         while len(out) < n:
             chunk = self.reader.read(n - len(out))
             if not chunk:
-                raise ConnectionError("the server closed the connection")
+                raise ConnectionError(self.gone())
             out += chunk
         return out
 
@@ -101,14 +136,28 @@ class _Stream:
 
 
 class _Datagram:
-    def __init__(self, sock: socket.socket, addr):
-        self.sock, self.addr = sock, addr
+    """One message per datagram; a request without a reply is sent again (same id)."""
 
-    def send(self, msg: bytes) -> None:
-        self.sock.sendto(msg, self.addr)
+    def __init__(self, sock: socket.socket, addr, timeout: float, tries: int):
+        self.sock, self.addr, self.timeout, self.tries = sock, addr, timeout, tries
 
-    def recv(self) -> bytes:
-        return self.sock.recvfrom(1 << 17)[0]
+    def exchange(self, msg: bytes, request_id: int) -> bytes:
+        for _ in range(self.tries):
+            self.sock.sendto(msg, self.addr)
+            self.sock.settimeout(self.timeout)
+            try:
+                while True:
+                    reply = self.sock.recvfrom(1 << 17)[0]
+                    # 0: a server from before request ids, which echoes none
+                    if reply_id(reply) in (request_id, 0):
+                        return reply
+                    # a late reply to an earlier try of an earlier request: not this one's
+            except TimeoutError:
+                continue
+        raise TimeoutError(
+            f"no reply from udp {self.addr[0]}:{self.addr[1]} in {self.tries} tries of "
+            f"{self.timeout} s; is `cedm serve --udp` running there?"
+        )
 
 
 class Client:
@@ -117,6 +166,7 @@ class Client:
     def __init__(self, transport, closer=None):
         self.t = transport
         self._close = closer
+        self._id = 0
         self.info: Hello | None = None
 
     # transports -----------------------------------------------------------------------------
@@ -124,15 +174,25 @@ class Client:
     def stdio(cls, argv: list[str], timeout: float = 10.0) -> Client:
         proc = subprocess.Popen(argv, stdin=subprocess.PIPE, stdout=subprocess.PIPE)
 
+        def gone():
+            try:
+                rc = proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                return "the server closed its output but did not exit"
+            return f"`{' '.join(map(str, argv))}` exited with status {rc} (its error is on stderr)"
+
         def close():
-            proc.stdin.close()
+            try:
+                proc.stdin.close()
+            except BrokenPipeError:
+                pass  # the server is gone already; its status was said
             try:
                 proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
 
-        c = cls(_Stream(proc.stdout, proc.stdin), close)
+        c = cls(_Stream(proc.stdout, proc.stdin, gone=gone), close)
         c.proc = proc
         return c
 
@@ -142,16 +202,17 @@ class Client:
         s.settimeout(timeout)
         s.connect(str(path))
         f = s.makefile("rwb")
-        c = cls(_Stream(f, f), lambda: (f.close(), s.close()))
+        c = cls(_Stream(f, f, sock=s), lambda: (f.close(), s.close()))
         c.sock = s
         return c
 
     @classmethod
-    def udp(cls, port: int, host: str = "127.0.0.1", timeout: float = 2.0) -> Client:
+    def udp(cls, port: int, host: str = "127.0.0.1", timeout: float = 1.0, tries: int = 4) -> Client:
+        """`timeout` seconds for each of `tries` sends of a request."""
         s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         s.settimeout(timeout)
         s.bind(("127.0.0.1", 0))
-        c = cls(_Datagram(s, (host, port)), s.close)
+        c = cls(_Datagram(s, (host, port), timeout, tries), s.close)
         c.sock = s
         return c
 
@@ -168,9 +229,10 @@ class Client:
 
     # requests -------------------------------------------------------------------------------
     def request(self, msg: bytes, expect: int) -> bytes:
-        """Send a raw message and return the payload of the reply of kind `expect`."""
-        self.t.send(msg)
-        kind, payload = parse_reply(self.t.recv())
+        """Send a raw message (its id set here) and return the payload of the reply of kind
+        `expect`."""
+        self._id = self._id % 0xFFFF + 1
+        kind, payload = parse_reply(self.t.exchange(with_id(msg, self._id), self._id))
         if kind != expect:
             raise ConnectionError(f"expected a reply of kind 0x{expect:02x}, got 0x{kind:02x}")
         return payload

@@ -4,10 +4,13 @@
 import json
 import math
 import os
+import select
+import signal
 import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -114,6 +117,7 @@ def test_unix_bad_messages_are_answered_and_the_server_keeps_serving(unix_server
         s = c.sock
         good_step = cl.message(cl.STEP, struct.pack("<d11f", 0.0, *obs[0]))
         assert error_code(raw(s, good_step)) == "no_episode"
+        assert error_code(raw(s, cl.message(cl.FEED, struct.pack("<3f", 0, 0, 0)))) == "no_episode"
         c.reset()
         cases = {
             "short": b"\x01\x03",
@@ -124,6 +128,8 @@ def test_unix_bad_messages_are_answered_and_the_server_keeps_serving(unix_server
             "length ": cl.message(cl.STEP, struct.pack("<d12f", 0.0, *obs[0], 1.0)),
             "length  ": cl.message(cl.RESET, b"\x00" * 3),
             "refused": cl.message(cl.STEP, struct.pack("<d11f", 0.0, math.nan, *obs[0][1:])),
+            "refused ": cl.message(cl.FEED, struct.pack("<3f", 0.0, 3e38, 0.0)),
+            "length   ": cl.message(cl.HELLO, b"\x00"),
             "too_long": cl.message(cl.STEP, b"\x00" * (70 * 1024)),
         }
         for want, msg in cases.items():
@@ -222,6 +228,102 @@ def test_udp_drops_a_silent_peers_episode(traj):
             with pytest.raises(cl.ServerError) as e:
                 c.step(traj[0][1])
             assert e.value.name == "no_episode"  # a fresh session: the old episode was freed
+            assert "session expired after 1 s without a message" in e.value.text
     finally:
         proc.kill()
         proc.wait(timeout=10)
+
+
+def test_the_65th_unix_client_is_told_busy(unix_server):
+    path, proc = unix_server
+    held = [cl.Client.unix(path) for _ in range(64)]
+    try:
+        for c in held:
+            c.hello()
+        late = cl.Client.unix(path)
+        # the server's unasked reply is there, and the server has closed its end: writing
+        # first would be a BrokenPipeError; the client reads the reply and raises it
+        assert select.select([late.sock], [], [], 10)[0], "the busy reply came"
+        time.sleep(0.2)
+        with pytest.raises(cl.ServerError) as e, late:
+            late.hello()
+        assert e.value.name == "busy" and "64 clients are connected" in e.value.text
+    finally:
+        for c in held:
+            c.close()
+    assert proc.poll() is None
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_unix_stops_on_a_signal_answering_what_was_sent_and_removing_its_socket(unix_server, traj, sig):
+    path, proc = unix_server
+    obs = traj[0]
+    n = 900  # below max_ep_len: each is an ACTION
+    with cl.Client.unix(path) as c:
+        c.reset()
+        s = c.sock
+        frames = b"".join(
+            struct.pack("<I", 4 + 8 + 44) + cl.message(cl.STEP, struct.pack("<d11f", 0.0, *obs[t % len(obs)]))
+            for t in range(n)
+        )
+        s.sendall(frames)
+        proc.send_signal(sig)  # while most are still queued
+        for t in range(n):
+            (size,) = struct.unpack("<I", recv_exact(s, 4))
+            kind, p = cl.parse_reply(recv_exact(s, size))
+            assert kind == cl.ACTION and struct.unpack_from("<I", p)[0] == t
+    assert proc.wait(timeout=30) == 0
+    assert not path.exists(), "the socket was removed"
+    assert b"removed" in proc.stderr.read()
+    # and the next server starts on the same path
+    again = subprocess.Popen([BIN, "serve", "--policy", str(POLICY), "--unix", str(path)], stderr=subprocess.PIPE)
+    try:
+        assert b"listening" in again.stderr.readline()
+        with cl.Client.unix(path) as c:
+            assert c.hello().act_dim == 3
+    finally:
+        again.kill()
+        again.wait(timeout=10)
+
+
+def test_stdio_client_of_a_server_that_failed_says_its_status(tmp_path):
+    missing = tmp_path / "missing.safetensors"
+    with pytest.raises(ConnectionError) as e:
+        with cl.Client.stdio([BIN, "serve", "--policy", str(missing), "--stdio"]) as c:
+            c.proc.wait(timeout=30)  # gone before the first request: its stdin is a broken pipe
+            c.hello()
+    assert type(e.value) is ConnectionError, repr(e.value)  # not a BrokenPipeError
+    assert "exited with status 1" in str(e.value)
+    # one traceback: no BrokenPipeError printed "during handling" of another
+    assert e.value.__context__ is None or e.value.__suppress_context__
+
+
+def test_udp_client_retries_with_the_same_id_and_skips_stale_replies():
+    """Against a peer that drops the first datagram and answers the second twice, the first
+    time with a stale id: the client resends the same request and takes only its own reply."""
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    peer.settimeout(20)
+    got = []
+
+    def serve():
+        for i in range(2):
+            msg, addr = peer.recvfrom(1 << 16)
+            got.append(msg)
+            if i == 1:
+                rid = cl.reply_id(msg)
+                peer.sendto(cl.with_id(cl.message(cl.RESET_OK), rid + 100), addr)  # stale
+                peer.sendto(cl.with_id(cl.message(cl.RESET_OK), rid), addr)
+
+    t = threading.Thread(target=serve)
+    t.start()
+    try:
+        with cl.Client.udp(peer.getsockname()[1], timeout=0.5, tries=3) as c:
+            c.reset()
+    finally:
+        t.join(timeout=30)
+        peer.close()
+    assert len(got) == 2 and got[0] == got[1] and cl.reply_id(got[0]) != 0
+    with cl.Client.udp(port=9, timeout=0.2, tries=2) as c:  # nobody there
+        with pytest.raises(TimeoutError, match="in 2 tries of 0.2 s"):
+            c.hello()
