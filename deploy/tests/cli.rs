@@ -760,6 +760,18 @@ fn every_subcommand_into_a_closed_pipe_exits_cleanly() {
         (vec!["run", "--policy", &demo, "--episodes", "1"], b""),
         (vec!["serve", "--policy", &demo, "--stdio"], &hello),
     ];
+    // mujoco-diff needs the mujoco22 feature and MuJoCo 2.2.2 (deploy/tests/mujoco.rs)
+    #[cfg(feature = "mujoco22")]
+    let cases = {
+        let mut cases = cases;
+        if cedm_sim::Locomotion::on(cedm_sim::Task::Walker2d, cedm_sim::Mujoco::V22).is_ok() {
+            cases.push((
+                vec!["mujoco-diff", "--env", "walker2d", "--steps", "5"],
+                b"",
+            ));
+        }
+        cases
+    };
     for (args, stdin) in cases {
         let (status, err) = into_closed_pipe(&args, stdin);
         assert!(status.success(), "{args:?}: {status}: {err}");
