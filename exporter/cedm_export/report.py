@@ -71,19 +71,36 @@ def ms(xs, digits=2):
     return f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
-def final_cells(lines):
-    """(kind, env, level, hist_mode) -> {"steps": S, "seeds": {seed: line}} at the largest step
-    count every seed of the cell reached, best target (heldout:0)."""
+def by_cell(lines):
+    """(kind, env, level, hist_mode) -> {seed: {steps: line}}, best target (heldout:0)."""
     by = defaultdict(lambda: defaultdict(dict))
     for ln in lines:
         if ln["target_index"] == 0:
             by[(ln["kind"], ln["env"], ln["level"], ln["hist_mode"])][ln["seed"]][ln["steps"]] = ln
+    return by
+
+
+def at_common_step(by, keys):
+    """The largest step count that every seed of every cell in `keys` reached, as
+    {"steps": S, "seeds": {seed: line}} per key; None where they share none (or a key is absent)."""
+    if not all(k in by for k in keys):
+        return None
+    common = set.intersection(*(set(v) for k in keys for v in by[k].values()))
+    if not common:
+        return None
+    s = max(common)
+    return [{"steps": s, "seeds": {seed: v[s] for seed, v in by[k].items()}} for k in keys]
+
+
+def final_cells(lines):
+    """(kind, env, level, hist_mode) -> {"steps": S, "seeds": {seed: line}} at the largest step
+    count every seed of the cell reached, best target (heldout:0)."""
+    by = by_cell(lines)
     cells = {}
-    for key, seeds in by.items():
-        common = set.intersection(*(set(v) for v in seeds.values()))
-        if common:
-            s = max(common)
-            cells[key] = {"steps": s, "seeds": {seed: v[s] for seed, v in seeds.items()}}
+    for key in by:
+        c = at_common_step(by, [key])
+        if c:
+            cells[key] = c[0]
     return cells
 
 
@@ -156,36 +173,66 @@ def table(cells, metric, title, pairs=PAIRS, digits=2, lower_better=True):
     return out
 
 
-def verdicts(cells):
-    """Cell by cell: does the CE kind beat its baseline on W1 and on return, by more than the spread?"""
+def _beats(x, y, lower):
+    """Whether mean(x) beats mean(y), and by more than the two spreads (one std each)."""
+    mx, my = statistics.fmean(x), statistics.fmean(y)
+    sx = statistics.stdev(x) if len(x) > 1 else 0.0
+    sy = statistics.stdev(y) if len(y) > 1 else 0.0
+    better = mx < my if lower else mx > my
+    if len(x) < 2 or len(y) < 2:
+        return ("better" if better else "worse") + " (one seed: spread unknown)"
+    return ("better" if better else "worse") + ("" if abs(mx - my) > sx + sy else ", within the spread")
+
+
+def _compare_rows(by, comparisons):
+    """One row per (label, key_a, key_b) whose cells share a step count: W1 and return at the
+    largest step count both reached, with the verdict of a against b."""
+    out = []
+    for label, ka, kb in comparisons:
+        both = at_common_step(by, [ka, kb])
+        if not both:
+            continue
+        a, b = both
+        w = [[c["seeds"][s]["w1"] for s in c["seeds"]] for c in (a, b)]
+        r = [[c["seeds"][s]["normalized_mean"] for s in c["seeds"]] for c in (a, b)]
+        v = f"W1 {_beats(*w, True)}; return {_beats(*r, False)}"
+        out.append(
+            f"| {label} ({a['steps'] // 1000}k steps) | {ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} | {v} |"
+        )
+    return out
+
+
+def verdicts(lines):
+    """Cell by cell: does the CE kind beat its baseline on W1 and on return, by more than the
+    spread, at the largest step count both reached? And the hist-mode ablation likewise."""
+    by = by_cell(lines)
+    cells = [
+        (f"{env}-{lv} {ce} vs {base}", (ce, env, lv, "cdt"), (base, env, lv, "cdt"))
+        for ce, base in PAIRS
+        for env in ENVS
+        for lv in LEVELS
+    ]
     out = ["### CE against its baseline, cell by cell", ""]
     out.append("| cell | W1 CE / base | return CE / base | verdict |")
     out.append("|---|---|---|---|")
-    for ce, base in PAIRS:
-        for env in ENVS:
-            for lv in LEVELS:
-                a, b = cells.get((ce, env, lv, "cdt")), cells.get((base, env, lv, "cdt"))
-                if not (a and b):
-                    continue
-                w = [[c["seeds"][s]["w1"] for s in c["seeds"]] for c in (a, b)]
-                r = [[c["seeds"][s]["normalized_mean"] for s in c["seeds"]] for c in (a, b)]
-
-                def beats(x, y, lower):
-                    mx, my = statistics.fmean(x), statistics.fmean(y)
-                    sx = statistics.stdev(x) if len(x) > 1 else 0.0
-                    sy = statistics.stdev(y) if len(y) > 1 else 0.0
-                    better = mx < my if lower else mx > my
-                    clear = abs(mx - my) > sx + sy
-                    if len(x) < 2 or len(y) < 2:
-                        return ("better" if better else "worse") + " (one seed: spread unknown)"
-                    return ("better" if better else "worse") + ("" if clear else ", within the spread")
-
-                v = f"W1 {beats(*w, True)}; return {beats(*r, False)}"
-                steps = f"{a['steps'] // 1000}k / {b['steps'] // 1000}k steps"
-                out.append(
-                    f"| {env}-{lv} {ce} vs {base} ({steps}) | {ms(w[0])} / {ms(w[1])} | "
-                    f"{ms(r[0], 1)} / {ms(r[1], 1)} | {v} |"
-                )
+    out += _compare_rows(by, cells)
+    ablation = [
+        (f"{env}-{lv} {ce}: normalized vs cdt", (ce, env, lv, "normalized"), (ce, env, lv, "cdt"))
+        for ce, _ in PAIRS
+        for env in ENVS
+        for lv in LEVELS
+    ]
+    rows = _compare_rows(by, ablation)
+    if rows:
+        out += ["", "### Ablation: the histogram mode", ""]
+        out.append(
+            "`--hist-mode normalized` (each row a distribution summing to 1) against the reference's `cdt` "
+            "(raw counts still to come), the same kind, level and seeds."
+        )
+        out.append("")
+        out.append("| cell | W1 normalized / cdt | return normalized / cdt | verdict |")
+        out.append("|---|---|---|---|")
+        out += rows
     out.append("")
     return out
 
@@ -267,7 +314,7 @@ def write_report(results="study/results", out="docs/results.md", figures="docs/f
         *table(cells, "normalized_mean", "Normalised return (higher is better)", digits=1),
         *table(cells, "kl", "KL(rollout || target)"),
         *table(cells, "tv", "TV"),
-        *verdicts(cells),
+        *verdicts(lines),
         *eace_table(lines),
     ]
     write_text(out, "\n".join(body))

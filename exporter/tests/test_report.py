@@ -1,0 +1,44 @@
+"""report.py's comparisons: CE against its baseline, and the hist-mode ablation, at the largest
+step count both cells reached (a CE trial at 30k is never set against a baseline at 40k)."""
+
+from cedm_export.report import final_cells, verdicts
+
+
+def line(kind, steps, w1, ret, mode="cdt", seed=0, target=0):
+    return dict(
+        kind=kind, env="hopper", level="medium-replay", hist_mode=mode, seed=seed, steps=steps,
+        target_index=target, w1=w1, normalized_mean=ret,
+    )  # fmt: skip
+
+
+def test_ce_and_baseline_are_compared_at_the_largest_step_both_reached():
+    lines = [
+        line("dt", 10_000, 0.5, 17.0),
+        line("dt", 20_000, 0.4, 30.0),
+        line("dt", 30_000, 1.1, 6.0),  # the baseline one segment ahead
+        line("cedt", 10_000, 0.6, 14.0),
+        line("cedt", 20_000, 0.3, 20.0),
+        line("cedt", 20_000, 0.9, 90.0, target=3),  # another target: not the tables'
+    ]
+    text = "\n".join(verdicts(lines))
+    assert "hopper-medium-replay cedt vs dt (20k steps) | 0.30 ± 0.00 / 0.40 ± 0.00 | 20.0 ± 0.0 / 30.0 ± 0.0" in text
+    assert "W1 better (one seed: spread unknown); return worse" in text
+    # the tables keep each cell's own last step
+    assert final_cells(lines)[("dt", "hopper", "medium-replay", "cdt")]["steps"] == 30_000
+
+
+def test_the_hist_mode_ablation_has_its_own_rows_and_spreads_over_seeds():
+    lines = []
+    for seed, (wn, wc) in enumerate([(0.20, 0.40), (0.22, 0.42), (0.24, 0.44)]):
+        lines += [line("cedt", 10_000, wn, 30.0, "normalized", seed), line("cedt", 10_000, wc, 20.0, "cdt", seed)]
+    text = "\n".join(verdicts(lines))
+    assert "### Ablation: the histogram mode" in text
+    assert "cedt: normalized vs cdt (10k steps) | 0.22 ± 0.02 / 0.42 ± 0.02 | 30.0 ± 0.0 / 20.0 ± 0.0" in text
+    assert "W1 better; return better" in text
+    # no baseline: no CE-vs-baseline row
+    assert "cedt vs dt" not in text
+
+
+def test_cells_without_a_common_step_are_left_out():
+    lines = [line("dt", 10_000, 0.5, 17.0), line("cedt", 20_000, 0.3, 20.0)]
+    assert "cedt vs dt (" not in "\n".join(verdicts(lines))
