@@ -47,14 +47,6 @@ impl Mujoco {
         }
     }
 
-    /// `mj_version()` of that library: 3017000 or 222.
-    pub fn version_number(self) -> i32 {
-        match self {
-            Mujoco::V317 => crate::MUJOCO_VERSION,
-            Mujoco::V22 => 222,
-        }
-    }
-
     /// Whether this build can step on it (2.2.2 needs the `mujoco22` feature).
     pub fn built(self) -> bool {
         match self {
