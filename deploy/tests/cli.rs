@@ -20,6 +20,22 @@ fn flat_rows(v: &serde_json::Value) -> Vec<f32> {
         .collect()
 }
 
+/// A Hopper dataset of 1500 two-step episodes at `path`: enough for the zoo policies' held-out
+/// indices to exist, not their episodes. Its path, as a string.
+fn two_step_episodes(path: &std::path::Path) -> String {
+    let mut w = cedm_tensorfile::Writer::new();
+    let n = 3000;
+    let ends: Vec<u8> = (0..n).map(|i| (i % 2) as u8).collect();
+    w.f32("observations", &[n, 11], &vec![0.1; n * 11])
+        .f32("actions", &[n, 3], &vec![0.0; n * 3])
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &ends)
+        .u8("timeouts", &[n], &vec![0; n])
+        .meta("dataset", serde_json::json!({"env": "hopper"}));
+    std::fs::write(path, w.to_bytes().expect("bytes")).expect("write");
+    path.display().to_string()
+}
+
 fn g(name: &str) -> String {
     golden_dir().join(name).display().to_string()
 }
@@ -233,18 +249,7 @@ fn wrong_inputs_are_refused_with_the_fix() {
     let tmp_dir = tmp.display().to_string();
     // 1500 two-step Hopper episodes: enough for the zoo policy's held-out indices, not its
     // episodes
-    let many = tmp.join("many.safetensors");
-    let mut w = cedm_tensorfile::Writer::new();
-    let n = 3000;
-    let ends: Vec<u8> = (0..n).map(|i| (i % 2) as u8).collect();
-    w.f32("observations", &[n, 11], &vec![0.1; n * 11])
-        .f32("actions", &[n, 3], &vec![0.0; n * 3])
-        .f32("rewards", &[n], &vec![1.0; n])
-        .u8("terminals", &[n], &ends)
-        .u8("timeouts", &[n], &vec![0; n])
-        .meta("dataset", serde_json::json!({"env": "hopper"}));
-    std::fs::write(&many, w.to_bytes().expect("bytes")).expect("write");
-    let many = many.display().to_string();
+    let many = two_step_episodes(&tmp.join("many.safetensors"));
     let replay_policy = zoo("hopper-medium-replay/cedt.safetensors");
     let medium_held = zoo("hopper-medium/heldout.safetensors");
     let mut cases: Vec<(Vec<&str>, &str)> = vec![
@@ -514,18 +519,7 @@ fn messages_name_the_problem_and_what_works() {
     std::fs::write(&no_rewards, w.to_bytes().expect("bytes")).expect("write");
     let no_rewards = no_rewards.display().to_string();
     // 3000 two-step episodes: the zoo policy's held-out indices exist, its episodes do not
-    let many = tmp.join("many.safetensors");
-    let mut w = cedm_tensorfile::Writer::new();
-    let n = 3000;
-    let ends: Vec<u8> = (0..n).map(|i| (i % 2) as u8).collect();
-    w.f32("observations", &[n, 11], &vec![0.1; n * 11])
-        .f32("actions", &[n, 3], &vec![0.0; n * 3])
-        .f32("rewards", &[n], &vec![1.0; n])
-        .u8("terminals", &[n], &ends)
-        .u8("timeouts", &[n], &vec![0; n])
-        .meta("dataset", serde_json::json!({"env": "hopper"}));
-    std::fs::write(&many, w.to_bytes().expect("bytes")).expect("write");
-    let many = many.display().to_string();
+    let many = two_step_episodes(&tmp.join("many.safetensors"));
     for (args, says, not) in [
         // the bundled demo has no bins: eval says what runs it instead
         (
