@@ -57,9 +57,7 @@ pub fn run(a: &Args) -> Result<()> {
     if !(1..=100_000).contains(&a.steps) {
         bail!("--steps {}: give 1 to 100000 control periods", a.steps);
     }
-    if !Mujoco::V22.built() {
-        bail!(cedm_sim::SimError::MujocoNotBuilt);
-    }
+    // a build without the mujoco22 feature is refused by the first Locomotion::on(.., V22)
     let task = a.env.task();
     let mut sequences = Vec::new();
     for actions in Actions::ALL {

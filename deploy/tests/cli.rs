@@ -518,7 +518,7 @@ fn messages_name_the_problem_and_what_works() {
     w.f32("observations", &[50, 11], &vec![0.1; 50 * 11]);
     std::fs::write(&no_rewards, w.to_bytes().expect("bytes")).expect("write");
     let no_rewards = no_rewards.display().to_string();
-    // 3000 two-step episodes: the zoo policy's held-out indices exist, its episodes do not
+    // 1500 two-step episodes: the zoo policy's held-out indices exist, its episodes do not
     let many = two_step_episodes(&tmp.join("many.safetensors"));
     for (args, says, not) in [
         // the bundled demo has no bins: eval says what runs it instead
