@@ -5,10 +5,20 @@ state dict, and so export and the golden references, do not change.
 - DT's products (HF Conv1D) under autocast by oneDNN's linear, the MLP's ReLU fused into it as a
   post-op: aten's bf16 addmm with its bias and the ReLU after it made three passes over each
   output where this makes one; ReLU's backward is one C loop.
+- DT's block (`dt_block`, ReLU models under autocast): every pass between the products fused
+  into one C loop each way. LayerNorm writes bfloat16 straight for the product after it
+  (`_LnBf16`); attention's scale, causal and padding masks, softmax, dropout and casts run in one
+  loop between two torch products on contiguous heads (`_Attn`); each residual add is fused with
+  the dropout before it (`_ResidDrop`). The reference rounds through bfloat16 at the same points,
+  so these are its function to bfloat16 rounding (the softmax's exp and float32 sums are not
+  aten's), with the same dropout masks drawn in the same order.
 - DC's token mixer: three depthwise causal convolutions over the whole sequence of which each
   token keeps one (`Convolution.forward`), as one float32 C loop that computes only the kept
   outputs, forward and backward; `convolution_backward` was 30% of a DC step. Mamba's causal
   conv1d runs the same loop (one convolution).
+
+The loops are built for this CPU with `#pragma omp simd` reductions and 512-bit vectors where it
+has them (`cbuild`).
 
 Dropout:
 
@@ -37,6 +47,7 @@ import torch.nn.functional as F
 from . import cbuild
 
 SOURCE = r"""
+#include <math.h>
 #include <stddef.h>
 #include <stdint.h>
 static inline uint64_t mix(uint64_t z) {
@@ -120,6 +131,142 @@ void dwconv_bwd(int T, int b, int L, int H, int W, const float* restrict u, cons
         }
     }
 }
+/* exp(x) for x <= 0 as a vectorisable polynomial (Cody-Waite reduction, degree-6 Taylor/Remez
+   terms): within 2 ulp of expf; exactly 0 below -87.3 (where expf underflows) */
+static inline float exp_neg(float x) {
+    float xc = x < -87.3f ? -87.3f : x;
+    float n = (xc * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  /* round to nearest */
+    float r = xc - n * 0.693145751953125f;
+    r = r - n * 1.428606765330187045e-06f;
+    float p = 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    union { uint32_t u; float f; } s = { (uint32_t)((int32_t)n + 127) << 23 };
+    return x < -87.3f ? 0.0f : p * s.f;
+}
+/* GPT-2's attention weights (trajectory_gpt2.py under bf16 autocast) for R = batch x heads rows of
+   T x T bfloat16 scores S, in one pass: w = bf16(S / div) where key j <= query i, else bf16(-1e4)
+   (the masked_bias); + pad[b, j] (float32, (1 - mask) * -1e4); softmax over j in float32 (saved,
+   A); dropout from (key, flat index) as FastDropout's on the (b, heads, T, T) float32 weights;
+   rounded to bfloat16 for the product with v (P). */
+void attn_fwd(int B, int NH, int T, float div, const uint16_t* restrict S, const float* restrict pad,
+              uint64_t key, uint32_t thr, float scale, float* restrict A, uint16_t* restrict P) {
+    const float neg = bf16_to_f32(f32_to_bf16(-1e4f));
+    for (int b = 0; b < B; b++)
+    for (int h = 0; h < NH; h++)
+    for (int i = 0; i < T; i++) {
+        size_t row = (((size_t)b * NH + h) * T + i) * T;
+        const float* restrict pb = pad + (size_t)b * T;
+        const uint16_t* restrict s = S + row;
+        float* restrict a = A + row;
+        float mx = -INFINITY;
+        #pragma omp simd reduction(max:mx)
+        for (int j = 0; j < T; j++) {
+            float w = j <= i ? bf16_to_f32(f32_to_bf16(bf16_to_f32(s[j]) / div)) : neg;
+            a[j] = w + pb[j];
+            mx = a[j] > mx ? a[j] : mx;
+        }
+        float sum = 0.0f;
+        #pragma omp simd reduction(+:sum)
+        for (int j = 0; j < T; j++) { a[j] = exp_neg(a[j] - mx); sum += a[j]; }
+        float inv = 1.0f / sum;
+        #pragma omp simd
+        for (int j = 0; j < T; j++) {
+            a[j] *= inv;
+            P[row + j] = bits(key, (int64_t)(row + j)) >= thr ? f32_to_bf16(a[j] * scale) : 0;
+        }
+    }
+}
+/* its backward from the bfloat16 gradient of P: dropout's (the same mask), softmax's in float32,
+   rounded to bfloat16 at the add, zero where masked, / div in bfloat16: the gradient of S */
+void attn_bwd(int B, int NH, int T, float div, const uint16_t* restrict gP, const float* restrict A,
+              uint64_t key, uint32_t thr, float scale, uint16_t* restrict gS) {
+    for (int b = 0; b < B; b++)
+    for (int h = 0; h < NH; h++)
+    for (int i = 0; i < T; i++) {
+        size_t row = (((size_t)b * NH + h) * T + i) * T;
+        const float* restrict a = A + row;
+        const uint16_t* restrict gp = gP + row;
+        float dot = 0.0f;
+        #pragma omp simd reduction(+:dot)
+        for (int j = 0; j < T; j++) {
+            float g = bits(key, (int64_t)(row + j)) >= thr ? bf16_to_f32(gp[j]) * scale : 0.0f;
+            dot += g * a[j];
+        }
+        #pragma omp simd
+        for (int j = 0; j < T; j++) {
+            float g = bits(key, (int64_t)(row + j)) >= thr ? bf16_to_f32(gp[j]) * scale : 0.0f;
+            float gw = bf16_to_f32(f32_to_bf16(a[j] * (g - dot)));
+            gS[row + j] = j <= i ? f32_to_bf16(gw / div) : 0;
+        }
+    }
+}
+/* LayerNorm over rows of H float32 values, written in bfloat16 (what the next product reads under
+   autocast): y = bf16((x - mean) * rstd * gamma + beta); mean and rstd saved for the backward */
+void ln_fwd_bf16(int64_t N, int H, float eps, const float* restrict x, const float* restrict gamma,
+                 const float* restrict beta, uint16_t* restrict y, float* restrict mean,
+                 float* restrict rstd) {
+    for (int64_t r = 0; r < N; r++) {
+        const float* restrict xr = x + r * H;
+        float s = 0.0f;
+        #pragma omp simd reduction(+:s)
+        for (int h = 0; h < H; h++) s += xr[h];
+        float mu = s / H, v = 0.0f;
+        #pragma omp simd reduction(+:v)
+        for (int h = 0; h < H; h++) v += (xr[h] - mu) * (xr[h] - mu);
+        float rs = 1.0f / sqrtf(v / H + eps);
+        mean[r] = mu;
+        rstd[r] = rs;
+        uint16_t* restrict yr = y + r * H;
+        #pragma omp simd
+        for (int h = 0; h < H; h++) yr[h] = f32_to_bf16((xr[h] - mu) * rs * gamma[h] + beta[h]);
+    }
+}
+/* its backward from the bfloat16 gradient g: dx (float32), and dgamma, dbeta accumulated (zeroed by
+   the caller) */
+void ln_bwd_bf16(int64_t N, int H, const float* restrict x, const float* restrict gamma,
+                 const float* restrict mean, const float* restrict rstd, const uint16_t* restrict g,
+                 float* restrict dx, float* restrict dgamma, float* restrict dbeta) {
+    for (int64_t r = 0; r < N; r++) {
+        const float* restrict xr = x + r * H;
+        const uint16_t* restrict gr = g + r * H;
+        float mu = mean[r], rs = rstd[r], a = 0.0f, c = 0.0f;
+        #pragma omp simd reduction(+:a, c)
+        for (int h = 0; h < H; h++) {
+            float gh = bf16_to_f32(gr[h]), xh = (xr[h] - mu) * rs, d = gh * gamma[h];
+            a += d;
+            c += d * xh;
+            dgamma[h] += gh * xh;
+            dbeta[h] += gh;
+        }
+        a /= H;
+        c /= H;
+        float* restrict dr = dx + r * H;
+        #pragma omp simd
+        for (int h = 0; h < H; h++) {
+            float xh = (xr[h] - mu) * rs;
+            dr[h] = rs * (bf16_to_f32(gr[h]) * gamma[h] - a - xh * c);
+        }
+    }
+}
+/* the residual add after a bfloat16 dropout: out = x + bf16(y * scale) where kept (float32), and
+   its backward for y: bf16(bf16(g) * scale) where kept, as autograd casts g to y's dtype first */
+void resid_drop_fwd(int64_t n, uint64_t key, uint32_t thr, float scale, const float* restrict x,
+                    const uint16_t* restrict y, float* restrict out) {
+    #pragma omp simd
+    for (int64_t i = 0; i < n; i++)
+        out[i] = x[i] + (bits(key, i) >= thr ? bf16_to_f32(f32_to_bf16(bf16_to_f32(y[i]) * scale)) : 0.0f);
+}
+void resid_drop_bwd(int64_t n, uint64_t key, uint32_t thr, float scale, const float* restrict g,
+                    uint16_t* restrict gy) {
+    #pragma omp simd
+    for (int64_t i = 0; i < n; i++)
+        gy[i] = bits(key, i) >= thr ? f32_to_bf16(bf16_to_f32(f32_to_bf16(g[i])) * scale) : 0;
+}
 /* the mask alone, for tests: 1 kept, 0 dropped */
 void mask_u8(int64_t n, uint64_t key, uint32_t thr, uint8_t* restrict m) {
     for (int64_t i = 0; i < n; i++) m[i] = bits(key, i) >= thr;
@@ -136,7 +283,7 @@ def _load():
     if _tried:
         return _lib
     _tried = True
-    lib = cbuild.load("fastops", SOURCE)
+    lib = cbuild.load("fastops", SOURCE, ["-fopenmp-simd", "-mprefer-vector-width=512"])
     if lib is None:
         return None
     i64, u64, u32, f32, vp = ctypes.c_int64, ctypes.c_uint64, ctypes.c_uint32, ctypes.c_float, ctypes.c_void_p
@@ -147,6 +294,12 @@ def _load():
     i = ctypes.c_int
     lib.dwconv_fwd.argtypes = [i, i, i, i, i, vp, vp, vp, vp]
     lib.dwconv_bwd.argtypes = [i, i, i, i, i, vp, vp, vp, vp, vp, vp]
+    lib.attn_fwd.argtypes = [i, i, i, f32, vp, vp, u64, u32, f32, vp, vp]
+    lib.attn_bwd.argtypes = [i, i, i, f32, vp, vp, u64, u32, f32, vp]
+    lib.ln_fwd_bf16.argtypes = [i64, i, f32, vp, vp, vp, vp, vp, vp]
+    lib.ln_bwd_bf16.argtypes = [i64, i, vp, vp, vp, vp, vp, vp, vp, vp]
+    lib.resid_drop_fwd.argtypes = [i64, u64, u32, f32, vp, vp, vp]
+    lib.resid_drop_bwd.argtypes = [i64, u64, u32, f32, vp, vp]
     _lib = lib
     return lib
 
@@ -266,21 +419,6 @@ class _Linear(torch.autograd.Function):
         return gx, gw, gb, None
 
 
-def conv1d_linear(conv, x):
-    """dt.Conv1D's forward through `_Linear` (bfloat16 products when autocast is on)."""
-    if not torch.is_autocast_enabled("cpu") or x.device.type != "cpu":
-        return torch.addmm(conv.bias, x.reshape(-1, x.size(-1)), conv.weight).view(*x.shape[:-1], conv.nf)
-    return _Linear.apply(x, conv.weight, conv.bias, "none")
-
-
-def dt_mlp(mlp, x):
-    """dt.MLP's forward with c_fc's ReLU fused into its product (ReLU models under autocast)."""
-    if not torch.is_autocast_enabled("cpu") or x.device.type != "cpu":
-        return mlp.dropout(mlp.c_proj(F.relu(mlp.c_fc(x))))
-    h = _Linear.apply(x, mlp.c_fc.weight, mlp.c_fc.bias, "relu")
-    return mlp.dropout(_Linear.apply(h, mlp.c_proj.weight, mlp.c_proj.bias, "none"))
-
-
 class _DwConv(torch.autograd.Function):
     @staticmethod
     def forward(ctx, u, w, bias):  # u (b, L, H), w (T, W, H), bias (T, H); float32
@@ -343,7 +481,8 @@ def mamba_forward(mamba, u):
 
 def speed_up(model, rng):
     """Swap the fast kernels into `model` in place: every nn.Dropout becomes a FastDropout drawing
-    from `rng`, DT's products and MLP `_Linear` (ReLU models), DC's mixer its C loop. Parameters,
+    from `rng` (in the model's mode), DT's blocks `dt_block`, DC's mixer and Mamba's conv1d their
+    C loop. Parameters,
     buffers and the state dict are untouched. Returns the names of what was swapped (empty when
     the kernels cannot be built: the model then trains on PyTorch's own ops)."""
     from . import dc, dmamba, dt
@@ -354,18 +493,151 @@ def speed_up(model, rng):
     for parent_name, parent in list(model.named_modules()):
         for name, child in list(parent.named_children()):
             if type(child) is nn.Dropout:
-                setattr(parent, name, FastDropout(child.p, rng))
+                setattr(parent, name, FastDropout(child.p, rng).train(child.training))
                 done.append(f"{parent_name}.{name}".lstrip("."))
-        if isinstance(parent, dt.MLP) and parent.act is F.relu:
-            parent.forward = types.MethodType(dt_mlp, parent)
-            done.append(f"{parent_name}.act")
-        if isinstance(parent, dt.Conv1D) and not parent_name.rsplit(".", 1)[0].endswith("mlp"):  # dt_mlp's
-            parent.forward = types.MethodType(conv1d_linear, parent)
-            done.append(parent_name)
         if isinstance(parent, dc.Convolution):
             parent.forward = types.MethodType(dc_mixer, parent)
             done.append(parent_name)
         if isinstance(parent, dmamba.Mamba):
             parent.forward = types.MethodType(mamba_forward, parent)
             done.append(parent_name)
+    for name, block in model.named_modules():  # after the loop above has swapped its dropouts
+        if isinstance(block, dt.Block):
+            block.forward = types.MethodType(dt_block, block)
+            done.append(f"{name}.fused")
     return done
+
+
+class _Attn(torch.autograd.Function):
+    """GPT-2's attention core under bf16 autocast, from the fused qkv (b, T, 3H) bfloat16 and the
+    padding mask's additive term (b, T) to the merged heads (b, T, H): the two products by torch
+    in bfloat16, everything between them (scale, causal mask, padding, softmax, dropout, the casts)
+    one C pass each way (`attn_fwd`, `attn_bwd`)."""
+
+    @staticmethod
+    def forward(ctx, qkv, pad, n_head, key, p):
+        b, T, H3 = qkv.shape
+        H = H3 // 3
+        hd = H // n_head
+        # contiguous heads: bf16 batched products on strided operands cost 2-3x a copy and a
+        # contiguous product
+        q, k, v = (t.reshape(b, T, n_head, hd).transpose(1, 2).contiguous() for t in qkv.split(H, dim=2))
+        S = torch.matmul(q, k.transpose(-1, -2))
+        A = torch.empty(S.shape, dtype=torch.float32)
+        P = torch.empty_like(S)
+        thr, scale = (threshold(p), 1.0 / (1.0 - p)) if p > 0 else (0, 1.0)
+        div = float(hd) ** 0.5
+        _lib.attn_fwd(b, n_head, T, div, S.data_ptr(), pad.data_ptr(), key, thr, scale, A.data_ptr(), P.data_ptr())
+        ctx.save_for_backward(q, k, v, A, P)
+        ctx.args = (n_head, key, thr, scale, div)
+        return torch.matmul(P, v).transpose(1, 2).reshape(b, T, H)
+
+    @staticmethod
+    def backward(ctx, gO):
+        q, k, v, A, P = ctx.saved_tensors
+        n_head, key, thr, scale, div = ctx.args
+        b, _, T, hd = q.shape
+        H = n_head * hd
+        gO = gO.to(torch.bfloat16).reshape(b, T, n_head, hd).transpose(1, 2).contiguous()
+        gP = torch.matmul(gO, v.transpose(-1, -2))
+        gv = torch.matmul(P.transpose(-1, -2), gO)
+        gS = torch.empty_like(gP)
+        _lib.attn_bwd(b, n_head, T, div, gP.data_ptr(), A.data_ptr(), key, thr, scale, gS.data_ptr())
+        gq = torch.matmul(gS, k)
+        gk = torch.matmul(gS.transpose(-1, -2), q)
+        g = torch.cat([t.transpose(1, 2).reshape(b, T, H) for t in (gq, gk, gv)], dim=2)
+        return g, None, None, None, None
+
+
+class _LnBf16(torch.autograd.Function):
+    """LayerNorm of a float32 (..., H) tensor written in bfloat16, autocast's input to the product
+    after it: one pass where the reference's LayerNorm and the product's cast made two. The
+    backward takes the product's bfloat16 input gradient as it comes (the reference casts it to
+    float32 first: the same values)."""
+
+    @staticmethod
+    def forward(ctx, x, gamma, beta, eps):
+        x = x.float().contiguous()
+        H = x.shape[-1]
+        n = x.numel() // H
+        y = torch.empty(x.shape, dtype=torch.bfloat16)
+        mean, rstd = torch.empty(n), torch.empty(n)
+        g32, b32 = gamma.float().contiguous(), beta.float().contiguous()
+        _lib.ln_fwd_bf16(
+            n, H, eps, x.data_ptr(), g32.data_ptr(), b32.data_ptr(), y.data_ptr(), mean.data_ptr(), rstd.data_ptr()
+        )
+        ctx.save_for_backward(x, g32, mean, rstd)
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        x, g32, mean, rstd = ctx.saved_tensors
+        g = g.to(torch.bfloat16).contiguous()
+        H = x.shape[-1]
+        dx, dgamma, dbeta = torch.empty_like(x), torch.zeros(H), torch.zeros(H)
+        _lib.ln_bwd_bf16(
+            x.numel() // H,
+            H,
+            x.data_ptr(),
+            g32.data_ptr(),
+            mean.data_ptr(),
+            rstd.data_ptr(),
+            g.data_ptr(),
+            dx.data_ptr(),
+            dgamma.data_ptr(),
+            dbeta.data_ptr(),
+        )
+        return dx, dgamma, dbeta, None
+
+
+class _ResidDrop(torch.autograd.Function):
+    """x + dropout(y) for the float32 residual x and a bfloat16 product y, as autocast computes it
+    (the dropout in bfloat16, the add in float32), in one pass; the mask from (key, index) as
+    FastDropout's on y."""
+
+    @staticmethod
+    def forward(ctx, x, y, key, p):
+        x, y = x.float().contiguous(), y.to(torch.bfloat16).contiguous()
+        thr, scale = (threshold(p), 1.0 / (1.0 - p)) if p > 0 else (0, 1.0)
+        out = torch.empty_like(x)
+        _lib.resid_drop_fwd(x.numel(), key, thr, scale, x.data_ptr(), y.data_ptr(), out.data_ptr())
+        ctx.args = (key, thr, scale)
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        key, thr, scale = ctx.args
+        g = g.float().contiguous()
+        gy = torch.empty(g.shape, dtype=torch.bfloat16)
+        _lib.resid_drop_bwd(g.numel(), key, thr, scale, g.data_ptr(), gy.data_ptr())
+        return g, gy, None, None
+
+
+def _draw(drop):
+    """(key, p) for a FastDropout's next call, (0, 0) when it is off (eval, or p = 0)."""
+    return (drop.rng.next_key(), drop.p) if drop.training and drop.p > 0 else (0, 0.0)
+
+
+def dt_block(block, x, attention_mask):
+    """dt.Block's forward under CPU bf16 autocast: LayerNorms written in bfloat16 for the products
+    (`_LnBf16`), the products `_Linear` (a ReLU fused into the first of the MLP's), attention's
+    core `_Attn`, and each residual add fused with its dropout (`_ResidDrop`). Dropout masks come
+    from the block's FastDropouts in the reference's order (attention, residual, MLP), each over
+    the same tensor and elements."""
+    if not torch.is_autocast_enabled("cpu") or x.device.type != "cpu":
+        return type(block).forward(block, x, attention_mask)
+    attn, mlp = block.attn, block.mlp
+    b, T = x.shape[0], x.shape[1]
+    pad = torch.zeros(b, T) if attention_mask is None else attention_mask.float().reshape(b, T).contiguous()
+    h = _LnBf16.apply(x, block.ln_1.weight, block.ln_1.bias, block.ln_1.eps)
+    qkv = _Linear.apply(h, attn.c_attn.weight, attn.c_attn.bias, "none")
+    a = _Attn.apply(qkv, pad, attn.n_head, *_draw(attn.attn_dropout))
+    y = _Linear.apply(a, attn.c_proj.weight, attn.c_proj.bias, "none")
+    x = _ResidDrop.apply(x, y, *_draw(attn.resid_dropout))
+    h = _LnBf16.apply(x, block.ln_2.weight, block.ln_2.bias, block.ln_2.eps)
+    if mlp.act is F.relu:
+        h = _Linear.apply(h, mlp.c_fc.weight, mlp.c_fc.bias, "relu")
+    else:
+        h = mlp.act(_Linear.apply(h, mlp.c_fc.weight, mlp.c_fc.bias, "none"))
+    y = _Linear.apply(h, mlp.c_proj.weight, mlp.c_proj.bias, "none")
+    return _ResidDrop.apply(x, y, *_draw(mlp.dropout))

@@ -11,7 +11,8 @@ return, the 5 best and the 5 around the median held out of training, the best on
 target.
 
 Speed: on CPU the model trains with fastops' kernels swapped in (one-pass dropout drawn from a
-counter-based generator, bf16 ReLU, DC's mixer in one loop) and AdamW's fused step; `--kernels
+counter-based generator, DT's block fused between its products, DC's mixer in one loop) and
+AdamW's fused step; `--kernels
 torch` trains the plain modules on PyTorch's own ops. `bench/train_step.py` measures both.
 
 Resuming: a checkpoint holds the model, AdamW, the warm-up schedule, the step, the batch

@@ -136,8 +136,9 @@ def test_speed_up_swaps_without_touching_the_state_dict():
     m = build("dt", cfg, 11, 3)
     before = {k: v.clone() for k, v in m.state_dict().items()}
     swapped = fastops.speed_up(m, fastops.DropoutRng(0))
-    # embd, then per block: attn, resid and mlp dropout, c_attn, attn's c_proj, the MLP
-    assert len(swapped) == 1 + 2 * 6, swapped
+    # embd, then per block: attn, resid and mlp dropout, and the fused block
+    assert len(swapped) == 1 + 2 * 4, swapped
+    assert sum(s.endswith(".fused") for s in swapped) == 2
     after = m.state_dict()
     assert before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
     assert not any(type(x) is torch.nn.Dropout for x in m.modules())
@@ -145,12 +146,162 @@ def test_speed_up_swaps_without_touching_the_state_dict():
     assert sum(".conv" in s and "drop" not in s for s in fastops.speed_up(build("dc", cfg, 11, 3), None)) == 2
 
 
-@pytest.mark.parametrize(("arch", "bound"), [("dt", 1e-6), ("cedc", 1e-3)])
+def test_speed_up_keeps_the_models_mode():
+    """A model put in eval() before the swap keeps its dropouts off (they were swapped in training
+    mode, so an eval model dropped 10% of its activations)."""
+    m = build("dt", {**recipe("dt"), "hidden": 16, "layers": 1, "hist_mode": "cdt"}, 11, 3).eval()
+    fastops.speed_up(m, fastops.DropoutRng(0))
+    assert not any(x.training for x in m.modules())
+    assert all(x.training for x in m.train().modules())
+
+
+def _dt_batch(b, k, cond, seed=1):
+    g = torch.Generator().manual_seed(seed)
+    mask = torch.ones(b, k, dtype=torch.int64)
+    mask[: b // 8, : k // 4] = 0  # left padding, as a short window has
+    return (
+        torch.randn(b, k, 11, generator=g),
+        torch.rand(b, k, 3, generator=g) * 2 - 1,
+        torch.rand(b, k, cond, generator=g),
+        torch.randint(0, 1000, (b, k), generator=g),
+        mask,
+    )
+
+
+def _forward_backward(m, batch):
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = m(*batch)
+    y.float().pow(2).sum().backward()
+    return y.detach().float(), {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize("heads", [1, 2])
+def test_attention_core_equals_the_references_with_its_mask(heads):
+    """`_Attn` against the reference's `_attn` under autocast, with the same dropout mask and left
+    padding (whose rows attend to the masked future: the reference's quirk): outputs and the
+    gradient of qkv, padded rows included, to bfloat16 rounding."""
+    torch.manual_seed(0)
+    b, T, H = 6, 12, 32
+    att = dt.Attention(H, 64, heads)
+    att.attn_dropout = fastops.FastDropout(0.1, fastops.DropoutRng(3))
+    qkv = torch.randn(b, T, 3 * H).bfloat16()
+    mask = torch.ones(b, T)
+    mask[:2, :4] = 0
+    pad = (1 - mask) * -10000.0
+    g = torch.randn(b, T, H).bfloat16()
+    x, y = qkv.clone().requires_grad_(), qkv.clone().requires_grad_()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        q, k, v = x.split(H, dim=2)
+        a = att._attn(att.split_heads(q), att.split_heads(k, k=True), att.split_heads(v), pad[:, None, None, :])
+        ref = att.merge_heads(a)
+        out = fastops._Attn.apply(y, pad, heads, fastops.DropoutRng(3).next_key(), 0.1)
+    ref.backward(g)
+    out.backward(g)
+    assert out.dtype == ref.dtype == torch.bfloat16
+    # measured equal on a Sapphire Rapids; allowed: a rounding or two flipped by the softmax's
+    # exp and float32 sums, which are not aten's
+    assert (out.float() - ref.float()).abs().max() <= 2**-7 * ref.float().abs().max()
+    d = (x.grad.float() - y.grad.float()).abs()
+    assert d.max() <= 2**-6 * x.grad.float().abs().max(), d.max() / x.grad.float().abs().max()
+    padded = x.grad[:2, :4].float()  # the padded queries' gradient: where the causal mask's zeros matter
+    assert d[:2, :4].max() <= 2**-6 * padded.abs().max(), d[:2, :4].max() / padded.abs().max()
+
+
+@pytest.mark.parametrize(
+    ("heads", "training", "activation"),
+    [(1, True, "relu"), (2, True, "relu"), (1, False, "relu"), (1, True, "gelu_new")],
+)
+def test_fused_dt_block_equals_the_reference_block_with_the_same_masks(heads, training, activation):
+    """The fused block (`dt_block`: LayerNorm in bfloat16, `_Attn`, residual adds fused with their
+    dropout) against the reference modules with the same FastDropouts (so the same masks, drawn
+    in the same order): the same function to bfloat16 rounding, outputs and every gradient."""
+    import copy
+
+    torch.manual_seed(0)
+    cfg = {**recipe("dt"), "heads": heads, "layers": 2, "activation": activation, "hist_mode": "cdt"}
+    ref = build("dt", cfg, 11, 3).train(training)
+    fast = copy.deepcopy(ref)
+    fastops.speed_up(ref, fastops.DropoutRng(5))
+    fastops.speed_up(fast, fastops.DropoutRng(5))
+    for mod in ref.modules():  # back to the reference's forward, keeping its FastDropouts
+        mod.__dict__.pop("forward", None)
+    batch = _dt_batch(32, 20, 1)
+    (y0, g0), (y1, g1) = _forward_backward(ref, batch), _forward_backward(fast, batch)
+    assert ref.transformer.drop.rng.calls == fast.transformer.drop.rng.calls == (1 + 3 * 2 if training else 0)
+    # measured on a Sapphire Rapids: outputs within one bfloat16 rounding of 1 (2^-8), the
+    # gradients within 0.65% of each one's largest element (a few bfloat16 roundings flipped by a
+    # float32 sum in another order)
+    assert (y0 - y1).abs().max() <= 2 * 2**-8
+    for n, g in g0.items():
+        assert (g - g1[n]).abs().max() <= 0.02 * g.abs().max(), n
+
+
+def test_fused_kernels_are_as_accurate_as_autocast():
+    """Against float32 without autocast: the fused path's error is autocast's own (the reference
+    modules under bf16 autocast), not more; measured the same to 0.2% (1.08% mean relative
+    gradient error both)."""
+    import copy
+
+    torch.manual_seed(0)
+    exact = build("dt", {**recipe("dt"), "layers": 2, "hist_mode": "cdt"}, 11, 3).eval()
+    plain, fast = copy.deepcopy(exact), copy.deepcopy(exact)
+    fastops.speed_up(fast, fastops.DropoutRng(5))
+    batch = _dt_batch(32, 20, 1)
+    y = exact(*batch)
+    y.pow(2).sum().backward()
+    g = {n: p.grad for n, p in exact.named_parameters() if p.grad is not None}
+    errs = {}
+    for name, m in (("plain", plain), ("fast", fast)):
+        yb, gb = _forward_backward(m, batch)
+        rel = [((gb[n] - g[n]).norm() / g[n].norm()).item() for n in g if g[n].norm() > 0]
+        errs[name] = ((yb - y.detach()).abs().max().item(), sum(rel) / len(rel))
+    assert errs["fast"][0] <= 1.5 * errs["plain"][0], errs
+    assert errs["fast"][1] <= 1.1 * errs["plain"][1], errs
+
+
+def test_layer_norm_and_residual_dropout_kernels():
+    torch.manual_seed(0)
+    ln = torch.nn.LayerNorm(128)
+    ln.weight.data.normal_()
+    ln.bias.data.normal_()
+    x = (torch.randn(4, 60, 128) * 3 + 1).requires_grad_()
+    g = torch.randn(4, 60, 128).bfloat16()
+    want = ln(x).to(torch.bfloat16)
+    want.backward(g)
+    w_grads = [x.grad.clone(), ln.weight.grad.clone(), ln.bias.grad.clone()]
+    x.grad, ln.weight.grad, ln.bias.grad = None, None, None
+    got = fastops._LnBf16.apply(x, ln.weight, ln.bias, ln.eps)
+    got.backward(g)
+    assert got.dtype == torch.bfloat16
+    # one bfloat16 rounding apart at most (float32 sums in another order): measured on 0.007% of
+    # the outputs, by at most 0.47% of the value (a bfloat16 step is 2^-8 to 2^-7 of it)
+    d = (got.float() - want.float()).abs().detach()
+    assert (d <= 2**-7 * want.float().abs().detach()).all()
+    assert (d > 0).float().mean() < 1e-3
+    for w, h in zip(w_grads, [x.grad, ln.weight.grad, ln.bias.grad], strict=True):
+        assert (w - h).abs().max() <= 2e-6 * w.abs().max(), (w - h).abs().max() / w.abs().max()  # measured 4.1e-7
+    # the residual add after a bfloat16 dropout: exactly the reference's arithmetic and mask
+    r = torch.randn(4, 60, 128, requires_grad=True)
+    y = torch.randn(4, 60, 128).bfloat16().requires_grad_()
+    gr = torch.randn(4, 60, 128)
+    rng = fastops.DropoutRng(9)
+    ref = r + fastops.FastDropout(0.1, rng)(y)
+    ref.backward(gr)
+    want = [ref.detach(), r.grad.clone(), y.grad.clone()]
+    r.grad = y.grad = None
+    rng.set_state({"seed": 9, "calls": 0})
+    out = fastops._ResidDrop.apply(r, y, rng.next_key(), 0.1)
+    out.backward(gr)
+    for w, h in zip(want, [out.detach(), r.grad, y.grad], strict=True):
+        assert w.dtype == h.dtype and torch.equal(w, h)
+
+
+@pytest.mark.parametrize(("arch", "bound"), [("dt", 3e-4), ("cedc", 1e-3)])
 def test_without_dropout_fast_training_follows_the_plain_loop(arch, bound):
     """Dropout 0: the fast and the plain step are the same function, so 10 steps give the same
-    losses: for DT to float32 rounding (measured equal: the ReLU is exact and the fused AdamW
-    rounds as the plain one here), for DC to bfloat16 rounding (measured 3.2e-4 relative: its mixer
-    runs in float32 where the reference's convolution rounds through bfloat16)."""
+    losses to bfloat16 rounding: for DT measured 6.5e-5 relative (its fused LayerNorm and softmax
+    sum in another order, which flips a few bfloat16 roundings), for DC 3.2e-4 (its mixer runs in
+    float32 where the reference's convolution rounds through bfloat16)."""
     cfg = {**recipe(arch), "hidden": 32, "layers": 2, "dropout": 0.0, "hist_mode": "cdt"}
     g = torch.Generator().manual_seed(0)
     cd = cfg["n_bins"] if arch.startswith("ce") else 1
