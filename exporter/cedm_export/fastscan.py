@@ -21,40 +21,77 @@ from . import cbuild
 SOURCE = r"""
 #include <math.h>
 #include <string.h>
-/* Vectorised over the E channels (contiguous in x, delta, y). At = A transposed (N, E); the saved
-   H is (b, L, N, E); exp(d A) is recomputed in backward rather than stored.
-   h_l = exp(d_l A) h_{l-1} + d_l B_l x_l;  y_l = C_l . h_l + D x_l. */
-void scan_fwd(int b, int L, int E, int N, const float* restrict x, const float* restrict d,
-              const float* restrict At, const float* restrict B, const float* restrict C,
-              const float* restrict D, float* restrict y, float* restrict H) {
-    for (int i = 0; i < b; i++)
+/* exp(x) for the scan's x = d A <= 0, inline so that it vectorises 16 to a register: Cody-Waite
+   reduction by ln 2 and a degree-6 polynomial, within 2 ulp of expf; 0 below -87.3 (where expf
+   underflows); x above 88 is clamped (d A is never positive) */
+static inline float exp_fast(float x) {
+    float xc = x < -87.3f ? -87.3f : (x > 88.0f ? 88.0f : x);
+    float n = __builtin_rintf(xc * 1.44269504088896341f);
+    float r = xc - n * 0.693145751953125f;
+    r = r - n * 1.428606765330187045e-06f;
+    float p = 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    union { unsigned u; float f; } s = { (unsigned)((int)n + 127) << 23 };
+    return x < -87.3f ? 0.0f : p * s.f;
+}
+/* Vectorised over the E channels (contiguous in x, delta, y). At = A transposed (N, E).
+   h_l = exp(d_l A) h_{l-1} + d_l B_l x_l;  y_l = C_l . h_l + D x_l.
+   One sequence (L steps), its states into H (L, N, E): 1 MB at the references' sizes, so it stays
+   in cache. The states of a whole batch (63 MB a layer) are never stored: backward recomputes
+   each sequence's before its reverse pass, which costs less than writing and faulting in the
+   batch's (measured: a fresh 63 MB buffer a call was 60% of the forward pass). */
+static void seq_fwd(int L, int E, int N, const float* restrict x, const float* restrict d,
+                    const float* restrict At, const float* restrict B, const float* restrict C,
+                    const float* restrict D, float* restrict y, float* restrict H) {
     for (int l = 0; l < L; l++) {
-        size_t t = (size_t)i * L + l;
-        const float* restrict xl = x + t * E; const float* restrict dl = d + t * E;
-        float* restrict yl = y + t * E;
+        const float* restrict xl = x + (size_t)l * E; const float* restrict dl = d + (size_t)l * E;
+        float* restrict yl = y + (size_t)l * E;
         for (int e = 0; e < E; e++) yl[e] = D[e] * xl[e];
         for (int n = 0; n < N; n++) {
             const float* restrict a = At + (size_t)n * E;
-            float* restrict Hl = H + (t * N + n) * E;
-            const float* restrict Hp = l > 0 ? H + ((t - 1) * N + n) * E : 0;
-            float bn = B[t * N + n], cn = C[t * N + n];
-            for (int e = 0; e < E; e++) {
-                float g = expf(dl[e] * a[e]);
-                float hp = Hp ? Hp[e] : 0.f;
-                float h = g * hp + dl[e] * bn * xl[e];
-                Hl[e] = h;
-                yl[e] += cn * h;
+            float* restrict Hl = H + ((size_t)l * N + n) * E;
+            float bn = B[(size_t)l * N + n], cn = C[(size_t)l * N + n];
+            if (l == 0) {
+                for (int e = 0; e < E; e++) {
+                    float h = dl[e] * bn * xl[e];
+                    Hl[e] = h;
+                    yl[e] += cn * h;
+                }
+            } else {
+                const float* restrict Hp = H + ((size_t)(l - 1) * N + n) * E;
+                for (int e = 0; e < E; e++) {
+                    float h = exp_fast(dl[e] * a[e]) * Hp[e] + dl[e] * bn * xl[e];
+                    Hl[e] = h;
+                    yl[e] += cn * h;
+                }
             }
         }
     }
 }
-/* Reverse-time adjoint of scan_fwd; dh is scratch (N, E); gradients accumulate into zeroed outputs. */
+/* H is scratch (L, N, E) */
+void scan_fwd(int b, int L, int E, int N, const float* restrict x, const float* restrict d,
+              const float* restrict At, const float* restrict B, const float* restrict C,
+              const float* restrict D, float* restrict y, float* restrict H) {
+    for (int i = 0; i < b; i++) {
+        size_t o = (size_t)i * L * E, on = (size_t)i * L * N;
+        seq_fwd(L, E, N, x + o, d + o, At, B + on, C + on, D, y + o, H);
+    }
+}
+/* Reverse-time adjoint of scan_fwd; scratch: dh (N, E), H (L, N, E), ys (L, E); gradients
+   accumulate into zeroed outputs. */
 void scan_bwd(int b, int L, int E, int N, const float* restrict x, const float* restrict d,
               const float* restrict At, const float* restrict B, const float* restrict C,
-              const float* restrict D, const float* restrict H,
-              const float* restrict gy, float* restrict gx, float* restrict gd, float* restrict gAt,
-              float* restrict gB, float* restrict gC, float* restrict gD, float* restrict dh) {
+              const float* restrict D, const float* restrict gy, float* restrict gx,
+              float* restrict gd, float* restrict gAt, float* restrict gB, float* restrict gC,
+              float* restrict gD, float* restrict dh, float* restrict H, float* restrict ys) {
     for (int i = 0; i < b; i++) {
+        size_t o = (size_t)i * L * E, on = (size_t)i * L * N;
+        seq_fwd(L, E, N, x + o, d + o, At, B + on, C + on, D, ys, H);
         memset(dh, 0, sizeof(float) * (size_t)N * E);
         for (int l = L - 1; l >= 0; l--) {
             size_t t = (size_t)i * L + l;
@@ -65,8 +102,8 @@ void scan_bwd(int b, int L, int E, int N, const float* restrict x, const float* 
             for (int n = 0; n < N; n++) {
                 const float* restrict a = At + (size_t)n * E;
                 float* restrict ga = gAt + (size_t)n * E;
-                const float* restrict Hl = H + (t * N + n) * E;
-                const float* restrict Hp = l > 0 ? H + ((t - 1) * N + n) * E : 0;
+                const float* restrict Hl = H + ((size_t)l * N + n) * E;
+                const float* restrict Hp = l > 0 ? H + ((size_t)(l - 1) * N + n) * E : 0;
                 float* restrict dhn = dh + (size_t)n * E;
                 float bn = B[t * N + n], cn = C[t * N + n], gc = 0.f, gb = 0.f;
                 for (int e = 0; e < E; e++) {
@@ -76,7 +113,7 @@ void scan_bwd(int b, int L, int E, int N, const float* restrict x, const float* 
                     gb += s * dx;                              /* through d B x */
                     gxl[e] += s * dl[e] * bn;
                     float hp = Hp ? Hp[e] : 0.f;
-                    float g = expf(dl[e] * a[e]);
+                    float g = exp_fast(dl[e] * a[e]);
                     float gdA = s * hp * g;                    /* through exp(d A) h_{l-1} */
                     gdl[e] += s * bn * xl[e] + gdA * a[e];
                     ga[e] += gdA * dl[e];
@@ -100,13 +137,13 @@ def _load():
         return _lib
     _tried = True
     # the source and flags are the cache key: -ffast-math stays this kernel's own
-    lib = cbuild.load("fastscan", SOURCE, ["-ffast-math"])
+    lib = cbuild.load("fastscan", SOURCE, ["-ffast-math", "-mprefer-vector-width=512"])
     if lib is None:
         return None
     fp = ctypes.POINTER(ctypes.c_float)
     i = ctypes.c_int
     lib.scan_fwd.argtypes = [i, i, i, i] + [fp] * 8
-    lib.scan_bwd.argtypes = [i, i, i, i] + [fp] * 15
+    lib.scan_bwd.argtypes = [i, i, i, i] + [fp] * 16
     _lib = lib
     return lib
 
@@ -127,20 +164,20 @@ class _Scan(torch.autograd.Function):
         b, L, E = x.shape
         N = At.shape[0]
         y = torch.empty(b, L, E)
-        H = torch.empty(b, L, N, E)
+        H = torch.empty(L, N, E)  # one sequence's states (scratch)
         _lib.scan_fwd(b, L, E, N, _p(x), _p(delta), _p(At), _p(B), _p(C), _p(D), _p(y), _p(H))
-        ctx.save_for_backward(x, delta, At, B, C, D, H)
+        ctx.save_for_backward(x, delta, At, B, C, D)
         return y
 
     @staticmethod
     def backward(ctx, gy):
-        x, delta, At, B, C, D, H = ctx.saved_tensors
+        x, delta, At, B, C, D = ctx.saved_tensors
         gy = gy.float().contiguous()
         b, L, E = x.shape
         N = At.shape[0]
         gx, gd = torch.empty_like(x), torch.empty_like(delta)
         gAt, gB, gC, gD = torch.zeros_like(At), torch.zeros_like(B), torch.zeros_like(C), torch.zeros_like(D)
-        dh = torch.empty(N, E)
+        dh, H, ys = torch.empty(N, E), torch.empty(L, N, E), torch.empty(L, E)
         _lib.scan_bwd(
             b,
             L,
@@ -152,7 +189,6 @@ class _Scan(torch.autograd.Function):
             _p(B),
             _p(C),
             _p(D),
-            _p(H),
             _p(gy),
             _p(gx),
             _p(gd),
@@ -161,6 +197,8 @@ class _Scan(torch.autograd.Function):
             _p(gC),
             _p(gD),
             _p(dh),
+            _p(H),
+            _p(ys),
         )
         return gx, gd, gAt.t(), gB, gC, gD
 
