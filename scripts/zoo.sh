@@ -20,10 +20,6 @@ ZOO=(
 )
 [ -n "${ONLY:-}" ] && ZOO=("$ONLY")
 
-# large allocations from the heap, kept: DMamba's saved scan states are 63 MB a layer, and
-# mapping them afresh every step costs about a third of its step time
-export MALLOC_MMAP_THRESHOLD_=4000000000 MALLOC_TRIM_THRESHOLD_=8000000000
-
 train_one() {
     local env=$1 ds=$2 kind=$3 cpu=$4
     local data=data/$env-$ds.safetensors run=runs/$env-$ds/$kind out=zoo/$env-$ds/$kind.safetensors
