@@ -8,6 +8,7 @@ step count is said beside it, since a study stopped early leaves cells at fewer 
 """
 
 import json
+import os
 import statistics
 from collections import defaultdict
 from pathlib import Path
@@ -116,12 +117,7 @@ def curves(lines):
 
 
 def plot_curves(cs, path):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    matplotlib.rcParams["svg.hashsalt"] = "cedm"  # the same SVG bytes for the same results
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     groups = sorted({(e, lv) for e, lv, *_ in cs})
     fig, axes = plt.subplots(2, len(groups), figsize=(5 * len(groups), 6), squeeze=False)
     for j, (env, level) in enumerate(groups):
@@ -141,6 +137,75 @@ def plot_curves(cs, path):
     fig.tight_layout()
     fig.savefig(path, format="svg", metadata={"Date": None})
     plt.close(fig)
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    matplotlib.rcParams["svg.hashsalt"] = "cedm"  # the same SVG bytes for the same results
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_figure2(ln, path):
+    """The paper's Figure 2 from one result line: the rollout's and the target's x-velocity
+    histograms side by side, and each episode's return."""
+    plt = _pyplot()
+    h = ln["histogram"]
+    e = h["edges"]
+    centres = [(a + b) / 2 for a, b in zip(e[:-1], e[1:], strict=True)]
+    w = (e[1] - e[0]) * 0.4
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(11, 3.6))
+    ax.bar([c - w / 2 for c in centres], h["rollout"], width=w, label=f"rollouts ({ln['episodes']} episodes)")
+    ax.bar([c + w / 2 for c in centres], h["target"], width=w, label=f"target ({ln['target']})")
+    ax.set_xlabel("x-velocity")
+    ax.set_ylabel("fraction of steps")
+    ax.set_title(f"W1 {ln['w1']:.3f}, KL {ln['kl']:.3f}, TV {ln['tv']:.3f}", fontsize=10)
+    ax.legend(fontsize=8)
+    rets = ln["episode_returns"]
+    bx.bar(range(len(rets)), rets)
+    bx.axhline(ln["target_return"], color="k", linestyle="--", label=f"target return {ln['target_return']:.0f}")
+    bx.set_xticks(range(len(rets)))
+    bx.set_xlabel("episode")
+    bx.set_ylabel("return")
+    bx.set_title(f"normalised {ln['normalized_mean']:.1f} ± {ln['normalized_std']:.1f}", fontsize=10)
+    bx.legend(fontsize=8)
+    fig.suptitle(f"{ln['trial']} at {ln['steps'] // 1000}k steps, in {ln['env']}", fontsize=11)
+    fig.tight_layout()
+    fig.savefig(path, format="svg", metadata={"Date": None})
+    plt.close(fig)
+
+
+def figure2_section(cells, figures, doc_dir):
+    """Figure 2 for the best seed (highest normalised return) of each cell at its step count."""
+    out = ["## Figure 2, the best seed of each cell", ""]
+    out.append(
+        "Each cell's best seed by normalised return, at the cell's step count, against the best target: "
+        "the rollouts' x-velocity histogram (pooled over the episodes) beside the target's, and each "
+        "episode's return."
+    )
+    out.append("")
+    missing = []
+    for key in sorted(cells):
+        c = cells[key]
+        seed, ln = max(c["seeds"].items(), key=lambda kv: kv[1]["normalized_mean"])
+        if "histogram" not in ln:
+            missing.append(f"{ln['trial']} at {c['steps'] // 1000}k")
+            continue
+        name = f"figure2-{ln['trial']}-{c['steps'] // 1000}k.svg"
+        plot_figure2(ln, Path(figures) / name)
+        rel = os.path.relpath(Path(figures) / name, doc_dir)
+        out += [f"**{ln['trial']}** (seed {seed} of {len(c['seeds'])}, {c['steps'] // 1000}k steps)", ""]
+        out += [f"![Figure 2, {ln['trial']}]({rel})", ""]
+    if missing:
+        out.append(
+            "Not drawn, their result lines being older than the histograms they now keep (the trial's next "
+            "evaluation brings it): " + ", ".join(missing) + "."
+        )
+        out.append("")
+    return out
 
 
 def paper(metric, kind, level):
@@ -316,6 +381,7 @@ def write_report(results="study/results", out="docs/results.md", figures="docs/f
         *table(cells, "tv", "TV"),
         *verdicts(lines),
         *eace_table(lines),
+        *figure2_section(cells, figures, Path(out).parent),
     ]
     write_text(out, "\n".join(body))
     return out

@@ -304,6 +304,17 @@ def evaluate(study, policy, heldout, index, episodes, eace, threads=1):
     if eace:
         line["eace"] = r["eace"]["eace"]
         line["mean_action_error"] = r["eace"]["mean_error"]
+    if index == 0:  # what the report's Figure 2 draws: the histograms and each episode's return
+        h = r["histogram"]
+        n = sum(h["rollout"])
+        line["histogram"] = dict(
+            feature_index=h["feature_index"],
+            edges=h["edges"],
+            rollout=[c / n for c in h["rollout"]] if n else h["rollout"],
+            target=h["target"],
+        )
+        line["episode_returns"] = [e["return"] for e in eps]
+        line["episode_steps"] = [e.get("steps", e.get("length", 0)) for e in eps]
     return line
 
 

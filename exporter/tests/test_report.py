@@ -42,3 +42,30 @@ def test_the_hist_mode_ablation_has_its_own_rows_and_spreads_over_seeds():
 def test_cells_without_a_common_step_are_left_out():
     lines = [line("dt", 10_000, 0.5, 17.0), line("cedt", 20_000, 0.3, 20.0)]
     assert "cedt vs dt (" not in "\n".join(verdicts(lines))
+
+
+def test_figure_2_is_drawn_for_each_cells_best_seed_from_its_result_line(tmp_path):
+    """The best seed by return at the cell's step, from the histograms its line keeps; a cell whose
+    line is older than them is named, not drawn."""
+    from cedm_export.report import figure2_section
+
+    def full(seed, ret, hist=True):
+        ln = line("cedt", 20_000, 0.3, ret, seed=seed)
+        ln.update(trial=f"hopper-medium-replay-cedt-s{seed}", episodes=2, target="heldout:0", kl=0.5, tv=0.2,
+                  normalized_std=1.0, target_return=3000.0, env="hopper")  # fmt: skip
+        if hist:
+            ln["histogram"] = dict(feature_index=5, edges=[0.0, 1.0, 2.0], rollout=[0.7, 0.3], target=[0.4, 0.6])
+            ln["episode_returns"] = [400.0, 420.0]
+        return ln
+
+    lines = [full(0, 14.0), full(1, 19.0), {**line("dt", 20_000, 0.5, 17.0), "trial": "hopper-medium-replay-dt-s0"}]
+    figs, doc = tmp_path / "docs" / "figures", tmp_path / "docs"
+    figs.mkdir(parents=True)
+    text = "\n".join(figure2_section(final_cells(lines), figs, doc))
+    assert "**hopper-medium-replay-cedt-s1** (seed 1 of 2, 20k steps)" in text
+    assert "(figures/figure2-hopper-medium-replay-cedt-s1-20k.svg)" in text
+    svg = (figs / "figure2-hopper-medium-replay-cedt-s1-20k.svg").read_text()
+    assert "hopper-medium-replay-cedt-s1 at 20k steps" in svg and "W1 0.300" in svg
+    assert not (figs / "figure2-hopper-medium-replay-cedt-s0-20k.svg").exists()  # not the best seed
+    # the DT line keeps no histogram: named, not drawn
+    assert "Not drawn" in text and "hopper-medium-replay-dt-s0 at 20k" in text.split("Not drawn")[1]

@@ -60,6 +60,15 @@ def test_a_tiny_grid_runs_on_local_ray_and_is_never_rerun(root):
             for k in ("return_mean", "normalized_mean", "w1", "kl", "tv", "cpu", "commit", "train_wall_seconds"):
                 assert k in ln, k
         assert "eace" in lines[0] and "mean_action_error" in lines[0]
+        # the best target's lines keep what the report's Figure 2 draws
+        for ln in lines:
+            assert ("histogram" in ln) == (ln["target_index"] == 0)
+            if ln["target_index"] == 0:
+                h = ln["histogram"]
+                assert len(h["edges"]) == len(h["rollout"]) + 1 == len(h["target"]) + 1
+                assert abs(sum(h["rollout"]) - 1) < 1e-9 and abs(sum(h["target"]) - 1) < 1e-6
+                assert len(ln["episode_returns"]) == ln["episodes"]
+                assert abs(sum(ln["episode_returns"]) / ln["episodes"] - ln["return_mean"]) < 1e-6
         assert study.finished(t)
     assert save(study, trials) == [] and not list((root / "study" / "checkpoints").glob("*.pt"))
     before = {t.id: study.results_path(t).read_text() for t in trials}
