@@ -624,7 +624,8 @@ def dt_block(block, x, attention_mask):
     core `_Attn`, and each residual add fused with its dropout (`_ResidDrop`). Dropout masks come
     from the block's FastDropouts in the reference's order (attention, residual, MLP), each over
     the same tensor and elements."""
-    if not torch.is_autocast_enabled("cpu") or x.device.type != "cpu":
+    bf16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+    if not bf16 or x.device.type != "cpu":
         return type(block).forward(block, x, attention_mask)
     attn, mlp = block.attn, block.mlp
     b, T = x.shape[0], x.shape[1]

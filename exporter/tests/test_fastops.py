@@ -236,6 +236,20 @@ def test_fused_dt_block_equals_the_reference_block_with_the_same_masks(heads, tr
         assert (g - g1[n]).abs().max() <= 0.02 * g.abs().max(), n
 
 
+def test_the_fused_block_leaves_other_autocast_dtypes_to_the_reference():
+    """Its kernels round through bfloat16: under float16 autocast the block runs the reference's
+    forward (the same output bit for bit)."""
+    import copy
+
+    m = build("dt", {**recipe("dt"), "layers": 1, "hidden": 16, "hist_mode": "cdt"}, 11, 3).eval()
+    ref = copy.deepcopy(m)
+    fastops.speed_up(m, fastops.DropoutRng(0))
+    batch = _dt_batch(4, 20, 1)
+    with torch.autocast("cpu", dtype=torch.float16):
+        a, b = m(*batch), ref(*batch)
+    assert a.dtype == torch.float16 and torch.equal(a, b)
+
+
 def test_fused_kernels_are_as_accurate_as_autocast():
     """Against float32 without autocast: the fused path's error is autocast's own (the reference
     modules under bf16 autocast), not more; measured the same to 0.2% (1.08% mean relative
