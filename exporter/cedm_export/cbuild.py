@@ -13,6 +13,28 @@ from pathlib import Path
 
 FLAGS = ["-O3", "-march=native", "-fPIC", "-shared"]
 
+# exp(x) for the kernels' x <= 0 (softmax shifted by its max, Mamba's d A), inline so that it
+# vectorises 16 to a register where libm's expf is a call: Cody-Waite reduction by ln 2 and a
+# degree-6 polynomial, within 2 ulp of expf; exactly 0 below -87.3 (where expf underflows); x above
+# 88 is clamped. `rintf` rounds to nearest even and vectorises with or without -ffast-math.
+EXP_SOURCE = r"""
+static inline float exp_fast(float x) {
+    float xc = x < -87.3f ? -87.3f : (x > 88.0f ? 88.0f : x);
+    float n = __builtin_rintf(xc * 1.44269504088896341f);
+    float r = xc - n * 0.693145751953125f;
+    r = r - n * 1.428606765330187045e-06f;
+    float p = 1.0f / 720.0f;
+    p = p * r + 1.0f / 120.0f;
+    p = p * r + 1.0f / 24.0f;
+    p = p * r + 1.0f / 6.0f;
+    p = p * r + 0.5f;
+    p = p * r + 1.0f;
+    p = p * r + 1.0f;
+    union { unsigned u; float f; } s = { (unsigned)((int)n + 127) << 23 };
+    return x < -87.3f ? 0.0f : p * s.f;
+}
+"""
+
 
 def cpu_model():
     """The CPU's model name (/proc/cpuinfo), as every figure and result line quotes it."""

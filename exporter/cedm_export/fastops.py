@@ -50,6 +50,10 @@ SOURCE = r"""
 #include <math.h>
 #include <stddef.h>
 #include <stdint.h>
+"""
+SOURCE += (
+    cbuild.EXP_SOURCE
+    + r"""
 static inline uint64_t mix(uint64_t z) {
     z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ull;
     z = (z ^ (z >> 27)) * 0x94D049BB133111EBull;
@@ -131,23 +135,6 @@ void dwconv_bwd(int T, int b, int L, int H, int W, const float* restrict u, cons
         }
     }
 }
-/* exp(x) for x <= 0 as a vectorisable polynomial (Cody-Waite reduction, degree-6 Taylor/Remez
-   terms): within 2 ulp of expf; exactly 0 below -87.3 (where expf underflows) */
-static inline float exp_neg(float x) {
-    float xc = x < -87.3f ? -87.3f : x;
-    float n = (xc * 1.44269504088896341f + 12582912.0f) - 12582912.0f;  /* round to nearest */
-    float r = xc - n * 0.693145751953125f;
-    r = r - n * 1.428606765330187045e-06f;
-    float p = 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
-    p = p * r + 1.0f / 6.0f;
-    p = p * r + 0.5f;
-    p = p * r + 1.0f;
-    p = p * r + 1.0f;
-    union { uint32_t u; float f; } s = { (uint32_t)((int32_t)n + 127) << 23 };
-    return x < -87.3f ? 0.0f : p * s.f;
-}
 /* GPT-2's attention weights (trajectory_gpt2.py under bf16 autocast) for R = batch x heads rows of
    T x T bfloat16 scores S, in one pass: w = bf16(S / div) where key j <= query i, else bf16(-1e4)
    (the masked_bias); + pad[b, j] (float32, (1 - mask) * -1e4); softmax over j in float32 (saved,
@@ -172,7 +159,7 @@ void attn_fwd(int B, int NH, int T, float div, const uint16_t* restrict S, const
         }
         float sum = 0.0f;
         #pragma omp simd reduction(+:sum)
-        for (int j = 0; j < T; j++) { a[j] = exp_neg(a[j] - mx); sum += a[j]; }
+        for (int j = 0; j < T; j++) { a[j] = exp_fast(a[j] - mx); sum += a[j]; }
         float inv = 1.0f / sum;
         #pragma omp simd
         for (int j = 0; j < T; j++) {
@@ -272,6 +259,7 @@ void mask_u8(int64_t n, uint64_t key, uint32_t thr, uint8_t* restrict m) {
     for (int64_t i = 0; i < n; i++) m[i] = bits(key, i) >= thr;
 }
 """
+)
 
 _lib = None
 _tried = False

@@ -21,24 +21,10 @@ from . import cbuild
 SOURCE = r"""
 #include <math.h>
 #include <string.h>
-/* exp(x) for the scan's x = d A <= 0, inline so that it vectorises 16 to a register: Cody-Waite
-   reduction by ln 2 and a degree-6 polynomial, within 2 ulp of expf; 0 below -87.3 (where expf
-   underflows); x above 88 is clamped (d A is never positive) */
-static inline float exp_fast(float x) {
-    float xc = x < -87.3f ? -87.3f : (x > 88.0f ? 88.0f : x);
-    float n = __builtin_rintf(xc * 1.44269504088896341f);
-    float r = xc - n * 0.693145751953125f;
-    r = r - n * 1.428606765330187045e-06f;
-    float p = 1.0f / 720.0f;
-    p = p * r + 1.0f / 120.0f;
-    p = p * r + 1.0f / 24.0f;
-    p = p * r + 1.0f / 6.0f;
-    p = p * r + 0.5f;
-    p = p * r + 1.0f;
-    p = p * r + 1.0f;
-    union { unsigned u; float f; } s = { (unsigned)((int)n + 127) << 23 };
-    return x < -87.3f ? 0.0f : p * s.f;
-}
+"""
+SOURCE += (
+    cbuild.EXP_SOURCE
+    + r"""
 /* Vectorised over the E channels (contiguous in x, delta, y). At = A transposed (N, E).
    h_l = exp(d_l A) h_{l-1} + d_l B_l x_l;  y_l = C_l . h_l + D x_l.
    One sequence (L steps), its states into H (L, N, E): 1 MB at the references' sizes, so it stays
@@ -126,6 +112,7 @@ void scan_bwd(int b, int L, int E, int N, const float* restrict x, const float* 
     }
 }
 """
+)
 
 _lib = None
 _tried = False
