@@ -41,7 +41,7 @@ help:
 	@echo "make soak        - a policy stepped 1M times: memory and latency over time (STEPS=N, POLICY=FILE)"
 	@echo "make data        - D4RL-style datasets for every env and level (slow; TRANSITIONS=N, THREADS=N)"
 	@echo "make zoo         - retrain the bundled policies from make data (hours on CPU), remake their cards"
-	@echo "make study       - the study's grid on Ray (GRID=study/grid.toml, CORE=1; resumable), then study-report"
+	@echo "make study       - the study's grid on Ray (GRID=study/grid.toml, CORE=1, STUDY_LANES=1; resumable), then study-report"
 	@echo "make study-save  - the unfinished trials' checkpoints into study/checkpoints/ (commit them)"
 	@echo "make study-report - docs/results.md from the committed study/results"
 	@echo "make physics-versions - docs/physics-versions.md: MuJoCo 2.2.2 against 3.17 (needs make setup MUJOCO22=1)"
@@ -150,16 +150,20 @@ bench-peers: build
 bench-train: setup
 	$(PY) bench/train_step.py --core $(CORE) --kinds dt,cedt,dc,cedc,dmamba
 
-# the study (issue #19, docs/results.md): the grid's trials on a local Ray runtime, one training
-# lane pinned to core CORE (default 1), from a frozen copy of the exporter at HEAD and of the cedm
-# binary (target/study-code), so that edits and rebuilds never reach a running sweep; results in study/results/ (commit them as
-# they come), checkpoints in runs/study/ (ignored). Stop it at any time: it resumes. Then the report.
+# the study (issue #19, docs/results.md): the grid's trials on a local Ray runtime, STUDY_LANES
+# training lanes (default 1, one thread each) pinned to the cores CORE (default 1; e.g.
+# `STUDY_LANES=2 CORE=0,1` when nothing else needs the machine), from a frozen copy of the exporter
+# at HEAD and of the cedm binary (target/study-code), so that edits and rebuilds never reach a
+# running sweep; results in study/results/ (commit them as they come), checkpoints in runs/study/
+# (ignored). Stop it at any time: it resumes. Then the report.
 GRID ?= study/grid.toml
+STUDY_LANES ?= 1
 study: build
 	rm -rf target/study-code && mkdir -p target/study-code && git archive HEAD exporter | tar -x -C target/study-code
 	cp target/release/cedm target/study-code/cedm
 	CEDM_STUDY_COMMIT=$$(git rev-parse --short=12 HEAD) PYTHONPATH=target/study-code/exporter \
-	    taskset -c $(CORE) $(PY) -m cedm_export sweep --grid $(GRID) --cedm $(CURDIR)/target/study-code/cedm
+	    taskset -c $(CORE) $(PY) -m cedm_export sweep --grid $(GRID) --lanes $(STUDY_LANES) \
+	    --cedm $(CURDIR)/target/study-code/cedm
 	$(MAKE) study-report
 
 # copy the unfinished trials' checkpoints into study/checkpoints/ to commit: the next machine's
