@@ -187,6 +187,8 @@ def figure2_section(cells, figures, doc_dir):
         "episode's return."
     )
     out.append("")
+    for old in Path(figures).glob("figure2-*.svg"):  # the report's own, from an earlier step count
+        old.unlink()
     missing = []
     for key in sorted(cells):
         c = cells[key]

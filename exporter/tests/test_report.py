@@ -61,7 +61,9 @@ def test_figure_2_is_drawn_for_each_cells_best_seed_from_its_result_line(tmp_pat
     lines = [full(0, 14.0), full(1, 19.0), {**line("dt", 20_000, 0.5, 17.0), "trial": "hopper-medium-replay-dt-s0"}]
     figs, doc = tmp_path / "docs" / "figures", tmp_path / "docs"
     figs.mkdir(parents=True)
+    (figs / "figure2-hopper-medium-replay-cedt-s1-10k.svg").write_text("an earlier step's")
     text = "\n".join(figure2_section(final_cells(lines), figs, doc))
+    assert not (figs / "figure2-hopper-medium-replay-cedt-s1-10k.svg").exists()  # stale: removed
     assert "**hopper-medium-replay-cedt-s1** (seed 1 of 2, 20k steps)" in text
     assert "(figures/figure2-hopper-medium-replay-cedt-s1-20k.svg)" in text
     svg = (figs / "figure2-hopper-medium-replay-cedt-s1-20k.svg").read_text()
