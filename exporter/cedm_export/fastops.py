@@ -5,7 +5,7 @@ state dict, and so export and the golden references, do not change.
 - DT's products (HF Conv1D) under autocast by oneDNN's linear, the MLP's ReLU fused into it as a
   post-op: aten's bf16 addmm with its bias and the ReLU after it made three passes over each
   output where this makes one; ReLU's backward is one C loop.
-- DT's block (`dt_block`, ReLU models under autocast): every pass between the products fused
+- DT's block (`dt_block`, under bf16 autocast): every pass between the products fused
   into one C loop each way. LayerNorm writes bfloat16 straight for the product after it
   (`_LnBf16`); attention's scale, causal and padding masks, softmax, dropout and casts run in one
   loop between two torch products on contiguous heads (`_Attn`); each residual add is fused with
@@ -513,7 +513,7 @@ class _Attn(torch.autograd.Function):
         S = torch.matmul(q, k.transpose(-1, -2))
         A = torch.empty(S.shape, dtype=torch.float32)
         P = torch.empty_like(S)
-        thr, scale = (threshold(p), 1.0 / (1.0 - p)) if p > 0 else (0, 1.0)
+        thr, scale = threshold(p), 1.0 / (1.0 - p)  # p = 0: every element kept, scale 1
         div = float(hd) ** 0.5
         _lib.attn_fwd(b, n_head, T, div, S.data_ptr(), pad.data_ptr(), key, thr, scale, A.data_ptr(), P.data_ptr())
         ctx.save_for_backward(q, k, v, A, P)
@@ -586,7 +586,7 @@ class _ResidDrop(torch.autograd.Function):
     @staticmethod
     def forward(ctx, x, y, key, p):
         x, y = x.float().contiguous(), y.to(torch.bfloat16).contiguous()
-        thr, scale = (threshold(p), 1.0 / (1.0 - p)) if p > 0 else (0, 1.0)
+        thr, scale = threshold(p), 1.0 / (1.0 - p)  # p = 0: every element kept, scale 1
         out = torch.empty_like(x)
         _lib.resid_drop_fwd(x.numel(), key, thr, scale, x.data_ptr(), y.data_ptr(), out.data_ptr())
         ctx.args = (key, thr, scale)
