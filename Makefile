@@ -112,9 +112,9 @@ test: setup golden test-rust nostd test-py capi
 RUN_ZOO := zoo/hopper-medium
 run: build
 	target/release/cedm eval --policy $(RUN_ZOO)/cedt.safetensors --episodes 20 \
-	    --eace-dataset $(RUN_ZOO)/heldout.safetensors --plot target/figure2-cedt.svg --force
+	    --eace-dataset $(RUN_ZOO)/cedt.heldout.safetensors --plot target/figure2-cedt.svg --force
 	target/release/cedm eval --policy $(RUN_ZOO)/dt.safetensors --episodes 20 \
-	    --eace-dataset $(RUN_ZOO)/heldout.safetensors --plot target/figure2-dt.svg --force
+	    --eace-dataset $(RUN_ZOO)/dt.heldout.safetensors --plot target/figure2-dt.svg --force
 
 # every env at every level into data/ (D4RL sizes; TRANSITIONS=N scales down; THREADS=N, default
 # every core, changes no byte). Trains ARS behaviour policies first (cached in data/ars); tens of
@@ -123,7 +123,8 @@ data: build
 	scripts/make_data.sh
 
 # retrain every bundled policy from `make data` outputs (resumable: runs/ keeps checkpoints;
-# STEPS=N, LANES=N), then remake zoo/cards.json and zoo/README.md with `cedm eval`
+# STEPS=N, LANES=N; a policy whose study trial finished in runs/study is taken from there), then
+# remake zoo/cards.json and zoo/README.md with `cedm eval`
 zoo: build
 	scripts/zoo.sh
 	$(PY) scripts/zoo_cards.py

@@ -76,7 +76,7 @@ def main():
     traj, _ = read("zoo/hopper-demo.trajectory.safetensors")
     save_file({k: np.ascontiguousarray(v[:12]) for k, v in traj.items()}, f"{OUT}/trajectory.safetensors")
 
-    data, md = read("zoo/hopper-medium/heldout.safetensors")
+    data, md = read("zoo/hopper-medium/cedt.heldout.safetensors")
     n, cut = 18, [5, 11, 17]  # three episodes ending at rows 5, 11 and 17
     small = {k: np.ascontiguousarray(v[:n]) for k, v in data.items()}
     small["terminals"] = np.zeros(n, np.uint8)

@@ -53,7 +53,7 @@ def main():
 
     pol_rows = []
     policies = sorted(ROOT.glob("zoo/*/*.safetensors"))
-    policies = [q for q in policies if q.name != "heldout.safetensors"]
+    policies = [q for q in policies if not q.name.endswith("heldout.safetensors")]
     for pol in policies:
         rel = str(pol.relative_to(ROOT))
         res = {}

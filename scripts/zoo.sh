@@ -1,37 +1,60 @@
 #!/usr/bin/env bash
 # make zoo: train every bundled policy from `make data` outputs, export it (f16) into
-# zoo/<env>-<dataset>/<kind>.safetensors, and copy the held-out targets beside it.
+# zoo/<env>-<dataset>/<kind>.safetensors, with its held-out targets beside it
+# (<kind>.heldout.safetensors: each policy's own, since two runs on different data hold out
+# different episodes) and its training summary (<kind>.summary.json).
 # Runs live in runs/ (checkpoint.pt, log.jsonl): an interrupted `make zoo` resumes where it stopped.
-# STEPS (default 10000) sets the length; LANES=2 trains two policies at a time, one core each;
+# A policy whose study trial (runs/study/<env>-<dataset>-<kind>-s<SEED>, `make study`) has
+# finished at the same step count is taken from there, not trained again; its summary names the
+# trial, whose result lines are study/results/<trial>.jsonl.
+# Each entry has its step count (the full recipe's 100,000 where the study has made it, else
+# 10,000); STEPS overrides them all; LANES=2 trains two policies at a time, one core each;
 # CPU0 moves lane 0 to another core.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=.venv/bin/python
-STEPS=${STEPS:-10000}
 LANES=${LANES:-2}
 SEED=${SEED:-0}
 CPU0=${CPU0:-0} # lane l runs on core (l + CPU0) mod nproc
-# env dataset kind, in lanes: line i goes to lane i mod LANES
+# env dataset kind steps, in lanes: line i goes to lane i mod LANES
 ZOO=(
-  "hopper medium-replay dt" "hopper medium-replay cedt"
-  "hopper medium dt" "hopper medium cedt"
-  "hopper medium-replay dc" "hopper medium-replay cedc"
-  "hopper medium-replay dmamba" "hopper medium-replay cedmamba"
+  "hopper medium-replay dt 100000" "hopper medium-replay cedt 100000"
+  "hopper medium dt 10000" "hopper medium cedt 10000"
+  "hopper medium-replay dc 10000" "hopper medium-replay cedc 10000"
+  "hopper medium-replay dmamba 10000" "hopper medium-replay cedmamba 10000"
 )
 [ -n "${ONLY:-}" ] && ZOO=("$ONLY")
 
+# the steps a finished run's summary.json records (empty when there is none)
+run_steps() {
+    [ -f "$1/summary.json" ] || return 0
+    $PY -c 'import json, sys; print(json.load(open(sys.argv[1]))["steps"])' "$1/summary.json"
+}
+
 train_one() {
-    local env=$1 ds=$2 kind=$3 cpu=$4
-    local data=data/$env-$ds.safetensors run=runs/$env-$ds/$kind out=zoo/$env-$ds/$kind.safetensors
-    [ -f "$data" ] || { echo "zoo: $data is missing; run 'make data' (or cedm datagen --env $env --level $ds)" >&2; return 1; }
-    local resume=()
-    [ -f "$run/checkpoint.pt" ] && resume=(--resume)
-    mkdir -p "zoo/$env-$ds"
-    taskset -c "$cpu" $PY -m cedm_export train --arch "$kind" --dataset "$data" --env "$env" --out-dir "$run" \
-        --steps "$STEPS" --seed "$SEED" --threads 1 --export "$run/policy.safetensors" --force "${resume[@]}"
-    cp "$run/policy.safetensors" "$out.tmp" && mv "$out.tmp" "$out"
-    cp "$run/heldout.safetensors" "zoo/$env-$ds/heldout.safetensors"
-    cp "$run/summary.json" "zoo/$env-$ds/$kind.summary.json"
+    local env=$1 ds=$2 kind=$3 steps=${STEPS:-$4} cpu=$5
+    local data=data/$env-$ds.safetensors run=runs/$env-$ds/$kind dir=zoo/$env-$ds
+    local trial=$env-$ds-$kind-s$SEED
+    mkdir -p "$dir"
+    if [ "$(run_steps "runs/study/$trial")" = "$steps" ]; then
+        run=runs/study/$trial
+        echo "zoo: $dir/$kind from the study's finished trial $trial ($steps steps)" >&2
+        $PY -c 'import json, sys; s = json.load(open(sys.argv[1])); s["study_trial"] = sys.argv[2]
+print(json.dumps(s, indent=1))' "$run/summary.json" "$trial" > "$dir/$kind.summary.json.tmp"
+    else
+        [ -f "$data" ] || { echo "zoo: $data is missing; run 'make data' (or cedm datagen --env $env --level $ds)" >&2; return 1; }
+        local resume=()
+        [ -f "$run/checkpoint.pt" ] && resume=(--resume)
+        taskset -c "$cpu" $PY -m cedm_export train --arch "$kind" --dataset "$data" --env "$env" --out-dir "$run" \
+            --steps "$steps" --seed "$SEED" --threads 1 --export "$run/policy.safetensors" --force "${resume[@]}"
+        cp "$run/summary.json" "$dir/$kind.summary.json.tmp"
+    fi
+    # the three files of a policy go in together: each copied beside, then renamed
+    cp "$run/policy.safetensors" "$dir/$kind.safetensors.tmp"
+    cp "$run/heldout.safetensors" "$dir/$kind.heldout.safetensors.tmp"
+    mv "$dir/$kind.heldout.safetensors.tmp" "$dir/$kind.heldout.safetensors"
+    mv "$dir/$kind.summary.json.tmp" "$dir/$kind.summary.json"
+    mv "$dir/$kind.safetensors.tmp" "$dir/$kind.safetensors"
 }
 
 lane() {

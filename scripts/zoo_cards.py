@@ -1,8 +1,10 @@
 """Model cards for the bundled policies: zoo/cards.json (read by the zoo tests) and zoo/README.md.
 
-For every zoo/<env>-<dataset>/<kind>.safetensors with its <kind>.summary.json (written by
-scripts/zoo.sh), runs `cedm eval` (20 episodes, the paper's protocol, and EACE over the held-out
-targets) and a short check run (the one deploy/tests/zoo.rs repeats), and writes the cards.
+For every zoo/<env>-<dataset>/<kind>.safetensors with its <kind>.summary.json and
+<kind>.heldout.safetensors (written by scripts/zoo.sh), runs `cedm eval` (20 episodes, the paper's
+protocol, and EACE over the policy's held-out targets) and a short check run (the one
+deploy/tests/zoo.rs repeats), and writes the cards. A policy taken from a finished study trial
+(its summary names `study_trial`) gets the trial and its result file on its card.
 
 usage: python scripts/zoo_cards.py [--cedm target/release/cedm] [--only ENV-DATASET/KIND ...]
 """
@@ -39,6 +41,15 @@ def run_eval(cedm, policy, episodes, seed, eace=None):
     return json.loads(r.stdout), " ".join(["cedm", *args])
 
 
+def heldout_path(policy):
+    """The held-out targets training wrote beside a policy: <kind>.heldout.safetensors."""
+    return policy.with_name(policy.stem + ".heldout.safetensors")
+
+
+def is_policy(path):
+    return not path.name.endswith(".heldout.safetensors")
+
+
 def dataset_meta(path):
     from safetensors import safe_open
 
@@ -56,25 +67,32 @@ def main(argv=None):
     a = ap.parse_args(argv)
     cards_path = ZOO / "cards.json"
     cards = json.loads(cards_path.read_text()) if cards_path.exists() else {}
-    for pol in sorted(ZOO.glob("*-*/*.safetensors")):
-        if pol.name == "heldout.safetensors":
-            continue
+    for pol in sorted(filter(is_policy, ZOO.glob("*-*/*.safetensors"))):
         key = f"{pol.parent.name}/{pol.stem}"
         if a.only and key not in a.only:
             continue
         summary = json.loads(pol.with_suffix(".summary.json").read_text())
-        heldout = pol.parent / "heldout.safetensors"
+        heldout = heldout_path(pol)
+        if not heldout.is_file():
+            sys.exit(f"error: {heldout.relative_to(ROOT)} is missing: `make zoo` copies it beside the policy")
         full, full_cmd = run_eval(a.cedm, pol, **FULL, eace=heldout)
         check, check_cmd = run_eval(a.cedm, pol, **CHECK)
         meta = dataset_meta(summary["dataset"])
         rec = summary["recipe"]
+        trial = summary.get("study_trial")
+        train_command = (
+            f"python -m cedm_export train --arch {summary['arch']} --dataset {summary['dataset']} "
+            f"--env {summary['env']} --out-dir runs/{pol.parent.name}/{pol.stem} --steps {summary['steps']} "
+            f"--seed {summary['seed']} --threads 1 --export {pol.relative_to(ROOT)}"
+        )
         cards[key] = dict(
             policy=str(pol.relative_to(ROOT)),
             arch=summary["arch"],
             env=summary["env"],
             dataset=summary["dataset"],
             dataset_seed=meta.get("seed"),
-            dataset_generator=meta.get("generator"),
+            # the held-out file is the run's own; the dataset path may since hold newer data
+            dataset_generator=dataset_meta(heldout.relative_to(ROOT)).get("generator", meta.get("generator")),
             dataset_level=meta.get("level"),
             training_steps=summary["steps"],
             recipe_steps=100_000,
@@ -85,11 +103,8 @@ def main(argv=None):
             wall_seconds=summary["wall_seconds"],
             final_loss=summary["final_loss"],
             cpu=cpu_model(),
-            train_command=(
-                f"python -m cedm_export train --arch {summary['arch']} --dataset {summary['dataset']} "
-                f"--env {summary['env']} --out-dir runs/{pol.parent.name}/{pol.stem} --steps {summary['steps']} "
-                f"--seed {summary['seed']} --threads 1 --export {pol.relative_to(ROOT)}"
-            ),
+            train_command=train_command,
+            heldout=str(heldout.relative_to(ROOT)),
             lr=rec["lr"],
             warmup=rec["warmup"],
             batch_size=rec["batch_size"],
@@ -117,6 +132,14 @@ def main(argv=None):
                 w1=check["metrics"]["w1"],
             ),
         )
+        if trial:
+            # trained by `make study` in segments (exact resume), evaluated after each one
+            cards[key]["study"] = dict(
+                trial=trial,
+                results=f"study/results/{trial}.jsonl",
+                command="make study",
+                kernels=summary.get("kernels"),
+            )
         print(
             f"{key}: normalised {full['normalized_mean']:.1f} ± {full['normalized_std']:.1f}, "
             f"W1 {full['metrics']['w1']:.3f}, EACE {full['eace']['eace']:.3f} "
@@ -138,29 +161,37 @@ def readme(cards):
         "CDT's protocol: the 5 best and the 5 median episodes held out, the best one the target) on datasets",
         "made by `make data`, stored f16. `make zoo` remakes all of them (`scripts/zoo.sh`, then this card",
         "file by `scripts/zoo_cards.py`). The full recipe is 100,000 steps; the column *steps* says how far each",
-        "policy got. With a 10,000-step warm-up, a 10,000-step policy ends just as its learning rate reaches",
-        "1e-4, so these are early-training policies: they act, and they are measured, but they are not the",
-        "paper's final scores.",
+        "policy got. Policies at 100,000 steps come from the study (`make study`, docs/results.md): the",
+        "column *study trial* names the trial, whose result lines (every 10,000 steps, every held-out",
+        "target) are `study/results/<trial>.jsonl`. With a 10,000-step warm-up, a 10,000-step policy ends",
+        "just as its learning rate reaches 1e-4: those are early-training policies, which act and are",
+        "measured but are not the paper's final scores.",
+        "",
+        "Each policy's held-out targets are `<kind>.heldout.safetensors` beside it: a run holds out its own",
+        "dataset's best and median episodes, so policies trained on different data (the column *data*:",
+        "the dataset generator's version) hold out different episodes, and `cedm eval` refuses another",
+        "run's file.",
         "",
         "Scores are `cedm eval` with 20 episodes (reset seeds 0-19) against each policy's own target (its",
         "training dataset's best episode): D4RL-normalised return (mean ± std over episodes), and W1 / KL /",
         "TV between the pooled rollout x-velocity histogram and the target's (KL is KL(rollout || target)",
-        "with 1e-6 added to every bin); EACE is teacher-forced over the 10 held-out targets",
-        "(`heldout.safetensors` beside each policy), with the mean action error over the same steps beside",
+        "with 1e-6 added to every bin); EACE is teacher-forced over the policy's 10 held-out targets,",
+        "with the mean action error over the same steps beside",
         "it: EACE alone rewards a policy that is wrong with low confidence (docs/training.md), so a low EACE",
         "means something only with a low error. Return-conditioned kinds (dt, dc, dmamba) are conditioned",
         "on the target's return.",
         "",
-        "| policy | dataset (seed) | steps | wall (s) | device | normalised | W1 | KL | TV | EACE "
-        "| mean action error |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| policy | dataset (seed) | data | steps | study trial | wall (s) | device | normalised | W1 | KL | TV "
+        "| EACE | mean action error |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for _key, c in sorted(cards.items()):
         e = c["eval"]
         lines.append(
             f"| `{c['policy']}` | {c['env']}-{c['dataset_level'] or '?'} ({c['dataset_seed']}) | "
-            f"{c['training_steps']:,} / "
-            f"{c['recipe_steps']:,} | {c['wall_seconds']:.0f} | {c['device']}, {c['threads']} thread | "
+            f"{c['dataset_generator'] or '?'} | {c['training_steps']:,} / {c['recipe_steps']:,} | "
+            f"{'`' + c['study']['trial'] + '`' if 'study' in c else '-'} | "
+            f"{c['wall_seconds']:.0f} | {c['device']}, {c['threads']} thread | "
             f"{e['normalized_mean']:.1f} ± {e['normalized_std']:.1f} | {e['w1']:.3f} | {e['kl']:.3f} | {e['tv']:.3f} | "
             f"{e['eace']:.3f} | {e['mean_action_error']:.3f} |"
         )

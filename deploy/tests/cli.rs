@@ -228,7 +228,7 @@ fn zoo(rel: &str) -> String {
 /// before any long work, with the problem and the fix named, and no panic.
 #[test]
 fn wrong_inputs_are_refused_with_the_fix() {
-    let held = zoo("hopper-medium-replay/heldout.safetensors");
+    let held = zoo("hopper-medium-replay/cedt.heldout.safetensors");
     let demo = zoo("dt-hopper-demo.f16.safetensors");
     let cheetah = g("dt_halfcheetah.f32.policy.safetensors");
     let tmp = std::env::temp_dir().join(format!("cedm-cli-wrong-{}", std::process::id()));
@@ -251,7 +251,7 @@ fn wrong_inputs_are_refused_with_the_fix() {
     // episodes
     let many = two_step_episodes(&tmp.join("many.safetensors"));
     let replay_policy = zoo("hopper-medium-replay/cedt.safetensors");
-    let medium_held = zoo("hopper-medium/heldout.safetensors");
+    let medium_held = zoo("hopper-medium/cedt.heldout.safetensors");
     let mut cases: Vec<(Vec<&str>, &str)> = vec![
         // huge or zero step counts
         (
@@ -699,7 +699,7 @@ fn every_subcommand_into_a_closed_pipe_exits_cleanly() {
     let demo = zoo("dt-hopper-demo.f16.safetensors");
     let traj = zoo("hopper-demo.trajectory.safetensors");
     let cedt = zoo("hopper-medium-replay/cedt.safetensors");
-    let held = zoo("hopper-medium-replay/heldout.safetensors");
+    let held = zoo("hopper-medium-replay/cedt.heldout.safetensors");
     let sim = g("sim_hopper_long.safetensors");
     let out_file = tmp.join("random.safetensors").display().to_string();
     let mut hello = 4u32.to_le_bytes().to_vec();

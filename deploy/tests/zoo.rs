@@ -221,7 +221,7 @@ fn targets_are_checked_and_explained() {
         "{err}"
     );
     // a whole dataset is not one target
-    let held = path("zoo/hopper-medium-replay/heldout.safetensors");
+    let held = path("zoo/hopper-medium-replay/cedt.heldout.safetensors");
     let (ok, _, err) = cedm(&["eval", "--policy", &p, "--episodes", "1", "--target", &held]);
     assert!(!ok && err.contains("10 episodes"), "{err}");
 }
@@ -280,8 +280,9 @@ fn eace_is_its_definition_over_replayed_actions() {
 
 fn eace_by_definition(policy: &str) {
     let p = path(policy);
-    let bytes =
-        std::fs::read(path("zoo/hopper-medium-replay/heldout.safetensors")).expect("heldout");
+    // each policy's held-out episodes lie beside it: <kind>.heldout.safetensors
+    let held = policy.replace(".safetensors", ".heldout.safetensors");
+    let bytes = std::fs::read(path(&held)).expect("the policy's heldout file");
     let a = cedm_tests::read_arrays(&bytes);
     let (term, tout) = (&a["terminals"].0, &a["timeouts"].0);
     let end = (0..term.len())
@@ -371,14 +372,14 @@ fn eace_by_definition(policy: &str) {
 }
 
 /// `--target heldout:I` is held-out episode I: the length and return `eval` reports for it are
-/// those of episode I of the `heldout.safetensors` that training wrote beside the policy (the
+/// those of episode I of the held-out file that training wrote beside the policy (the
 /// same order), for a best one and a median one at either end (an index off by one gives the
 /// neighbour's, or the range check at heldout:9).
 #[test]
 fn heldout_i_is_episode_i_of_the_heldout_file() {
     let p = path("zoo/hopper-medium-replay/cedt.safetensors");
-    let bytes =
-        std::fs::read(path("zoo/hopper-medium-replay/heldout.safetensors")).expect("heldout");
+    let bytes = std::fs::read(path("zoo/hopper-medium-replay/cedt.heldout.safetensors"))
+        .expect("heldout");
     let a = cedm_tests::read_arrays(&bytes);
     let (term, tout, rew) = (&a["terminals"].0, &a["timeouts"].0, &a["rewards"].0);
     let mut bounds = Vec::new();

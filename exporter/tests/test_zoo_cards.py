@@ -29,14 +29,14 @@ def test_the_card_command_is_the_one_run_without_json(tmp_path):
     fake.write_text('#!/bin/sh\necho "$@" > "$(dirname "$0")/args"; echo "{}"\n')
     fake.chmod(0o755)
     pol = zoo_cards.ZOO / "hopper-medium" / "dt.safetensors"
-    heldout = pol.parent / "heldout.safetensors"
+    heldout = zoo_cards.heldout_path(pol)
     result, command = zoo_cards.run_eval(str(fake), pol, episodes=20, seed=0, eace=heldout)
     assert result == {}
     ran = (tmp_path / "args").read_text().split()
     assert ran[-1] == "--json" and "cedm " + " ".join(ran[:-1]) == command
     assert command == (
         "cedm eval --policy zoo/hopper-medium/dt.safetensors --episodes 20 --seed 0 "
-        "--eace-dataset zoo/hopper-medium/heldout.safetensors"
+        "--eace-dataset zoo/hopper-medium/dt.heldout.safetensors"
     )
 
 
@@ -44,8 +44,9 @@ def test_the_card_command_is_the_one_run_without_json(tmp_path):
 def test_each_card_eval_command_is_what_the_script_builds(key):
     c = CARDS[key]
     pol = ROOT / c["policy"]
-    want = zoo_cards.eval_args(pol, **zoo_cards.FULL, eace=pol.parent / "heldout.safetensors")
+    want = zoo_cards.eval_args(pol, **zoo_cards.FULL, eace=zoo_cards.heldout_path(pol))
     assert c["eval"]["command"] == " ".join(["cedm", *want])
+    assert c["heldout"] == str(zoo_cards.heldout_path(pol).relative_to(ROOT))
     assert c["check"]["command"] == " ".join(["cedm", *zoo_cards.eval_args(pol, **zoo_cards.CHECK)])
     for which in ("eval", "check"):
         args = shlex.split(c[which]["command"])
@@ -67,3 +68,21 @@ def test_a_card_eval_command_runs_and_gives_its_eace():
     e = json.loads(r.stdout)["eace"]
     assert e["eace"] == pytest.approx(c["eval"]["eace"], abs=1e-3)
     assert e["mean_error"] == pytest.approx(c["eval"]["mean_action_error"], abs=1e-3)
+
+
+@pytest.mark.parametrize("key", sorted(CARDS))
+def test_each_policy_has_its_own_heldout_file_and_it_is_the_runs(key):
+    """A policy's held-out file is the one its run wrote: the episodes its config holds out are
+    the file's (a shared file went stale when one kind was retrained on other data), and a card
+    from the study names a trial whose result file is committed."""
+    from safetensors import safe_open
+
+    c = CARDS[key]
+    with safe_open(str(ROOT / c["policy"]), "np") as f:
+        mine = sorted(h["episode"] for h in json.loads(f.metadata()["config"])["heldout"])
+    with safe_open(str(ROOT / c["heldout"]), "np") as f:
+        theirs = sorted(json.loads(f.metadata()["dataset"])["episodes"])
+    assert mine == theirs, (key, mine, theirs)
+    if "study" in c:
+        lines = (ROOT / c["study"]["results"]).read_text().splitlines()
+        assert any(json.loads(ln)["steps"] == c["training_steps"] for ln in lines), key
