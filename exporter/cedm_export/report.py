@@ -304,6 +304,42 @@ def verdicts(lines):
     return out
 
 
+def step_table(lines):
+    """CE against its baseline at every step count both were evaluated at: mean ± std over the
+    seeds that reached it (n of each), best target. The tables above stop at the largest step
+    every seed reached; this shows whether the seeds agree along the way and where the curves
+    flatten."""
+    by = by_cell(lines)
+    rows = []
+    for ce, base in PAIRS:
+        for env in ENVS:
+            for lv in LEVELS:
+                ka, kb = (ce, env, lv, "cdt"), (base, env, lv, "cdt")
+                if ka not in by or kb not in by:
+                    continue
+                steps = sorted({s for v in by[ka].values() for s in v} & {s for v in by[kb].values() for s in v})
+                for st in steps:
+                    a = [v[st] for v in by[ka].values() if st in v]
+                    b = [v[st] for v in by[kb].values() if st in v]
+                    w = [[ln["w1"] for ln in x] for x in (a, b)]
+                    r = [[ln["normalized_mean"] for ln in x] for x in (a, b)]
+                    rows.append(
+                        f"| {env}-{lv} {ce} vs {base} | {st // 1000}k | {len(a)} / {len(b)} | "
+                        f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} |"
+                    )
+    if not rows:
+        return []
+    out = ["### CE against its baseline at every step count", ""]
+    out.append(
+        "Mean ± std over the seeds evaluated at that step (seeds CE / base), best target: the cells above "
+        "stop at the largest step every seed reached, this follows the seeds along the curves."
+    )
+    out.append("")
+    out.append("| cell | steps | seeds | W1 CE / base | return CE / base |")
+    out.append("|---|---|---|---|---|")
+    return out + rows + [""]
+
+
 def eace_table(lines):
     """EACE beside the mean action error, at each trial's last evaluated step (best target)."""
     out = ["### EACE and the mean action error", ""]
@@ -382,6 +418,7 @@ def write_report(results="study/results", out="docs/results.md", figures="docs/f
         *table(cells, "kl", "KL(rollout || target)"),
         *table(cells, "tv", "TV"),
         *verdicts(lines),
+        *step_table(lines),
         *eace_table(lines),
         *figure2_section(cells, figures, Path(out).parent),
     ]

@@ -1,7 +1,7 @@
 """report.py's comparisons: CE against its baseline, and the hist-mode ablation, at the largest
 step count both cells reached (a CE trial at 30k is never set against a baseline at 40k)."""
 
-from cedm_export.report import final_cells, verdicts
+from cedm_export.report import final_cells, step_table, verdicts
 
 
 def line(kind, steps, w1, ret, mode="cdt", seed=0, target=0):
@@ -71,3 +71,19 @@ def test_figure_2_is_drawn_for_each_cells_best_seed_from_its_result_line(tmp_pat
     assert not (figs / "figure2-hopper-medium-replay-cedt-s0-20k.svg").exists()  # not the best seed
     # the DT line keeps no histogram: named, not drawn
     assert "Not drawn" in text and "hopper-medium-replay-dt-s0 at 20k" in text.split("Not drawn")[1]
+
+
+def test_the_step_table_follows_each_step_over_the_seeds_that_reached_it():
+    """Seed 0 ahead of seed 1: at 10k both seeds, at 20k seed 0 alone, and a step only one kind
+    reached is not a row."""
+    lines = [
+        line("dt", 10_000, 0.5, 17.0), line("dt", 10_000, 0.7, 19.0, seed=1), line("dt", 20_000, 0.4, 30.0),
+        line("cedt", 10_000, 0.2, 14.0), line("cedt", 10_000, 0.4, 16.0, seed=1), line("cedt", 20_000, 0.3, 20.0),
+        line("cedt", 30_000, 0.3, 21.0), line("cedt", 10_000, 9.0, 99.0, seed=1, target=4),
+    ]  # fmt: skip
+    text = "\n".join(step_table(lines))
+    row = "| hopper-medium-replay cedt vs dt | "
+    assert row + "10k | 2 / 2 | 0.30 ± 0.14 / 0.60 ± 0.14 | 15.0 ± 1.4 / 18.0 ± 1.4 |" in text
+    assert row + "20k | 1 / 1 | 0.30 ± 0.00 / 0.40 ± 0.00 | 20.0 ± 0.0 / 30.0 ± 0.0 |" in text
+    assert "| 30k |" not in text
+    assert step_table([line("dt", 10_000, 0.5, 17.0)]) == []
