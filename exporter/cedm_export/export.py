@@ -254,7 +254,9 @@ def export(
     r_min = min(min(f) for f in feats)  # builtin min over float32 scalars, as CDT
     r_max = max(max(f) for f in feats)
     edges = edges_from_range(r_min, r_max, n_bins)
-    returns = np.array([d["rewards"][s:e].sum() for s, e in eps])
+    # summed in float64 as training sums them (train.prepare): a float32 sum made heldout:0's return
+    # differ from the target_return `best` conditions a DT on by 2.5e-4, and the rollouts with it
+    returns = np.array([float(d["rewards"][s:e].astype(np.float64).sum()) for s, e in eps])
     if target == "best":
         ti = int(np.argsort(returns)[-1])
     else:

@@ -146,6 +146,8 @@ def test_cdt_targets_are_held_out(tmp_path, data):
         hf = f.get_tensor("cedm.heldout_features")
     assert [h["episode"] for h in cfg["heldout"]] == best + mid
     assert cfg["target_return"] == pytest.approx(returns[best[0]], rel=1e-6)  # DT: conditioned on the target
+    # `--target best` and `--target heldout:0` are one target: the same return, to the last bit
+    assert cfg["heldout"][0]["ret"] == cfg["target_return"] == s["target_return"]
     assert cfg["provenance"]["training"]["steps"] == 10
     e0 = best[0]
     np.testing.assert_array_equal(hf[0, : ends[e0] + 1 - starts[e0]], d["observations"][starts[e0] : ends[e0] + 1, 5])
