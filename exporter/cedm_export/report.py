@@ -233,7 +233,7 @@ def table(cells, metric, title, pairs=PAIRS, digits=2, lower_better=True):
                 vals = [ms([c["seeds"][s][metric] for s in c["seeds"]], digits) if c else "—" for c in row]
                 steps = sorted({c["steps"] for c in row if c})
                 ns = sorted({len(c["seeds"]) for c in row if c})
-                step_note = ", ".join(f"{s // 1000}k" for s in steps) + f" ({'/'.join(map(str, ns))} seeds)"
+                step_note = ", ".join(f"{s // 1000}k" for s in steps) + f" ({'/'.join(map(str, ns))} seed{'s' if max(ns) > 1 else ''})"
                 p = " / ".join(paper(metric, kind, lv) for lv in LEVELS) if env == "hopper" else ""
                 out.append(f"| {env} | {kind} | " + " | ".join(vals) + f" | {step_note} | {p} |")
     out.append("")
