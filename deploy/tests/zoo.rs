@@ -378,8 +378,8 @@ fn eace_by_definition(policy: &str) {
 #[test]
 fn heldout_i_is_episode_i_of_the_heldout_file() {
     let p = path("zoo/hopper-medium-replay/cedt.safetensors");
-    let bytes = std::fs::read(path("zoo/hopper-medium-replay/cedt.heldout.safetensors"))
-        .expect("heldout");
+    let bytes =
+        std::fs::read(path("zoo/hopper-medium-replay/cedt.heldout.safetensors")).expect("heldout");
     let a = cedm_tests::read_arrays(&bytes);
     let (term, tout, rew) = (&a["terminals"].0, &a["timeouts"].0, &a["rewards"].0);
     let mut bounds = Vec::new();
