@@ -233,7 +233,8 @@ def table(cells, metric, title, pairs=PAIRS, digits=2, lower_better=True):
                 vals = [ms([c["seeds"][s][metric] for s in c["seeds"]], digits) if c else "—" for c in row]
                 steps = sorted({c["steps"] for c in row if c})
                 ns = sorted({len(c["seeds"]) for c in row if c})
-                step_note = ", ".join(f"{s // 1000}k" for s in steps) + f" ({'/'.join(map(str, ns))} seed{'s' if max(ns) > 1 else ''})"
+                plural = "s" if max(ns) > 1 else ""
+                step_note = ", ".join(f"{s // 1000}k" for s in steps) + f" ({'/'.join(map(str, ns))} seed{plural})"
                 p = " / ".join(paper(metric, kind, lv) for lv in LEVELS) if env == "hopper" else ""
                 out.append(f"| {env} | {kind} | " + " | ".join(vals) + f" | {step_note} | {p} |")
     out.append("")
@@ -340,6 +341,58 @@ def step_table(lines):
     return out + rows + [""]
 
 
+def targets_table(lines):
+    """CDT's protocol, every held-out target: for each CE/baseline pair whose trials both finished
+    (all targets evaluated at the same final step), W1 and return per target, mean ± std over the
+    seeds that have it, and on how many targets CE's mean W1 is lower."""
+    full = defaultdict(lambda: defaultdict(dict))  # key -> seed -> target_index -> line, final step
+    for ln in lines:
+        key = (ln["kind"], ln["env"], ln["level"], ln["hist_mode"])
+        full[(key, ln["seed"], ln["steps"])][ln["target_index"]] = ln
+    out = []
+    for ce, base in PAIRS:
+        for env in ENVS:
+            for lv in LEVELS:
+                ka, kb = (ce, env, lv, "cdt"), (base, env, lv, "cdt")
+                # (seed, steps) pairs where both kinds have every target
+                done = {
+                    (seed, st)
+                    for (k, seed, st), t in full.items()
+                    if k == ka and len(t) > 1 and len(full.get((kb, seed, st), {})) == len(t)
+                }
+                if not done:
+                    continue
+                st = max(s for _, s in done)
+                seeds = sorted(seed for seed, s in done if s == st)
+                a = [full[(ka, seed, st)] for seed in seeds]
+                b = [full[(kb, seed, st)] for seed in seeds]
+                out += [f"**{env}-{lv}, {ce} vs {base}** ({st // 1000}k steps, seeds {', '.join(map(str, seeds))})", ""]
+                out.append("| target | steps | return | W1 CE / base | return CE / base |")
+                out.append("|---|---|---|---|---|")
+                wins = 0
+                for i in sorted(a[0]):
+                    t = a[0][i]
+                    w = [[x[i]["w1"] for x in y] for y in (a, b)]
+                    r = [[x[i]["normalized_mean"] for x in y] for y in (a, b)]
+                    wins += statistics.fmean(w[0]) < statistics.fmean(w[1])
+                    name = t["target"].split(" (")[0]
+                    rank = t["target"].split(" (")[1].split(",")[0] if " (" in t["target"] else ""
+                    out.append(
+                        f"| {name} ({rank}) | {t['target_length']} | {t['target_return']:.0f} | "
+                        f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} |"
+                    )
+                mean_w = [statistics.fmean(x[i]["w1"] for x in y for i in x) for y in (a, b)]
+                out += [
+                    "",
+                    f"W1 averaged over the {len(a[0])} targets: {mean_w[0]:.2f} for {ce}, {mean_w[1]:.2f} for {base}; "
+                    f"{ce} is closer on {wins} of {len(a[0])}.",
+                    "",
+                ]
+    if not out:
+        return []
+    return ["### Every held-out target (CDT's protocol)", "", *out]
+
+
 def eace_table(lines):
     """EACE beside the mean action error, at each trial's last evaluated step (best target)."""
     out = ["### EACE and the mean action error", ""]
@@ -419,6 +472,7 @@ def write_report(results="study/results", out="docs/results.md", figures="docs/f
         *table(cells, "tv", "TV"),
         *verdicts(lines),
         *step_table(lines),
+        *targets_table(lines),
         *eace_table(lines),
         *figure2_section(cells, figures, Path(out).parent),
     ]

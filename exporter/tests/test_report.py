@@ -1,7 +1,7 @@
 """report.py's comparisons: CE against its baseline, and the hist-mode ablation, at the largest
 step count both cells reached (a CE trial at 30k is never set against a baseline at 40k)."""
 
-from cedm_export.report import final_cells, step_table, verdicts
+from cedm_export.report import final_cells, step_table, targets_table, verdicts
 
 
 def line(kind, steps, w1, ret, mode="cdt", seed=0, target=0):
@@ -87,3 +87,23 @@ def test_the_step_table_follows_each_step_over_the_seeds_that_reached_it():
     assert row + "20k | 1 / 1 | 0.30 ± 0.00 / 0.40 ± 0.00 | 20.0 ± 0.0 / 30.0 ± 0.0 |" in text
     assert "| 30k |" not in text
     assert step_table([line("dt", 10_000, 0.5, 17.0)]) == []
+
+
+def test_every_target_is_compared_once_both_trials_have_them_all():
+    """Per target, CE against its baseline at the final step both evaluated every target at; the
+    count of targets CE is closer on; nothing while one of them has the best target alone."""
+
+    def at(kind, target, w1, ret, seed=0, steps=100_000):
+        ln = line(kind, steps, w1, ret, seed=seed, target=target)
+        ln.update(target=f"heldout:{target} (best {target}, episode {7 + target})", target_length=1000 - target,
+                  target_return=3000.0 - target)  # fmt: skip
+        return ln
+
+    dt = [at("dt", i, 1.0, 15.0) for i in range(3)]
+    cedt = [at("cedt", i, w, 11.0) for i, w in enumerate([0.5, 1.2, 0.9])]
+    assert targets_table(dt + cedt[:1]) == []  # CE has the learning-curve line alone
+    assert targets_table(dt[:1] + cedt[:1]) == []  # a segment's curve lines are not every target
+    text = "\n".join(targets_table(dt + cedt + [at("cedt", 0, 0.1, 9.0, steps=90_000)]))
+    assert "**hopper-medium-replay, cedt vs dt** (100k steps, seeds 0)" in text
+    assert "| heldout:1 (best 1) | 999 | 2999 | 1.20 ± 0.00 / 1.00 ± 0.00 | 11.0 ± 0.0 / 15.0 ± 0.0 |" in text
+    assert "W1 averaged over the 3 targets: 0.87 for cedt, 1.00 for dt; cedt is closer on 2 of 3." in text
