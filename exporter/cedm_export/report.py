@@ -270,16 +270,22 @@ def _compare_rows(by, comparisons):
     return out
 
 
-def verdicts(lines):
-    """Cell by cell: does the CE kind beat its baseline on W1 and on return, by more than the
-    spread, at the largest step count both reached? And the hist-mode ablation likewise."""
-    by = by_cell(lines)
-    cells = [
+def ce_pairs():
+    """(label, CE cell key, baseline cell key) for each CE kind against its baseline, in every env
+    and level, in the reference's `cdt` mode: the comparisons the tables below make."""
+    return [
         (f"{env}-{lv} {ce} vs {base}", (ce, env, lv, "cdt"), (base, env, lv, "cdt"))
         for ce, base in PAIRS
         for env in ENVS
         for lv in LEVELS
     ]
+
+
+def verdicts(lines):
+    """Cell by cell: does the CE kind beat its baseline on W1 and on return, by more than the
+    spread, at the largest step count both reached? And the hist-mode ablation likewise."""
+    by = by_cell(lines)
+    cells = ce_pairs()
     out = ["### CE against its baseline, cell by cell", ""]
     out.append("| cell | W1 CE / base | return CE / base | verdict |")
     out.append("|---|---|---|---|")
@@ -312,22 +318,19 @@ def step_table(lines):
     flatten."""
     by = by_cell(lines)
     rows = []
-    for ce, base in PAIRS:
-        for env in ENVS:
-            for lv in LEVELS:
-                ka, kb = (ce, env, lv, "cdt"), (base, env, lv, "cdt")
-                if ka not in by or kb not in by:
-                    continue
-                steps = sorted({s for v in by[ka].values() for s in v} & {s for v in by[kb].values() for s in v})
-                for st in steps:
-                    a = [v[st] for v in by[ka].values() if st in v]
-                    b = [v[st] for v in by[kb].values() if st in v]
-                    w = [[ln["w1"] for ln in x] for x in (a, b)]
-                    r = [[ln["normalized_mean"] for ln in x] for x in (a, b)]
-                    rows.append(
-                        f"| {env}-{lv} {ce} vs {base} | {st // 1000}k | {len(a)} / {len(b)} | "
-                        f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} |"
-                    )
+    for label, ka, kb in ce_pairs():
+        if ka not in by or kb not in by:
+            continue
+        steps = sorted({s for v in by[ka].values() for s in v} & {s for v in by[kb].values() for s in v})
+        for st in steps:
+            a = [v[st] for v in by[ka].values() if st in v]
+            b = [v[st] for v in by[kb].values() if st in v]
+            w = [[ln["w1"] for ln in x] for x in (a, b)]
+            r = [[ln["normalized_mean"] for ln in x] for x in (a, b)]
+            rows.append(
+                f"| {label} | {st // 1000}k | {len(a)} / {len(b)} | "
+                f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} |"
+            )
     if not rows:
         return []
     out = ["### CE against its baseline at every step count", ""]
@@ -345,49 +348,47 @@ def targets_table(lines):
     """CDT's protocol, every held-out target: for each CE/baseline pair whose trials both finished
     (all targets evaluated at the same final step), W1 and return per target, mean ± std over the
     seeds that have it, and on how many targets CE's mean W1 is lower."""
-    full = defaultdict(lambda: defaultdict(dict))  # key -> seed -> target_index -> line, final step
+    full = defaultdict(dict)  # (cell key, seed, steps) -> target_index -> line
     for ln in lines:
         key = (ln["kind"], ln["env"], ln["level"], ln["hist_mode"])
         full[(key, ln["seed"], ln["steps"])][ln["target_index"]] = ln
     out = []
-    for ce, base in PAIRS:
-        for env in ENVS:
-            for lv in LEVELS:
-                ka, kb = (ce, env, lv, "cdt"), (base, env, lv, "cdt")
-                # (seed, steps) pairs where both kinds have every target
-                done = {
-                    (seed, st)
-                    for (k, seed, st), t in full.items()
-                    if k == ka and len(t) > 1 and len(full.get((kb, seed, st), {})) == len(t)
-                }
-                if not done:
-                    continue
-                st = max(s for _, s in done)
-                seeds = sorted(seed for seed, s in done if s == st)
-                a = [full[(ka, seed, st)] for seed in seeds]
-                b = [full[(kb, seed, st)] for seed in seeds]
-                out += [f"**{env}-{lv}, {ce} vs {base}** ({st // 1000}k steps, seeds {', '.join(map(str, seeds))})", ""]
-                out.append("| target | steps | return | W1 CE / base | return CE / base |")
-                out.append("|---|---|---|---|---|")
-                wins = 0
-                for i in sorted(a[0]):
-                    t = a[0][i]
-                    w = [[x[i]["w1"] for x in y] for y in (a, b)]
-                    r = [[x[i]["normalized_mean"] for x in y] for y in (a, b)]
-                    wins += statistics.fmean(w[0]) < statistics.fmean(w[1])
-                    name = t["target"].split(" (")[0]
-                    rank = t["target"].split(" (")[1].split(",")[0] if " (" in t["target"] else ""
-                    out.append(
-                        f"| {name} ({rank}) | {t['target_length']} | {t['target_return']:.0f} | "
-                        f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} |"
-                    )
-                mean_w = [statistics.fmean(x[i]["w1"] for x in y for i in x) for y in (a, b)]
-                out += [
-                    "",
-                    f"W1 averaged over the {len(a[0])} targets: {mean_w[0]:.2f} for {ce}, {mean_w[1]:.2f} for {base}; "
-                    f"{ce} is closer on {wins} of {len(a[0])}.",
-                    "",
-                ]
+    for _, ka, kb in ce_pairs():
+        (ce, env, lv, _), base = ka, kb[0]
+        # (seed, steps) pairs where both kinds have every target
+        done = {
+            (seed, st)
+            for (k, seed, st), t in full.items()
+            if k == ka and len(t) > 1 and len(full.get((kb, seed, st), {})) == len(t)
+        }
+        if not done:
+            continue
+        st = max(s for _, s in done)
+        seeds = sorted(seed for seed, s in done if s == st)
+        a = [full[(ka, seed, st)] for seed in seeds]
+        b = [full[(kb, seed, st)] for seed in seeds]
+        out += [f"**{env}-{lv}, {ce} vs {base}** ({st // 1000}k steps, seeds {', '.join(map(str, seeds))})", ""]
+        out.append("| target | steps | return | W1 CE / base | return CE / base |")
+        out.append("|---|---|---|---|---|")
+        wins = 0
+        for i in sorted(a[0]):
+            t = a[0][i]
+            w = [[x[i]["w1"] for x in y] for y in (a, b)]
+            r = [[x[i]["normalized_mean"] for x in y] for y in (a, b)]
+            wins += statistics.fmean(w[0]) < statistics.fmean(w[1])
+            name = t["target"].split(" (")[0]
+            rank = t["target"].split(" (")[1].split(",")[0] if " (" in t["target"] else ""
+            out.append(
+                f"| {name} ({rank}) | {t['target_length']} | {t['target_return']:.0f} | "
+                f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} |"
+            )
+        mean_w = [statistics.fmean(x[i]["w1"] for x in y for i in x) for y in (a, b)]
+        out += [
+            "",
+            f"W1 averaged over the {len(a[0])} targets: {mean_w[0]:.2f} for {ce}, {mean_w[1]:.2f} for {base}; "
+            f"{ce} is closer on {wins} of {len(a[0])}.",
+            "",
+        ]
     if not out:
         return []
     return ["### Every held-out target (CDT's protocol)", "", *out]
