@@ -172,8 +172,12 @@ study: build
 study-save: setup
 	$(PY) -m cedm_export sweep --grid $(GRID) --save
 
+# the tables are read at STUDY_AT steps: by 30k every seed-0 learning curve had flattened (the
+# report's "Have the curves flattened" table shows it from the results); the recipe's 100k rows
+# are in its step table
+STUDY_AT ?= 30000
 study-report: setup
-	$(PY) -m cedm_export report
+	$(PY) -m cedm_export report --at $(STUDY_AT)
 
 # the sweep end to end on a tiny grid (two trials of 4 steps) and a small generated dataset, into
 # target/study-tiny (not study/results): what test_sweep runs, as a command

@@ -192,6 +192,13 @@ def main(argv=None):
     rp.add_argument("--results", default="study/results", help="the folder of result files")
     rp.add_argument("--out", default="docs/results.md", help="the document to write")
     rp.add_argument("--figures", default="docs/figures", help="where the plots go")
+    rp.add_argument(
+        "--at",
+        type=int,
+        default=None,
+        metavar="STEPS",
+        help="read the tables at this step count (where the curves flatten); default: the largest every seed reached",
+    )
 
     a = p.parse_args(argv)
     try:
@@ -332,7 +339,8 @@ def run(a):
     elif a.cmd == "report":
         from .report import write_report
 
-        print(f"wrote {write_report(a.results, a.out, a.figures)}")
+        positive("--at", a.at)
+        print(f"wrote {write_report(a.results, a.out, a.figures, a.at)}")
     elif a.cmd == "simref":
         from .simref import make_simref
 

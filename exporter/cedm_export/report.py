@@ -81,11 +81,14 @@ def by_cell(lines):
     return by
 
 
-def at_common_step(by, keys):
-    """The largest step count that every seed of every cell in `keys` reached, as
-    {"steps": S, "seeds": {seed: line}} per key; None where they share none (or a key is absent)."""
+def at_common_step(by, keys, at=None):
+    """Each cell of `keys` at one step count, as {"steps": S, "seeds": {seed: line}} per key: at
+    `at` over the seeds that reached it, where every key has a seed there; else the largest step
+    count that every seed of every key reached. None where they share none (or a key is absent)."""
     if not all(k in by for k in keys):
         return None
+    if at is not None and all(any(at in v for v in by[k].values()) for k in keys):
+        return [{"steps": at, "seeds": {seed: v[at] for seed, v in by[k].items() if at in v}} for k in keys]
     common = set.intersection(*(set(v) for k in keys for v in by[k].values()))
     if not common:
         return None
@@ -93,16 +96,63 @@ def at_common_step(by, keys):
     return [{"steps": s, "seeds": {seed: v[s] for seed, v in by[k].items()}} for k in keys]
 
 
-def final_cells(lines):
-    """(kind, env, level, hist_mode) -> {"steps": S, "seeds": {seed: line}} at the largest step
-    count every seed of the cell reached, best target (heldout:0)."""
+def final_cells(lines, at=None):
+    """(kind, env, level, hist_mode) -> {"steps": S, "seeds": {seed: line}}, best target
+    (heldout:0): at `at` where the cell reached it, else at the largest step count every seed of
+    the cell reached."""
     by = by_cell(lines)
     cells = {}
     for key in by:
-        c = at_common_step(by, [key])
+        c = at_common_step(by, [key], at)
         if c:
             cells[key] = c[0]
     return cells
+
+
+CURVE_METRICS = ("normalized_mean", "w1")  # the curves' two: return, then W1
+
+
+def flat_table(lines, at):
+    """Whether the curves have flattened by `at`: per cell of the CE/baseline pairs, the return and
+    W1 at `at` (mean ± std over its seeds), and for every later evaluated step the change from
+    `at`, seed by seed (the mean over the seeds that reached both): the best and the mean of those
+    changes, and how many later steps return more than at `at` by more than the seeds' std there."""
+    by = by_cell(lines)
+    rows, later_better = [], 0
+    keys = [k for _, ka, kb in ce_pairs() for k in (ka, kb) if ka in by and kb in by]
+    for key in keys:
+        seeds = [v for v in by[key].values() if at in v]
+        later = sorted({s for v in seeds for s in v if s > at})
+        if not seeds or not later:
+            continue
+        r0 = [v[at]["normalized_mean"] for v in seeds]
+        w0 = [v[at]["w1"] for v in seeds]
+        dr, dw = ([statistics.fmean(v[s][m] - v[at][m] for v in seeds if s in v) for s in later] for m in CURVE_METRICS)
+        spread = statistics.stdev(r0) if len(r0) > 1 else 0.0
+        above = sum(d > spread for d in dr)
+        later_better += above > 0
+        kind, env, lv, _ = key
+        rows.append(
+            f"| {env}-{lv} {kind} | {ms(r0, 1)} / {ms(w0)} ({len(seeds)}) | {later[0] // 1000}k-{later[-1] // 1000}k "
+            f"({len(later)}) | {max(dr):+.1f} / {statistics.fmean(dr):+.1f} | {min(dw):+.2f} / "
+            f"{statistics.fmean(dw):+.2f} | {above} |"
+        )
+    if not rows:
+        return []
+    out = [f"### Have the curves flattened by {at // 1000}k?", ""]
+    out.append(
+        f"Each cell at {at // 1000}k (mean ± std over its seeds there, n), and the change from there at every later "
+        "step it was evaluated at, seed by seed (each step the mean change over the seeds that reached it): the "
+        f"best and the mean change, and how many later steps return more than at {at // 1000}k by more than the "
+        f"seeds' std there. {later_better} of {len(rows)} cells have such a step."
+    )
+    out.append("")
+    out.append(
+        f"| cell | at {at // 1000}k: return / W1 (n) | later steps (n) | return change: best / mean | "
+        "W1 change: best / mean | later steps above |"
+    )
+    out.append("|---|---|---|---|---|---|")
+    return out + rows + [""]
 
 
 def curves(lines):
@@ -252,20 +302,25 @@ def _beats(x, y, lower):
     return ("better" if better else "worse") + ("" if abs(mx - my) > sx + sy else ", within the spread")
 
 
-def _compare_rows(by, comparisons):
-    """One row per (label, key_a, key_b) whose cells share a step count: W1 and return at the
-    largest step count both reached, with the verdict of a against b."""
+def _compare_rows(by, comparisons, at=None):
+    """One row per (label, key_a, key_b) whose cells share a step count and seeds there: W1 and
+    return at `at` (or the largest step count both reached; see at_common_step) over the seeds both
+    have, with the verdict of a against b."""
     out = []
     for label, ka, kb in comparisons:
-        both = at_common_step(by, [ka, kb])
+        both = at_common_step(by, [ka, kb], at)
         if not both:
             continue
         a, b = both
-        w = [[c["seeds"][s]["w1"] for s in c["seeds"]] for c in (a, b)]
-        r = [[c["seeds"][s]["normalized_mean"] for s in c["seeds"]] for c in (a, b)]
+        seeds = sorted(set(a["seeds"]) & set(b["seeds"]))  # paired: the seeds both have there
+        if not seeds:
+            continue
+        w = [[c["seeds"][s]["w1"] for s in seeds] for c in (a, b)]
+        r = [[c["seeds"][s]["normalized_mean"] for s in seeds] for c in (a, b)]
         v = f"W1 {_beats(*w, True)}; return {_beats(*r, False)}"
         out.append(
-            f"| {label} ({a['steps'] // 1000}k steps) | {ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} | {v} |"
+            f"| {label} ({a['steps'] // 1000}k steps, seeds {', '.join(map(str, seeds))}) | "
+            f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} | {v} |"
         )
     return out
 
@@ -281,22 +336,22 @@ def ce_pairs():
     ]
 
 
-def verdicts(lines):
+def verdicts(lines, at=None):
     """Cell by cell: does the CE kind beat its baseline on W1 and on return, by more than the
-    spread, at the largest step count both reached? And the hist-mode ablation likewise."""
+    spread, at `at` (or the largest step count both reached)? And the hist-mode ablation likewise."""
     by = by_cell(lines)
     cells = ce_pairs()
     out = ["### CE against its baseline, cell by cell", ""]
     out.append("| cell | W1 CE / base | return CE / base | verdict |")
     out.append("|---|---|---|---|")
-    out += _compare_rows(by, cells)
+    out += _compare_rows(by, cells, at)
     ablation = [
         (f"{env}-{lv} {ce}: normalized vs cdt", (ce, env, lv, "normalized"), (ce, env, lv, "cdt"))
         for ce, _ in PAIRS
         for env in ENVS
         for lv in LEVELS
     ]
-    rows = _compare_rows(by, ablation)
+    rows = _compare_rows(by, ablation, at)
     if rows:
         out += ["", "### Ablation: the histogram mode", ""]
         out.append(
@@ -313,8 +368,8 @@ def verdicts(lines):
 
 def step_table(lines):
     """CE against its baseline at every step count both were evaluated at: mean ± std over the
-    seeds that reached it (n of each), best target. The tables above stop at the largest step
-    every seed reached; this shows whether the seeds agree along the way and where the curves
+    seeds that reached it (n of each), best target. The tables above are read at one step count;
+    this shows whether the seeds agree along the way and where the curves
     flatten."""
     by = by_cell(lines)
     rows = []
@@ -336,7 +391,7 @@ def step_table(lines):
     out = ["### CE against its baseline at every step count", ""]
     out.append(
         "Mean ± std over the seeds evaluated at that step (seeds CE / base), best target: the cells above "
-        "stop at the largest step every seed reached, this follows the seeds along the curves."
+        "are read at one step count, this follows the seeds along the curves."
     )
     out.append("")
     out.append("| cell | steps | seeds | W1 CE / base | return CE / base |")
@@ -415,6 +470,18 @@ def eace_table(lines):
     return out
 
 
+def read_at(at):
+    """The sentence that says at which step count the tables are read."""
+    if at is None:
+        return ["Ours: mean ± std over seeds at the step count given: the largest that every seed of the cell reached."]
+    return [
+        f"Ours: mean ± std over the seeds evaluated at {at // 1000}k steps (`report --at {at}`, where the "
+        "learning curves have flattened: see *Have the curves flattened* below); a cell that no seed has "
+        "taken that far is given at the largest step every seed of it reached, said in its steps column. "
+        "The recipe's 100k is in *CE against its baseline at every step count*."
+    ]
+
+
 def curve_table(cs):
     out = ["| trial | " + "steps: normalised return / W1 to the best target |", "|---|---|"]
     for (env, level, kind, mode, seed), pts in sorted(cs.items()):
@@ -424,13 +491,15 @@ def curve_table(cs):
     return out
 
 
-def write_report(results="study/results", out="docs/results.md", figures="docs/figures"):
+def write_report(results="study/results", out="docs/results.md", figures="docs/figures", at=None):
+    """The document; `at`: the step count the tables are read at (where the curves flatten; each
+    cell that has not reached it at its largest step every seed reached)."""
     lines = load(results)
     if not lines:
         body = ["# Results", "", f"No study results in {results} yet: run `make study`.", ""]
         write_text(out, "\n".join(body))
         return out
-    cells = final_cells(lines)
+    cells = final_cells(lines, at)
     cs = curves(lines)
     Path(figures).mkdir(parents=True, exist_ok=True)
     curve_svg = Path(figures) / "learning-curves.svg"
@@ -463,15 +532,16 @@ def write_report(results="study/results", out="docs/results.md", figures="docs/f
         *curve_table(cs),
         "## Tables 1-3 (Hopper), ours beside the paper's",
         "",
-        "Ours: mean ± std over seeds at the step count given (the largest that every seed of the cell "
-        "reached). Paper: mean ± std over 5 seeds, in the order Med / Med-Exp / Med-Rep. "
+        *read_at(at),
+        "Paper: mean ± std over 5 seeds, in the order Med / Med-Exp / Med-Rep. "
         f"Return is D4RL-normalised; {PAPER_RETURN_NOTE}.",
         "",
         *table(cells, "w1", "W1 to the best target (lower is better)"),
         *table(cells, "normalized_mean", "Normalised return (higher is better)", digits=1),
         *table(cells, "kl", "KL(rollout || target)"),
         *table(cells, "tv", "TV"),
-        *verdicts(lines),
+        *verdicts(lines, at),
+        *(flat_table(lines, at) if at else []),
         *step_table(lines),
         *targets_table(lines),
         *eace_table(lines),

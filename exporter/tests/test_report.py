@@ -1,7 +1,7 @@
 """report.py's comparisons: CE against its baseline, and the hist-mode ablation, at the largest
 step count both cells reached (a CE trial at 30k is never set against a baseline at 40k)."""
 
-from cedm_export.report import final_cells, step_table, targets_table, verdicts
+from cedm_export.report import final_cells, flat_table, step_table, targets_table, verdicts
 
 
 def line(kind, steps, w1, ret, mode="cdt", seed=0, target=0):
@@ -21,7 +21,8 @@ def test_ce_and_baseline_are_compared_at_the_largest_step_both_reached():
         line("cedt", 20_000, 0.9, 90.0, target=3),  # another target: not the tables'
     ]
     text = "\n".join(verdicts(lines))
-    assert "hopper-medium-replay cedt vs dt (20k steps) | 0.30 ± 0.00 / 0.40 ± 0.00 | 20.0 ± 0.0 / 30.0 ± 0.0" in text
+    row = "hopper-medium-replay cedt vs dt (20k steps, seeds 0) | 0.30 ± 0.00 / 0.40 ± 0.00 | 20.0 ± 0.0 / 30.0 ± 0.0"
+    assert row in text
     assert "W1 better (one seed: spread unknown); return worse" in text
     # the tables keep each cell's own last step
     assert final_cells(lines)[("dt", "hopper", "medium-replay", "cdt")]["steps"] == 30_000
@@ -33,7 +34,8 @@ def test_the_hist_mode_ablation_has_its_own_rows_and_spreads_over_seeds():
         lines += [line("cedt", 10_000, wn, 30.0, "normalized", seed), line("cedt", 10_000, wc, 20.0, "cdt", seed)]
     text = "\n".join(verdicts(lines))
     assert "### Ablation: the histogram mode" in text
-    assert "cedt: normalized vs cdt (10k steps) | 0.22 ± 0.02 / 0.42 ± 0.02 | 30.0 ± 0.0 / 20.0 ± 0.0" in text
+    row = "cedt: normalized vs cdt (10k steps, seeds 0, 1, 2) | 0.22 ± 0.02 / 0.42 ± 0.02 | 30.0 ± 0.0 / 20.0 ± 0.0"
+    assert row in text
     assert "W1 better; return better" in text
     # no baseline: no CE-vs-baseline row
     assert "cedt vs dt" not in text
@@ -107,3 +109,38 @@ def test_every_target_is_compared_once_both_trials_have_them_all():
     assert "**hopper-medium-replay, cedt vs dt** (100k steps, seeds 0)" in text
     assert "| heldout:1 (best 1) | 999 | 2999 | 1.20 ± 0.00 / 1.00 ± 0.00 | 11.0 ± 0.0 / 15.0 ± 0.0 |" in text
     assert "W1 averaged over the 3 targets: 0.87 for cedt, 1.00 for dt; cedt is closer on 2 of 3." in text
+
+
+def test_tables_are_read_at_the_given_step_over_the_seeds_that_reached_it():
+    """`--at`: seed 0 ahead at 30k, seed 1 at 20k: read at 20k both seeds count; a cell that never
+    reached it keeps its largest common step; the verdict pairs the seeds both kinds have there."""
+    lines = [
+        line("dt", 20_000, 0.4, 30.0), line("dt", 30_000, 1.1, 6.0), line("dt", 20_000, 0.6, 20.0, seed=1),
+        line("cedt", 20_000, 0.3, 20.0), line("cedt", 20_000, 0.5, 24.0, seed=1),
+        line("cedt", 20_000, 9.0, 9.0, seed=2),
+        line("cedt", 10_000, 0.2, 11.0, "normalized"),
+    ]  # fmt: skip
+    cells = final_cells(lines, at=20_000)
+    dt = cells[("dt", "hopper", "medium-replay", "cdt")]
+    assert dt["steps"] == 20_000 and sorted(dt["seeds"]) == [0, 1]
+    assert cells[("cedt", "hopper", "medium-replay", "normalized")]["steps"] == 10_000
+    assert final_cells(lines)[("dt", "hopper", "medium-replay", "cdt")]["steps"] == 20_000  # seed 1 stops there
+    assert final_cells(lines, at=30_000)[("dt", "hopper", "medium-replay", "cdt")]["seeds"].keys() == {0}
+    text = "\n".join(verdicts(lines, at=20_000))
+    # CEDT's seed 2 has no DT beside it: left out of the comparison
+    assert "cedt vs dt (20k steps, seeds 0, 1) | 0.40 ± 0.14 / 0.50 ± 0.14 | 22.0 ± 2.8 / 25.0 ± 7.1" in text
+
+
+def test_the_flattening_table_compares_later_steps_seed_by_seed():
+    """Seed 0 and 1 at 30k (returns 10 and 14, std 2.83): at 40k seed 0 alone gains 3.0 (above the
+    std), at 50k the two change by -1 and +3 (mean +1, under the std); CEDT with no later step has no row."""
+    lines = [
+        line("dt", 30_000, 0.5, 10.0), line("dt", 40_000, 0.4, 13.0), line("dt", 50_000, 0.6, 9.0),
+        line("dt", 30_000, 0.7, 14.0, seed=1), line("dt", 50_000, 0.4, 17.0, seed=1),
+        line("dt", 20_000, 0.1, 99.0, seed=2), line("cedt", 30_000, 0.3, 12.0),
+    ]  # fmt: skip
+    text = "\n".join(flat_table(lines, 30_000))
+    row = "| hopper-medium-replay dt | 12.0 ± 2.8 / 0.60 ± 0.14 (2) | 40k-50k (2) | +3.0 / +2.0 | -0.10 / -0.10 | 1 |"
+    assert row in text
+    assert "1 of 1 cells have such a step" in text and "medium-replay cedt |" not in text
+    assert flat_table(lines, 60_000) == []
