@@ -53,6 +53,9 @@ class Trial:
     recipe: tuple = field(default_factory=tuple)
     # the grid cell it came from: the sweep runs cells in order (compare=False: not part of the trial)
     cell: int = field(default=0, compare=False)
+    # until it has this many steps the trial runs ahead of every cell's (the grid's `lead`: a
+    # cell whose trials should reach a step count before earlier cells go on; scheduling only)
+    lead: int = field(default=0, compare=False)
 
     @property
     def id(self):
@@ -85,7 +88,7 @@ def load_grid(path):
             if key not in c:
                 raise StudyError(f"{path}: cell {i} has no '{key}'")
         extra = {k: v for k, v in c.items() if k not in ("env", "levels", "kinds", "seeds", "data", "hist_modes")}
-        unknown = set(extra) - {"steps", "eval_every", "episodes", "hist_mode", "recipe"}
+        unknown = set(extra) - {"steps", "eval_every", "episodes", "hist_mode", "recipe", "lead"}
         if unknown:
             raise StudyError(f"{path}: cell {i} has unknown keys {', '.join(sorted(unknown))}")
         modes = cell.get("hist_modes", [c.get("hist_mode", "cdt")])
@@ -106,6 +109,8 @@ def load_grid(path):
                         t = Trial(kind=kind, env=c["env"], level=level, seed=int(seed), cell=i, hist_mode=mode, **extra)
                         if t.steps < 1 or t.eval_every < 1 or t.episodes < 1:
                             raise StudyError(f"{path}: trial {t.id}: steps, eval_every and episodes must be >= 1")
+                        if not 0 <= t.lead <= t.steps:
+                            raise StudyError(f"{path}: trial {t.id}: lead {t.lead} must be between 0 and steps")
                         if t.id in seen:
                             raise StudyError(f"{path}: trial {t.id} appears twice")
                         seen.add(t.id)

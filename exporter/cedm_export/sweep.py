@@ -4,7 +4,8 @@ Each Ray task is one segment of one trial (`study.run_segment`: train to the nex
 point, export, `cedm eval`, append the results). A trial has at most one segment in flight, and
 the next segment goes to the earliest cell of the grid with a trial left, and within it to the
 trial with the fewest steps done: the grid's cells run in the order written, and the learning
-curves of one cell advance together, so a stop at any moment leaves them level. Without `--address` Ray starts a
+curves of one cell advance together, so a stop at any moment leaves them level. A cell with
+`lead = N` runs ahead of every cell until its trials have N steps (`order`). Without `--address` Ray starts a
 local runtime of `--lanes` CPUs (one training thread each); with it, the tasks go to that cluster,
 whose workers need this repository at the same path (the datasets, the cedm binary).
 """
@@ -33,6 +34,13 @@ def sweep(grid, root=".", address=None, lanes=1, cedm="target/release/cedm", out
         ray.shutdown()
 
 
+def order(todo, done, trials):
+    """The trials of `todo` in the order their next segments go: first those short of their
+    cell's `lead`, then cell by cell as the grid writes them; within each, the fewest steps
+    `done` (trial id -> steps) first, then the grid's order."""
+    return sorted(todo, key=lambda t: (-1 if done[t.id] < t.lead else t.cell, done[t.id], trials.index(t)))
+
+
 def _drive(ray, study, trials, out, max_segments):
     from .study import run_segment
 
@@ -57,10 +65,8 @@ def _drive(ray, study, trials, out, max_segments):
     first = True
     while True:
         busy = set(in_flight.values())
-        todo = sorted(
-            (t for t in trials if not study.finished(t) and t.id not in busy),
-            key=lambda t: (t.cell, study.done_steps(t), trials.index(t)),
-        )
+        idle = [t for t in trials if not study.finished(t) and t.id not in busy]
+        todo = order(idle, {t.id: study.done_steps(t) for t in idle}, trials)
         while todo and len(in_flight) < capacity and (max_segments is None or ran + len(in_flight) < max_segments):
             t = todo.pop(0)
             in_flight[task.remote(study, t)] = t.id

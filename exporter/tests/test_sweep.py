@@ -96,6 +96,34 @@ def test_hist_modes_give_each_histogram_kind_one_trial_per_mode_in_one_cell(tmp_
     ]
 
 
+def test_a_cell_with_a_lead_runs_ahead_until_its_trials_reach_it(tmp_path):
+    """Cell 0 (one trial at 70k) and cell 1 (lead 30k; trials at 40k, 30k, 0, 10k): the cell-1
+    trials short of 30k go first, fewest steps first; then cell 0; then the rest of cell 1."""
+    from cedm_export.sweep import order
+
+    g = tmp_path / "g.toml"
+    g.write_text(
+        "[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0]\n"
+        "[[cell]]\nenv = 'hopper'\nlevels = ['medium-replay']\nkinds = ['dt', 'cedt']\nseeds = [1, 2]\nlead = 30000\n"
+    )
+    trials, _ = load_grid(g)
+    done = dict(zip([t.id for t in trials], [70_000, 40_000, 0, 30_000, 10_000], strict=True))
+    assert [t.id for t in order(trials, done, trials)] == [
+        "hopper-medium-replay-dt-s2",
+        "hopper-medium-replay-cedt-s2",
+        "hopper-medium-dt-s0",
+        "hopper-medium-replay-cedt-s1",
+        "hopper-medium-replay-dt-s1",
+    ]
+    # without the lead: the cells in the order written
+    g.write_text(g.read_text().replace("lead = 30000\n", ""))
+    trials, _ = load_grid(g)
+    assert [t.id for t in order(trials, done, trials)][:2] == ["hopper-medium-dt-s0", "hopper-medium-replay-dt-s2"]
+    g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0]\nlead = -1\n")
+    with pytest.raises(StudyError, match="lead -1 must be between 0 and steps"):
+        load_grid(g)
+
+
 def test_grid_mistakes_are_named(tmp_path):
     g = tmp_path / "g.toml"
     with pytest.raises(StudyError, match="does not exist"):
