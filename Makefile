@@ -43,7 +43,7 @@ help:
 	@echo "make zoo         - retrain the bundled policies from make data (hours on CPU), remake their cards"
 	@echo "make study       - the study's grid on Ray (GRID=study/grid.toml, CORE=1, STUDY_LANES=1; resumable), then study-report"
 	@echo "make study-save  - the unfinished trials' checkpoints into study/checkpoints/ (commit them)"
-	@echo "make study-report - docs/results.md from the committed study/results"
+	@echo "make study-report - docs/results.md from the committed study/results (tables at STUDY_AT=30000 steps)"
 	@echo "make physics-versions - docs/physics-versions.md: MuJoCo 2.2.2 against 3.17 (needs make setup MUJOCO22=1)"
 	@echo "make study-tiny  - the sweep end to end on a two-trial grid of 4 steps (into target/study-tiny)"
 	@echo "make lint        - cargo fmt --check, clippy -D warnings (workspace and nostd-check), ruff check and ruff format --check"
