@@ -172,9 +172,9 @@ study: build
 study-save: setup
 	$(PY) -m cedm_export sweep --grid $(GRID) --save
 
-# the tables are read at STUDY_AT steps: by 30k every seed-0 learning curve had flattened (the
-# report's "Have the curves flattened" table shows it from the results); the recipe's 100k rows
-# are in its step table
+# the tables are read at STUDY_AT steps: by 30k the seed-0 learning curves' return had flattened
+# (W1 on hopper-medium had not; the report's "Have the curves flattened" table shows both from the
+# results); the recipe's 100k rows are in its step table
 STUDY_AT ?= 30000
 study-report: setup
 	$(PY) -m cedm_export report --at $(STUDY_AT)

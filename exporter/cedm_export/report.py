@@ -109,7 +109,9 @@ def final_cells(lines, at=None):
     return cells
 
 
-CURVE_METRICS = ("normalized_mean", "w1")  # the curves' two: return, then W1
+def _paired_changes(seeds, at, later, metric):
+    """For each step of `later`, the mean over the seeds that reached it of metric(step) - metric(at)."""
+    return [statistics.fmean(v[s][metric] - v[at][metric] for v in seeds if s in v) for s in later]
 
 
 def flat_table(lines, at):
@@ -127,7 +129,8 @@ def flat_table(lines, at):
             continue
         r0 = [v[at]["normalized_mean"] for v in seeds]
         w0 = [v[at]["w1"] for v in seeds]
-        dr, dw = ([statistics.fmean(v[s][m] - v[at][m] for v in seeds if s in v) for s in later] for m in CURVE_METRICS)
+        dr = _paired_changes(seeds, at, later, "normalized_mean")
+        dw = _paired_changes(seeds, at, later, "w1")
         spread = statistics.stdev(r0) if len(r0) > 1 else 0.0
         above = sum(d > spread for d in dr)
         later_better += above > 0
@@ -369,8 +372,7 @@ def verdicts(lines, at=None):
 def step_table(lines):
     """CE against its baseline at every step count both were evaluated at: mean ± std over the
     seeds that reached it (n of each), best target. The tables above are read at one step count;
-    this shows whether the seeds agree along the way and where the curves
-    flatten."""
+    this shows whether the seeds agree along the way and where the curves flatten."""
     by = by_cell(lines)
     rows = []
     for label, ka, kb in ce_pairs():
