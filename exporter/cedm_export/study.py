@@ -151,7 +151,7 @@ class Study:
     def dataset(self, trial):
         p = self.data / f"{trial.env}-{trial.level}.safetensors"
         if not p.exists():
-            how = f"cedm datagen --env {trial.env} --level {trial.level}"
+            how = f"target/release/cedm datagen --env {trial.env} --level {trial.level} --out {p}"
             raise StudyError(f"{p} is missing: run `make data` (or `{how}`)")
         return p
 

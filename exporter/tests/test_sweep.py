@@ -3,6 +3,7 @@ and 4) trains, exports and evaluates with the real `cedm eval`; a stopped sweep 
 stopped, and a finished one runs nothing again."""
 
 import io
+import re
 import shutil
 
 import pytest
@@ -144,5 +145,7 @@ def test_grid_mistakes_are_named(tmp_path):
     with pytest.raises(StudyError, match="hist mode 'cdf'"):
         load_grid(g)
     g.write_text("[[cell]]\nenv = 'hopper'\nlevels = ['nope']\nkinds = ['dt']\nseeds = [0]\n")
-    with pytest.raises(StudyError, match="make data"):
+    # the fix names the one file this grid lacks, as a command that makes just it
+    missing = re.escape(str(tmp_path / "data" / "hopper-nope.safetensors"))
+    with pytest.raises(StudyError, match=f"`make data` \\(or `.*datagen --env hopper --level nope --out {missing}`"):
         sweep(g, root=tmp_path)
