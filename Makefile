@@ -156,10 +156,13 @@ bench-train: setup
 # `STUDY_LANES=2 CORE=0,1` when nothing else needs the machine), from a frozen copy of the exporter
 # at HEAD and of the cedm binary (target/study-code), so that edits and rebuilds never reach a
 # running sweep; results in study/results/ (commit them as they come), checkpoints in runs/study/
-# (ignored). Stop it at any time: it resumes. Then the report.
+# (ignored). Stop it at any time: it resumes. Then the report. A dataset the grid needs and data/
+# lacks (a fresh machine) is made first, as make data makes it (seed 0; a few minutes each).
 GRID ?= study/grid.toml
 STUDY_LANES ?= 1
 study: build
+	$(PY) -m cedm_export sweep --grid $(GRID) --missing-data | while read -r env level out; do \
+	    taskset -c $(CORE) target/release/cedm datagen --env $$env --level $$level --cache data/ars --out $$out || exit 1; done
 	rm -rf target/study-code && mkdir -p target/study-code && git archive HEAD exporter | tar -x -C target/study-code
 	cp target/release/cedm target/study-code/cedm
 	CEDM_STUDY_COMMIT=$$(git rev-parse --short=12 HEAD) PYTHONPATH=target/study-code/exporter \

@@ -185,6 +185,11 @@ def main(argv=None):
         action="store_true",
         help="copy the unfinished trials' checkpoints into study/checkpoints/ (to commit) and exit",
     )
+    w.add_argument(
+        "--missing-data",
+        action="store_true",
+        help="print 'ENV LEVEL PATH' for each dataset the grid needs and lacks (make study makes them), and exit",
+    )
 
     rp = sub.add_parser(
         "report", help="docs/results.md from the study's results (study/results/*.jsonl)", formatter_class=DefaultsHelp
@@ -334,6 +339,13 @@ def run(a):
             trials, data = load_grid(a.grid)
             for p in save(Study(a.root, data=data, cedm=a.cedm), trials):
                 print(f"saved {p}")
+            return 0
+        if a.missing_data:
+            from .study import Study, load_grid, missing_datasets
+
+            trials, data = load_grid(a.grid)
+            for env, level, p in missing_datasets(Study(a.root, data=data, cedm=a.cedm), trials):
+                print(env, level, p)
             return 0
         sweep(a.grid, root=a.root, address=a.address, lanes=a.lanes, cedm=a.cedm, max_segments=a.max_segments)
     elif a.cmd == "report":

@@ -148,8 +148,11 @@ class Study:
     def finished(self, trial):
         return self.done_steps(trial) == trial.steps
 
+    def dataset_path(self, trial):
+        return self.data / f"{trial.env}-{trial.level}.safetensors"
+
     def dataset(self, trial):
-        p = self.data / f"{trial.env}-{trial.level}.safetensors"
+        p = self.dataset_path(trial)
         if not p.exists():
             how = f"target/release/cedm datagen --env {trial.env} --level {trial.level} --out {p}"
             raise StudyError(f"{p} is missing: run `make data` (or `{how}`)")
@@ -321,6 +324,17 @@ def evaluate(study, policy, heldout, index, episodes, eace, threads=1):
         line["episode_returns"] = [e["return"] for e in eps]
         line["episode_steps"] = [e.get("steps", e.get("length", 0)) for e in eps]
     return line
+
+
+def missing_datasets(study, trials):
+    """(env, level, path) of each dataset the trials need that is not there, once each, in the
+    grid's order: what `make study` has `cedm datagen` make on a fresh machine."""
+    out = []
+    for t in trials:
+        p = study.dataset_path(t)
+        if not p.exists() and (t.env, t.level, p) not in out:
+            out.append((t.env, t.level, p))
+    return out
 
 
 def progress(study, trials):

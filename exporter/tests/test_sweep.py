@@ -8,7 +8,7 @@ import shutil
 
 import pytest
 import torch
-from cedm_export.study import N_TARGETS, Study, StudyError, load_grid, restore, save
+from cedm_export.study import N_TARGETS, Study, StudyError, load_grid, missing_datasets, restore, save
 from cedm_export.sweep import sweep
 from commands import cedm_bin
 from test_train import dataset
@@ -149,3 +149,18 @@ def test_grid_mistakes_are_named(tmp_path):
     missing = re.escape(str(tmp_path / "data" / "hopper-nope.safetensors"))
     with pytest.raises(StudyError, match=f"`make data` \\(or `.*datagen --env hopper --level nope --out {missing}`"):
         sweep(g, root=tmp_path)
+
+
+def test_the_datasets_a_grid_lacks_are_listed_once_each_for_make_study_to_generate(root):
+    # the tiny level is there; medium-replay is wanted by two cells, medium by one
+    (root / "g.toml").write_text(
+        GRID
+        + "\n[[cell]]\nenv = 'hopper'\nlevels = ['medium-replay', 'tiny']\nkinds = ['dt']\nseeds = [1]\n"
+        + "\n[[cell]]\nenv = 'hopper'\nlevels = ['medium', 'medium-replay']\nkinds = ['cedt']\nseeds = [1]\n"
+    )
+    trials, data = load_grid(root / "g.toml")
+    got = missing_datasets(Study(root, data=data), trials)
+    assert got == [
+        ("hopper", "medium-replay", root / "data" / "hopper-medium-replay.safetensors"),
+        ("hopper", "medium", root / "data" / "hopper-medium.safetensors"),
+    ]
