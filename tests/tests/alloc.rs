@@ -5,12 +5,10 @@ use cedm_models::{Model, StepMode};
 use cedm_runtime::{Policy, SequenceModel};
 use cedm_tests::Golden;
 
-// the allocator `cedm bench` counts with (count-alloc/), so the two measure the same thing
+// the allocator `cedm bench` counts with (count-alloc/), so the two measure the same thing; it
+// counts per thread, so the tests here run side by side without disturbing each other
 #[global_allocator]
 static GLOBAL: Counting = Counting;
-
-/// The counter is global: tests in this file run one at a time.
-static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 const KINDS: [&str; 6] = [
     "dt_hopper",
@@ -23,7 +21,6 @@ const KINDS: [&str; 6] = [
 
 #[test]
 fn steps_allocate_nothing_after_construction() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     for stem in KINDS {
         let g = Golden::load(stem, "f32");
         for mode in [StepMode::Stream, StepMode::Window] {
@@ -61,7 +58,6 @@ fn steps_allocate_nothing_after_construction() {
 /// Issue #12 asks for under 256 KiB per kind; the figures are in docs/deploy.md.
 #[test]
 fn per_episode_state_fits_in_256_kib() {
-    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     for stem in KINDS {
         let g = Golden::load(stem, "f32");
         let cfg = g.model.config();
