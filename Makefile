@@ -19,11 +19,12 @@ comma := ,
 FEATURES := $(if $(filter 1,$(MUJOCO22)),--features cedm-deploy/mujoco22$(comma)cedm-tests/mujoco22,)
 DEPLOY_FEATURES := $(if $(filter 1,$(MUJOCO22)),--features mujoco22,)
 
-.PHONY: help setup setup-mujoco build golden nostd test test-rust test-py capi run data zoo bench bench-sim bench-peers bench-train study study-save study-report study-tiny physics-versions lint fmt clean fuzz soak
+.PHONY: help setup setup-mujoco build golden nostd test test-all test-rust test-py capi cross setup-cross test-aarch64 test-aarch64-golden test-aarch64-e2e run data zoo bench bench-sim bench-peers bench-train study study-save study-report study-tiny physics-versions lint fmt clean fuzz soak
 
 help:
 	@echo "make run         - set up MuJoCo (no venv), build, evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
-	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi"
+	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi, test-aarch64"
+	@echo "                   (the MuJoCo 2.2.2 ones where its headers are; its last line says whether they ran)"
 	@echo "make setup       - the Python venv (.venv, PyTorch) and the MuJoCo 3.17.0 library (idempotent);"
 	@echo "                   MUJOCO22=1 also installs MuJoCo 2.2.2 (Debian's libmujoco2.2.2, for --mujoco 2.2)"
 	@echo "make setup-mujoco - the MuJoCo 3.17.0 library alone, from the mujoco wheel (what build and run need)"
@@ -33,6 +34,11 @@ help:
 	@echo "make nostd       - build the no_std check crate and run its C driver"
 	@echo "make test-py     - the exporter's pytest suite against the release cedm binary"
 	@echo "make capi        - the C ABI: examples/c/replay.c against libcedm.so and libcedm.a"
+	@echo "make cross       - aarch64 (Raspberry Pi, Jetson): cedm, libcedm.{so,a} and the no_std staticlib in"
+	@echo "                   target/cross/aarch64-unknown-linux-gnu/release (sets up the toolchain with apt)"
+	@echo "make test-aarch64 - models' and runtime's aarch64 unit tests under qemu on three emulated CPUs (QEMU_CPUS)"
+	@echo "make test-aarch64-golden - the tests crate (golden parity, streaming, allocations) under qemu"
+	@echo "make test-aarch64-e2e - aarch64 under qemu: no_std driver, C example, a rollout against x86's"
 	@echo "make bench       - criterion benches (step latency)"
 	@echo "make bench-sim   - cedm-sim against Gymnasium, env steps per second"
 	@echo "make bench-peers - cedm bench vs PyTorch, TorchScript and ONNX Runtime on one core (CORE=1)"
@@ -104,7 +110,78 @@ capi: setup
 	$(PY) examples/c/compare_replay.py --cedm target/release/cedm --policy zoo/dt-hopper-demo.f16.safetensors \
 	    --trajectory zoo/hopper-demo.trajectory.safetensors $(CAPI_OUT)/replay $(CAPI_OUT)/replay-static
 
-test: setup golden test-rust nostd test-py capi
+# aarch64 (issue #30, README "On a Raspberry Pi or a Jetson"): cross-built with Debian's rustc-web
+# and its aarch64 std (scripts/setup_cross.sh; rustup's toolchain has only the x86-64 std), linked
+# against the aarch64 libmujoco.so.3.17.0 of the mujoco wheel, run under qemu-aarch64-static. Its
+# own target folder: another compiler, nothing of the x86 build can be shared. RUSTFLAGS replaces
+# .cargo/config.toml's rpath (the x86 library) by the aarch64 one's.
+CROSS_TARGET := aarch64-unknown-linux-gnu
+CROSS_DIR := target/cross
+CROSS_OUT := $(CROSS_DIR)/$(CROSS_TARGET)
+MUJOCO_AARCH64 := .mujoco-aarch64/lib
+CROSS_ENV := RUSTC=/usr/bin/rustc CARGO_TARGET_DIR=$(CURDIR)/$(CROSS_DIR) \
+    CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_LINKER=aarch64-linux-gnu-gcc \
+    MUJOCO_DYNAMIC_LINK_DIR=$(CURDIR)/$(MUJOCO_AARCH64) \
+    RUSTFLAGS='-C link-args=-Wl,-rpath,$$ORIGIN/../../../../$(MUJOCO_AARCH64):$$ORIGIN/../../../../../$(MUJOCO_AARCH64)'
+CROSS_CARGO := $(CROSS_ENV) /usr/bin/cargo
+XCC := aarch64-linux-gnu-gcc
+# qemu: never with -L (it hangs on threads), and SIGKILL, as a hung qemu ignores SIGTERM
+QEMU := timeout -s KILL 1800 qemu-aarch64-static
+# max: NEON and bf16 (NeonBf16 runs); cortex-a76 (Raspberry Pi 5) and cortex-a53 (Pi 3): NEON alone
+QEMU_CPUS ?= max cortex-a76 cortex-a53
+CROSS_TESTS := --test parity --test streaming --test alloc --test bf16_products
+
+$(MUJOCO_AARCH64)/libmujoco.so.3.17.0 /usr/bin/qemu-aarch64-static /usr/lib/rustlib/$(CROSS_TARGET):
+	@scripts/setup_cross.sh
+
+setup-cross: $(MUJOCO_AARCH64)/libmujoco.so.3.17.0 /usr/bin/qemu-aarch64-static /usr/lib/rustlib/$(CROSS_TARGET)
+
+cross: setup-cross
+	$(CROSS_CARGO) build --release --target $(CROSS_TARGET) -p cedm-deploy -p cedm-capi
+	cd nostd-check && $(CROSS_CARGO) build --release --target $(CROSS_TARGET)
+	$(XCC) -O2 -o $(CROSS_OUT)/release/nostd-driver nostd-check/driver.c $(CROSS_OUT)/release/libcedm_nostd_check.a
+	@file $(CROSS_OUT)/release/cedm $(CROSS_OUT)/release/libcedm.so $(CROSS_OUT)/release/libcedm.a \
+	    $(CROSS_OUT)/release/libcedm_nostd_check.a | sed 's/, BuildID.*//'
+
+# in the test profile (faster to build than release): models' and runtime's unit tests (every
+# kernel against its plain twin on every path the emulated CPU reports) under each of QEMU_CPUS.
+# test-aarch64-golden adds the tests crate's golden parity, streaming, allocation and bf16 tests:
+# built and started here, not yet run to the end under qemu, so not yet in `make test`.
+test-aarch64: setup-cross
+	$(CROSS_CARGO) test --target $(CROSS_TARGET) --no-run -p cedm-models -p cedm-runtime --lib
+	@for cpu in $(QEMU_CPUS); do echo "test-aarch64: qemu -cpu $$cpu"; \
+	    export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="$(QEMU) -cpu $$cpu"; \
+	    $(CROSS_CARGO) test -q --target $(CROSS_TARGET) -p cedm-models -p cedm-runtime --lib || exit 1; done
+
+test-aarch64-golden: setup-cross golden
+	$(CROSS_CARGO) test --target $(CROSS_TARGET) --no-run -p cedm-tests $(CROSS_TESTS)
+	@for cpu in $(QEMU_CPUS); do echo "test-aarch64-golden: qemu -cpu $$cpu"; \
+	    export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="$(QEMU) -cpu $$cpu"; \
+	    $(CROSS_CARGO) test -q --target $(CROSS_TARGET) -p cedm-tests $(CROSS_TESTS) || exit 1; done
+
+# the aarch64 build end to end under qemu (scripts/test_aarch64.sh, on QEMU_E2E_CPU): the no_std
+# driver, the C example against the aarch64 and the x86 `cedm replay`, one closed loop against
+# the x86 build's. Not yet run to the end, so not in `make test` (docs/aarch64.md: its bounds are
+# still to be measured).
+QEMU_E2E_CPU ?= cortex-a76
+CROSS_TEST_OUT := $(CROSS_OUT)/debug
+test-aarch64-e2e: setup-cross
+	$(CROSS_CARGO) build --profile test --target $(CROSS_TARGET) -p cedm-deploy -p cedm-capi
+	cd nostd-check && $(CROSS_CARGO) build --release --target $(CROSS_TARGET)
+	cp $(CROSS_OUT)/release/libcedm_nostd_check.a $(CROSS_TEST_OUT)/
+	$(CARGO) build --release -p cedm-deploy $(DEPLOY_FEATURES)
+	PY=$(PY) XCC=$(XCC) scripts/test_aarch64.sh $(CROSS_TEST_OUT) $(QEMU_E2E_CPU) target/release/cedm
+
+# `make test` runs the MuJoCo 2.2.2 tests where 2.2.2's headers are (MUJOCO22, above) and says in
+# its last line whether they ran. `make setup MUJOCO22=1` installs 2.2.2 (apt-get, root);
+# `scripts/setup_mujoco22.sh --if-possible` does where the machine can and says why where not. It
+# is not yet run by `make test` itself: the 2.2 build has not been checked since the deploy/
+# redesign (issue #29 item 9).
+test: test-all
+	@if [ "$(MUJOCO22)" = 1 ]; then echo "make test: every test passed, the MuJoCo 2.2.2 ones included"; \
+	else echo "make test: every test passed; the MuJoCo 2.2.2 tests were skipped: no 2.2.2 headers at $(MUJOCO22_HEADER) (make setup MUJOCO22=1 installs them)"; fi
+
+test-all: setup golden test-rust nostd test-py capi test-aarch64
 
 # the main job: the bundled Hopper CEDT and DT closed loop against their target, with the paper's
 # metrics, EACE over the held-out targets, step latency, and Figure 2 (target/figure2-*.svg).

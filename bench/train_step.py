@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 import torch
-from cedm_export import fastops
+from cedm_export import archs, fastops
 from cedm_export.cbuild import cpu_model
 from cedm_export.envs import env_info
 from cedm_export.train import build, gradient_step, recipe
@@ -62,7 +62,7 @@ def runner(arch, env, fast):
         sys.exit("bench-train: fastops' kernels could not be built (is a C compiler installed?)")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"], fused=fast or None)
     model.train()
-    with_mask = arch in ("dt", "cedt")
+    with_mask = archs.get(arch).takes_mask()
 
     def run(bs):
         t0 = time.perf_counter()

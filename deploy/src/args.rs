@@ -4,8 +4,10 @@
 use std::path::PathBuf;
 
 use anyhow::{Result, bail};
+use cedm_models::Model;
+use cedm_runtime::SequenceModel;
 use cedm_sim::datagen::Level;
-use cedm_sim::{Mujoco, Task};
+use cedm_sim::{Env, Locomotion, Mujoco, Task};
 use clap::{Args, ValueEnum};
 
 /// A MuJoCo task, by the names Gymnasium, D4RL and `python -m cedm_export --env` use.
@@ -85,7 +87,7 @@ pub const MAX_EPISODES: usize = 100_000;
 /// The largest `--seed`: seed + i must not wrap for the most episodes a command runs.
 const SEED_MAX: u64 = u64::MAX - MAX_EPISODES as u64;
 
-/// Refuse an `--episodes` outside 1 to [`MAX_EPISODES`] (`rollout`, `run`).
+/// Refuse an `--episodes` outside 1 to [`MAX_EPISODES`] (`rollout`, `eval`, `run`).
 pub fn check_episodes(episodes: usize) -> Result<()> {
     if !(1..=MAX_EPISODES).contains(&episodes) {
         bail!("--episodes {episodes}: give 1 to {MAX_EPISODES} episodes");
@@ -114,6 +116,38 @@ pub struct ClosedLoopArgs {
     /// Print one JSON object instead of text.
     #[arg(long)]
     pub json: bool,
+}
+
+impl ClosedLoopArgs {
+    /// The task `model` runs in: `--env`, or the env the policy was exported for. The policy and
+    /// the task must agree in dims (nothing runs across them); in name too, unless
+    /// `--force-env`. The one env check of `rollout`, `eval` and `run`.
+    pub fn task(&self, model: &Model) -> Result<Task> {
+        let own = model.config().env.as_str();
+        let task = match self.env {
+            Some(e) => e.task(),
+            None => Task::from_name(own)?,
+        };
+        let spec = model.spec();
+        let sp = Locomotion::new(task)?.spec();
+        if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
+            bail!(
+                "the policy acts on {}-dim observations with {} actions, {} has {} and {}; choose --env {own}",
+                spec.state_dim,
+                spec.act_dim,
+                task.name(),
+                sp.obs_dim,
+                sp.act_dim,
+            );
+        }
+        if own != task.name() && !self.force_env {
+            bail!(
+                "the policy was made for {own}, not {}; pass --force-env to run it there anyway",
+                task.name()
+            );
+        }
+        Ok(task)
+    }
 }
 
 /// `--threads`, wherever work is spread over threads (`eval`'s episodes, `datagen`'s episodes and

@@ -3,13 +3,14 @@
 //! Pinning uses `sched_setaffinity` through `libc` (already in the dependency graph; one call,
 //! no extra crate). The thread is pinned to `--core`, or else to the first CPU of the mask it
 //! was started with, so `taskset -c N cedm bench ...` pins it to `N`. Allocations are counted
-//! by this binary's global allocator (`cedm_count_alloc::Counting`, the one the allocation
-//! tests use), over every step of the timed loop (the refills after a reset included).
+//! by this binary's global allocator (`cedm_count_alloc::Counting` in `main.rs`, the one the
+//! allocation tests use), over every step of the timed loop (the refills after a reset
+//! included).
 
 use std::time::Instant;
 
 use anyhow::{Context as _, Result, bail};
-use cedm_count_alloc::{Counting, allocations};
+use cedm_count_alloc::allocations;
 use cedm_models::cpu;
 use cedm_models::{Model, StepMode};
 use cedm_runtime::SequenceModel;
@@ -18,9 +19,6 @@ use clap::ValueEnum;
 use crate::files::load_model;
 use crate::out::emit;
 use crate::stats::{Latency, p999_note};
-
-#[global_allocator]
-static GLOBAL: Counting = Counting;
 
 /// How each step is computed (see `cedm_models::StepMode`).
 #[derive(Clone, Copy, Debug, ValueEnum)]
@@ -44,6 +42,10 @@ pub enum KernelsArg {
     Avx512,
     /// AVX-512F, with AVX512-BF16 products for bf16-stored weights.
     Avx512Bf16,
+    /// aarch64 NEON (Raspberry Pi, Jetson, Graviton).
+    Neon,
+    /// NEON, with BFDOT products for bf16-stored weights (CPUs that report bf16).
+    NeonBf16,
 }
 
 /// The most `--steps` (and `--warmup`) one `cedm bench` takes.
@@ -128,16 +130,19 @@ pub fn run(a: &Args) -> Result<()> {
         KernelsArg::Avx2 => cpu::Path::Avx2,
         KernelsArg::Avx512 => cpu::Path::Avx512,
         KernelsArg::Avx512Bf16 => cpu::Path::Avx512Bf16,
+        KernelsArg::Neon => cpu::Path::Neon,
+        KernelsArg::NeonBf16 => cpu::Path::NeonBf16,
     };
     if let Err(p) = cpu::set_path(chosen) {
         bail!("this CPU cannot run the {} kernels", p.name());
     }
     let core = pin(a.core)?;
     let model = load_model(&a.policy)?;
-    if chosen == cpu::Path::Avx512Bf16 && model.kernels() != chosen {
+    if chosen.has_bf16_products() && model.kernels() != chosen {
         eprintln!(
-            "note: --kernels avx512-bf16 changes only bf16-stored weights, and {} stores none: \
+            "note: --kernels {} changes only bf16-stored weights, and {} stores none: \
              it runs the {} kernels",
+            chosen.name(),
             a.policy.display(),
             model.kernels().name()
         );

@@ -1,48 +1,14 @@
-//! The episode engine that `rollout`, `eval` and `run` share: which task a policy runs in (the
-//! one env check), the conversions between the simulator's f64 and the policy's f32, how an
-//! episode ends, and one closed-loop episode.
+//! The closed loop that `rollout`, `eval` and `run` share, written once: the conversions
+//! between the simulator's f64 and the policy's f32, how an episode ends, and one closed-loop
+//! episode, with a [`Hook`] around each step for what the commands do differently (pacing, a
+//! budget, faults and the safe action are `run`'s hook, not a second loop).
 
-use anyhow::{Context as _, Result, bail};
-use cedm_models::Model;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context as _, Result};
 use cedm_runtime::{Policy, SequenceModel, StepError};
 use cedm_sim::{Env, Locomotion, Task, score};
 use serde::Serialize;
-
-use crate::args::{ClosedLoopArgs, EnvArg};
-
-/// The task a policy runs in: `env`, or the env the policy was exported for. The policy and the
-/// task must agree in dims (nothing runs across them); in name too, unless `force_env`.
-pub fn check_env(model: &Model, env: Option<EnvArg>, force_env: bool) -> Result<Task> {
-    let own = model.config().env.as_str();
-    let task = match env {
-        Some(e) => e.task(),
-        None => Task::from_name(own)?,
-    };
-    let spec = model.spec();
-    let sp = Locomotion::new(task)?.spec();
-    if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
-        bail!(
-            "the policy acts on {}-dim observations with {} actions, {} has {} and {}; choose --env {own}",
-            spec.state_dim,
-            spec.act_dim,
-            task.name(),
-            sp.obs_dim,
-            sp.act_dim,
-        );
-    }
-    if own != task.name() && !force_env {
-        bail!(
-            "the policy was made for {own}, not {}; pass --force-env to run it there anyway",
-            task.name()
-        );
-    }
-    Ok(task)
-}
-
-/// The task of a closed-loop command: `--env`, or the policy's own, checked against the policy.
-pub fn task(model: &Model, a: &ClosedLoopArgs) -> Result<Task> {
-    check_env(model, a.env, a.force_env)
-}
 
 /// The simulator's f64 observation into the policy's f32 buffer.
 pub fn obs_to_f32(dst: &mut [f32], obs: &[f64]) {
@@ -116,48 +82,116 @@ impl Episode {
     }
 }
 
+/// What a caller does around each step of [`closed_loop`]. `rollout` watches nothing (`()`),
+/// `eval` records each step's feature and time, `run` paces the steps, holds each to a budget,
+/// counts faults and chooses the safe action. Every method has the default of a loop that
+/// only watches: no wait, every action in time, a refused step an error.
+pub trait Hook {
+    /// Before the policy's step number `step` of the episode sees `obs` (the env's latest
+    /// observation): a paced loop waits for its deadline here, and a fault test may spoil `obs`.
+    fn before_step(&mut self, _step: usize, _obs: &mut [f32]) {}
+
+    /// Whether an action the policy gave `took` after its step began is still in time; one
+    /// that is not is a fault, answered with the safe action.
+    fn in_time(&mut self, _took: Duration) -> bool {
+        true
+    }
+
+    /// The policy refused its step (a non-finite observation, a non-finite action, ...): `Ok`
+    /// counts it as a fault, answered with the safe action; `Err` ends the episode with it.
+    fn refused(&mut self, err: StepError) -> Result<()> {
+        Err(err.into())
+    }
+
+    /// The action applied after a fault, written over `action` (which holds the last action
+    /// applied, so leaving it is "hold").
+    fn safe_action(&self, _action: &mut [f32]) {}
+
+    /// The policy's part of the step is over (its action, or the safe action, chosen and
+    /// recorded), `took` after the step began.
+    fn stepped(&mut self, _took: Duration) {}
+
+    /// After the env's step: its new observation, whether this step faulted (the policy's part)
+    /// and whether MuJoCo warned. `Some(end)` ends the episode, unless the env ended it first.
+    fn after_step(&mut self, _obs: &[f32], _fault: bool, _warned: bool) -> Option<End> {
+        None
+    }
+}
+
+/// A loop that watches nothing (`cedm rollout`).
+impl Hook for () {}
+
 /// One closed-loop episode of `policy` (already conditioned and reset) in `env`, from reset seed
-/// `seed`, until the env terminates or truncates, or the policy's target or timestep embedding
-/// runs out. `after_step` sees each new observation and the policy step's time in microseconds.
+/// `seed`, until the env terminates or truncates, the policy's target or timestep embedding
+/// runs out, or `hook` ends it. The one closed loop of `cedm`: `rollout`, `eval` and `run` differ
+/// only in their [`Hook`].
+///
+/// A step the hook answers with the safe action leaves the policy's context as it was (a
+/// refused step) or records the safe action in it (a late one), so the context always holds
+/// the actions applied; a refused step's reward is given to the policy with the next one's.
 pub fn closed_loop<M: SequenceModel>(
     policy: &mut Policy<'_, M>,
     env: &mut Locomotion,
     seed: u64,
-    mut after_step: impl FnMut(&[f32], f32),
+    hook: &mut impl Hook,
 ) -> Result<Episode> {
     let sp = env.spec();
     let mut obs32 = vec![0.0f32; sp.obs_dim];
+    let mut action = vec![0.0f32; sp.act_dim];
     let mut act64 = vec![0.0f64; sp.act_dim];
-    let obs = env.reset(seed);
-    obs_to_f32(&mut obs32, obs);
-    let (mut ret, mut last_reward, mut steps) = (0.0f64, 0.0f64, 0usize);
+    obs_to_f32(&mut obs32, env.reset(seed));
+    // `owed`: the rewards the policy has not been given yet (the last step's, and those of
+    // refused steps before it)
+    let (mut ret, mut owed, mut steps) = (0.0f64, 0.0f64, 0usize);
+    let mut warnings = env.warnings();
     let end = loop {
-        let t0 = std::time::Instant::now();
-        let action = match policy.step(&obs32, last_reward) {
-            Ok(a) => a,
+        hook.before_step(steps, &mut obs32);
+        let t0 = Instant::now();
+        let fault = match policy.step(&obs32, owed) {
+            Ok(out) => {
+                owed = 0.0;
+                if hook.in_time(t0.elapsed()) {
+                    action.copy_from_slice(out);
+                    false
+                } else {
+                    hook.safe_action(&mut action);
+                    // the context records the action applied, not the late one
+                    policy
+                        .feed_action(&action)
+                        .context("recording the safe action")?;
+                    true
+                }
+            }
             Err(StepError::TargetExhausted { .. }) => break End::TargetExhausted,
             Err(StepError::EpisodeOver { .. }) => break End::MaxEpLen,
             Err(err) => {
-                return Err(err)
-                    .with_context(|| format!("policy step {steps} of episode seed {seed}"));
+                hook.refused(err)
+                    .with_context(|| format!("policy step {steps} of episode seed {seed}"))?;
+                hook.safe_action(&mut action);
+                true
             }
         };
-        let step_us = t0.elapsed().as_secs_f32() * 1e6;
-        action_to_f64(&mut act64, action);
+        hook.stepped(t0.elapsed());
+        action_to_f64(&mut act64, &action);
         let s = env
             .step(&act64)
             .with_context(|| format!("env step {steps} of episode seed {seed}"))?;
         ret += s.reward;
-        last_reward = s.reward;
+        owed += s.reward;
         steps += 1;
         obs_to_f32(&mut obs32, s.obs);
         let (terminated, truncated) = (s.terminated, s.truncated);
-        after_step(&obs32, step_us);
+        let warned = env.warnings() > warnings;
+        warnings = env.warnings();
+        let hook_end = hook.after_step(&obs32, fault, warned);
         if terminated {
             break End::Terminated;
         }
         if truncated {
             break End::Truncated;
+        }
+        if let Some(end) = hook_end {
+            break end;
         }
     };
     Ok(Episode::new(env.task(), seed, steps, ret, end))

@@ -1,13 +1,19 @@
 //! The files given on the command line: loading a policy (and saying what a file given in its
-//! place is instead), reading trajectories, states and datasets, and writing outputs
-//! (`check_writable` before the work, `write_atomic` after it).
+//! place is instead), reading recorded steps (`Dataset`, the one reader of D4RL-layout files)
+//! and other tensors, and writing outputs (`check_writable` before the work, `write_atomic`
+//! after it).
 
-use std::collections::HashMap;
-use std::path::Path;
+use std::collections::{BTreeMap, HashMap};
+use std::ops::Range;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context as _, Result, bail};
 use cedm_models::Model;
+use cedm_runtime::SequenceModel;
+use cedm_sim::{Env, Locomotion, Task};
 use cedm_tensorfile::File;
+
+use crate::args::EnvArg;
 
 /// Load the policy at `path`, its error saying what the file is when it is no policy.
 pub fn load_model(path: &Path) -> Result<Model> {
@@ -35,10 +41,15 @@ pub struct Array {
 
 /// Every numeric tensor of a safetensors file as f64 (floats, u8 and bool; others are skipped).
 pub fn read_arrays(path: &Path) -> Result<HashMap<String, Array>> {
+    Ok(read_file(path)?.0)
+}
+
+/// The numeric tensors of a safetensors file as f64, and its `__metadata__`, from one read.
+fn read_file(path: &Path) -> Result<(HashMap<String, Array>, BTreeMap<String, String>)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let st = File::parse(&bytes)
         .with_context(|| format!("{} is not a readable safetensors file", path.display()))?;
-    Ok(st
+    let arrays = st
         .tensors()
         .into_iter()
         .filter_map(|(name, t)| {
@@ -46,35 +57,8 @@ pub fn read_arrays(path: &Path) -> Result<HashMap<String, Array>> {
             let shape = t.shape().to_vec();
             Some((name, Array { data, shape }))
         })
-        .collect())
-}
-
-/// The `__metadata__` entry `key` of a safetensors file (`None` when the file or key is absent).
-/// Only the header is read (`cedm_tensorfile::header` says when a prefix holds it all): a
-/// dataset is hundreds of MB, and commands ask for its env before they load it.
-pub fn metadata(path: &Path, key: &str) -> Option<String> {
-    use std::io::Read as _;
-    // safetensors' own limit on a header (its MAX_HEADER_SIZE), and the length prefix
-    const MAX: usize = 8 + 100_000_000;
-    let mut f = std::fs::File::open(path).ok()?;
-    let mut bytes = Vec::new();
-    let mut want = 64 * 1024;
-    loop {
-        let have = bytes.len();
-        (&mut f)
-            .take((want - have) as u64)
-            .read_to_end(&mut bytes)
-            .ok()?;
-        if cedm_tensorfile::header(&bytes).is_some() {
-            break;
-        }
-        // the file ended inside its header, or the header is beyond the limit
-        if bytes.len() < want || want == MAX {
-            return None;
-        }
-        want = (want * 4).min(MAX);
-    }
-    cedm_tensorfile::header_metadata(&bytes)?.remove(key)
+        .collect();
+    Ok((arrays, st.metadata().clone()))
 }
 
 /// Write `bytes` to `path` whole or not at all: into a uniquely named temporary file in the same
@@ -202,71 +186,346 @@ pub fn take(
     Ok(a)
 }
 
-/// A recorded episode for `cedm replay`.
-pub struct Trajectory {
-    pub observations: Vec<f32>,
-    pub actions: Vec<f32>,
-    pub rewards: Vec<f32>,
-    pub steps: usize,
+/// Whose widths the columns of a file of recorded steps must have, and which env it must be of.
+#[derive(Clone, Copy)]
+pub enum For<'a> {
+    /// A task's (`sim --dataset`, `data info`): `--env` where given, else the env the file's
+    /// metadata names; the two must agree.
+    Env(Option<EnvArg>),
+    /// A policy's (`eace`, `eval --target FILE`, `replay`): a file whose metadata names another
+    /// env than the policy's is refused, unless `force_env`.
+    Policy { model: &'a Model, force_env: bool },
 }
 
-impl Trajectory {
-    pub fn read(path: &Path, state_dim: usize, act_dim: usize) -> Result<Trajectory> {
-        let mut a = read_arrays(path)?;
-        let obs = take(
-            &mut a,
-            path,
-            "observations",
-            Some(state_dim),
-            &format!("the policy expects {state_dim}-dim observations"),
-        )?;
-        let act = take(
-            &mut a,
-            path,
-            "actions",
-            Some(act_dim),
-            &format!("the policy expects {act_dim}-dim actions"),
-        )?;
-        let rew = take(&mut a, path, "rewards", None, "")?;
-        let steps = rew.shape[0];
-        if obs.shape[0] != steps || act.shape[0] != steps {
+/// Which columns a command reads besides the observations; each is checked for its width, its
+/// rows and NaN.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Want {
+    /// Actions `[T, A]`.
+    pub actions: bool,
+    /// Rewards `[T]`; without, they are read where present.
+    pub rewards: bool,
+    /// Terminals and timeouts `[T]` (a dataset); without, they are read where present (one
+    /// recorded episode may have neither).
+    pub episodes: bool,
+    /// `infos/qpos` and `infos/qvel` (the env's `nq` and `nv`; `For::Env` only), and
+    /// `next_observations` where present: the states `sim --dataset` starts from and compares.
+    pub states: bool,
+}
+
+/// The widths a file must have, and who sets them, as the errors say it.
+struct Widths {
+    /// The env whose widths they are (`None`: the policy's).
+    env: Option<Task>,
+    obs: usize,
+    act: usize,
+    /// `nq` and `nv`, for an env's.
+    state: Option<(usize, usize)>,
+}
+
+impl Widths {
+    fn of_task(task: Task) -> Result<Widths> {
+        let sp = Locomotion::new(task)?.spec();
+        Ok(Widths {
+            env: Some(task),
+            obs: sp.obs_dim,
+            act: sp.act_dim,
+            state: Some((sp.nq, sp.nv)),
+        })
+    }
+
+    fn of_policy(model: &Model) -> Widths {
+        let spec = model.spec();
+        Widths {
+            env: None,
+            obs: spec.state_dim,
+            act: spec.act_dim,
+            state: None,
+        }
+    }
+
+    /// Who sets the widths: the env's name, or "the policy".
+    fn who(&self) -> &'static str {
+        self.env.map_or("the policy", Task::name)
+    }
+
+    /// What needs a column of `n`-dim `what` ("hopper has 11-dim observations", "the policy
+    /// expects 3-dim actions").
+    fn needs(&self, n: usize, what: &str) -> String {
+        match self.env {
+            Some(t) => format!("{} has {n}-dim {what}", t.name()),
+            None => format!("the policy expects {n}-dim {what}"),
+        }
+    }
+
+    /// What to do about a file of `s`-dim observations: for an env's widths, the envs they fit.
+    fn fix(&self, s: usize) -> String {
+        if self.env.is_none() {
+            return "pass a file recorded in the policy's env".to_string();
+        }
+        let fits: Vec<&str> = Task::ALL
+            .iter()
+            .filter(|t| Locomotion::new(**t).is_ok_and(|e| e.spec().obs_dim == s))
+            .map(|t| t.name())
+            .collect();
+        if fits.is_empty() {
+            "it is no dataset of these envs".to_string()
+        } else {
+            format!("pass --env {}", fits.join(" or "))
+        }
+    }
+}
+
+/// A file of recorded steps in D4RL's layout (a dataset, a held-out file, one recorded
+/// episode), read once and checked once: its columns (as f64, each its tensor's values
+/// widened), its complete episodes, and what its cedm metadata says. The one reader of such
+/// files: `sim --dataset`, `data info`, `eace`, `eval --target FILE` and `replay` all read
+/// through it, so each fault has one wording.
+#[derive(Debug)]
+pub struct Dataset {
+    pub path: PathBuf,
+    /// The task its widths were checked against, for [`For::Env`] (`None` for a policy's).
+    pub task: Option<Task>,
+    /// Its `dataset` metadata (`null` for a file without cedm metadata, such as an imported
+    /// D4RL file).
+    pub meta: serde_json::Value,
+    /// `T`, and `S`.
+    pub rows: usize,
+    pub obs_dim: usize,
+    /// `(T, S)`.
+    pub observations: Vec<f64>,
+    /// `(T, A)`; empty unless [`Want::actions`].
+    pub actions: Vec<f64>,
+    /// `(T)`, where the file has them.
+    pub rewards: Option<Vec<f64>>,
+    /// `(T)`: whether the env terminated at each row (all false for a file without terminals).
+    pub terminals: Vec<bool>,
+    /// `(T)`: whether an episode ends at each row, at a terminal or a timeout.
+    pub ends: Vec<bool>,
+    /// `(T, S)`, where the file has them ([`Want::states`] only).
+    pub next_observations: Option<Vec<f64>>,
+    /// `(T, nq)` and `(T, nv)`; empty unless [`Want::states`].
+    pub qpos: Vec<f64>,
+    pub qvel: Vec<f64>,
+    /// The complete episodes, `start..end`, each ended by a terminal or a timeout (a trailing
+    /// incomplete one is not among them).
+    pub episodes: Vec<Range<usize>>,
+}
+
+impl Dataset {
+    /// Read the file at `path` for `of` (whose widths, which env) with the columns `want`
+    /// names, and check it: the env, and every column's width, rows and values.
+    pub fn read(path: &Path, of: For<'_>, want: Want) -> Result<Dataset> {
+        let (mut a, header) = read_file(path)?;
+        let meta: serde_json::Value = header
+            .get("dataset")
+            .and_then(|m| serde_json::from_str(m).ok())
+            .unwrap_or_default();
+        let recorded = meta["env"].as_str();
+        let w = match of {
+            For::Env(given) => {
+                let task = match (given, recorded) {
+                    (Some(e), Some(r)) if e.name() != r => bail!(
+                        "{} was made for {r}, not --env {}; drop --env or pass the right file",
+                        path.display(),
+                        e.name()
+                    ),
+                    (Some(e), _) => e.task(),
+                    (None, Some(r)) => Task::from_name(r)?,
+                    (None, None) => match unless_dataset(path) {
+                        other if !other.is_empty() => {
+                            bail!("{} is no dataset{other}", path.display())
+                        }
+                        _ => bail!(
+                            "{} does not say its env (no cedm metadata); pass --env \
+                             halfcheetah|hopper|walker2d",
+                            path.display()
+                        ),
+                    },
+                };
+                Widths::of_task(task)?
+            }
+            For::Policy { model, force_env } => {
+                let own = &model.config().env;
+                if let Some(env) = recorded
+                    && env != own
+                    && !force_env
+                {
+                    bail!(
+                        "{} was recorded in {env}, but the policy was made for {own}; pass a \
+                         {own} dataset, or --force-env to measure it there anyway",
+                        path.display()
+                    );
+                }
+                Widths::of_policy(model)
+            }
+        };
+        // the observations' width tells which env a file is of: said first, with the fix
+        if let Some(o) = a.get("observations")
+            && let [_, s] = o.shape[..]
+            && s != w.obs
+        {
             bail!(
-                "{}: observations, actions and rewards have {}, {} and {steps} rows; they must agree",
+                "{} holds {s}-dim observations, but {} has {}; {}",
                 path.display(),
-                obs.shape[0],
-                act.shape[0]
+                w.who(),
+                w.obs,
+                w.fix(s)
             );
         }
-        if steps == 0 {
-            bail!("{} holds an empty trajectory", path.display());
+        let why = w.needs(w.obs, "observations");
+        let obs = take(&mut a, path, "observations", Some(w.obs), &why)?;
+        let rows = obs.shape[0];
+        if rows == 0 {
+            bail!(
+                "{} holds no steps (its tensors have 0 rows)",
+                path.display()
+            );
         }
-        // a dataset (several episodes) is not a trajectory: replaying it would run across
-        // episode boundaries as if they were one episode
-        let ends = |k: &str| {
-            a.get(k).map(|v| {
-                v.data
+        // every column read, by name, for the one check of their rows
+        let mut lens: Vec<(&str, usize)> = Vec::new();
+        let mut column = |a: Array, name: &'static str| {
+            lens.push((name, a.shape[0]));
+            a.data
+        };
+        let actions = match want.actions {
+            true => {
+                let why = match w.env {
+                    Some(t) => format!("{} has {} actuators", t.name(), w.act),
+                    None => w.needs(w.act, "actions"),
+                };
+                column(take(&mut a, path, "actions", Some(w.act), &why)?, "actions")
+            }
+            false => Vec::new(),
+        };
+        let (mut qpos, mut qvel, mut next_observations) = (Vec::new(), Vec::new(), None);
+        if let (true, Some((nq, nv))) = (want.states, w.state) {
+            for k in ["infos/qpos", "infos/qvel"] {
+                if !a.contains_key(k) {
+                    bail!(
+                        "{} has no '{k}': cedm sim --dataset starts from a row's recorded state \
+                         (infos/qpos and infos/qvel); the files of cedm datagen hold them, and so \
+                         do D4RL's v2 .hdf5 files (import one with python -m cedm_export dataset \
+                         --d4rl)",
+                        path.display()
+                    );
+                }
+            }
+            let why = format!("{} has nq = {nq}", w.who());
+            qpos = column(
+                take(&mut a, path, "infos/qpos", Some(nq), &why)?,
+                "infos/qpos",
+            );
+            let why = format!("{} has nv = {nv}", w.who());
+            qvel = column(
+                take(&mut a, path, "infos/qvel", Some(nv), &why)?,
+                "infos/qvel",
+            );
+            if a.contains_key("next_observations") {
+                let n = take(&mut a, path, "next_observations", Some(w.obs), "")?;
+                next_observations = Some(column(n, "next_observations"));
+            }
+        }
+        let rewards = match want.rewards || a.contains_key("rewards") {
+            true => Some(column(take(&mut a, path, "rewards", None, "")?, "rewards")),
+            false => None,
+        };
+        let d4rl = "a dataset needs terminals and timeouts (D4RL keys)";
+        let mut flags = |name: &'static str| -> Result<Vec<bool>> {
+            Ok(match want.episodes || a.contains_key(name) {
+                true => column(take(&mut a, path, name, None, d4rl)?, name)
                     .iter()
-                    .take(steps.saturating_sub(1))
-                    .filter(|&&x| x > 0.0)
-                    .count()
+                    .map(|&v| v != 0.0)
+                    .collect(),
+                false => vec![false; rows],
             })
         };
-        let inner = ends("terminals").unwrap_or(0) + ends("timeouts").unwrap_or(0);
-        if inner > 0 {
+        let terminals = flags("terminals")?;
+        let timeouts = flags("timeouts")?;
+        if let Some((k, n)) = lens.iter().find(|(_, n)| *n != rows) {
             bail!(
-                "{} holds {} episodes (terminals/timeouts end some before its last row): it is a \
-                 dataset, not one recorded episode; cut one episode out, or use `cedm eace --dataset` \
-                 for every episode",
-                path.display(),
-                inner + 1
+                "{}: '{k}' has {n} rows and 'observations' {rows}; every key needs one row per step",
+                path.display()
             );
         }
-        let f = |v: Array| v.data.into_iter().map(|x| x as f32).collect::<Vec<f32>>();
-        Ok(Trajectory {
-            observations: f(obs),
-            actions: f(act),
-            rewards: f(rew),
-            steps,
+        let ends: Vec<bool> = (0..rows).map(|i| terminals[i] || timeouts[i]).collect();
+        let mut episodes = Vec::new();
+        let mut start = 0;
+        for (i, _) in ends.iter().enumerate().filter(|(_, e)| **e) {
+            episodes.push(start..i + 1);
+            start = i + 1;
+        }
+        Ok(Dataset {
+            path: path.to_path_buf(),
+            task: w.env,
+            meta,
+            rows,
+            obs_dim: w.obs,
+            observations: obs.data,
+            actions,
+            rewards,
+            terminals,
+            ends,
+            next_observations,
+            qpos,
+            qvel,
+            episodes,
+        })
+    }
+
+    /// The complete episodes, refused if there are none (`data info`, `eace`; `sim` replays an
+    /// incomplete one too).
+    pub fn complete_episodes(&self) -> Result<&[Range<usize>]> {
+        if self.episodes.is_empty() {
+            bail!(
+                "{} holds no complete episode (no terminal or timeout is set)",
+                self.path.display()
+            );
+        }
+        Ok(&self.episodes)
+    }
+
+    /// Observation row `t`.
+    pub fn observation(&self, t: usize) -> &[f64] {
+        &self.observations[t * self.obs_dim..(t + 1) * self.obs_dim]
+    }
+
+    /// The sum of the rewards of `rows` (0 for a file without rewards).
+    pub fn ret(&self, rows: Range<usize>) -> f64 {
+        self.rewards.as_ref().map_or(0.0, |r| r[rows].iter().sum())
+    }
+
+    /// The episodes its rows make: each terminal or timeout before the last row ends one.
+    pub fn episode_count(&self) -> usize {
+        1 + self.ends[..self.rows - 1].iter().filter(|&&e| e).count()
+    }
+
+    /// Refuse a file of several episodes where one recorded episode is wanted; `fix` says what
+    /// to give instead.
+    pub fn one_episode(&self, fix: &str) -> Result<()> {
+        let n = self.episode_count();
+        if n > 1 {
+            bail!(
+                "{} holds {n} episodes (terminals or timeouts end some before its last row); {fix}",
+                self.path.display()
+            );
+        }
+        Ok(())
+    }
+
+    /// For a held-out file (`level: heldout`, written by `train`): the training dataset's
+    /// indices of its episodes, in its order.
+    pub fn heldout_of(&self) -> Option<Vec<usize>> {
+        (self.meta["level"] == "heldout").then(|| {
+            self.meta["episodes"]
+                .as_array()
+                .map(|v| {
+                    v.iter()
+                        .filter_map(|e| e.as_u64())
+                        .map(|e| e as usize)
+                        .collect()
+                })
+                .unwrap_or_default()
         })
     }
 }
@@ -307,7 +566,7 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
 
 #[cfg(test)]
 mod tests {
-    use super::{metadata, write_atomic};
+    use super::write_atomic;
 
     /// An atomic write touches no other file (the old fixed `.tmp` / `.partial` names clobbered
     /// a user's file of that name), and a failed one leaves no temporary behind.
@@ -339,43 +598,6 @@ mod tests {
         for name in ["y.svg.tmp", "y.svg.partial", "y.partial"] {
             assert_eq!(std::fs::read(dir.join(name)).expect("read"), b"precious");
         }
-        let _ = std::fs::remove_dir_all(&dir);
-    }
-
-    /// `metadata` reads the header alone: a file cut after it still gives its entries.
-    #[test]
-    fn metadata_comes_from_the_header_alone() {
-        let dir = std::env::temp_dir().join(format!("cedm-meta-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).expect("dir");
-        let mut w = cedm_tensorfile::Writer::new();
-        w.f32("rewards", &[1000], &vec![1.0; 1000])
-            .meta("dataset", r#"{"env": "hopper", "level": "heldout"}"#);
-        let bytes = w.to_bytes().expect("bytes");
-        let whole = dir.join("whole.safetensors");
-        std::fs::write(&whole, &bytes).expect("write");
-        let header_len = 8 + u64::from_le_bytes(bytes[..8].try_into().expect("8")) as usize;
-        let cut = dir.join("cut.safetensors");
-        std::fs::write(&cut, &bytes[..header_len]).expect("write");
-        for f in [&whole, &cut] {
-            assert_eq!(
-                metadata(f, "dataset").as_deref(),
-                Some(r#"{"env": "hopper", "level": "heldout"}"#),
-                "{}",
-                f.display()
-            );
-            assert_eq!(metadata(f, "other"), None);
-        }
-        assert_eq!(metadata(&dir.join("absent.safetensors"), "dataset"), None);
-        // a header longer than the first read (64 KiB), whole and cut inside it
-        let long = "x".repeat(300_000);
-        let mut w = cedm_tensorfile::Writer::new();
-        w.f32("rewards", &[4], &[1.0; 4]).meta("dataset", &long);
-        let bytes = w.to_bytes().expect("bytes");
-        let big = dir.join("big.safetensors");
-        std::fs::write(&big, &bytes).expect("write");
-        assert_eq!(metadata(&big, "dataset").as_deref(), Some(long.as_str()));
-        std::fs::write(&big, &bytes[..200_000]).expect("write");
-        assert_eq!(metadata(&big, "dataset"), None);
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -107,6 +107,24 @@ pub fn run(a: &Args) -> Result<()> {
         "  provenance: dataset {}, checkpoint {}, exporter {}",
         cfg.provenance.dataset, cfg.provenance.checkpoint, cfg.provenance.exporter_commit
     )?;
+    if !cfg.provenance.source.is_empty() {
+        writeln!(o, "  imported from: {}", cfg.provenance.source)?;
+    }
+    if !cfg.provenance.normalisation.is_empty() {
+        writeln!(o, "  normalisation: {}", cfg.provenance.normalisation)?;
+    }
+    if cfg.action_tanh.is_some() || cfg.max_action.is_some() {
+        writeln!(
+            o,
+            "  action head: tanh {}, times max_action {}",
+            if cfg.action_tanh.unwrap_or(true) {
+                "on"
+            } else {
+                "off"
+            },
+            cfg.max_action.unwrap_or(1.0)
+        )?;
+    }
     if let Some(t) = raw_config.pointer("/provenance/training") {
         writeln!(
             o,

@@ -1,15 +1,18 @@
 //! `cedm`: inspect, replay and run CEDM policies.
 //!
 //! This file parses the command line and dispatches; each subcommand is one module with its
-//! `Args` and its `run`. Below them: `episode` (the closed loop that `rollout`, `eval` and
-//! `run` share), `plot`, and under everything `args` (flags several commands share, limits),
-//! `files` (loading the policy, reading and writing files), `stats` and `out` (printing).
+//! `Args` and its `run`. Below them: `episode` (the one closed loop, which `rollout`, `eval` and
+//! `run` wrap in their hooks), `calibration` (EACE, for `eace` and `eval`), `plot`, and under
+//! everything `args` (flags several commands share, limits), `files` (loading the policy, the
+//! one reader of recorded steps, writing files), `stats` and `out` (printing).
 
 mod args;
 mod bench;
 mod bench_sim;
+mod calibration;
 mod data_info;
 mod datagen;
+mod eace;
 mod episode;
 mod eval;
 mod files;
@@ -31,6 +34,10 @@ use std::process::ExitCode;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+/// Counts allocations (`cedm bench`'s steps) and the bytes they hold (`cedm run`'s model).
+#[global_allocator]
+static GLOBAL: cedm_count_alloc::Counting = cedm_count_alloc::Counting;
+
 /// Deploy offline-RL sequence-model policies (DT, DC, DMamba and their CEDM variants: CEDT,
 /// CEDC, CEDMamba) exported by `python -m cedm_export`.
 #[derive(Parser, Debug)]
@@ -51,11 +58,12 @@ enum Cmd {
     /// (mean ± std over the episodes).
     Rollout(rollout::Args),
     /// Evaluate a policy closed loop against a target: returns, D4RL scores, W1 / KL / TV of the
-    /// x-velocity histogram, optionally EACE and the Figure 2 plot.
+    /// histogram of the feature it is measured by (the x-velocity), optionally EACE and the
+    /// Figure 2 plot.
     Eval(eval::Args),
     /// Expected Agent Calibration Error (the paper's appendix D.1: alpha 10, delta 0.1, 10
     /// bins), teacher-forced over a dataset's recorded episodes.
-    Eace(eval::eace::Args),
+    Eace(eace::Args),
     /// W1, KL and TV between two histograms on the same equal-width bins (as `cedm eval`
     /// computes them), for comparing saved runs.
     Metrics(metrics::Args),
@@ -105,7 +113,7 @@ fn dispatch(cli: Cli) -> Result<()> {
         Cmd::Sim(a) => sim::run(&a),
         Cmd::Rollout(a) => rollout::run(&a),
         Cmd::Eval(a) => eval::run(&a),
-        Cmd::Eace(a) => eval::eace::run(&a),
+        Cmd::Eace(a) => eace::run(&a),
         Cmd::Metrics(a) => metrics::run(&a),
         Cmd::Datagen(a) => datagen::run(&a),
         Cmd::Data {

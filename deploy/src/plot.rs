@@ -1,5 +1,5 @@
 //! `cedm eval --plot FILE.svg`: the paper's Figure 2 for one run, the rollout's and the target's
-//! x-velocity histograms side by side, and each episode's return.
+//! feature (x-velocity) histograms side by side, and each episode's return.
 
 use std::path::Path;
 
@@ -14,6 +14,8 @@ use crate::files::write_atomic;
 pub struct Figure2<'a> {
     pub arch: &'a str,
     pub env: &'a str,
+    /// The feature binned: "x-velocity", or "obs[I]" for another observation.
+    pub feature: &'a str,
     /// The target's name, as the report gives it ("best (training episode 223)").
     pub target_name: &'a str,
     /// The bins' edges (one more than bins).
@@ -70,8 +72,8 @@ impl Figure2<'_> {
             )?;
             let (left, right) = body.split_horizontally(700);
             let title = format!(
-                "x-velocity: W1 {:.3}  KL {:.3}  TV {:.3}",
-                self.w1, self.kl, self.tv
+                "{}: W1 {:.3}  KL {:.3}  TV {:.3}",
+                self.feature, self.w1, self.kl, self.tv
             );
             let mut c = ChartBuilder::on(&left)
                 .caption(title, ("sans-serif", 16))
@@ -79,8 +81,12 @@ impl Figure2<'_> {
                 .x_label_area_size(36)
                 .y_label_area_size(50)
                 .build_cartesian_2d(edges[0]..edges[n], 0.0..ymax)?;
+            let x_desc = match self.feature {
+                "x-velocity" => "x-velocity (m/s)".to_string(),
+                f => f.to_string(),
+            };
             c.configure_mesh()
-                .x_desc("x-velocity (m/s)")
+                .x_desc(x_desc)
                 .y_desc("fraction of steps")
                 .disable_x_mesh()
                 .draw()?;
@@ -192,6 +198,7 @@ mod tests {
         let f = Figure2 {
             arch: "cedt",
             env: "hopper",
+            feature: "x-velocity",
             target_name: "best",
             edges: &edges,
             rollout: &[0, 0, 1, 9],
@@ -235,6 +242,7 @@ mod tests {
         let f = Figure2 {
             arch: "cedt",
             env: "hopper",
+            feature: "x-velocity",
             target_name: "heldout:3 (best 3, episode 41)",
             edges: &edges,
             rollout: &[1, 2, 3, 4],

@@ -7,7 +7,7 @@ use anyhow::{Context as _, Result, bail};
 use cedm_runtime::{Feed, SequenceModel, replay};
 use clap::ValueEnum;
 
-use crate::files::{Trajectory, load_model};
+use crate::files::{Dataset, For, Want, load_model};
 use crate::out::emit;
 
 /// `cedm replay`.
@@ -39,30 +39,41 @@ pub fn run(a: &Args) -> Result<()> {
     let (policy, trajectory, json) = (&a.policy, &a.trajectory, a.json);
     let model = load_model(policy)?;
     let spec = model.spec();
-    let traj = Trajectory::read(trajectory, spec.state_dim, spec.act_dim)?;
+    // replay has no env: a recording of any env with the policy's widths replays
+    let of = For::Policy {
+        model: &model,
+        force_env: true,
+    };
+    let want = Want {
+        actions: true,
+        rewards: true,
+        ..Want::default()
+    };
+    let traj = Dataset::read(trajectory, of, want)?;
+    // several episodes replayed as one would run across their boundaries
+    traj.one_episode(
+        "it is a dataset, not one recorded episode; cut one episode out, or use `cedm eace \
+         --dataset` for every episode",
+    )?;
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+    let (observations, actions) = (f32s(&traj.observations), f32s(&traj.actions));
+    let rewards = f32s(traj.rewards.as_deref().unwrap_or_default());
     let feed = match a.feed {
         FeedArg::Recorded => Feed::Recorded,
         FeedArg::Own => Feed::Own,
     };
-    let mut out = vec![0.0f32; traj.steps * spec.act_dim];
+    let mut out = vec![0.0f32; traj.rows * spec.act_dim];
     let mut p = model.policy();
-    let steps = replay(
-        &mut p,
-        &traj.observations,
-        &traj.actions,
-        &traj.rewards,
-        feed,
-        &mut out,
-    )
-    .with_context(|| format!("replaying {}", trajectory.display()))?;
+    let steps = replay(&mut p, &observations, &actions, &rewards, feed, &mut out)
+        .with_context(|| format!("replaying {}", trajectory.display()))?;
     if steps == 0 {
         bail!("the policy took no step");
     }
     let rows: Vec<&[f32]> = out[..steps * spec.act_dim].chunks(spec.act_dim).collect();
-    if steps < traj.steps {
+    if steps < traj.rows {
         eprintln!(
             "note: the policy stopped after {steps} of {} steps (end of its target trajectory)",
-            traj.steps
+            traj.rows
         );
     }
     if json {

@@ -8,7 +8,7 @@ use cedm_sim::Locomotion;
 use serde::Serialize;
 
 use crate::args::{ClosedLoopArgs, check_episodes};
-use crate::episode::{self, Episode, closed_loop};
+use crate::episode::{Episode, closed_loop};
 use crate::files::load_model;
 use crate::out::{count, emit, emit_json};
 use crate::stats::mean_std;
@@ -40,14 +40,14 @@ struct Report {
 pub fn run(a: &Args) -> Result<()> {
     check_episodes(a.episodes)?;
     let model = load_model(&a.common.policy)?;
-    let task = episode::task(&model, &a.common)?;
+    let task = a.common.task(&model)?;
     let seed = a.common.seed;
     let mut e = Locomotion::on(task, a.common.mujoco.mujoco)?;
     let mut policy = model.policy();
     let mut episodes = Vec::with_capacity(a.episodes);
     for i in 0..a.episodes as u64 {
         policy.reset();
-        episodes.push(closed_loop(&mut policy, &mut e, seed + i, |_, _| {})?);
+        episodes.push(closed_loop(&mut policy, &mut e, seed + i, &mut ())?);
     }
     let (return_mean, return_std) = mean_std(episodes.iter().map(|e| e.ret));
     let (normalized_mean, normalized_std) = mean_std(episodes.iter().map(|e| e.normalized));

@@ -2,6 +2,10 @@
 //! paced in real time, with step latency, schedule jitter, missed deadlines, memory and faults
 //! measured (docs/deploy.md).
 //!
+//! The loop is `episode::closed_loop`, the one `rollout` and `eval` run; what makes it a
+//! controller is its hook, [`Controller`]: the pacing, the budget, the faults and the safe
+//! action. With no fault, a run's episodes are `rollout`'s for the same seed.
+//!
 //! Pacing keeps an absolute schedule: the deadline of step `k` is `start + k * period`, so a
 //! late step never pushes the later ones back. A step that overruns the next deadline is counted
 //! as missed and the ticks it overran are skipped rather than run back to back.
@@ -9,16 +13,17 @@
 use std::fmt::Write as _;
 use std::time::{Duration, Instant};
 
-use anyhow::{Context as _, Result, bail};
-use cedm_models::{Model, PolicyFile};
+use anyhow::{Result, bail};
+use cedm_count_alloc::live_bytes;
+use cedm_models::Model;
 use cedm_runtime::{Policy, StepError};
 use cedm_sim::{Env, Locomotion};
 use clap::ValueEnum;
 use serde::Serialize;
 
 use crate::args::{ClosedLoopArgs, check_episodes};
-use crate::episode::{self, End, action_to_f64, obs_to_f32};
-use crate::files::policy_error;
+use crate::episode::{self, End, Hook, closed_loop, obs_to_f32};
+use crate::files::load_model;
 use crate::out::{count, emit, emit_json};
 use crate::stats::{Latency, p999_note};
 
@@ -133,7 +138,8 @@ struct Report {
     /// VmRSS and VmHWM of this process at the end, from /proc/self/status.
     rss_kib: Option<u64>,
     peak_rss_kib: Option<u64>,
-    /// The weights as held in memory (f32), shared by every episode.
+    /// What the loaded model holds, shared by every episode: the weights as f32, each layer's
+    /// copy packed for the SIMD kernels, and the normalisation, bins and targets of the file.
     weight_bytes: usize,
     /// One episode's state: the Policy (context rings, return-to-go) plus its scratch buffers.
     episode_state_bytes: usize,
@@ -171,14 +177,6 @@ fn validate(a: &Args) -> Result<()> {
     Ok(())
 }
 
-/// Bytes the weights take once loaded: every tensor of the file as f32.
-fn weight_bytes(file: &PolicyFile<'_>) -> usize {
-    file.tensors()
-        .iter()
-        .map(|t| t.shape.iter().product::<usize>() * size_of::<f32>())
-        .sum()
-}
-
 /// `VmRSS` and `VmHWM` in KiB (Linux only; `None` elsewhere).
 fn rss_kib() -> (Option<u64>, Option<u64>) {
     let Ok(s) = std::fs::read_to_string("/proc/self/status") else {
@@ -203,13 +201,103 @@ fn wait_until(deadline: Instant) {
     }
 }
 
+/// One episode of a run as its controller sees it: [`Hook`] around each step of the closed
+/// loop, recording into the run's latency and jitter samples.
+struct Controller<'a> {
+    a: &'a Args,
+    period: Duration,
+    budget: Duration,
+    latency_ns: &'a mut Vec<u64>,
+    jitter_ns: &'a mut Vec<u64>,
+    faults: Faults,
+    missed: usize,
+    in_a_row: usize,
+    /// The episode's start (its step 0) and the tick of the step to come.
+    start: Instant,
+    tick: u32,
+}
+
+impl Hook for Controller<'_> {
+    fn before_step(&mut self, step: usize, obs: &mut [f32]) {
+        if step == 0 {
+            self.start = Instant::now();
+        } else {
+            self.tick += 1;
+            // the last step overran this one's deadline: count it and skip to the first tick
+            // still ahead (said here, before a step that runs: an episode's last step misses
+            // nothing)
+            let now = Instant::now();
+            let deadline = self.start + self.period * self.tick;
+            if self.a.realtime && now > deadline {
+                let behind = (now - deadline).as_nanos() / self.period.as_nanos().max(1);
+                self.missed += 1;
+                self.tick = self.tick.saturating_add(behind as u32 + 1);
+            }
+        }
+        if self.a.realtime {
+            let deadline = self.start + self.period * self.tick;
+            wait_until(deadline);
+            let late = Instant::now().saturating_duration_since(deadline);
+            self.jitter_ns.push(late.as_nanos() as u64);
+        }
+        if let Some(n) = self.a.inject_nan_every
+            && (step + 1).is_multiple_of(n)
+        {
+            obs[0] = f32::NAN;
+        }
+    }
+
+    fn in_time(&mut self, took: Duration) -> bool {
+        let in_time = took <= self.budget;
+        if !in_time {
+            self.faults.over_budget += 1;
+        }
+        in_time
+    }
+
+    fn refused(&mut self, err: StepError) -> Result<()> {
+        match err {
+            StepError::ModelOutput { .. } => self.faults.model_output += 1,
+            // a wrong-length or non-finite observation (or reward): the policy is unchanged
+            _ => self.faults.observation += 1,
+        }
+        Ok(())
+    }
+
+    fn safe_action(&self, action: &mut [f32]) {
+        if self.a.safe_action == SafeAction::Zero {
+            action.fill(0.0);
+        }
+    }
+
+    fn stepped(&mut self, took: Duration) {
+        self.latency_ns.push(took.as_nanos() as u64);
+        if let Some(us) = self.a.inject_stall_us {
+            std::thread::sleep(Duration::from_micros(us));
+        }
+    }
+
+    fn after_step(&mut self, _obs: &[f32], fault: bool, warned: bool) -> Option<End> {
+        if warned {
+            self.faults.simulator_warning += 1;
+        }
+        self.in_a_row = if fault || warned {
+            self.in_a_row + 1
+        } else {
+            0
+        };
+        (self.in_a_row >= self.a.max_faults).then_some(End::Faults)
+    }
+}
+
 pub fn run(a: &Args) -> Result<()> {
     validate(a)?;
-    let path = &a.common.policy;
-    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
-    let model = Model::from_bytes(&bytes).with_context(|| policy_error(path))?;
-    let file = PolicyFile::parse(&bytes)?;
-    let task = episode::task(&model, &a.common)?;
+    // what the model holds: the heap it took to load, less what the load freed again (the
+    // file's bytes, the tensors before their transposes)
+    let before = live_bytes();
+    let model = load_model(&a.common.policy)?;
+    let weight_bytes = (live_bytes() - before).max(0) as usize + size_of::<Model>();
+    let task = a.common.task(&model)?;
     let mut e = Locomotion::on(task, a.common.mujoco.mujoco)?;
     let sp = e.spec();
     let hz = a.hz.unwrap_or(1.0 / sp.dt);
@@ -230,118 +318,37 @@ pub fn run(a: &Args) -> Result<()> {
     let mut policy = model.policy();
     let scratch_bytes = model.scratch().heap_bytes();
     let episode_state_bytes = size_of::<Policy<'_, Model>>() + scratch_bytes;
-    // every buffer the loop touches is made here, before the first step
+    // the samples of every step are kept from before the first step (each episode's loop
+    // makes its own three small buffers at its start)
     let cap = a.episodes.saturating_mul(sp.max_steps).min(10_000_000);
     let mut latency_ns: Vec<u64> = Vec::with_capacity(cap);
     let mut jitter_ns: Vec<u64> = Vec::with_capacity(if a.realtime { cap } else { 0 });
-    let mut obs32 = vec![0.0f32; sp.obs_dim];
-    let mut action = vec![0.0f32; sp.act_dim];
-    let mut act64 = vec![0.0f64; sp.act_dim];
     let mut episodes = Vec::with_capacity(a.episodes);
-    let mut total_steps = 0usize;
     // one uncounted step first, so the first measured one does not pay for page faults
+    let mut obs32 = vec![0.0f32; sp.obs_dim];
     obs_to_f32(&mut obs32, e.reset(a.common.seed));
     let _ = policy.step(&obs32, 0.0);
 
     for i in 0..a.episodes as u64 {
         let seed = a.common.seed + i;
         policy.reset();
-        let obs = e.reset(seed);
-        obs_to_f32(&mut obs32, obs);
-        action.fill(0.0);
-        let mut faults = Faults::default();
-        let (mut ret, mut steps, mut missed, mut in_a_row) = (0.0f64, 0usize, 0usize, 0usize);
-        // rewards of steps whose policy step faulted, owed to the next step's return-to-go
-        let mut owed_reward = 0.0f64;
-        let mut warnings_before = e.warnings();
-        let start = Instant::now();
-        let mut tick: u32 = 0;
-        let end = loop {
-            let deadline = start + period * tick;
-            if a.realtime {
-                wait_until(deadline);
-            }
-            let t0 = Instant::now();
-            if a.realtime {
-                jitter_ns.push(t0.saturating_duration_since(deadline).as_nanos() as u64);
-            }
-            if let Some(n) = a.inject_nan_every
-                && (steps + 1).is_multiple_of(n)
-            {
-                obs32[0] = f32::NAN;
-            }
-            let (mut fault, mut late) = (true, false);
-            match policy.step(&obs32, owed_reward) {
-                Ok(out) => {
-                    if t0.elapsed() > budget {
-                        faults.over_budget += 1;
-                        late = true;
-                    } else {
-                        action.copy_from_slice(out);
-                        fault = false;
-                    }
-                    owed_reward = 0.0;
-                }
-                Err(StepError::TargetExhausted { .. }) => break End::TargetExhausted,
-                Err(StepError::EpisodeOver { .. }) => break End::MaxEpLen,
-                Err(StepError::ModelOutput { .. }) => faults.model_output += 1,
-                // a wrong-length or non-finite observation (or reward): the policy is unchanged
-                Err(_) => faults.observation += 1,
-            }
-            if fault && a.safe_action == SafeAction::Zero {
-                action.fill(0.0);
-            }
-            if late {
-                // the context records the action actually applied (a refused step is not in
-                // the context at all, so there is nothing to correct)
-                policy
-                    .feed_action(&action)
-                    .context("recording the safe action")?;
-            }
-            latency_ns.push(t0.elapsed().as_nanos() as u64);
-            if let Some(us) = a.inject_stall_us {
-                std::thread::sleep(Duration::from_micros(us));
-            }
-            action_to_f64(&mut act64, &action);
-            let s = e.step(&act64).context("simulator step")?;
-            ret += s.reward;
-            owed_reward += s.reward;
-            steps += 1;
-            obs_to_f32(&mut obs32, s.obs);
-            let (terminated, truncated) = (s.terminated, s.truncated);
-            let warnings = e.warnings();
-            if warnings > warnings_before {
-                faults.simulator_warning += 1;
-                fault = true;
-            }
-            warnings_before = warnings;
-            in_a_row = if fault { in_a_row + 1 } else { 0 };
-            if terminated {
-                break End::Terminated;
-            }
-            if truncated {
-                break End::Truncated;
-            }
-            if in_a_row >= a.max_faults {
-                break End::Faults;
-            }
-            tick += 1;
-            if a.realtime {
-                // overran the next deadline: count it and skip to the first tick still ahead
-                let now = Instant::now();
-                let next = start + period * tick;
-                if now > next {
-                    let behind = (now - next).as_nanos() / period.as_nanos().max(1);
-                    missed += 1;
-                    tick = tick.saturating_add(behind as u32 + 1);
-                }
-            }
+        let mut control = Controller {
+            a,
+            period,
+            budget,
+            latency_ns: &mut latency_ns,
+            jitter_ns: &mut jitter_ns,
+            faults: Faults::default(),
+            missed: 0,
+            in_a_row: 0,
+            start: Instant::now(),
+            tick: 0,
         };
-        total_steps += steps;
+        let episode = closed_loop(&mut policy, &mut e, seed, &mut control)?;
         episodes.push(RunEpisode {
-            episode: episode::Episode::new(task, seed, steps, ret, end),
-            faults,
-            missed_deadlines: missed,
+            episode,
+            faults: control.faults,
+            missed_deadlines: control.missed,
         });
     }
 
@@ -357,7 +364,7 @@ pub fn run(a: &Args) -> Result<()> {
         budget_us: budget.as_secs_f64() * 1e6,
         safe_action: a.safe_action,
         max_faults: a.max_faults,
-        steps: total_steps,
+        steps: episodes.iter().map(|e| e.episode.steps).sum(),
         return_mean: episodes.iter().map(|e| e.episode.ret).sum::<f64>() / episodes.len() as f64,
         missed_deadlines: episodes.iter().map(|e| e.missed_deadlines).sum(),
         episodes,
@@ -366,7 +373,7 @@ pub fn run(a: &Args) -> Result<()> {
         faults,
         rss_kib: rss,
         peak_rss_kib: peak,
-        weight_bytes: weight_bytes(&file),
+        weight_bytes,
         episode_state_bytes,
         scratch_bytes,
     };

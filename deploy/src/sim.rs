@@ -1,15 +1,15 @@
 //! `cedm sim`: MuJoCo open loop, from a given state through given actions, or from a dataset
-//! row's recorded state through its recorded actions, measuring the drift (`Recording`).
+//! row's recorded state through its recorded actions, measuring the drift (`Drift`).
 
 use std::fmt::Write as _;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{Context as _, Result, bail};
-use cedm_sim::{Env, Locomotion, Task, score};
+use cedm_sim::{Env, Locomotion, score};
 use serde::Serialize;
 
 use crate::args::{EnvArg, MujocoArg};
-use crate::files::{metadata, read_arrays, take, unless_dataset};
+use crate::files::{Dataset, For, Want, read_arrays, take};
 use crate::out::{count, emit};
 
 /// `cedm sim`.
@@ -93,147 +93,37 @@ fn max_abs_diff(sim: &[f64], recorded: &[f64], as_f32: bool) -> f64 {
     })
 }
 
-/// A dataset opened for `cedm sim --dataset`: its task, and the columns a replay compares.
-struct Recording {
-    path: PathBuf,
-    task: Task,
-    rows: usize,
-    obs: Vec<f64>,
-    next_obs: Option<Vec<f64>>,
-    actions: Vec<f64>,
-    rewards: Vec<f64>,
-    ends: Vec<bool>,
-    terminals: Vec<bool>,
-    qpos: Vec<f64>,
-    qvel: Vec<f64>,
-}
-
-impl Recording {
-    fn read(path: &Path, env: Option<EnvArg>) -> Result<Recording> {
-        let meta: Option<serde_json::Value> =
-            metadata(path, "dataset").and_then(|m| serde_json::from_str(&m).ok());
-        let recorded = meta
-            .as_ref()
-            .and_then(|m| m["env"].as_str().map(String::from));
-        let task = match (env, recorded.as_deref()) {
-            (Some(e), Some(r)) if e.name() != r => bail!(
-                "{} was made for {r}, not --env {}; drop --env or pass the right file",
-                path.display(),
-                e.name()
-            ),
-            (Some(e), _) => e.task(),
-            (None, Some(r)) => Task::from_name(r)?,
-            (None, None) => match unless_dataset(path) {
-                other if !other.is_empty() => bail!("{} is no dataset{other}", path.display()),
-                _ => bail!(
-                    "{} does not say its env (no cedm metadata); pass --env \
-                     halfcheetah|hopper|walker2d",
-                    path.display()
-                ),
-            },
-        };
-        let sp = Locomotion::new(task)?.spec();
-        let env = task.name();
-        let mut a = read_arrays(path)?;
-        for k in ["infos/qpos", "infos/qvel"] {
-            if !a.contains_key(k) {
-                bail!(
-                    "{} has no '{k}': cedm sim --dataset starts from a row's recorded state \
-                     (infos/qpos and infos/qvel); the files of cedm datagen hold them, and so do \
-                     D4RL's v2 .hdf5 files (import one with python -m cedm_export dataset --d4rl)",
-                    path.display()
-                );
-            }
-        }
-        // the env's columns: a dataset of another env fails here, saying so
-        let mut columns = |name: &str, cols: usize, has: String| {
-            let why =
-                format!("{env} has {has}; was the dataset recorded in another env? pass its --env");
-            take(&mut a, path, name, Some(cols), &why)
-        };
-        let obs = columns(
-            "observations",
-            sp.obs_dim,
-            format!("{}-dim observations", sp.obs_dim),
-        )?;
-        let acts = columns("actions", sp.act_dim, format!("{} actuators", sp.act_dim))?;
-        let qpos = columns("infos/qpos", sp.nq, format!("nq = {}", sp.nq))?;
-        let qvel = columns("infos/qvel", sp.nv, format!("nv = {}", sp.nv))?;
-        let d4rl = "a dataset needs terminals and timeouts (D4RL keys)";
-        let rew = take(&mut a, path, "rewards", None, "")?;
-        let term = take(&mut a, path, "terminals", None, d4rl)?;
-        let tout = take(&mut a, path, "timeouts", None, d4rl)?;
-        let next_obs = match a.contains_key("next_observations") {
-            true => Some(take(&mut a, path, "next_observations", Some(sp.obs_dim), "")?.data),
-            false => None,
-        };
-        let rows = rew.shape[0];
-        let lens = [
-            ("observations", obs.shape[0]),
-            ("actions", acts.shape[0]),
-            ("terminals", term.shape[0]),
-            ("timeouts", tout.shape[0]),
-            ("infos/qpos", qpos.shape[0]),
-            ("infos/qvel", qvel.shape[0]),
-        ];
-        if let Some((k, n)) = lens.iter().find(|(_, n)| *n != rows) {
-            bail!(
-                "{}: '{k}' has {n} rows and 'rewards' {rows}; every key needs one row per step",
-                path.display()
-            );
-        }
-        if next_obs
-            .as_ref()
-            .is_some_and(|v| v.len() != rows * sp.obs_dim)
-        {
-            bail!(
-                "{}: 'next_observations' and 'rewards' disagree in rows",
-                path.display()
-            );
-        }
-        let ends = (0..rows)
-            .map(|i| term.data[i] != 0.0 || tout.data[i] != 0.0)
-            .collect();
-        Ok(Recording {
-            path: path.to_path_buf(),
-            task,
-            rows,
-            obs: obs.data,
-            next_obs,
-            actions: acts.data,
-            rewards: rew.data,
-            ends,
-            terminals: term.data.iter().map(|&v| v != 0.0).collect(),
-            qpos: qpos.data,
-            qvel: qvel.data,
-        })
+/// The rows of `ds` from `row` to the end of its episode (a terminal or timeout, or the file's
+/// end).
+fn episode_from(ds: &Dataset, row: usize) -> Result<std::ops::Range<usize>> {
+    if row >= ds.rows {
+        bail!(
+            "--row {row} is outside {}'s {} (0 to {})",
+            ds.path.display(),
+            count(ds.rows, "row"),
+            ds.rows.saturating_sub(1)
+        );
     }
-
-    /// The rows from `row` to the end of its episode (a terminal or timeout, or the file's end).
-    fn episode_from(&self, row: usize) -> Result<std::ops::Range<usize>> {
-        if row >= self.rows {
-            bail!(
-                "--row {row} is outside {}'s {} (0 to {})",
-                self.path.display(),
-                count(self.rows, "row"),
-                self.rows.saturating_sub(1)
-            );
-        }
-        let end = (row..self.rows)
-            .find(|&i| self.ends[i])
-            .map_or(self.rows, |i| i + 1);
-        Ok(row..end)
-    }
+    let end = (row..ds.rows)
+        .find(|&i| ds.ends[i])
+        .map_or(ds.rows, |i| i + 1);
+    Ok(row..end)
 }
 
 pub fn run(a: &Args) -> Result<()> {
+    let want = Want {
+        actions: true,
+        rewards: true,
+        episodes: true,
+        states: true,
+    };
     let recording = a
         .dataset
         .as_deref()
-        .map(|d| Recording::read(d, a.env))
+        .map(|d| Dataset::read(d, For::Env(a.env), want))
         .transpose()?;
-    let task = match (&recording, a.env) {
-        (Some(r), _) => r.task,
+    let task = match (recording.as_ref().and_then(|r| r.task), a.env) {
+        (Some(t), _) => t,
         (None, Some(e)) => e.task(),
         (None, None) => bail!("give --env, or --dataset to start from one of its rows"),
     };
@@ -242,7 +132,7 @@ pub fn run(a: &Args) -> Result<()> {
     let sp = e.spec();
     let (nq, nv, s, na) = (sp.nq, sp.nv, sp.obs_dim, sp.act_dim);
     let replay = match &recording {
-        Some(r) => Some((r, r.episode_from(a.row.unwrap_or(0))?)),
+        Some(r) => Some((r, episode_from(r, a.row.unwrap_or(0))?)),
         None => None,
     };
     let (qpos, qvel, from) = match (&replay, &a.init_state) {
@@ -287,7 +177,11 @@ pub fn run(a: &Args) -> Result<()> {
         row: rows.start,
         end: rows.end,
         episode_complete: r.ends[rows.end - 1],
-        max_obs: max_abs_diff(obs0, &r.obs[rows.start * s..(rows.start + 1) * s], true),
+        max_obs: max_abs_diff(
+            obs0,
+            &r.observations[rows.start * s..(rows.start + 1) * s],
+            true,
+        ),
         terminations_agree: true,
         ..Drift::default()
     });
@@ -308,14 +202,14 @@ pub fn run(a: &Args) -> Result<()> {
         let (terminated, truncated) = (st.terminated, st.truncated);
         if let (Some(d), Some((r, rows))) = (drift.as_mut(), compare) {
             let i = rows.start + t;
-            let next = r.next_obs.as_ref().map_or_else(
-                || (i + 1 < rows.end).then(|| &r.obs[(i + 1) * s..(i + 2) * s]),
+            let next = r.next_observations.as_ref().map_or_else(
+                || (i + 1 < rows.end).then(|| &r.observations[(i + 1) * s..(i + 2) * s]),
                 |n| Some(&n[i * s..(i + 1) * s]),
             );
             if let Some(next) = next {
                 d.max_obs = worse(d.max_obs, max_abs_diff(e.observation(), next, true));
             }
-            let reward = (out.rewards[t] as f32 as f64 - r.rewards[i]).abs();
+            let reward = (out.rewards[t] as f32 as f64 - r.ret(i..i + 1)).abs();
             d.max_reward = worse(d.max_reward, reward);
             if i + 1 < rows.end {
                 let q = max_abs_diff(e.qpos(), &r.qpos[(i + 1) * nq..(i + 2) * nq], false);

@@ -547,7 +547,7 @@ fn sim_from_a_dataset_row() {
         ),
         (
             vec!["sim", "--dataset", nm, "--env", "walker2d"],
-            "expected [T, 17] (walker2d has 17-dim observations; was the dataset recorded in another env? pass its --env)",
+            "holds 11-dim observations, but walker2d has 17; pass --env hopper",
         ),
         (vec!["sim", "--dataset", nm], "does not say its env"),
         (vec!["sim", "--row", "3"], "--dataset"),

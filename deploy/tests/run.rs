@@ -190,3 +190,108 @@ fn bad_flags_are_refused_with_what_to_give() {
         assert!(!err.contains("panicked"), "{err}");
     }
 }
+
+fn zoo(rel: &str) -> String {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../zoo")
+        .join(rel)
+        .display()
+        .to_string()
+}
+
+/// `run` is `rollout`'s closed loop with a controller's hook: where no fault fires (a budget no
+/// step can overrun), its episodes are `rollout`'s for the same seed, step for step. A DT (its
+/// return-to-go takes every reward) and a CEDC, two episodes each.
+#[test]
+fn run_gives_rollouts_episodes_when_no_fault_fires() {
+    for policy in [
+        zoo("hopper-medium/dt.safetensors"),
+        zoo("hopper-medium-replay/cedc.safetensors"),
+    ] {
+        let common = [
+            "--policy",
+            &policy,
+            "--episodes",
+            "2",
+            "--seed",
+            "11",
+            "--json",
+        ];
+        let json = |cmd: &str, extra: &[&str]| -> serde_json::Value {
+            let mut args = vec![cmd];
+            args.extend_from_slice(&common);
+            args.extend_from_slice(extra);
+            let (ok, out, err) = cedm(&args);
+            assert!(ok, "{args:?}: {err}");
+            serde_json::from_str(&out).expect("json")
+        };
+        let run = json("run", &["--budget-us", "10000000"]);
+        let rollout = json("rollout", &[]);
+        assert_eq!(run["faults"]["over_budget"].as_u64(), Some(0), "{policy}");
+        assert_eq!(run["faults"]["observation"].as_u64(), Some(0), "{policy}");
+        assert_eq!(run["faults"]["model_output"].as_u64(), Some(0), "{policy}");
+        let (r, o) = (&run["episodes"], &rollout["episodes"]);
+        assert_eq!(r.as_array().map(Vec::len), Some(2), "{policy}");
+        for i in 0..2 {
+            for key in ["seed", "steps", "return", "normalized", "end"] {
+                assert_eq!(r[i][key], o[i][key], "{policy} episode {i} {key}");
+            }
+        }
+        // the episodes ran, for long enough that a difference would show
+        assert!(r[0]["steps"].as_u64() > Some(100), "{policy}: {r}");
+    }
+}
+
+/// `weight_bytes` is what the loaded model holds: every tensor as f32 and, on x86-64, each
+/// layer's copy packed into 32-column panels with its bias, `ceil(N / 32) (K + 1) 32` floats
+/// for a `K x N` layer. The reference here is computed from the file alone, counting every 2-D
+/// weight but the embedding tables as a layer (the models leave the state and return heads
+/// unloaded, and hold a few KiB of normalisation and config: 1.5% below it for the demo, 0.7%
+/// for the CEDT); the old figure, the tensors alone, is 39% and 45% below it.
+#[test]
+fn weight_bytes_count_the_packed_copies() {
+    for rel in [
+        "dt-hopper-demo.f16.safetensors",
+        "hopper-medium/cedt.safetensors",
+    ] {
+        let policy = zoo(rel);
+        let bytes = std::fs::read(&policy).expect("policy");
+        let file = cedm_tensorfile::File::parse(&bytes).expect("parse");
+        let (mut tensors, mut packed) = (0usize, 0usize);
+        for (name, t) in file.tensors() {
+            let shape = t.shape();
+            tensors += shape.iter().product::<usize>() * 4;
+            let table = name.contains("embed_timestep") || name.contains(".wte.");
+            if let ([a, b], true, false) = (shape, name.ends_with(".weight"), table) {
+                // GPT-2's Conv1D layers are stored [in, out], nn.Linear's [out, in]
+                let (k, n) = if name.starts_with("transformer.h.") {
+                    (*a, *b)
+                } else {
+                    (*b, *a)
+                };
+                packed += n.div_ceil(32) * (k + 1) * 32 * 4;
+            }
+        }
+        let want = if cfg!(target_arch = "x86_64") {
+            tensors + packed
+        } else {
+            tensors
+        };
+        let (ok, out, err) = cedm(&[
+            "run",
+            "--policy",
+            &policy,
+            "--json",
+            "--budget-us",
+            "10000000",
+        ]);
+        assert!(ok, "{err}");
+        let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+        let held = v["weight_bytes"].as_u64().expect("weight_bytes") as f64;
+        let off = (held - want as f64).abs() / want as f64;
+        assert!(
+            off < 0.03,
+            "{rel}: weight_bytes {held}, {want} from the file ({off:.4} off)"
+        );
+    }
+}

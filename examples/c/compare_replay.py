@@ -3,19 +3,21 @@
 
 Both run the same Rust code (cedm_runtime::Policy over cedm_models::Model, teacher-forced), so
 the actions must be identical as float32: the bound is 0. The C program prints 9 significant
-digits and `cedm` prints JSON numbers; both read back to the exact float32.
+digits and `cedm` prints JSON numbers; both read back to the exact float32. Against a `cedm` of
+another ISA (the aarch64 example under qemu against the x86 `cedm`, scripts/test_aarch64.sh)
+the kernels sum in another order: `--bound` then says by how much they may differ.
 
     python compare_replay.py --cedm target/release/cedm --policy P --trajectory T REPLAY [REPLAY...]
+    python compare_replay.py --cedm "qemu-aarch64-static cedm" --runner qemu-aarch64-static ...
 """
 
 import argparse
 import json
+import shlex
 import subprocess
 import sys
 
 import numpy as np
-
-BOUND = 0.0
 
 
 def run(cmd):
@@ -27,19 +29,23 @@ def run(cmd):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--cedm", required=True)
+    ap.add_argument("--cedm", required=True, help="the cedm command (split like a shell line)")
     ap.add_argument("--policy", required=True)
     ap.add_argument("--trajectory", required=True)
+    ap.add_argument("--runner", default="", help="what runs the C binaries (e.g. qemu-aarch64-static)")
+    ap.add_argument("--bound", type=float, default=0.0, help="max |C - cedm replay| (0: the same build)")
     ap.add_argument("replay", nargs="+", help="C example binaries to check")
     a = ap.parse_args()
+    bound = a.bound
 
+    cedm = shlex.split(a.cedm)
     ref = json.loads(
-        run([a.cedm, "replay", "--policy", a.policy, "--trajectory", a.trajectory, "--feed", "recorded", "--json"])
+        run([*cedm, "replay", "--policy", a.policy, "--trajectory", a.trajectory, "--feed", "recorded", "--json"])
     )
     want = np.array(ref["actions"], dtype=np.float64).astype(np.float32)
     failed = False
     for exe in a.replay:
-        rows = [line.split() for line in run([exe, a.policy, a.trajectory]).splitlines()]
+        rows = [line.split() for line in run([*shlex.split(a.runner), exe, a.policy, a.trajectory]).splitlines()]
         steps = [int(r[0]) for r in rows]
         got = np.array([[float(v) for v in r[1:]] for r in rows], dtype=np.float64).astype(np.float32)
         if steps != list(range(len(rows))) or got.shape != want.shape:
@@ -49,11 +55,11 @@ def main():
         diff = np.abs(got.astype(np.float64) - want.astype(np.float64))
         worst = float(diff.max())
         t, i = np.unravel_index(int(diff.argmax()), diff.shape)
-        ok = worst <= BOUND
+        ok = worst <= bound
         where = "" if ok else f" at step {t}, action {i}: {float(got[t, i])} vs {float(want[t, i])}"
         print(
             f"capi: {exe}: {got.shape[0]} steps x {got.shape[1]}, max |C - cedm replay| = "
-            f"{worst:.3g} (bound {BOUND:g}){where} -> {'ok' if ok else 'FAILED'}"
+            f"{worst:.3g} (bound {bound:g}){where} -> {'ok' if ok else 'FAILED'}"
         )
         failed |= not ok
     sys.exit(1 if failed else 0)

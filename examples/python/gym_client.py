@@ -7,20 +7,32 @@
 With --unix PATH it connects to a running `cedm serve --policy P --unix PATH` instead of
 starting one on stdio. The server's context holds the actions it served; an action clipped
 here before it is applied is fed back with `feed` so the context holds what was done.
+The defaults of --cedm and --policy are found from this file's folder, so the example runs from
+any working directory of a built checkout.
+
+Seeds: episode i resets Gymnasium's env with `seed + i`, Gymnasium's own seeding (its
+`np_random`), which is not cedm's: `cedm rollout --seed 0` draws the same v4 reset noise from
+another generator, so the same number starts another pose and gives other returns (Hopper seed 0:
+508 steps here against rollout's 494). Compare this example with itself, or `rollout` with
+`eval`, not one with the other.
 """
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 from cedm_export.client import Client, ServerError
 
+ROOT = Path(__file__).resolve().parents[2]
+
 
 def main():
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--cedm", default="target/release/cedm")
-    ap.add_argument("--policy", default="zoo/dt-hopper-demo.f16.safetensors")
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cedm", default=str(ROOT / "target" / "release" / "cedm"), help="the cedm binary")
+    ap.add_argument("--policy", default=str(ROOT / "zoo" / "dt-hopper-demo.f16.safetensors"))
     ap.add_argument("--unix", help="connect to a running server at this socket")
     ap.add_argument("--episodes", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
@@ -30,6 +42,13 @@ def main():
     if args.unix:
         c = Client.unix(args.unix)
     else:
+        if not Path(args.cedm).is_file():
+            sys.exit(
+                f"error: no cedm binary at {args.cedm}: build it with `cargo build --release -p cedm-deploy` "
+                "in the checkout, or pass --cedm PATH"
+            )
+        if not Path(args.policy).is_file():
+            sys.exit(f"error: no policy file at {args.policy}; pass --policy PATH (a cedm .safetensors)")
         c = Client.stdio([args.cedm, "serve", "--policy", args.policy, "--stdio"])
     env = gym.make("Hopper-v4")
     with c:

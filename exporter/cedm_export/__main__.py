@@ -1,4 +1,4 @@
-"""python -m cedm_export {export,golden,simref,dataset,train,sweep,report} ...
+"""python -m cedm_export {export,import-hf,import-corl,golden,simref,dataset,train,sweep,report} ...
 
 export: a reference checkpoint + its dataset -> one policy .safetensors.
 golden: random-weight reference models and their expected actions, for the Rust parity tests.
@@ -7,6 +7,8 @@ dataset: import a D4RL .hdf5 file or a Minari dataset folder.
 train: train a policy with the paper's recipe, checkpointed and resumable, then export it.
 sweep: a study's grid of trials on Ray (study/grid.toml), results in study/results/.
 report: docs/results.md from the study's results.
+import-hf: a Hugging Face DecisionTransformerModel save_pretrained folder -> one policy .safetensors.
+import-corl: CORL's DT checkpoint (dt_checkpoint.pt + config.yaml) -> one policy .safetensors.
 """
 
 import argparse
@@ -14,7 +16,7 @@ import sys
 
 from . import archs
 from .envs import ENVS
-from .errors import CedmError
+from .errors import CedmError, Interrupted
 from .limits import BINS_MAX, K_MAX
 
 ARCHS = list(archs.NAMES)
@@ -58,7 +60,9 @@ def activation_flag(p):
 
 def main(argv=None):
     p = argparse.ArgumentParser(prog="python -m cedm_export", description=__doc__, formatter_class=_Help)
-    sub = p.add_subparsers(dest="cmd", required=True, metavar="{export,golden,simref,dataset,train,sweep,report}")
+    sub = p.add_subparsers(
+        dest="cmd", required=True, metavar="{export,import-hf,import-corl,golden,simref,dataset,train,sweep,report}"
+    )
 
     e = sub.add_parser(
         "export", help="a reference checkpoint + its dataset -> one policy .safetensors", formatter_class=DefaultsHelp
@@ -154,6 +158,11 @@ def main(argv=None):
         choices=["length", "uniform"],
         help="trajectory sampling: by length (kzl DT, DC, DMamba) or uniform (CDT)",
     )
+    t.add_argument(
+        "--keep-targets",
+        action="store_true",
+        help="train on the held-out target episodes too (CDT's protocol holds the 5 best and 5 median out)",
+    )
     t.add_argument("--seed", type=int, default=0, help="seed of the weights, the sampling and dropout")
     t.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where torch trains")
     t.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
@@ -205,15 +214,101 @@ def main(argv=None):
         help="read the tables at this step count (where the curves flatten); default: the largest every seed reached",
     )
 
+    import_flags(sub)
+
     a = p.parse_args(argv)
     try:
         return run(a)
+    except Interrupted as e:
+        print(f"interrupted: {e}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print(f"interrupted: {a.cmd} stopped before it finished", file=sys.stderr)
+        return 130
     except CedmError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     except OSError as e:  # a file we were asked to read or write
         print(f"error: {e.strerror or e}: {e.filename or ''}; check the path and its permissions", file=sys.stderr)
         return 2
+
+
+def import_flags(sub):
+    """The importers' subcommands (cedm_export.importers)."""
+    hf = sub.add_parser(
+        "import-hf",
+        help="a Hugging Face DecisionTransformerModel save_pretrained folder -> one policy .safetensors",
+        formatter_class=DefaultsHelp,
+    )
+    hf.add_argument("folder", help="the folder model.save_pretrained(DIR) wrote (config.json, model.safetensors)")
+    hf.add_argument("--env", required=True, choices=sorted(ENVS), help="the env the model was trained in")
+    hf.add_argument("--out", required=True, help="the policy .safetensors to write")
+    hf.add_argument("--dataset", help="the training dataset: state mean and std + 1e-6 (the blog's), bins for eval")
+    hf.add_argument(
+        "--state-mean", help="the state mean the training used (.npy, .json list or text), with --state-std"
+    )
+    hf.add_argument("--state-std", help="the state std the training used (.npy, .json list or text), with --state-mean")
+    hf.add_argument("--target-return", type=float, help="initial return (default: the blog's, 3600 for hopper)")
+    hf.add_argument("--return-scale", type=float, help="the return-to-go's divisor (default: the blog's 1000)")
+    hf.add_argument("--context-len", type=int, help="window K (default: config max_length, else the blog's 20)")
+    hf.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"], help="stored weight type")
+    hf.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
+    co = sub.add_parser(
+        "import-corl",
+        help="CORL's DT checkpoint (dt_checkpoint.pt, config.yaml) -> one policy .safetensors",
+        formatter_class=DefaultsHelp,
+    )
+    co.add_argument("checkpoint", help="dt_checkpoint.pt ({model_state, state_mean, state_std})")
+    co.add_argument("--config", help="the run's config.yaml (default: the one beside the checkpoint)")
+    co.add_argument("--env", required=True, choices=sorted(ENVS), help="the env the model was trained in")
+    co.add_argument("--out", required=True, help="the policy .safetensors to write")
+    co.add_argument("--num-heads", type=int, help="attention heads, where there is no config.yaml to say")
+    co.add_argument("--target-return", type=float, help="initial return (default: config's first target_returns)")
+    co.add_argument("--dataset", help="the training dataset: bins of the env's x-velocity, so `cedm eval` can measure")
+    co.add_argument("--dtype", default="f32", choices=["f32", "f16", "bf16"], help="stored weight type")
+    co.add_argument("--force", action="store_true", help="overwrite --out if it exists")
+
+
+def run_import(a):
+    if a.cmd == "import-hf":
+        from .importers.hf import import_hf
+
+        positive("--context-len", a.context_len, K_MAX)
+        cfg = import_hf(
+            a.folder,
+            a.env,
+            a.out,
+            dataset=a.dataset,
+            state_mean=a.state_mean,
+            state_std=a.state_std,
+            target_return=a.target_return,
+            return_scale=a.return_scale,
+            context_len=a.context_len,
+            dtype=a.dtype,
+            overwrite=a.force,
+        )
+    else:
+        from .importers.corl import import_corl
+
+        positive("--num-heads", a.num_heads)
+        cfg = import_corl(
+            a.checkpoint,
+            a.env,
+            a.out,
+            config=a.config,
+            num_heads=a.num_heads,
+            target_return=a.target_return,
+            dataset=a.dataset,
+            dtype=a.dtype,
+            overwrite=a.force,
+        )
+    print(
+        f"wrote {a.out}: dt {cfg['env']} S={cfg['state_dim']} A={cfg['act_dim']} H={cfg['hidden_size']} "
+        f"L={cfg['n_layer']} heads={cfg['n_head']} K={cfg['context_len']} {cfg['activation']} ({a.dtype}), "
+        f"from {cfg['provenance']['source']}"
+    )
+    return 0
 
 
 def positive(what, v, hi=None):
@@ -224,6 +319,8 @@ def positive(what, v, hi=None):
 
 
 def run(a):
+    if a.cmd in ("import-hf", "import-corl"):
+        return run_import(a)
     if a.cmd in ("export", "golden", "train"):
         positive("--context-len", a.context_len, K_MAX)
         positive("--n-bins", a.n_bins, BINS_MAX)
@@ -237,43 +334,22 @@ def run(a):
         if a.hidden % a.heads:
             raise CedmError(f"--hidden {a.hidden} is not divisible by --heads {a.heads}")
     if a.cmd == "train":
+        from dataclasses import fields
         from pathlib import Path
 
-        from .train import train
+        from .train import TrainConfig, train
 
         out = a.export or str(Path(a.out_dir) / "policy.safetensors")
-        s = train(
-            a.arch,
-            a.dataset,
-            a.env,
-            a.out_dir,
-            seed=a.seed,
-            device=a.device,
-            threads=a.threads,
-            checkpoint_every=a.checkpoint_every,
-            log_every=a.log_every,
-            resume=a.resume,
-            export_out=out,
-            dtype=a.dtype,
-            force=a.force or a.resume,
-            hist_mode=a.hist_mode,
-            amp=a.amp,
-            kernels=a.kernels,
-            steps=a.steps,
-            batch_size=a.batch_size,
-            lr=a.lr,
-            weight_decay=a.weight_decay,
-            warmup=a.warmup,
-            clip=a.clip,
-            dropout=a.dropout,
-            hidden=a.hidden,
-            layers=a.layers,
-            heads=a.heads,
-            context_len=a.context_len,
-            n_bins=a.n_bins,
-            conv_window=a.conv_window,
-            sampling=a.sampling,
-        )
+        if a.warmup > a.steps:
+            print(
+                f"warning: --warmup {a.warmup} is longer than --steps {a.steps}: the learning rate ends at "
+                f"{a.lr * min(a.steps / a.warmup, 1.0):.3g}, never reaching --lr {a.lr:g}; pass --warmup {a.steps} "
+                "or fewer to reach it",
+                file=sys.stderr,
+            )
+        # the flags that name a TrainConfig field, by name: the one hand-off from argparse
+        conf = TrainConfig.of(**{f.name: getattr(a, f.name) for f in fields(TrainConfig) if hasattr(a, f.name)})
+        s = train(a.arch, a.dataset, a.env, a.out_dir, conf, resume=a.resume, export_out=out, force=a.force or a.resume)
         print(
             f"trained {a.arch} {s['steps']} steps in {s['wall_seconds']} s "
             f"(final loss {s['final_loss']:.4f}); wrote {out}"

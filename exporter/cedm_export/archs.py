@@ -1,14 +1,13 @@
-"""The six kinds, in one place: each kind's family (the reference module and its tensor layout)
-and whether it conditions on a histogram (the CE kinds) or on the return-to-go. train, export,
-golden, the CLI and the study all read it from here."""
+"""The six kinds, in one place: each kind's family (the reference module and its tensor layout),
+whether it conditions on a histogram (the CE kinds) or on the return-to-go, whether it takes the
+padding mask, and each CE kind's baseline. Every question about a kind (train, multirun, export,
+golden, the CLI, the study and its report) is asked here. It imports no reference module at load
+time: `module()` imports the one asked for."""
 
 from dataclasses import dataclass
 
 from .errors import CedmError
-from .limits import BINS_MAX
-
-# rows of the timestep embedding: every reference trains with max_ep_len 1000 (the envs' limit)
-MAX_EP_LEN = 1000
+from .limits import BINS_MAX, MAX_EP_LEN
 
 
 @dataclass(frozen=True)
@@ -74,6 +73,12 @@ class Arch:
         """Only GPT-2 takes the padding mask; DC and DMamba see the padding as tokens."""
         return self.family == "dt"
 
+    def baseline(self):
+        """A CE kind's return-conditioned twin of the same family (cedt -> dt); None for a baseline."""
+        if not self.histogram:
+            return None
+        return next(a.name for a in ARCHS.values() if a.family == self.family and not a.histogram)
+
 
 ARCHS = {
     a.name: a
@@ -87,6 +92,8 @@ ARCHS = {
     )
 }
 NAMES = tuple(ARCHS)
+# (CE kind, its baseline) for each family, in the registry's order: the paper's Tables 1, 2, 3
+CE_PAIRS = tuple((a.name, a.baseline()) for a in ARCHS.values() if a.histogram)
 
 
 def get(name, error=CedmError):

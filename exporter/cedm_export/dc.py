@@ -11,7 +11,7 @@ on any device."""
 import torch
 import torch.nn as nn
 
-from .archs import MAX_EP_LEN
+from .limits import MAX_EP_LEN
 
 
 class Convolution(nn.Module):

@@ -13,8 +13,8 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .archs import MAX_EP_LEN
 from .dc import Backbone, SequenceBase, channel_mlp
+from .limits import MAX_EP_LEN
 
 
 def selective_scan(x, delta, A, B, C, D, mode="sequential"):

@@ -14,7 +14,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .archs import MAX_EP_LEN
+from .limits import MAX_EP_LEN
 
 ACT = {
     "relu": F.relu,

@@ -5,3 +5,8 @@ callers catch it like any exception."""
 
 class CedmError(Exception):
     """A user input the exporter cannot use (file, flag, dataset), with what to do about it."""
+
+
+class Interrupted(CedmError):
+    """The user stopped a long command (Ctrl-C): what was kept and how to go on. The CLI exits
+    with 130, as a shell does for SIGINT."""

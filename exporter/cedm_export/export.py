@@ -14,9 +14,7 @@ from safetensors.torch import save_file
 from . import FORMAT_VERSION, archs
 from .binning import dist_to_go_rows, edges_from_range, target_histogram
 from .data import episodes, load_dataset
-from .dc import DecisionConvFormer
-from .dmamba import DecisionMamba
-from .dt import BUFFER_SUFFIXES, DecisionTransformer
+from .dt import BUFFER_SUFFIXES
 from .envs import env_info
 from .errors import CedmError
 from .files import atomic, json_text
@@ -76,11 +74,14 @@ def family_shapes(family, sd, path):
             f"not a {family.upper()} checkpoint in the reference layout"
         )
     dims = dict(hidden_size=h, state_dim=s, act_dim=a, cond_dim=c, max_ep_len=t_ep, n_layer=n_layer)
+    module = archs.get(family).module()  # the family's baseline kind names its reference module
+    # sizes that no weight's shape depends on (the heads, the activation, K: only DT's mask buffer)
+    k, heads, act = K_MAX, 1, "relu"
     with torch.device("meta"):
         if family == "dt":
             _, inner = shape_of(sd, "transformer.h.0.mlp.c_fc.weight", path)
             dims["n_inner"] = inner
-            ref = DecisionTransformer(s, a, h, n_layer, 1, inner, "relu", 20, t_ep, c)
+            ref = module(s, a, h, n_layer, heads, inner, act, k, t_ep, c)
         elif family == "dc":
             _, _, w = shape_of(sd, "transformer.h.0.conv.rtg_conv1d.weight", path)
             if "transformer.h.0.conv.act_conv1d.weight" not in sd:
@@ -89,14 +90,14 @@ def family_shapes(family, sd, path):
                     "remove_act_embs checkpoints (2 tokens per step) are not supported"
                 )
             dims.update(n_inner=4 * h, conv_window=w)
-            ref = DecisionConvFormer(s, a, h, n_layer, w, 20, t_ep, c)
+            ref = module(s, a, h, n_layer, w, k, t_ep, c)
         else:
             e, n = shape_of(sd, "transformer.h.0.mamba.A_log", path)
             _, _, d_conv = shape_of(sd, "transformer.h.0.mamba.conv1d.weight", path)
             rn, _ = shape_of(sd, "transformer.h.0.mamba.x_proj.weight", path)
             inner, _ = shape_of(sd, "transformer.h.0.mlp_channels.0.weight", path)
             dims.update(n_inner=inner, d_inner=e, d_state=n, d_conv=d_conv, dt_rank=rn - 2 * n)
-            ref = DecisionMamba(s, a, h, n_layer, 20, t_ep, c)
+            ref = module(s, a, h, n_layer, k, t_ep, c)
     buffers = {name for name, _ in ref.named_buffers()}
     want = {k: tuple(v.shape) for k, v in ref.state_dict().items() if k not in buffers}
     return dims, want

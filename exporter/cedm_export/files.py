@@ -3,23 +3,52 @@ and renamed over its final name only once it is whole. An interrupted or failed 
 old file (or none) under the final name, and no temporary file behind. JSON (configs, metadata,
 logs) is made by `json_text`, which refuses NaN and Infinity rather than write invalid JSON."""
 
+import errno
 import json
 import math
 import os
+import shutil
 from contextlib import contextmanager
 from pathlib import Path
 
 from .errors import CedmError
 
+# below this much free space a failed write is taken for a full disk, whatever the writer's words
+# (torch.save says "inline_container.cc ... file write failed", safetensors a SafetensorError)
+FULL_DISK_BYTES = 16 << 20
+
+
+def full_disk(path, err):
+    """A CedmError naming `path` and its file system's free space when `err` is a full disk (ENOSPC,
+    or any failed write with under FULL_DISK_BYTES free there); None otherwise."""
+    try:
+        free = shutil.disk_usage(Path(path).parent).free
+    except OSError:
+        free = None
+    nospace = isinstance(err, OSError) and err.errno in (errno.ENOSPC, errno.EDQUOT)
+    if not nospace and (free is None or free >= FULL_DISK_BYTES):
+        return None
+    left = "" if free is None else f" ({free / 2**20:.1f} MiB free there)"
+    return CedmError(f"could not write {path}: its disk is full{left}; free some space or write elsewhere")
+
 
 @contextmanager
 def atomic(path):
     """Yield a temporary path beside `path`; when the block ends without an error it replaces
-    `path` (one rename), and in every case the temporary file is gone afterwards."""
+    `path` (one rename), and in every case the temporary file is gone afterwards. A write that
+    fails on a full disk is raised as one CedmError naming the path and the free space."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        yield tmp
+        try:
+            yield tmp
+        except CedmError:
+            raise
+        except Exception as e:
+            full = full_disk(path, e)
+            if full is None:
+                raise
+            raise full from e
         # the writers (safetensors' among them) may create the file 0600: give it what a plain
         # open() would, 0666 less the umask
         mask = os.umask(0)

@@ -30,7 +30,7 @@ import torch
 import torch.nn as nn
 from torch.func import functional_call, stack_module_state
 
-from . import fastops, train
+from . import archs, fastops, train
 from .files import json_text
 
 M32 = 0xFFFFFFFF
@@ -164,7 +164,7 @@ class MultiRun:
     def __init__(self, arch, cfg, state_dim, act_dim, seeds, device="cpu", bf16=False):
         self.arch, self.cfg, self.seeds = arch, cfg, [int(s) for s in seeds]
         self.device, self.bf16 = torch.device(device), bf16
-        self.with_mask = arch in ("dt", "cedt")
+        self.with_mask = archs.get(arch).takes_mask()
         self.models, self.torch_rng = [], []
         for s in self.seeds:
             torch.manual_seed(s)
@@ -271,7 +271,8 @@ def train_alone(arch, cfg, state_dim, act_dim, seed, batches, device="cpu", bf16
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min((s + 1) / warm, 1.0))
     losses = []
     for batch in batches:
-        loss = train.gradient_step(model, opt, batch, with_mask=arch in ("dt", "cedt"), bf16=bf16, clip=cfg["clip"])
+        mask = archs.get(arch).takes_mask()
+        loss = train.gradient_step(model, opt, batch, with_mask=mask, bf16=bf16, clip=cfg["clip"])
         sched.step()
         losses.append(loss.item())
     return model, losses

@@ -13,48 +13,15 @@ import statistics
 from collections import defaultdict
 from pathlib import Path
 
+from . import archs, paper
 from .files import write_text
 
 LEVELS = ("medium", "medium-expert", "medium-replay")
 SHORT = {"medium": "Med", "medium-expert": "Med-Exp", "medium-replay": "Med-Rep"}
 ENVS = ("halfcheetah", "hopper", "walker2d")
-PAIRS = (("cedt", "dt"), ("cedc", "dc"), ("cedmamba", "dmamba"))
-
-# The paper's Hopper rows (tables 1, 2, 3, 10-15): metric -> kind -> (Med, Med-Exp, Med-Rep),
-# each (mean, std); None where the paper's table does not give it.
-PAPER = {
-    "w1": {
-        "cedt": ((0.14, 0.02), (0.13, 0.03), (0.26, 0.18)),
-        "dt": ((0.14, 0.02), (0.13, 0.03), (0.70, 0.18)),
-        "cedc": ((0.13, 0.02), (0.12, 0.04), (0.28, 0.19)),
-        "dc": ((0.15, 0.03), (0.15, 0.07), (0.93, 0.33)),
-        "cedmamba": ((0.15, 0.03), (0.10, 0.02), (0.39, 0.23)),
-        "dmamba": ((0.14, 0.03), (0.15, 0.02), (0.65, 0.18)),
-    },
-    "normalized_mean": {
-        "cedt": ((59.85, 0.52), (78.88, 16.25), (62.11, 17.96)),
-        "dt": ((57.80, 2.41), (90.16, 11.58), (20.34, 5.51)),
-        "cedc": ((62.67, 1.62), (75.06, 8.86), (75.14, 13.39)),
-        "dc": ((59.13, 3.28), (76.57, 19.08), (30.84, 24.95)),
-    },
-    "kl": {
-        "cedt": ((0.10, 0.02), (0.10, 0.03), (0.40, 0.38)),
-        "dt": ((0.14, 0.02), (0.15, 0.08), (0.88, 0.41)),
-        "cedc": ((0.11, 0.03), (0.08, 0.03), (0.38, 0.36)),
-        "dc": ((0.17, 0.02), (0.12, 0.05), (0.89, 0.26)),
-        "cedmamba": ((0.10, 0.03), (0.06, 0.01), (0.82, 0.69)),
-        "dmamba": ((0.11, 0.03), (0.19, 0.07), (0.95, 0.40)),
-    },
-    "tv": {
-        "cedt": ((0.18, 0.02), (0.15, 0.03), (0.31, 0.14)),
-        "dt": ((0.19, 0.03), (0.19, 0.07), (0.53, 0.13)),
-        "cedc": ((0.17, 0.03), (0.15, 0.03), (0.31, 0.14)),
-        "dc": ((0.22, 0.02), (0.17, 0.04), (0.51, 0.09)),
-        "cedmamba": ((0.17, 0.02), (0.12, 0.01), (0.47, 0.18)),
-        "dmamba": ((0.18, 0.03), (0.21, 0.04), (0.54, 0.12)),
-    },
-}
-PAPER_RETURN_NOTE = "the paper's table 3 prints no DMamba/CEDMamba returns for Hopper (its return half is missing)"
+PAIRS = archs.CE_PAIRS  # (cedt, dt), (cedc, dc), (cedmamba, dmamba)
+TABLES = {ce: i + 1 for i, (ce, _) in enumerate(PAIRS)}  # the paper's table of each pair (W1 and return)
+SHORT_ENV = {"halfcheetah": "HC", "hopper": "Hp", "walker2d": "Wk"}
 
 
 def load(results):
@@ -72,12 +39,26 @@ def ms(xs, digits=2):
     return f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
+def mode(ln):
+    """A line's variant within its (kind, env, level): the hist mode, and `+kept` for the protocol
+    ablation (`keep_targets`: the targets left in training), which is another cell."""
+    kept = "+kept" if ln.get("recipe", {}).get("keep_targets") else ""
+    return ln["hist_mode"] + kept
+
+
+def steps_text(s):
+    """A step count as the tables print it: thousands as `30k`, fewer steps as they are."""
+    if s >= 1000:
+        return f"{s / 1000:g}k"
+    return f"{s} step" + ("" if s == 1 else "s")
+
+
 def by_cell(lines):
-    """(kind, env, level, hist_mode) -> {seed: {steps: line}}, best target (heldout:0)."""
+    """(kind, env, level, mode) -> {seed: {steps: line}}, best target (heldout:0)."""
     by = defaultdict(lambda: defaultdict(dict))
     for ln in lines:
         if ln["target_index"] == 0:
-            by[(ln["kind"], ln["env"], ln["level"], ln["hist_mode"])][ln["seed"]][ln["steps"]] = ln
+            by[(ln["kind"], ln["env"], ln["level"], mode(ln))][ln["seed"]][ln["steps"]] = ln
     return by
 
 
@@ -135,23 +116,24 @@ def flat_table(lines, at):
         above = sum(d > spread for d in dr)
         later_better += above > 0
         kind, env, lv, _ = key
+        span = f"{steps_text(later[0])}-{steps_text(later[-1])}"
         rows.append(
-            f"| {env}-{lv} {kind} | {ms(r0, 1)} / {ms(w0)} ({len(seeds)}) | {later[0] // 1000}k-{later[-1] // 1000}k "
+            f"| {env}-{lv} {kind} | {ms(r0, 1)} / {ms(w0)} ({len(seeds)}) | {span} "
             f"({len(later)}) | {max(dr):+.1f} / {statistics.fmean(dr):+.1f} | {min(dw):+.2f} / "
             f"{statistics.fmean(dw):+.2f} | {above} |"
         )
     if not rows:
         return []
-    out = [f"### Have the curves flattened by {at // 1000}k?", ""]
+    out = [f"### Have the curves flattened by {steps_text(at)}?", ""]
     out.append(
-        f"Each cell at {at // 1000}k (mean ± std over its seeds there, n), and the change from there at every later "
+        f"Each cell at {steps_text(at)} (mean ± std over its seeds there, n), and the change from there at every later "
         "step it was evaluated at, seed by seed (each step the mean change over the seeds that reached it): the "
-        f"best and the mean change, and how many later steps return more than at {at // 1000}k by more than the "
+        f"best and the mean change, and how many later steps return more than at {steps_text(at)} by more than the "
         f"seeds' std there. {later_better} of {len(rows)} cells have such a step."
     )
     out.append("")
     out.append(
-        f"| cell | at {at // 1000}k: return / W1 (n) | later steps (n) | return change: best / mean | "
+        f"| cell | at {steps_text(at)}: return / W1 (n) | later steps (n) | return change: best / mean | "
         "W1 change: best / mean | later steps above |"
     )
     out.append("|---|---|---|---|---|---|")
@@ -163,7 +145,7 @@ def curves(lines):
     out = defaultdict(list)
     for ln in lines:
         if ln["target_index"] == 0:
-            out[(ln["env"], ln["level"], ln["kind"], ln["hist_mode"], ln["seed"])].append(
+            out[(ln["env"], ln["level"], ln["kind"], mode(ln), ln["seed"])].append(
                 (ln["steps"], ln["normalized_mean"], ln["w1"])
             )
     return {k: sorted(v) for k, v in out.items()}
@@ -225,7 +207,7 @@ def plot_figure2(ln, path):
     bx.set_ylabel("return")
     bx.set_title(f"normalised {ln['normalized_mean']:.1f} ± {ln['normalized_std']:.1f}", fontsize=10)
     bx.legend(fontsize=8)
-    fig.suptitle(f"{ln['trial']} at {ln['steps'] // 1000}k steps, in {ln['env']}", fontsize=11)
+    fig.suptitle(f"{ln['trial']} at {steps_text(ln['steps'])} steps, in {ln['env']}", fontsize=11)
     fig.tight_layout()
     fig.savefig(path, format="svg", metadata={"Date": None})
     plt.close(fig)
@@ -247,12 +229,12 @@ def figure2_section(cells, figures, doc_dir):
         c = cells[key]
         seed, ln = max(c["seeds"].items(), key=lambda kv: kv[1]["normalized_mean"])
         if "histogram" not in ln:
-            missing.append(f"{ln['trial']} at {c['steps'] // 1000}k")
+            missing.append(f"{ln['trial']} at {steps_text(c['steps'])}")
             continue
-        name = f"figure2-{ln['trial']}-{c['steps'] // 1000}k.svg"
+        name = f"figure2-{ln['trial']}-{steps_text(c['steps'])}.svg"
         plot_figure2(ln, Path(figures) / name)
         rel = os.path.relpath(Path(figures) / name, doc_dir)
-        out += [f"**{ln['trial']}** (seed {seed} of {len(c['seeds'])}, {c['steps'] // 1000}k steps)", ""]
+        out += [f"**{ln['trial']}** (seed {seed} of {len(c['seeds'])}, {steps_text(c['steps'])} steps)", ""]
         out += [f"![Figure 2, {ln['trial']}]({rel})", ""]
     if missing:
         out.append(
@@ -263,34 +245,100 @@ def figure2_section(cells, figures, doc_dir):
     return out
 
 
-def paper(metric, kind, level):
-    rows = PAPER.get(metric, {}).get(kind)
-    if rows is None:
+def _mean_std(cell, metric):
+    xs = [ln[metric] for ln in cell["seeds"].values() if metric in ln]
+    return (statistics.fmean(xs), statistics.stdev(xs) if len(xs) > 1 else 0.0) if xs else None
+
+
+def _fmt(ms_pair, digits):
+    if ms_pair is None:
         return "—"
-    m, s = rows[LEVELS.index(level)]
-    return f"{m:.2f} ± {s:.2f}"
+    m, s = ms_pair
+    return f"{m:.{digits}f}" + ("" if s is None else f" ± {s:.{digits}f}")
 
 
-def table(cells, metric, title, pairs=PAIRS, digits=2, lower_better=True):
-    """One of the paper's tables for `metric`, ours and the paper's per (kind, level) on Hopper,
-    and the same for the other envs where we have cells (no paper column shown for them)."""
+def paper_table(cells, metric, ce, base, title, digits=2):
+    """One of the paper's tables in its layout: per env (HC, Hp, Wk) the three levels and their
+    Average for the CE kind and its baseline, ours (mean ± std over the seeds at the reading step)
+    over the paper's. The Average and Total are taken over the cells we have for both kinds, and
+    the paper's over those same cells beside them, so a partial table compares like for like; the
+    paper's own Total over all nine cells closes the table. None when we have no cell of the pair."""
+
+    def ours_cell(k, env, lv):
+        return cells.get((k, env, lv, "cdt"))
+
+    have = {(env, lv) for env in ENVS for lv in LEVELS if ours_cell(ce, env, lv) and ours_cell(base, env, lv)}
+    if not any(ours_cell(k, env, lv) for k in (ce, base) for env in ENVS for lv in LEVELS):
+        return []
+    lv_cols = " | ".join(SHORT[lv] for lv in LEVELS)
     out = [f"### {title}", ""]
-    out.append("| env | kind | " + " | ".join(f"{SHORT[lv]} (ours)" for lv in LEVELS) + " | steps | paper (Hopper) |")
-    out.append("|---|---|" + "---|" * (len(LEVELS) + 2))
-    for ce, base in pairs:
-        for env in ENVS:
-            for kind in (ce, base):
-                row = [cells.get((kind, env, lv, "cdt")) for lv in LEVELS]
-                if not any(row):
-                    continue
-                vals = [ms([c["seeds"][s][metric] for s in c["seeds"]], digits) if c else "—" for c in row]
-                steps = sorted({c["steps"] for c in row if c})
-                ns = sorted({len(c["seeds"]) for c in row if c})
-                plural = "s" if max(ns) > 1 else ""
-                step_note = ", ".join(f"{s // 1000}k" for s in steps) + f" ({'/'.join(map(str, ns))} seed{plural})"
-                p = " / ".join(paper(metric, kind, lv) for lv in LEVELS) if env == "hopper" else ""
-                out.append(f"| {env} | {kind} | " + " | ".join(vals) + f" | {step_note} | {p} |")
+    out.append(f"| | {ce} {lv_cols} | Average | {base} {lv_cols} | Average |")
+    out.append("|---|" + "---|" * (2 * (len(LEVELS) + 1)))
+    total = {("ours", k): 0.0 for k in (ce, base)} | {("paper", k): 0.0 for k in (ce, base)}
+    paper_known = {k: True for k in (ce, base)}
+    notes = []
+    for env in ENVS:
+        ours_row, paper_row = [], []
+        for k in (ce, base):
+            ours = [_mean_std(ours_cell(k, env, lv), metric) if ours_cell(k, env, lv) else None for lv in LEVELS]
+            theirs = [paper.cell(metric, k, env, lv) for lv in LEVELS]
+            common = [i for i, lv in enumerate(LEVELS) if (env, lv) in have and ours[i] is not None]
+            avg = statistics.fmean(ours[i][0] for i in common) if common else None
+            pav = None
+            if common and all(theirs[i] is not None for i in common):
+                pav = statistics.fmean(theirs[i][0] for i in common)
+            elif common:
+                paper_known[k] = False
+            if avg is not None:
+                total[("ours", k)] += avg
+                total[("paper", k)] += pav or 0.0
+            ours_row += [_fmt(x, digits) for x in ours] + ["—" if avg is None else f"{avg:.{digits}f}"]
+            paper_row += [_fmt(x, digits) for x in theirs] + ["—" if pav is None else f"{pav:.{digits}f}"]
+        if any(ours_cell(k, env, lv) for k in (ce, base) for lv in LEVELS):
+            out.append(f"| {SHORT_ENV[env]} ours | " + " | ".join(ours_row) + " |")
+        out.append(f"| {SHORT_ENV[env]} paper | " + " | ".join(paper_row) + " |")
+        steps = sorted({ours_cell(k, env, lv)["steps"] for k in (ce, base) for lv in LEVELS if ours_cell(k, env, lv)})
+        if steps:
+            seeds = "/".join(
+                str(len(ours_cell(k, env, lv)["seeds"])) if ours_cell(k, env, lv) else "0"
+                for k in (ce, base)
+                for lv in LEVELS
+            )
+            notes.append(f"{SHORT_ENV[env]} at {', '.join(map(steps_text, steps))} (seeds per cell: {seeds})")
+    blank = " | " * len(LEVELS)
+    if have:
+        n = len(have)
+        ours_t = [f"{total[('ours', k)]:.{digits}f}" for k in (ce, base)]
+        paper_t = [f"{total[('paper', k)]:.{digits}f}" if paper_known[k] else "—" for k in (ce, base)]
+        cells_n = f"{n} cell{'s' if n > 1 else ''}"
+        out.append(f"| **Total, ours** ({cells_n}) |{blank}**{ours_t[0]}** |{blank}**{ours_t[1]}** |")
+        out.append(f"| Total, paper, same cells |{blank}{paper_t[0]} |{blank}{paper_t[1]} |")
+    printed = [paper.TOTAL.get(metric, {}).get(k) for k in (ce, base)]
+    printed = ["—" if t is None else f"{t:.{digits}f}" for t in printed]
+    out.append(f"| Total, paper, all 9 cells (as printed) |{blank}{printed[0]} |{blank}{printed[1]} |")
     out.append("")
+    if notes:
+        order = f"{ce} then {base}, Med / Med-Exp / Med-Rep"
+        out.append("Ours: " + "; ".join(notes) + f". Seeds per cell in the order {order}.")
+        out.append("")
+    return out
+
+
+def paper_tables(cells):
+    """Tables 1-3 (W1 and return) and 7-15 (EACE, KL, TV) in the paper's layout, where we have a
+    cell of the pair."""
+    out = []
+    specs = [
+        ("w1", "W1 to the best target (lower is better)", 2, 0),
+        ("normalized_mean", "Normalised return (higher is better)", 1, 0),
+        ("eace", "EACE (lower is better)", 2, 6),
+        ("kl", "KL(rollout || target) (lower is better)", 2, 9),
+        ("tv", "TV (lower is better)", 2, 12),
+    ]
+    for metric, what, digits, offset in specs:
+        for ce, base in PAIRS:
+            n = TABLES[ce] + offset
+            out += paper_table(cells, metric, ce, base, f"Table {n}, {ce} and {base}: {what}", digits)
     return out
 
 
@@ -322,7 +370,7 @@ def _compare_rows(by, comparisons, at=None):
         r = [[c["seeds"][s]["normalized_mean"] for s in seeds] for c in (a, b)]
         v = f"W1 {_beats(*w, True)}; return {_beats(*r, False)}"
         out.append(
-            f"| {label} ({a['steps'] // 1000}k steps, seeds {', '.join(map(str, seeds))}) | "
+            f"| {label} ({steps_text(a['steps'])} steps, seeds {', '.join(map(str, seeds))}) | "
             f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} | {v} |"
         )
     return out
@@ -369,6 +417,45 @@ def verdicts(lines, at=None):
     return out
 
 
+def protocol_table(lines, at=None):
+    """The protocol ablation: each cell trained with its targets left in training (`+kept`) beside
+    the same cell with CDT's held-out targets, at `at` over the seeds both have: W1, return and
+    each seed's mean episode length, and the verdict of kept against held out."""
+    by = by_cell(lines)
+    rows = []
+    for kind, env, lv, m in sorted(k for k in by if k[3].endswith("+kept")):
+        ka, kb = (kind, env, lv, m), (kind, env, lv, m.removesuffix("+kept"))
+        both = at_common_step(by, [ka, kb], at)
+        if not both:
+            continue
+        a, b = both
+        seeds = sorted(set(a["seeds"]) & set(b["seeds"]))
+        if not seeds:
+            continue
+        w = [[c["seeds"][s]["w1"] for s in seeds] for c in (a, b)]
+        r = [[c["seeds"][s]["normalized_mean"] for s in seeds] for c in (a, b)]
+        lens = [", ".join(f"{c['seeds'][s]['length_mean']:.0f}" for s in seeds) for c in (a, b)]
+        rows.append(
+            f"| {env}-{lv} {kind} ({steps_text(a['steps'])}, seeds {', '.join(map(str, seeds))}) | "
+            f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} | {lens[0]} / {lens[1]} | "
+            f"W1 {_beats(*w, True)}; return {_beats(*r, False)} |"
+        )
+    if not rows:
+        return []
+    out = ["### The protocol question: targets held out of training, or left in", ""]
+    out.append(
+        "The paper says only that it takes each dataset's best trajectory as the target. CDT's code, which "
+        "`train` follows, holds the 5 best and 5 median episodes out of training; `--keep-targets` trains on "
+        "them too and evaluates against the same targets. Kept / held out, paired seeds; the episode "
+        "lengths are each seed's mean over its evaluation episodes (the target's is in *Every held-out "
+        "target*)."
+    )
+    out.append("")
+    out.append("| cell | W1 kept / held out | return kept / held out | episode length kept / held out | verdict |")
+    out.append("|---|---|---|---|---|")
+    return out + rows + [""]
+
+
 def step_table(lines):
     """CE against its baseline at every step count both were evaluated at: mean ± std over the
     seeds that reached it (n of each), best target. The tables above are read at one step count;
@@ -385,7 +472,7 @@ def step_table(lines):
             w = [[ln["w1"] for ln in x] for x in (a, b)]
             r = [[ln["normalized_mean"] for ln in x] for x in (a, b)]
             rows.append(
-                f"| {label} | {st // 1000}k | {len(a)} / {len(b)} | "
+                f"| {label} | {steps_text(st)} | {len(a)} / {len(b)} | "
                 f"{ms(w[0])} / {ms(w[1])} | {ms(r[0], 1)} / {ms(r[1], 1)} |"
             )
     if not rows:
@@ -407,7 +494,7 @@ def targets_table(lines):
     seeds that have it, and on how many targets CE's mean W1 is lower."""
     full = defaultdict(dict)  # (cell key, seed, steps) -> target_index -> line
     for ln in lines:
-        key = (ln["kind"], ln["env"], ln["level"], ln["hist_mode"])
+        key = (ln["kind"], ln["env"], ln["level"], mode(ln))
         full[(key, ln["seed"], ln["steps"])][ln["target_index"]] = ln
     out = []
     for _, ka, kb in ce_pairs():
@@ -424,7 +511,7 @@ def targets_table(lines):
         seeds = sorted(seed for seed, s in done if s == st)
         a = [full[(ka, seed, st)] for seed in seeds]
         b = [full[(kb, seed, st)] for seed in seeds]
-        out += [f"**{env}-{lv}, {ce} vs {base}** ({st // 1000}k steps, seeds {', '.join(map(str, seeds))})", ""]
+        out += [f"**{env}-{lv}, {ce} vs {base}** ({steps_text(st)} steps, seeds {', '.join(map(str, seeds))})", ""]
         out.append("| target | steps | return | W1 CE / base | return CE / base |")
         out.append("|---|---|---|---|---|")
         wins = 0
@@ -472,12 +559,43 @@ def eace_table(lines):
     return out
 
 
+def recipe_line(lines):
+    """What the result lines say they were trained and evaluated with: the paper's recipe (tables
+    4-6, `train.recipe`) or each way they depart from it, and the evaluation episodes per target."""
+    from .train import recipe
+
+    # the steps are in every table; keep_targets is the protocol ablation's own section
+    paper_recipe = {k: v for k, v in recipe("dt").items() if k not in ("steps", "keep_targets")}
+    departs = defaultdict(set)  # key -> the values the lines have where they differ from the paper's
+    for ln in lines:
+        for k, v in ln.get("recipe", {}).items():
+            if k in paper_recipe and v != paper_recipe[k]:
+                departs[k].add(v)
+    eps = sorted({ln["episodes"] for ln in lines if "episodes" in ln})
+    if departs:
+        what = "; ".join(
+            f"{k} {', '.join(map(str, sorted(v, key=str)))} (paper {paper_recipe[k]})"
+            for k, v in sorted(departs.items())
+        )
+        recipe_text = f"the paper's (tables 4-6, `train.recipe`) but where the lines say otherwise: {what}"
+    else:
+        recipe_text = "the paper's (tables 4-6, `train.recipe`)"
+    if eps:
+        seeds = (
+            "reset seed 0" if eps == [1] else f"reset seeds 0-{eps[0] - 1}" if len(eps) == 1 else "reset seeds from 0"
+        )
+        episodes = f"{' or '.join(map(str, eps))} evaluation episode{'s' if eps[-1] > 1 else ''} per target ({seeds})"
+    else:
+        episodes = "evaluation episodes not recorded"
+    return f"- Recipe: {recipe_text}; {episodes}; the target of the tables is the best held-out episode (`heldout:0`)."
+
+
 def read_at(at):
     """The sentence that says at which step count the tables are read."""
     if at is None:
         return ["Ours: mean ± std over seeds at the step count given: the largest that every seed of the cell reached."]
     return [
-        f"Ours: mean ± std over the seeds evaluated at {at // 1000}k steps (`report --at {at}`, where the "
+        f"Ours: mean ± std over the seeds evaluated at {steps_text(at)} steps (`report --at {at}`, where the "
         "learning curves have flattened: see *Have the curves flattened* below); a cell that no seed has "
         "taken that far is given at the largest step every seed of it reached, said in its steps column. "
         "The recipe's 100k is in *CE against its baseline at every step count*."
@@ -487,7 +605,7 @@ def read_at(at):
 def curve_table(cs):
     out = ["| trial | " + "steps: normalised return / W1 to the best target |", "|---|---|"]
     for (env, level, kind, mode, seed), pts in sorted(cs.items()):
-        cells = "; ".join(f"{s // 1000}k: {n:.1f} / {w:.2f}" for s, n, w in pts)
+        cells = "; ".join(f"{steps_text(s)}: {n:.1f} / {w:.2f}" for s, n, w in pts)
         out.append(f"| {env}-{level} {kind}{' normalized' if mode == 'normalized' else ''} s{seed} | {cells} |")
     out.append("")
     return out
@@ -524,24 +642,28 @@ def write_report(results="study/results", out="docs/results.md", figures="docs/f
         f"- Result lines: {len(lines)} from {len({ln['trial'] for ln in lines})} trials; commits {', '.join(commits)}.",
         f"- CPUs: {'; '.join(cpus)}.",
         f"- Datasets: {'; '.join(gens)}.",
-        "- Recipe: the paper's (tables 4-6, `train.recipe`); 20 evaluation episodes per target (reset seeds "
-        "0-19); the target of the tables is the best held-out episode (`heldout:0`).",
+        recipe_line(lines),
         "",
         "## Learning curves",
         "",
         f"![learning curves]({rel})",
         "",
         *curve_table(cs),
-        "## Tables 1-3 (Hopper), ours beside the paper's",
+        "## Tables 1-3 and 7-15, ours beside the paper's",
         "",
         *read_at(at),
-        "Paper: mean ± std over 5 seeds, in the order Med / Med-Exp / Med-Rep. "
-        f"Return is D4RL-normalised; {PAPER_RETURN_NOTE}.",
+        "Paper: mean ± std over 5 seeds of D4RL data. Return is D4RL-normalised; "
+        f"{paper.NOTE}. Two of the paper's printed Averages disagree with its own cells (Table 1's CEDT "
+        "Hopper return: cells average 66.95, printed 70.96, as CEDC's; Table 14's CEDC HalfCheetah TV: "
+        "0.14, printed 0.12); its Totals add the printed Averages, and so does the row *all 9 cells*. "
+        "Our Walker2d and HalfCheetah datasets are generated as Hopper's are (docs/datasets.md, *The levels "
+        "the paper's tables train on*): every medium-replay level is an ARS policy's perturbation rollouts, "
+        "not a SAC replay buffer, so it is the level least like D4RL's (docs/ce-fall.md section 3), and "
+        "linear ARS reaches half of SAC's HalfCheetah expert, so every HalfCheetah level sits far below "
+        "D4RL's (medium 23.8 normalised against about 42).",
         "",
-        *table(cells, "w1", "W1 to the best target (lower is better)"),
-        *table(cells, "normalized_mean", "Normalised return (higher is better)", digits=1),
-        *table(cells, "kl", "KL(rollout || target)"),
-        *table(cells, "tv", "TV"),
+        *paper_tables(cells),
+        *protocol_table(lines, at),
         *verdicts(lines, at),
         *(flat_table(lines, at) if at else []),
         *step_table(lines),

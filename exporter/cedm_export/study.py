@@ -2,7 +2,8 @@
 steps, each segment ended by an export and `cedm eval --json`, one result line per (policy,
 target) in `study/results/<trial>.jsonl`.
 
-A trial is (kind, env, level, seed, hist_mode) trained to `steps`. Its run folder
+A trial is (kind, env, level, seed, hist_mode, recipe overrides) trained to `steps`; its id names
+the kind, env, level, seed, a `normalized` hist mode and `keep_targets` (`-kept`). Its run folder
 (`runs/study/<trial>/`: checkpoint.pt, log.jsonl, heldout.safetensors, policy.safetensors) is
 git-ignored and resumable; its results file is small and committed. A segment whose results
 lines exist is never trained or evaluated again, so a stopped study picks up where it stopped,
@@ -21,7 +22,7 @@ import shutil
 import subprocess
 import time
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import tomllib
@@ -56,11 +57,16 @@ class Trial:
     # until it has this many steps the trial runs ahead of every cell's (the grid's `lead`: a
     # cell whose trials should reach a step count before earlier cells go on; scheduling only)
     lead: int = field(default=0, compare=False)
+    # the grid's `in_turn`: within its cell a started trial goes on to its steps before the next
+    # one starts (one checkpoint in flight, not one per trial; scheduling only)
+    in_turn: bool = field(default=False, compare=False)
 
     @property
     def id(self):
         mode = "-normalized" if self.hist_mode == "normalized" else ""
-        return f"{self.env}-{self.level}-{self.kind}{mode}-s{self.seed}"
+        # the protocol ablation (targets left in training) is another trial of the same cell
+        kept = "-kept" if dict(self.recipe).get("keep_targets") else ""
+        return f"{self.env}-{self.level}-{self.kind}{mode}{kept}-s{self.seed}"
 
     def segments(self):
         """The step counts after which the trial is evaluated, the last one `steps`."""
@@ -88,7 +94,7 @@ def load_grid(path):
             if key not in c:
                 raise StudyError(f"{path}: cell {i} has no '{key}'")
         extra = {k: v for k, v in c.items() if k not in ("env", "levels", "kinds", "seeds", "data", "hist_modes")}
-        unknown = set(extra) - {"steps", "eval_every", "episodes", "hist_mode", "recipe", "lead"}
+        unknown = set(extra) - {"steps", "eval_every", "episodes", "hist_mode", "recipe", "lead", "in_turn"}
         if unknown:
             raise StudyError(f"{path}: cell {i} has unknown keys {', '.join(sorted(unknown))}")
         modes = cell.get("hist_modes", [c.get("hist_mode", "cdt")])
@@ -188,8 +194,8 @@ def generator(dataset):
 
 def run_segment(study, trial, threads=1):
     """Train `trial` to its next evaluation point (resuming its checkpoint), export, evaluate, and
-    append the results. Returns (trial id, steps now done, seconds spent, steps trained (about:
-    from the last log line, within --log-every of the checkpoint)); a finished trial returns at
+    append the results. Returns (trial id, steps now done, seconds spent, steps trained (from the
+    step its checkpoint held: 0 for a segment that only evaluates)); a finished trial returns at
     once."""
     from .train import train
 
@@ -201,8 +207,7 @@ def run_segment(study, trial, threads=1):
     run = study.runs / trial.id
     policy = run / "policy.safetensors"
     restore(study, trial)
-    logged = (run / "log.jsonl").read_text().splitlines() if (run / "log.jsonl").exists() else []
-    start = json.loads(logged[-1])["step"] if logged and (run / "checkpoint.pt").exists() else 0
+    start = checkpoint_step(run / "checkpoint.pt")
     t0 = time.perf_counter()
     summary = train(
         trial.kind,
@@ -245,6 +250,18 @@ def run_segment(study, trial, threads=1):
         new.append({**base, **ev})
     study.append(trial, new)
     return trial.id, end, time.perf_counter() - t0, end - min(start, end)
+
+
+def checkpoint_step(path):
+    """The step a run's checkpoint holds (0 without one). Read from the checkpoint, not the log:
+    a checkpoint restored from study/checkpoints comes without its log, and a segment that only
+    evaluates (a trial finalised at the step its checkpoint holds) trains no step, so that the
+    sweep's time estimate counts only the steps really trained."""
+    if not Path(path).exists():
+        return 0
+    import torch
+
+    return int(torch.load(path, map_location="cpu", weights_only=False)["step"])
 
 
 def saved_path(study, trial):
@@ -342,9 +359,3 @@ def progress(study, trials):
     total = sum(len(t.segments()) for t in trials)
     done = sum(sum(1 for s in t.segments() if s <= study.done_steps(t)) for t in trials)
     return done, total - done, sum(1 for t in trials if study.finished(t))
-
-
-def trial_dict(t):
-    d = asdict(t)
-    d["recipe"] = dict(t.recipe)
-    return d

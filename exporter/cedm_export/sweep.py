@@ -37,8 +37,14 @@ def sweep(grid, root=".", address=None, lanes=1, cedm="target/release/cedm", out
 def order(todo, done, trials):
     """The trials of `todo` in the order their next segments go: first those short of their
     cell's `lead`, then cell by cell as the grid writes them; within each, the fewest steps
-    `done` (trial id -> steps) first, then the grid's order."""
-    return sorted(todo, key=lambda t: (-1 if done[t.id] < t.lead else t.cell, done[t.id], trials.index(t)))
+    `done` (trial id -> steps) first (the seeds advance level), or with the cell's `in_turn` the
+    most (a started trial finishes before the next starts), then the grid's order."""
+
+    def key(t):
+        within = -done[t.id] if t.in_turn else done[t.id]
+        return (-1 if done[t.id] < t.lead else t.cell, within, trials.index(t))
+
+    return sorted(todo, key=key)
 
 
 def _drive(ray, study, trials, out, max_segments):

@@ -8,7 +8,9 @@ it, and the next K steps taken; shorter windows are left-padded with state 0 *be
 normalisation, action -10, conditioning 0, timestep 0 and mask 0. The loss is the action MSE
 over the real (unpadded) steps. The target protocol is CDT's (`targets`): episodes ranked by
 return, the 5 best and the 5 around the median held out of training, the best one the default
-target.
+target. `--keep-targets` (recipe `keep_targets`) trains on every episode, the targets included,
+and still evaluates against the same 10 (the protocol ablation of docs/results.md: the paper
+says only that it takes each dataset's best trajectory as the target).
 
 Speed: on CPU the model trains with fastops' kernels swapped in (one-pass dropout drawn from a
 counter-based generator, DT's block fused between its products, DC's mixer in one loop) and
@@ -26,7 +28,8 @@ import math
 import os
 import sys
 import time
-from dataclasses import dataclass
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,7 +42,7 @@ from . import archs, fastops
 from .binning import edges_from_range
 from .data import episodes, load_dataset, save_dataset
 from .envs import env_info
-from .errors import CedmError
+from .errors import CedmError, Interrupted
 from .files import atomic, json_text, write_text
 from .limits import K_MAX
 
@@ -50,26 +53,74 @@ class TrainError(CedmError):
     """A training input the run cannot use; the message names it and the fix."""
 
 
+@dataclass(frozen=True)
+class TrainConfig:
+    """One run of `train`, laid out as CORL's `TrainConfig`: first the recipe (the paper's tables
+    4-6, and the CE kinds' histogram mode), which a checkpoint must share to be resumed and which
+    every result line records; then how this run goes, which it need not. Built once, from the
+    CLI's flags or a caller's keywords (`of`), and stored in each checkpoint."""
+
+    # the recipe (`recipe()`; DC reads conv_window alone, DT heads and activation alone)
+    steps: int = 100_000
+    batch_size: int = 64
+    lr: float = 1e-4
+    weight_decay: float = 1e-4
+    warmup: int = 10_000
+    clip: float = 0.25
+    dropout: float = 0.1
+    hidden: int = 128
+    layers: int = 3
+    heads: int = 1
+    context_len: int = 20
+    n_bins: int = 30
+    activation: str = "relu"
+    conv_window: int = 6
+    gamma: float = 1.0
+    sampling: str = "length"
+    keep_targets: bool = False
+    hist_mode: str = "cdt"
+    # the run
+    seed: int = 0
+    device: str = "auto"
+    threads: int | None = None
+    checkpoint_every: int = 1000
+    log_every: int = 100
+    dtype: str = "f16"
+    feature_index: int | None = None
+    amp: str = "auto"
+    kernels: str = "fast"
+    progress: bool = True
+
+    @classmethod
+    def of(cls, **kw):
+        """From keywords, each a field (None: its default); an unknown one is refused by name."""
+        names = {f.name for f in fields(cls)}
+        unknown = set(kw) - names
+        if unknown:
+            raise TrainError(f"unknown training options: {', '.join(sorted(unknown))}")
+        return cls(**{k: v for k, v in kw.items() if v is not None})
+
+    def recipe(self):
+        """The recipe as the dict checkpoints and result lines hold (`recipe()`'s keys, then the
+        hist mode)."""
+        return {k: getattr(self, k) for k in RECIPE_KEYS}
+
+
+_FIELDS = [f.name for f in fields(TrainConfig)]
+RECIPE_KEYS = tuple(_FIELDS[: _FIELDS.index("seed")])  # the fields before the run's own
+
+
 def recipe(arch):
-    """The paper's defaults (tables 4-6): the same for every kind but the family's own sizes."""
-    return dict(
-        steps=100_000,
-        batch_size=64,
-        lr=1e-4,
-        weight_decay=1e-4,
-        warmup=10_000,
-        clip=0.25,
-        dropout=0.1,
-        hidden=128,
-        layers=3,
-        heads=1,
-        context_len=20,
-        n_bins=30,
-        activation="relu",
-        conv_window=6,
-        gamma=1.0,
-        sampling="length",
-    )
+    """The paper's defaults (tables 4-6), one dict for every kind: `conv_window` is read by DC
+    alone, `heads` and `activation` by DT alone (DMamba's sizes are its module's). `arch` is
+    checked, so that a caller names the kind whose recipe it means."""
+    archs.get(arch, TrainError)
+    return {k: v for k, v in TrainConfig().recipe().items() if k != "hist_mode"}
+
+
+# recipe keys added after checkpoints were written with the recipe dict: an older checkpoint's
+# cfg lacks them and meant their default, so a resume compares it with these filled in
+RECIPE_SINCE = {"keep_targets": False}
 
 
 def targets(returns):
@@ -91,8 +142,8 @@ def targets(returns):
     return best, mid
 
 
-def one_hot_bins(x, edges):
-    """np.histogram's bin of each value (values clipped to the range, the last bin closed)."""
+def bin_indices(x, edges):
+    """The index of np.histogram's bin of each value (values clipped to the range, the last bin closed)."""
     lo, hi = np.float32(edges[0]), np.float32(edges[-1])
     xc = np.clip(np.asarray(x, dtype=np.float32), lo, hi).astype(np.float64)
     b = np.searchsorted(edges, xc, side="right") - 1
@@ -105,7 +156,7 @@ def cdt_rows_fast(x, edges, mode):
     'normalized' mode."""
     n_bins = len(edges) - 1
     oh = np.zeros((len(x), n_bins))
-    oh[np.arange(len(x)), one_hot_bins(x, edges)] = 1.0
+    oh[np.arange(len(x)), bin_indices(x, edges)] = 1.0
     counts = np.cumsum(oh[::-1], axis=0)[::-1]
     if mode == "normalized":
         return counts / counts.sum(axis=1, keepdims=True)
@@ -275,7 +326,7 @@ def prepare(arch, dataset, env, cfg, feature_index=None):
     eps = episodes(d)
     returns = np.array([float(d["rewards"][s:e].astype(np.float64).sum()) for s, e in eps])
     best, mid = targets(returns)
-    held = set(best + mid)
+    held = set() if cfg.get("keep_targets") else set(best + mid)
     train_idx = [i for i in range(len(eps)) if i not in held]
     fi = info["feature_index"] if feature_index is None else int(feature_index)
     if not 0 <= fi < s_dim:
@@ -286,53 +337,65 @@ def prepare(arch, dataset, env, cfg, feature_index=None):
     return Prepared(d, eps, returns, best, mid, digest, data, s_dim, a_dim, fi)
 
 
-def train(arch, dataset, env, run_dir, **kw):
+def train(arch, dataset, env, run_dir, config=None, *, resume=False, resume_or_start=False, export_out=None,
+          force=False, **kw):  # fmt: skip
     """Train one policy in `run_dir` (checkpoint.pt, log.jsonl, heldout.safetensors) and export it to
-    `export_out` if given. Returns the summary dict also written to run_dir/summary.json. A run
-    refused before it wrote anything (a bad dataset, a bad flag) leaves no empty `run_dir` behind."""
+    `export_out` if given. `config` is a TrainConfig; keywords build one (`TrainConfig.of`) or
+    replace its fields. `resume` continues the run's checkpoint (with `resume_or_start`, a run
+    with none starts afresh: the study's segments); `force` overwrites `export_out`. Returns the
+    summary dict also written to run_dir/summary.json. A run refused before it wrote anything (a
+    bad dataset, a bad flag) leaves no empty `run_dir` behind."""
+    conf = TrainConfig.of(**kw)  # the keywords' names checked here
+    if config is not None:
+        conf = replace(config, **{k: v for k, v in kw.items() if v is not None})
     made = not Path(run_dir).exists()
     try:
-        return _train(arch, dataset, env, run_dir, **kw)
+        return _train(arch, dataset, env, Path(run_dir), conf, resume, resume_or_start, export_out, force)
     except CedmError:
         if made and Path(run_dir).is_dir() and not any(Path(run_dir).iterdir()):
             Path(run_dir).rmdir()
         raise
 
 
-def _train(
-    arch,
-    dataset,
-    env,
-    run_dir,
-    *,
-    seed=0,
-    device="auto",
-    threads=None,
-    checkpoint_every=1000,
-    log_every=100,
-    resume=False,
-    export_out=None,
-    dtype="f16",
-    force=False,
-    hist_mode="cdt",
-    feature_index=None,
-    progress=True,
-    amp="auto",
-    kernels="fast",
-    resume_or_start=False,
-    **overrides,
-):
-    """`train`'s work. `resume_or_start`: with `resume`, start afresh when there is no checkpoint
-    (the study's segments; the CLI's --resume refuses instead)."""
-    cfg = recipe(arch)
-    unknown = set(overrides) - set(cfg)
-    if unknown:
-        raise TrainError(f"unknown training options: {', '.join(sorted(unknown))}")
-    cfg.update({k: v for k, v in overrides.items() if v is not None})
-    cfg["hist_mode"] = hist_mode
+def _train(arch, dataset, env, run_dir, conf, resume, resume_or_start, export_out, force):
+    """`train`'s work, in the order it happens: check, read the data, build, resume, train, export."""
+    cfg = conf.recipe()
     check_config(arch, cfg)
-    run_dir = Path(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
+    export_out = check_outputs(run_dir, ckpt_path, resume, resume_or_start, export_out, force)
+    device = pick_device(conf.device)
+    if conf.threads:
+        torch.set_num_threads(int(conf.threads))
+    use_bf16 = (conf.amp == "bf16") or (conf.amp == "auto" and device == "cpu")
+    prep = prepare(arch, dataset, env, cfg, conf.feature_index)
+    run = Run.build(arch, conf, prep, device)
+    log_path = run_dir / "log.jsonl"
+    if resume and ckpt_path.exists():
+        run.resume(ckpt_path, arch, conf, prep, device)
+        keep = (
+            [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["step"] <= run.step]
+            if log_path.exists()
+            else []
+        )
+        write_text(log_path, "".join(ln + "\n" for ln in keep))
+    elif log_path.exists():
+        log_path.unlink()
+    write_heldout(run_dir / "heldout.safetensors", prep.d, prep.eps, prep.best, prep.mid, prep.returns, env, dataset)
+    run.loop(arch, conf, prep, device, use_bf16, ckpt_path, log_path)
+    kernels = "fast" if run.fast else "torch"
+    summary = write_summary(
+        run_dir, arch, env, dataset, conf.seed, run.step, device, use_bf16, kernels, run.wall, prep, cfg
+    )
+    if export_out is not None:
+        export_trained(
+            arch, run.model, cfg, dataset, env, export_out, conf.dtype, summary, prep.feature_index, conf.hist_mode
+        )
+    return summary
+
+
+def check_outputs(run_dir, ckpt_path, resume, resume_or_start, export_out, force):
+    """Refuse a run that would overwrite what it was not asked to, or resume what is not there;
+    make `run_dir`. Returns `export_out` as a Path (or None)."""
     if ckpt_path.exists() and not resume:
         raise TrainError(f"{ckpt_path} exists: pass --resume to continue that run, or choose another --out-dir")
     if resume and not ckpt_path.exists() and not resume_or_start:
@@ -346,142 +409,157 @@ def _train(
         check_writable(export_out.parent)
     run_dir.mkdir(parents=True, exist_ok=True)
     check_writable(run_dir)
-    device = pick_device(device)
-    if threads:
-        torch.set_num_threads(int(threads))
-    use_bf16 = (amp == "bf16") or (amp == "auto" and device == "cpu")
+    return export_out
 
-    prep = prepare(arch, dataset, env, cfg, feature_index)
-    d, eps, returns, best, mid, digest, data = (
-        prep.d,
-        prep.eps,
-        prep.returns,
-        prep.best,
-        prep.mid,
-        prep.digest,
-        prep.data,
-    )
-    s_dim, a_dim, fi = prep.s_dim, prep.a_dim, prep.feature_index
 
-    torch.manual_seed(seed)
-    model = build(arch, cfg, s_dim, a_dim).to(device)
-    # the fast CPU kernels (fastops: one-pass dropout from a counter-based generator, bf16 ReLU,
-    # DC's mixer; AdamW's fused CPU step) compute the same functions of the same parameters
-    drop_rng = fastops.DropoutRng(seed)
-    fast = kernels == "fast" and device == "cpu" and bool(fastops.speed_up(model, drop_rng))
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg["lr"], weight_decay=cfg["weight_decay"], fused=fast or None)
-    warm = max(cfg["warmup"], 1)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min((s + 1) / warm, 1.0))
-    rng = np.random.default_rng(seed)
-    step, wall = 0, 0.0
-    log_path = run_dir / "log.jsonl"
-    if resume and ckpt_path.exists():
+@dataclass
+class Run:
+    """What a run changes as it trains: the model, AdamW and its schedule, the batch sampler's and
+    dropout's generators, the step and the wall time; `saved_step` is the step the checkpoint on
+    disk holds (None before one is written)."""
+
+    model: torch.nn.Module
+    opt: torch.optim.Optimizer
+    sched: object
+    rng: np.random.Generator
+    drop_rng: fastops.DropoutRng
+    fast: bool
+    step: int = 0
+    wall: float = 0.0
+    saved_step: int | None = None
+
+    @classmethod
+    def build(cls, arch, conf, prep, device):
+        torch.manual_seed(conf.seed)
+        model = build(arch, conf.recipe(), prep.s_dim, prep.a_dim).to(device)
+        # the fast CPU kernels (fastops: one-pass dropout from a counter-based generator, bf16 ReLU,
+        # DC's mixer; AdamW's fused CPU step) compute the same functions of the same parameters
+        drop_rng = fastops.DropoutRng(conf.seed)
+        fast = conf.kernels == "fast" and device == "cpu" and bool(fastops.speed_up(model, drop_rng))
+        opt = torch.optim.AdamW(model.parameters(), lr=conf.lr, weight_decay=conf.weight_decay, fused=fast or None)
+        warm = max(conf.warmup, 1)
+        sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min((s + 1) / warm, 1.0))
+        return cls(model, opt, sched, np.random.default_rng(conf.seed), drop_rng, fast)
+
+    def resume(self, ckpt_path, arch, conf, prep, device):
+        """Continue from the checkpoint, refusing one of another run (kind, recipe, dataset, seed)
+        or past the steps asked for."""
         ck = torch.load(ckpt_path, map_location=device, weights_only=False)
-        same = {k: v for k, v in ck["cfg"].items() if k != "steps"} == {k: v for k, v in cfg.items() if k != "steps"}
+        cfg = conf.recipe()
+        old_cfg = {**RECIPE_SINCE, **ck["cfg"]}
+        same = {k: v for k, v in old_cfg.items() if k != "steps"} == {k: v for k, v in cfg.items() if k != "steps"}
         # the dataset by its rewards' digest (checkpoints before it had only the episode count)
-        other_data = ck["dataset_episodes"] != len(eps) or ck.get("dataset_digest", digest) != digest
-        if ck["arch"] != arch or not same or other_data or ck["seed"] != seed:
+        other_data = ck["dataset_episodes"] != len(prep.eps) or ck.get("dataset_digest", prep.digest) != prep.digest
+        if ck["arch"] != arch or not same or other_data or ck["seed"] != conf.seed:
             raise TrainError(
                 f"{ckpt_path} is from another run (arch, recipe or dataset differ); "
                 "resume with the same arguments and dataset or choose another --out-dir"
             )
-        if ck["step"] > cfg["steps"]:
+        if ck["step"] > conf.steps:
             raise TrainError(
-                f"{ckpt_path} is at step {ck['step']}, past --steps {cfg['steps']}: resuming cannot train backwards; "
+                f"{ckpt_path} is at step {ck['step']}, past --steps {conf.steps}: resuming cannot train backwards; "
                 f"give --steps {ck['step']} or more, or export that checkpoint (`python -m cedm_export export "
                 f"--checkpoint {ckpt_path} ...`)"
             )
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["opt"])
-        sched.load_state_dict(ck["sched"])
-        rng.bit_generator.state = ck["np_rng"]
+        self.model.load_state_dict(ck["model"])
+        self.opt.load_state_dict(ck["opt"])
+        self.sched.load_state_dict(ck["sched"])
+        self.rng.bit_generator.state = ck["np_rng"]
         torch.set_rng_state(ck["torch_rng"])
-        step, wall = ck["step"], ck["wall"]
+        self.step, self.wall = ck["step"], ck["wall"]
+        self.saved_step = self.step
         # a checkpoint from before fastops (torch's dropout) resumes with masks no run drew before
-        drop_rng.set_state(ck.get("drop_rng", {"seed": drop_rng.seed, "calls": 1 << 40 | step}))
-        keep = (
-            [ln for ln in log_path.read_text().splitlines() if json.loads(ln)["step"] <= step]
-            if log_path.exists()
-            else []
-        )
-        write_text(log_path, "".join(ln + "\n" for ln in keep))
-    elif log_path.exists():
-        log_path.unlink()
+        self.drop_rng.set_state(ck.get("drop_rng", {"seed": self.drop_rng.seed, "calls": 1 << 40 | self.step}))
 
-    write_heldout(run_dir / "heldout.safetensors", d, eps, best, mid, returns, env, dataset)
-
-    saved_step = step if resume and ckpt_path.exists() else None  # the step the checkpoint on disk holds
-
-    def save_ckpt():
-        nonlocal saved_step
+    def save(self, arch, conf, prep, ckpt_path):
         atomic_save(
             dict(
                 arch=arch,
-                cfg=cfg,
-                step=step,
-                wall=wall,
-                model=model.state_dict(),
-                opt=opt.state_dict(),
-                sched=sched.state_dict(),
-                np_rng=rng.bit_generator.state,
+                cfg=conf.recipe(),
+                config=asdict(conf),
+                step=self.step,
+                wall=self.wall,
+                model=self.model.state_dict(),
+                opt=self.opt.state_dict(),
+                sched=self.sched.state_dict(),
+                np_rng=self.rng.bit_generator.state,
                 torch_rng=torch.get_rng_state(),
-                drop_rng=drop_rng.state(),
-                dataset_episodes=len(eps),
-                dataset_digest=digest,
-                seed=seed,
+                drop_rng=self.drop_rng.state(),
+                dataset_episodes=len(prep.eps),
+                dataset_digest=prep.digest,
+                seed=conf.seed,
             ),
             ckpt_path,
         )
-        saved_step = step
+        self.saved_step = self.step
 
-    # a progress bar on a terminal only (the log file is the record)
-    bar = tqdm(
-        total=cfg["steps"],
-        initial=step,
-        disable=not (progress and sys.stderr.isatty()),
-        unit="step",
-        dynamic_ncols=True,
-    )
-    model.train()
-    family_has_mask = archs.get(arch).takes_mask()
-    t_log, loss_acc, n_acc = time.perf_counter(), 0.0, 0
-    with open(log_path, "a") as log:
-        while step < cfg["steps"]:
-            t0 = time.perf_counter()
-            batch = [x.to(device) for x in data.sample(rng, cfg["batch_size"])]
-            loss = gradient_step(model, opt, batch, with_mask=family_has_mask, bf16=use_bf16, clip=cfg["clip"])
-            sched.step()
-            step += 1
-            wall += time.perf_counter() - t0
-            lv = loss.item()
-            loss_acc += lv
-            n_acc += 1
-            if not math.isfinite(lv):
-                last = (
-                    f"the last good checkpoint is {ckpt_path}, from step {saved_step}"
-                    if saved_step is not None and ckpt_path.exists()
-                    else "no checkpoint was written yet"
-                )
-                raise TrainError(f"the loss became {lv} at step {step}; lower --lr or check the dataset ({last})")
-            if step % log_every == 0 or step == cfg["steps"]:
-                now = time.perf_counter()
-                rec = dict(
-                    step=step, loss=loss_acc / n_acc, lr=sched.get_last_lr()[0], seconds_per_step=(now - t_log) / n_acc
-                )
-                log.write(json_text(rec, "training log line") + "\n")
-                log.flush()
-                bar.update(step - bar.n)
-                bar.set_postfix(loss=f"{rec['loss']:.4f}", refresh=False)
-                t_log, loss_acc, n_acc = now, 0.0, 0
-            if step % checkpoint_every == 0 or step == cfg["steps"]:
-                save_ckpt()
-    bar.close()
-    summary = write_summary(
-        run_dir, arch, env, dataset, seed, step, device, use_bf16, "fast" if fast else "torch", wall, prep, cfg
-    )
-    if export_out is not None:
-        export_trained(arch, model, cfg, dataset, env, export_out, dtype, summary, fi, hist_mode)
-    return summary
+    def loop(self, arch, conf, prep, device, bf16, ckpt_path, log_path):
+        """Gradient steps to `conf.steps`: a log line every `log_every`, a checkpoint every
+        `checkpoint_every` and at the end; a non-finite loss or Ctrl-C stops it with the step and
+        the checkpoint to go on from."""
+        # a progress bar on a terminal only (the log file is the record)
+        bar = tqdm(
+            total=conf.steps,
+            initial=self.step,
+            disable=not (conf.progress and sys.stderr.isatty()),
+            unit="step",
+            dynamic_ncols=True,
+        )
+        self.model.train()
+        with_mask = archs.get(arch).takes_mask()
+        t_log, loss_acc, n_acc = time.perf_counter(), 0.0, 0
+        with open(log_path, "a") as log, interrupted_at(lambda: self.step, lambda: self.saved_step, ckpt_path):
+            while self.step < conf.steps:
+                t0 = time.perf_counter()
+                batch = [x.to(device) for x in prep.data.sample(self.rng, conf.batch_size)]
+                loss = gradient_step(self.model, self.opt, batch, with_mask=with_mask, bf16=bf16, clip=conf.clip)
+                self.sched.step()
+                self.step += 1
+                self.wall += time.perf_counter() - t0
+                lv = loss.item()
+                loss_acc += lv
+                n_acc += 1
+                if not math.isfinite(lv):
+                    last = (
+                        f"the last good checkpoint is {ckpt_path}, from step {self.saved_step}"
+                        if self.saved_step is not None and ckpt_path.exists()
+                        else "no checkpoint was written yet"
+                    )
+                    raise TrainError(
+                        f"the loss became {lv} at step {self.step}; lower --lr or check the dataset ({last})"
+                    )
+                if self.step % conf.log_every == 0 or self.step == conf.steps:
+                    now = time.perf_counter()
+                    rec = dict(
+                        step=self.step,
+                        loss=loss_acc / n_acc,
+                        lr=self.sched.get_last_lr()[0],
+                        seconds_per_step=(now - t_log) / n_acc,
+                    )
+                    log.write(json_text(rec, "training log line") + "\n")
+                    log.flush()
+                    bar.update(self.step - bar.n)
+                    bar.set_postfix(loss=f"{rec['loss']:.4f}", refresh=False)
+                    t_log, loss_acc, n_acc = now, 0.0, 0
+                if self.step % conf.checkpoint_every == 0 or self.step == conf.steps:
+                    self.save(arch, conf, prep, ckpt_path)
+        bar.close()
+
+
+@contextmanager
+def interrupted_at(step, saved_step, ckpt_path):
+    """Ctrl-C in the training loop becomes one `Interrupted` line: the step reached and the
+    checkpoint that a `--resume` continues from (the step in flight is not saved: it may be half
+    applied), instead of a KeyboardInterrupt traceback."""
+    try:
+        yield
+    except KeyboardInterrupt:
+        kept = (
+            f"{ckpt_path} holds step {saved_step()}: resume with --resume"
+            if saved_step() is not None and ckpt_path.exists()
+            else "no checkpoint was written yet: start again"
+        )
+        raise Interrupted(f"training interrupted at step {step()}; {kept}") from None
 
 
 def write_summary(run_dir, arch, env, dataset, seed, steps, device, bf16, kernels, wall, prep, cfg):

@@ -44,6 +44,17 @@ def test_masks_are_independent_between_calls_and_elements():
     assert abs(lag - 0.5) < 5 * 0.5 / math.sqrt(200_000), lag
 
 
+def test_every_bit_of_the_key_changes_the_mask():
+    """Keys that differ in one bit, low half or high half, give independent masks: a hash that
+    ignored the key's high 32 bits would give equal masks for the high-bit pairs."""
+    base = fastops.DropoutRng(11).next_key()
+    a = fastops.mask(100_000, base, 0.5)
+    for bit in (0, 5, 31, 32, 40, 62):
+        b = fastops.mask(100_000, base ^ (1 << bit), 0.5)
+        agree = (a == b).double().mean().item()
+        assert abs(agree - 0.5) < 5 * 0.5 / math.sqrt(100_000), (bit, agree)
+
+
 def test_the_generator_state_replays_the_same_masks():
     rng = fastops.DropoutRng(3)
     rng.next_key()

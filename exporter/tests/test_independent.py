@@ -148,4 +148,5 @@ def test_replay_refuses_a_trajectory_of_the_wrong_env(tmp_path):
         [cedm, "replay", "--policy", str(pol), "--trajectory", str(traj)], capture_output=True, text=True
     )
     assert r.returncode != 0
-    assert "11-dim observations" in r.stderr and "panicked" not in r.stderr
+    # the one wording of the dataset reader (deploy's files::Dataset): the file's width, then the policy's
+    assert "holds 17-dim observations, but the policy has 11" in r.stderr and "panicked" not in r.stderr

@@ -1,13 +1,26 @@
 """report.py's comparisons: CE against its baseline, and the hist-mode ablation, at the largest
 step count both cells reached (a CE trial at 30k is never set against a baseline at 40k)."""
 
-from cedm_export.report import final_cells, flat_table, step_table, targets_table, verdicts
+import statistics
+
+import pytest
+from cedm_export import paper
+from cedm_export.report import (
+    final_cells,
+    flat_table,
+    paper_table,
+    protocol_table,
+    step_table,
+    steps_text,
+    targets_table,
+    verdicts,
+)
 
 
-def line(kind, steps, w1, ret, mode="cdt", seed=0, target=0):
+def line(kind, steps, w1, ret, mode="cdt", seed=0, target=0, env="hopper", level="medium-replay", **extra):
     return dict(
-        kind=kind, env="hopper", level="medium-replay", hist_mode=mode, seed=seed, steps=steps,
-        target_index=target, w1=w1, normalized_mean=ret,
+        kind=kind, env=env, level=level, hist_mode=mode, seed=seed, steps=steps,
+        target_index=target, w1=w1, normalized_mean=ret, **extra,
     )  # fmt: skip
 
 
@@ -144,3 +157,88 @@ def test_the_flattening_table_compares_later_steps_seed_by_seed():
     assert row in text
     assert "1 of 1 cells have such a step" in text and "medium-replay cedt |" not in text
     assert flat_table(lines, 60_000) == []
+
+
+# the two Averages the paper prints that its own cells do not give (see paper.NOTE in the report)
+PAPER_SLIPS = {("normalized_mean", "cedt", "hopper"): 70.96, ("tv", "cedc", "halfcheetah"): 0.12}
+
+
+@pytest.mark.parametrize("metric", sorted(paper.AVERAGE))
+def test_the_papers_typed_cells_give_its_printed_averages_and_totals(metric):
+    """A typing slip in paper.py shows here: each env's three cells average to the printed Average
+    (to its rounding) but for the paper's own two slips, and the printed Averages sum to the Total."""
+    for kind, envs in paper.AVERAGE[metric].items():
+        for env, printed in envs.items():
+            mean = statistics.fmean(m for m, _ in paper.CELLS[metric][kind][env])
+            if (metric, kind, env) in PAPER_SLIPS:
+                assert abs(mean - printed) > 0.01
+                continue
+            assert mean == pytest.approx(printed, abs=0.0051 + 1e-9), (kind, env)
+        assert sum(envs.values()) == pytest.approx(paper.TOTAL[metric][kind], abs=0.011), kind
+
+
+def test_a_partial_table_totals_ours_and_the_papers_over_the_same_cells():
+    """Hopper Med-Rep for both kinds and Walker2d Med for CEDT alone: the Total is over the one cell
+    both have (ours 0.30 / 0.50; the paper's 0.26 / 0.70 there), a cell of one kind is shown but not
+    summed, and the paper's printed Total closes the table."""
+    lines = [
+        line("cedt", 30_000, 0.2, 50.0), line("cedt", 30_000, 0.4, 60.0, seed=1),
+        line("dt", 30_000, 0.5, 20.0), line("dt", 30_000, 0.5, 22.0, seed=1),
+        line("cedt", 30_000, 9.0, 1.0, env="walker2d", level="medium"),
+    ]  # fmt: skip
+    text = "\n".join(paper_table(final_cells(lines, 30_000), "w1", "cedt", "dt", "T"))
+    assert "| Hp ours | — | — | 0.30 ± 0.14 | 0.30 | — | — | 0.50 ± 0.00 | 0.50 |" in text
+    assert "| Wk ours | 9.00 ± 0.00 | — | — | — | — | — | — | — |" in text
+    assert "| **Total, ours** (1 cell) | |  |  | **0.30** | |  |  | **0.50** |" in text
+    assert "| Total, paper, same cells | |  |  | 0.26 | |  |  | 0.70 |" in text
+    assert "| Total, paper, all 9 cells (as printed) | |  |  | 1.19 | |  |  | 1.39 |" in text
+    assert "HC ours" not in text and "| HC paper | 0.19 ± 0.01 |" in text
+    # Table 3's returns: the paper gives only Hopper-Medium-Replay's means, from its text
+    mamba = [line("cedmamba", 30_000, 0.2, 50.0), line("dmamba", 30_000, 0.3, 40.0)]
+    text = "\n".join(paper_table(final_cells(mamba, 30_000), "normalized_mean", "cedmamba", "dmamba", "T", 1))
+    assert "| Total, paper, same cells | |  |  | 78.2 | |  |  | 41.0 |" in text
+    assert "| Hp paper | — | — | 78.2 | 78.2 | — | — | 41.0 | 41.0 |" in text
+    assert paper_table(final_cells(mamba, 30_000), "w1", "cedc", "dc", "T") == []
+
+
+def test_the_protocol_ablation_is_its_own_cell_beside_the_held_out_one():
+    """Lines trained with keep_targets are another cell (not mixed into the tables' held-out one),
+    compared with it over paired seeds, with each seed's episode length."""
+    kept = {"recipe": {"keep_targets": True}}
+    lines = [
+        line("dt", 30_000, 0.3, 40.0, length_mean=410.0, **kept), line("dt", 30_000, 0.5, 44.0, seed=1,
+        length_mean=450.0, **kept), line("dt", 30_000, 0.9, 20.0, length_mean=200.0),
+        line("dt", 30_000, 0.7, 22.0, seed=1, length_mean=220.0), line("dt", 30_000, 0.1, 90.0, seed=2, **kept),
+    ]  # fmt: skip
+    cells = final_cells(lines, 30_000)
+    assert sorted(cells[("dt", "hopper", "medium-replay", "cdt")]["seeds"]) == [0, 1]
+    assert cells[("dt", "hopper", "medium-replay", "cdt")]["seeds"][0]["w1"] == 0.9
+    text = "\n".join(protocol_table(lines, 30_000))
+    row = (
+        "| hopper-medium-replay dt (30k, seeds 0, 1) | 0.40 ± 0.14 / 0.80 ± 0.14 | 42.0 ± 2.8 / 21.0 ± 1.4 | "
+        "410, 450 / 200, 220 | W1 better; return better |"
+    )
+    assert row in text
+    assert protocol_table(lines[2:4], 30_000) == []
+
+
+def test_steps_below_a_thousand_print_as_steps():
+    got = [steps_text(s) for s in (2, 1, 999, 1000, 30_000, 2500)]
+    assert got == ["2 steps", "1 step", "999 steps", "1k", "30k", "2.5k"]
+
+
+def test_the_recipe_line_says_what_the_result_lines_were_trained_with():
+    """The tiny grid's lines (hidden 16, 1 layer, batch 4, 1 episode) are not called the paper's
+    recipe with 20 episodes; the paper's lines are."""
+    from cedm_export.report import recipe_line
+    from cedm_export.train import recipe
+
+    paper_ln = {"recipe": {**recipe("dt"), "steps": 30_000, "hist_mode": "cdt"}, "episodes": 20}
+    tiny = {"recipe": {**recipe("dt"), "hidden": 16, "layers": 1, "batch_size": 4, "steps": 4}, "episodes": 1}
+    assert recipe_line([paper_ln]) == (
+        "- Recipe: the paper's (tables 4-6, `train.recipe`); 20 evaluation episodes per target (reset seeds "
+        "0-19); the target of the tables is the best held-out episode (`heldout:0`)."
+    )
+    text = recipe_line([tiny])
+    assert "batch_size 4 (paper 64); hidden 16 (paper 128); layers 1 (paper 3)" in text
+    assert "1 evaluation episode per target (reset seed 0)" in text and "20 evaluation" not in text

@@ -211,6 +211,20 @@ def test_the_gymnasium_example_runs_an_episode():
     assert "serving dt: S=11 A=3" in out.stdout and "episode 0:" in out.stdout, out.stdout
 
 
+def test_the_gymnasium_example_finds_its_defaults_from_any_folder_or_says_what_is_missing(tmp_path):
+    example = ROOT / "examples" / "python" / "gym_client.py"
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "exporter"))
+    run = [sys.executable, "-W", "ignore", str(example), "--episodes", "1"]
+    if Path(BIN).resolve() == (ROOT / "target" / "release" / "cedm").resolve():
+        out = subprocess.run(run, capture_output=True, text=True, timeout=120, env=env, cwd=tmp_path)
+        assert out.returncode == 0 and "episode 0:" in out.stdout, out.stderr
+    out = subprocess.run(
+        run + ["--cedm", str(tmp_path / "nope")], capture_output=True, text=True, env=env, cwd=tmp_path
+    )
+    assert out.returncode == 1 and "Traceback" not in out.stderr, out.stderr
+    assert f"error: no cedm binary at {tmp_path / 'nope'}: build it with" in out.stderr
+
+
 def test_udp_drops_a_silent_peers_episode(traj):
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))

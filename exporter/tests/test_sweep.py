@@ -164,3 +164,76 @@ def test_the_datasets_a_grid_lacks_are_listed_once_each_for_make_study_to_genera
         ("hopper", "medium-replay", root / "data" / "hopper-medium-replay.safetensors"),
         ("hopper", "medium", root / "data" / "hopper-medium.safetensors"),
     ]
+
+
+def test_the_protocol_ablation_is_a_trial_of_its_own(tmp_path):
+    """The same kind, level and seed with the targets kept in training has its own id (so its
+    results and run folder never mix with the held-out trial's) and hands keep_targets to train."""
+    g = tmp_path / "g.toml"
+    cell = "[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt']\nseeds = [0]\n"
+    g.write_text(cell + "\n" + cell + "recipe = { keep_targets = true }\n")
+    trials, _ = load_grid(g)
+    assert [t.id for t in trials] == ["hopper-medium-dt-s0", "hopper-medium-dt-kept-s0"]
+    assert dict(trials[1].recipe) == {"keep_targets": True} and trials[0].recipe == ()
+
+
+def test_a_final_segment_is_done_only_with_every_target(tmp_path):
+    """A trial of 2 segments: its middle one is done with the learning-curve line, its last only
+    with all N_TARGETS lines, so a sweep killed while evaluating the last targets reruns them."""
+    from cedm_export.study import Trial
+
+    study = Study(tmp_path)
+    t = Trial(kind="dt", env="hopper", level="medium", seed=0, steps=20, eval_every=10)
+
+    def lines(n_last):
+        return [{"steps": 10, "target_index": 0}] + [{"steps": 20, "target_index": i} for i in range(n_last)]
+
+    for n_last, done in [(0, 10), (1, 10), (N_TARGETS - 1, 10), (N_TARGETS, 20)]:
+        study.results_path(t).unlink(missing_ok=True)
+        study.append(t, lines(n_last))
+        assert study.done_steps(t) == done, n_last
+        assert study.finished(t) == (done == 20)
+    study.results_path(t).unlink()
+    study.append(t, [])
+    assert study.done_steps(t) == 0
+
+
+def test_a_cell_in_turn_finishes_a_started_trial_before_the_next(tmp_path):
+    """`in_turn`: the trial furthest on goes first (one checkpoint in flight), then the grid's
+    order; without it the seeds advance level."""
+    from cedm_export.sweep import order
+
+    g = tmp_path / "g.toml"
+    g.write_text(
+        "[[cell]]\nenv = 'hopper'\nlevels = ['medium']\nkinds = ['dt', 'cedt']\nseeds = [0, 1]\nin_turn = true\n"
+    )
+    trials, _ = load_grid(g)
+    ids = [t.id for t in trials]
+    assert ids == ["hopper-medium-dt-s0", "hopper-medium-dt-s1", "hopper-medium-cedt-s0", "hopper-medium-cedt-s1"]
+    fresh = dict.fromkeys(ids, 0)
+    assert [t.id for t in order(trials, fresh, trials)] == ids
+    started = {**fresh, "hopper-medium-cedt-s0": 10_000}
+    assert [t.id for t in order(trials, started, trials)][0] == "hopper-medium-cedt-s0"
+    g.write_text(g.read_text().replace("in_turn = true\n", ""))
+    trials, _ = load_grid(g)
+    assert [t.id for t in order(trials, started, trials)][-1] == "hopper-medium-cedt-s0"
+
+
+def test_a_segment_counts_the_steps_it_trained_from_the_checkpoint(root):
+    """A trial restored from a committed checkpoint (no log beside it) and finalised at the step it
+    holds trains nothing: its segment reports 0 steps trained, so the sweep's estimate skips it
+    (it had counted every step from 0)."""
+    from cedm_export.study import checkpoint_step, run_segment
+
+    trials, _ = load_grid(root / "grid.toml")
+    study = Study(root, cedm=cedm_bin())
+    t = trials[0]
+    assert run_segment(study, t)[3] == 2  # 0 -> 2
+    assert checkpoint_step(study.runs / t.id / "checkpoint.pt") == 2
+    (study.runs / t.id / "log.jsonl").unlink()
+    # the last segment's evaluation only: drop its result lines as a sweep killed mid-way would
+    assert run_segment(study, t)[3] == 2  # 2 -> 4, with no log to read the start from
+    lines = study.results_path(t).read_text().splitlines()
+    study.results_path(t).write_text("\n".join(lines[:-3]) + "\n")  # a final segment cut short
+    assert run_segment(study, t)[1:4:2] == (4, 0)
+    assert checkpoint_step(root / "nope.pt") == 0

@@ -318,3 +318,90 @@ def test_the_warm_up_starts_at_lr_over_warmup(tmp_path, data, monkeypatch):
     monkeypatch.setattr(train_module, "gradient_step", record)
     train("dt", data, "hopper", tmp_path / "r", steps=3, lr=1e-3, **TINY)
     assert used == pytest.approx([1e-3 / 20, 2e-3 / 20, 3e-3 / 20], rel=1e-12)
+
+
+def test_keep_targets_trains_on_every_episode_and_evaluates_the_same_targets(tmp_path, data):
+    d = load_file(str(data))
+    n = len(d["rewards"])
+    held_out = train_module.prepare("dt", str(data), "hopper", {**recipe("dt"), "hidden": 16})
+    kept = train_module.prepare("dt", str(data), "hopper", {**recipe("dt"), "hidden": 16, "keep_targets": True})
+    # CDT's protocol trains on all but the 10 targets; keep_targets on every transition
+    target_steps = sum(e - s for i, (s, e) in enumerate(held_out.eps) if i in held_out.best + held_out.mid)
+    assert int(held_out.data.lens.sum()) == n - target_steps > 0
+    assert int(kept.data.lens.sum()) == n
+    assert (kept.best, kept.mid) == (held_out.best, held_out.mid)
+    s = train("dt", data, "hopper", tmp_path / "r", steps=10, keep_targets=True, **TINY)
+    assert s["recipe"]["keep_targets"] is True and s["heldout_best"] == held_out.best
+    held = load_file(str(tmp_path / "r" / "heldout.safetensors"))
+    assert int((held["terminals"] | held["timeouts"]).sum()) == 10
+
+
+def test_a_checkpoint_from_before_keep_targets_resumes(tmp_path, data):
+    train("dt", data, "hopper", tmp_path / "r", steps=10, **TINY)
+    ck_path = tmp_path / "r" / "checkpoint.pt"
+    ck = torch.load(ck_path, weights_only=False)
+    del ck["cfg"]["keep_targets"]  # the recipe as checkpoints before the option wrote it
+    torch.save(ck, ck_path)
+    s = train("dt", data, "hopper", tmp_path / "r", steps=20, resume=True, **TINY)
+    assert s["steps"] == 20
+    # and one that kept the targets is another run
+    with pytest.raises(TrainError, match="another run"):
+        train("dt", data, "hopper", tmp_path / "r", steps=30, resume=True, keep_targets=True, **TINY)
+
+
+def test_ctrl_c_during_train_names_the_step_and_the_checkpoint_to_resume(tmp_path, data):
+    """SIGINT mid-run: one line (no traceback) with the step reached and the checkpoint's step,
+    exit 130, and `--resume` goes on from that checkpoint."""
+    import signal
+    import sys
+    import time
+
+    run = tmp_path / "r"
+    args = [sys.executable, "-m", "cedm_export", "train", "--arch", "dt", "--dataset", str(data), "--env", "hopper",
+            "--out-dir", str(run), "--steps", "1000000", "--hidden", "16", "--layers", "1", "--warmup", "10",
+            "--checkpoint-every", "5", "--log-every", "5"]  # fmt: skip
+    p = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (run / "checkpoint.pt").exists() and time.monotonic() < deadline and p.poll() is None:
+        time.sleep(0.2)
+    time.sleep(0.5)
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=60)
+    assert p.returncode == 130, err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    m = re.fullmatch(
+        r"interrupted: training interrupted at step (\d+); (\S+) holds step (\d+): resume with --resume", err.strip()
+    )
+    assert m, err
+    assert int(m[3]) <= int(m[1]) and int(m[3]) % 5 == 0 and m[2] == str(run / "checkpoint.pt")
+    assert torch.load(run / "checkpoint.pt", weights_only=False)["step"] == int(m[3])
+    s = train("dt", data, "hopper", run, steps=int(m[3]) + 5, resume=True, **{**TINY, "warmup": 10})
+    assert s["steps"] == int(m[3]) + 5
+
+
+def test_a_warm_up_longer_than_the_run_is_warned_of(tmp_path, data):
+    code, err = exporter("train", "--arch", "dt", "--dataset", data, "--env", "hopper", "--out-dir", tmp_path / "r",
+                         "--steps", "4", "--hidden", "16", "--layers", "1")  # fmt: skip
+    assert code == 0, err
+    assert "warning: --warmup 10000 is longer than --steps 4: the learning rate ends at 4e-08" in err
+    code, err = exporter("train", "--arch", "dt", "--dataset", data, "--env", "hopper", "--out-dir", tmp_path / "q",
+                         "--steps", "4", "--hidden", "16", "--layers", "1", "--warmup", "4")  # fmt: skip
+    assert code == 0 and "warning" not in err, err
+
+
+def test_a_train_config_is_the_runs_one_record_and_keywords_replace_its_fields(tmp_path, data):
+    from dataclasses import asdict
+
+    from cedm_export.train import TrainConfig
+
+    conf = TrainConfig.of(steps=10, hidden=16, layers=1, warmup=20, log_every=10, checkpoint_every=10, progress=False)
+    s = train("dt", data, "hopper", tmp_path / "a", conf)
+    ck = torch.load(tmp_path / "a" / "checkpoint.pt", weights_only=False)
+    assert ck["config"] == asdict(conf) and ck["cfg"] == conf.recipe() == s["recipe"]
+    assert list(conf.recipe()) == [*recipe("dt"), "hist_mode"]  # the result lines' recipe, as before
+    # keywords alone, or replacing a config's fields, make the same run
+    t = train("dt", data, "hopper", tmp_path / "b", steps=10, **TINY)
+    u = train("dt", data, "hopper", tmp_path / "c", TrainConfig.of(steps=99, **TINY), steps=10)
+    assert s["final_loss"] == t["final_loss"] == u["final_loss"]
+    with pytest.raises(TrainError, match="unknown training options: hiden"):
+        TrainConfig.of(hiden=16)

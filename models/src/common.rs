@@ -58,8 +58,8 @@ pub struct Common {
     pub cond: CondData,
     pub measure: Option<Measure>,
     /// The bf16-stored layers were packed for the bf16 products: some tensor is stored as bf16
-    /// and [`crate::cpu::Path::Avx512Bf16`] was the path at load (decided once, in
-    /// `Model::from_bytes`, and passed to every layer's load through `nn::Vb`).
+    /// and a bf16 path ([`crate::cpu::Path::has_bf16_products`]) was the path at load (decided
+    /// once, in `Model::from_bytes`, and passed to every layer's load through `nn::Vb`).
     pub bf16_products: bool,
 }
 

@@ -6,6 +6,13 @@
 //! then GPT-2 blocks without position embeddings, then `ln_f`; the action is
 //! `tanh(W h + b)` of the newest state token.
 //!
+//! Policies trained elsewhere run on the same forward (docs/format.md, "Imported policies"):
+//! Hugging Face's `DecisionTransformerModel` adds `wpe[0]` to every token after `embed_ln` (its
+//! position ids are all zero), which the importer folds into `embed_ln.bias`, and may drop the
+//! head's tanh (`action_tanh`); CORL's DT (pre-LN `nn.MultiheadAttention` blocks, renamed and
+//! transposed to this layout by the importer) scales the head's output by `max_action`, and
+//! feeds a growing, unpadded window, which is what [`Dt::forward`] computes anyway.
+//!
 //! The reference left-pads the window to `K` and masks the padding with `-1e4`. After the
 //! row-max subtraction `exp(-1e4 + O(100))` is exactly 0 in float32, so real tokens never see
 //! padding or future tokens: the fast path runs the `3n - 1` real tokens up to the newest state
@@ -31,13 +38,16 @@ use crate::layers::{LayerNorm, Linear};
 use crate::nn::{ActionHead, Mlp, ROWS, RowBufs, TokenEmbedding, TokenKind, Vb};
 
 /// The sizes of a DT/CEDT, made once from the policy config.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct DtConfig {
     pub dims: Dims,
     pub n_head: usize,
     /// The width of one head, `C / heads`.
     pub head_dim: usize,
     pub activation: Activation,
+    /// The head's tanh (HF `action_tanh`) and output scale (CORL's `max_action`).
+    pub action_tanh: bool,
+    pub max_action: f32,
 }
 
 impl DtConfig {
@@ -47,6 +57,8 @@ impl DtConfig {
             n_head: c.n_head,
             head_dim: c.hidden_size / c.n_head,
             activation: c.activation,
+            action_tanh: c.action_tanh.unwrap_or(true),
+            max_action: c.max_action.unwrap_or(1.0) as f32,
         }
     }
 }
@@ -121,10 +133,17 @@ impl Dt {
         let (c, s, a) = (dims.hidden, dims.state_dim, dims.act_dim);
         let vb = Vb::root(file, common.bf16_products);
         let tf = vb.pp("transformer");
-        // present in every reference checkpoint though inference never reads them
-        tf.get("wte.weight", &[1, c])?;
-        vb.linear("predict_state", c, s)?;
-        vb.linear("predict_return", c, 1)?;
+        // in every kzl and HF checkpoint though inference never reads them (CORL's has none):
+        // shape-checked where present
+        if file.has("transformer.wte.weight") {
+            tf.get("wte.weight", &[1, c])?;
+        }
+        if file.has("predict_state.weight") {
+            vb.linear("predict_state", c, s)?;
+        }
+        if file.has("predict_return.weight") {
+            vb.linear("predict_return", c, 1)?;
+        }
         let mut blocks = Vec::with_capacity(dims.n_layer);
         for i in 0..dims.n_layer {
             let b = tf.pp(&alloc::format!("h.{i}"));
@@ -145,7 +164,7 @@ impl Dt {
         }
         Ok(Dt {
             embed: TokenEmbedding::load(&vb, &dims)?,
-            head: ActionHead::load(&vb, &tf, c, a)?,
+            head: ActionHead::load(&vb, &tf, c, a)?.with_output(cfg.action_tanh, cfg.max_action),
             blocks,
             common,
             cfg,

@@ -117,6 +117,13 @@ pub struct Provenance {
     pub checkpoint: String,
     #[serde(default)]
     pub exporter_commit: String,
+    /// The tool that trained it, for an imported policy (`import-hf`, `import-corl`): e.g.
+    /// "transformers 5.23.0 DecisionTransformerModel"; empty for cedm's own exports.
+    #[serde(default)]
+    pub source: String,
+    /// Where `cedm.state_mean` / `cedm.state_std` came from, for an imported policy.
+    #[serde(default)]
+    pub normalisation: String,
 }
 
 /// One held-out target episode in the config (`cedm_export train`).
@@ -170,6 +177,12 @@ pub struct PolicyConfig {
     pub d_conv: Option<usize>,
     #[serde(default)]
     pub dt_rank: Option<usize>,
+    /// DT family: whether the action head ends in tanh (HF `action_tanh`; default true).
+    #[serde(default)]
+    pub action_tanh: Option<bool>,
+    /// DT family: the head's output times this (CORL's `max_action`; default 1).
+    #[serde(default)]
+    pub max_action: Option<f64>,
     /// The held-out targets, in the order of `cedm.heldout_features` (5 best, 5 median).
     #[serde(default)]
     pub heldout: Vec<HeldOutCfg>,
@@ -322,7 +335,36 @@ impl<'a> PolicyFile<'a> {
                 need("d_conv", c.d_conv)?;
                 need("dt_rank", c.dt_rank)?;
             }
-            Arch::Dt | Arch::Cedt => {}
+            Arch::Dt | Arch::Cedt => {
+                if let Some(m) = c.max_action
+                    && !(m.is_finite() && m > 0.0 && (m as f32).is_finite())
+                {
+                    return Err(cfg_err(
+                        "max_action",
+                        format!("{m} is not a positive float32 number"),
+                    ));
+                }
+            }
+        }
+        if !matches!(c.arch, Arch::Dt | Arch::Cedt) {
+            if c.action_tanh.is_some() {
+                return Err(cfg_err(
+                    "action_tanh",
+                    format!(
+                        "only the DT family (dt, cedt) reads it, not {}",
+                        c.arch.name()
+                    ),
+                ));
+            }
+            if c.max_action.is_some() {
+                return Err(cfg_err(
+                    "max_action",
+                    format!(
+                        "only the DT family (dt, cedt) reads it, not {}",
+                        c.arch.name()
+                    ),
+                ));
+            }
         }
         let want_hist = c.arch.is_histogram();
         let is_hist = c.conditioning == ConditioningKind::Histogram;

@@ -11,7 +11,7 @@ use alloc::vec::Vec;
 /// Columns per packed weight panel of the SIMD matrix products.
 pub const NR: usize = 32;
 
-/// Widest `K` the AVX512-BF16 product takes (its converted rows live on the stack); wider
+/// Widest `K` the bf16 products (AVX512-BF16, NEON `BFDOT`) take (its converted rows live on the stack); wider
 /// layers keep the f32 product.
 pub const BF16_K_MAX: usize = 1024;
 
@@ -35,9 +35,9 @@ impl Linear {
     /// A layer from `w (in, out)` and `b (out)`, packed for the SIMD kernels.
     pub fn new(w: Vec<f32>, b: Vec<f32>, n_in: usize, n_out: usize) -> Linear {
         assert!(w.len() == n_in * n_out && b.len() == n_out);
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        #[cfg(all(feature = "std", any(target_arch = "x86_64", target_arch = "aarch64")))]
         let packed = pack(&w, &b, n_in, n_out);
-        #[cfg(not(all(feature = "std", target_arch = "x86_64")))]
+        #[cfg(not(all(feature = "std", any(target_arch = "x86_64", target_arch = "aarch64"))))]
         let packed = Vec::new();
         Linear {
             w,
@@ -52,7 +52,7 @@ impl Linear {
     /// Also pack `W` for the bf16 product (a no-op where no SIMD path can run, or `K` is wider
     /// than it takes).
     pub fn with_bf16(self) -> Linear {
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        #[cfg(all(feature = "std", any(target_arch = "x86_64", target_arch = "aarch64")))]
         if self.n_in <= BF16_K_MAX {
             let bf16 = pack_bf16(&self.w, self.n_in, self.n_out);
             return Linear { bf16, ..self };

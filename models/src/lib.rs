@@ -10,7 +10,8 @@
 //! One axis vocabulary, in shape comments and in variable names alike: `K` steps (`k`), `T`
 //! tokens (`t`), `C` channels of the residual stream (`c`), `S` state dim, `A` action dim, `B`
 //! bins; DMamba adds `E` inner channels (`e`), `N` SSM state size (`n`), `R` the rank of its
-//! step projection (`r`). Configs are `cfg`; an SSM state is `state`, never `h`.
+//! step projection (`r`). Configs are `cfg`. The SSM state is `h` only inside the scan kernel
+//! (`kernels::Scan::h`, the `h_l` of its recurrence), as in the Mamba paper.
 //!
 //! Modules, each importing only those above it: `cpu` (which kernel path), `format` (the file),
 //! `layers` (`Linear`, `LayerNorm`, packing), `kernels` (dispatch, reference twins, portable
@@ -35,10 +36,12 @@ pub mod kernels;
 pub mod layers;
 pub mod nn;
 
-use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec};
+use cedm_runtime::{Conditioning, Context, HistMode, Policy, SequenceModel, Spec};
 
 pub use common::{Common, CondData, Dims, HeldOut, Measure, StepMode};
 pub use format::{Arch, HeldOutCfg, LoadError, PolicyConfig, PolicyFile, TensorInfo};
+
+use format::HistModeCfg;
 
 /// A loaded policy of any architecture. Immutable and `Sync`: one model serves many episodes.
 #[derive(Debug)]
@@ -101,7 +104,7 @@ impl Model {
         check_sizes(&file, bytes.len())?;
         // the one place the bf16 products are decided: on the bf16 path, for a file with
         // bf16-stored weights (only those layers get the pair panels, `nn::Vb`)
-        let bf16_products = cpu::path() == cpu::Path::Avx512Bf16 && file.has_bf16();
+        let bf16_products = cpu::path().has_bf16_products() && file.has_bf16();
         let common = Common::read(&file, bf16_products)?;
         match common.config.arch {
             Arch::Dt | Arch::Cedt => Ok(Model::Dt(dt::Dt::new(common, &file)?)),
@@ -112,10 +115,11 @@ impl Model {
 
     /// The kernel path this model's steps take: [`cpu::path`], except that a model without
     /// bf16 products (no bf16-stored weight, or loaded before the bf16 path was chosen) runs
-    /// [`cpu::Path::Avx512Bf16`] exactly as [`cpu::Path::Avx512`].
+    /// a bf16 path exactly as its f32 twin ([`cpu::Path::Avx512Bf16`] as
+    /// [`cpu::Path::Avx512`], [`cpu::Path::NeonBf16`] as [`cpu::Path::Neon`]).
     pub fn kernels(&self) -> cpu::Path {
         match cpu::path() {
-            cpu::Path::Avx512Bf16 if !self.common().bf16_products => cpu::Path::Avx512,
+            p if p.has_bf16_products() && !self.common().bf16_products => p.f32_products(),
             p => p,
         }
     }
@@ -141,6 +145,22 @@ impl Model {
 
     pub fn config(&self) -> &PolicyConfig {
         &self.common().config
+    }
+
+    /// How this policy's behaviour is measured (its feature, bins, target histogram and
+    /// held-out targets), where its file carries it: every kind `cedm_export train` or `export`
+    /// writes does, return-conditioned ones included; the untrained demo does not.
+    pub fn measure(&self) -> Option<&Measure> {
+        self.common().measure.as_ref()
+    }
+
+    /// How this policy's distribution-to-go rows are made from a target's features: CDT's
+    /// unless the file says `normalized`.
+    pub fn hist_mode(&self) -> HistMode {
+        match self.config().hist_mode {
+            Some(HistModeCfg::Normalized) => HistMode::Normalized,
+            Some(HistModeCfg::Cdt) | None => HistMode::Cdt,
+        }
     }
 
     /// Scratch buffers for one episode, sized from the config, for the fastest exact step.

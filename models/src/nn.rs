@@ -214,14 +214,20 @@ pub struct RowBufs<'s> {
 }
 
 /// The output head every architecture shares: `tanh(W LN_f(h) + b)` of the newest state token.
+/// The DT family may drop the tanh (HF `action_tanh = False`) or scale the output (CORL's
+/// `max_action`): [`ActionHead::with_output`].
 #[derive(Debug, Clone)]
 pub struct ActionHead {
     pub ln_f: LayerNorm,
     pub linear: Linear, // (C, A)
+    /// Whether the output goes through tanh.
+    pub tanh: bool,
+    /// The output times this, in float32 (CORL: `tanh(.) * max_action`); 1 is exact.
+    pub scale: f32,
 }
 
 impl ActionHead {
-    /// `transformer.ln_f` (under `backbone`) and `predict_action.0` (under the root).
+    /// `transformer.ln_f` (under `backbone`) and `predict_action.0` (under the root); tanh, scale 1.
     pub fn load(
         root: &Vb<'_, '_>,
         backbone: &Vb<'_, '_>,
@@ -231,14 +237,28 @@ impl ActionHead {
         Ok(ActionHead {
             ln_f: backbone.layer_norm("ln_f", c)?,
             linear: root.pp("predict_action").linear("0", c, a)?,
+            tanh: true,
+            scale: 1.0,
         })
+    }
+
+    /// The head with tanh on or off and its output scaled by `scale`.
+    pub fn with_output(self, tanh: bool, scale: f32) -> Self {
+        ActionHead {
+            tanh,
+            scale,
+            ..self
+        }
     }
 
     /// The action `(A)` from the final hidden row `(C)`, which is normed in place.
     pub fn act(&self, ops: Ops, row: &mut [f32], action: &mut [f32]) {
         ops.layer_norm(row, 1, &self.ln_f);
         ops.linear(row, 1, &self.linear, action); // (A)
-        action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
+        if self.tanh {
+            action.iter_mut().for_each(|v| *v = libm::tanhf(*v));
+        }
+        action.iter_mut().for_each(|v| *v *= self.scale);
     }
 }
 

@@ -335,7 +335,12 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
                     });
                 }
             }
-            (Conditioning::ReturnToGo { .. }, None) => unreachable!("set in Policy::new"),
+            // `rtg` is `Some` for a return-conditioned model from `Policy::holding` on:
+            // `set_conditioning` replaces it with another return, and clears it only for a
+            // histogram-conditioned model
+            (Conditioning::ReturnToGo { .. }, None) => {
+                unreachable!("a return-conditioned policy always holds its return-to-go")
+            }
         }
 
         self.ctx.begin_step(slot);

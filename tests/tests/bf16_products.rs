@@ -1,4 +1,5 @@
-//! The AVX512-BF16 products (`cpu::Path::Avx512Bf16`, chosen only on request) against PyTorch:
+//! The bf16 products (`cpu::Path::Avx512Bf16` on x86-64, `cpu::Path::NeonBf16` on aarch64,
+//! chosen only on request) against PyTorch:
 //! a bf16-stored policy whose activations are rounded to bf16 as well. Its own test binary,
 //! because the kernel path is process-wide and the other parity tests run the default one.
 
@@ -23,23 +24,30 @@ const KINDS: &[(&str, f32)] = &[
 
 #[test]
 fn bf16_products_stay_within_measured_tolerance() {
-    if !Path::Avx512Bf16.is_available() {
-        eprintln!("skipped: this CPU has no AVX512-BF16");
+    let Some(path) = Path::ALL
+        .into_iter()
+        .find(|p| p.has_bf16_products() && p.is_available())
+    else {
+        eprintln!("skipped: this CPU has no AVX512-BF16 and no NEON bf16");
         return;
-    }
+    };
     // a model loaded before the path is chosen keeps the f32 products, bit for bit
     let before = Golden::load("dt_hopper", "bf16");
+    cpu::set_path(path.f32_products()).expect("available");
     let default = before.against_torch(Feed::Own);
-    cpu::set_path(Path::Avx512Bf16).expect("available");
-    assert_eq!(before.model.kernels(), Path::Avx512);
+    cpu::set_path(path).expect("available");
+    assert_eq!(before.model.kernels(), path.f32_products());
     assert_eq!(before.against_torch(Feed::Own), default);
     for &(stem, tol) in KINDS {
         let g = Golden::load(stem, "bf16");
-        assert_eq!(g.model.kernels(), Path::Avx512Bf16, "{stem}");
+        assert_eq!(g.model.kernels(), path, "{stem}");
         let a = g.model.spec().act_dim;
         for feed in [Feed::Recorded, Feed::Own] {
             let (worst, i, x, y) = g.against_torch(feed);
-            println!("{stem} bf16 products {feed:?}: max |rust - torch| = {worst:.3e}");
+            println!(
+                "{stem} {} products {feed:?}: max |rust - torch| = {worst:.3e}",
+                path.name()
+            );
             assert!(
                 worst <= tol,
                 "{stem} {feed:?}: step {} dim {}: rust {x} torch {y} (diff {worst:e} > {tol:e})",

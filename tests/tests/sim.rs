@@ -373,3 +373,49 @@ fn bad_actions_and_states_are_refused_and_change_nothing() {
     let _ = max_diff(&[0.0], &[0.0]);
     assert_eq!(score::normalized_score("walker2d", 1.629008), Some(0.0));
 }
+
+/// Gymnasium v4's health bounds, each side of every bound: a state just outside one ends the
+/// episode on the next step, the same state just inside does not (one step of MuJoCo moves the
+/// pose by well under the margins used here).
+#[test]
+fn each_health_bound_terminates_just_outside_and_not_inside() {
+    // (task, qpos index, value inside, value outside); index 1 is the torso's z, 2 its angle
+    let cases = [
+        (Task::Hopper, 1, 0.75, 0.65),
+        (Task::Hopper, 2, 0.15, 0.25),
+        (Task::Hopper, 2, -0.15, -0.25),
+        (Task::Walker2d, 1, 0.85, 0.75),
+        (Task::Walker2d, 1, 1.95, 2.05),
+        (Task::Walker2d, 2, 0.95, 1.05),
+        (Task::Walker2d, 2, -0.95, -1.05),
+    ];
+    for (task, index, inside, outside) in cases {
+        for (value, want) in [(inside, false), (outside, true)] {
+            let mut env = Locomotion::new(task).expect("env");
+            env.reset(0);
+            let spec = env.spec();
+            let mut qpos = vec![0.0; spec.nq];
+            qpos[1] = 1.25; // the reset pose's height
+            qpos[index] = value;
+            env.set_state(&qpos, &vec![0.0; spec.nv]).expect("state");
+            let s = env.step(&vec![0.0; spec.act_dim]).expect("step");
+            assert_eq!(s.terminated, want, "{task:?} qpos[{index}] = {value}");
+        }
+    }
+    // Hopper also ends when any joint position or velocity leaves (-100, 100)
+    let mut env = Locomotion::new(Task::Hopper).expect("env");
+    env.reset(0);
+    let (mut qpos, mut qvel) = (vec![0.0; 6], vec![0.0; 6]);
+    qpos[1] = 1.25;
+    qvel[5] = 150.0;
+    env.set_state(&qpos, &qvel).expect("state");
+    assert!(env.step(&[0.0; 3]).expect("step").terminated);
+    // HalfCheetah never does
+    let mut env = Locomotion::new(Task::HalfCheetah).expect("env");
+    env.reset(0);
+    let mut qpos = vec![0.0; 9];
+    qpos[1] = -5.0;
+    qpos[2] = 3.0;
+    env.set_state(&qpos, &[0.0; 9]).expect("state");
+    assert!(!env.step(&[0.0; 6]).expect("step").terminated);
+}

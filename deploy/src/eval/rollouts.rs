@@ -1,17 +1,18 @@
-//! `cedm eval`'s episodes: closed loop on scoped threads, episode `i` on reset seed `seed + i`
-//! whichever thread runs it, results kept in episode order, so they are the same for any thread
-//! count.
+//! `cedm eval`'s episodes: the plan's policy closed loop on scoped threads, episode `i` on reset
+//! seed `seed + i` whichever thread runs it, results kept in episode order, so they are the same
+//! for any thread count.
+
+use std::time::Duration;
 
 use anyhow::Result;
-use cedm_models::Model;
 use cedm_runtime::metrics::{Distances, normalise};
 use cedm_runtime::{Conditioning, FeatureHistogram, SequenceModel};
-use cedm_sim::{Locomotion, Mujoco, Task};
+use cedm_sim::Locomotion;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::episode::{Episode, closed_loop};
-use crate::eval::target::{Target, measure_of};
+use crate::episode::{End, Episode, Hook, closed_loop};
+use crate::eval::plan::Plan;
 
 /// One episode of `cedm eval`: what every closed loop reports, and its W1 to the target.
 #[derive(Serialize, Clone)]
@@ -28,59 +29,60 @@ pub struct EvalEpisode {
     pub step_us: Vec<f32>,
 }
 
-fn run_episode(
-    model: &Model,
-    target: &Target,
-    env: &mut Locomotion,
-    seed: u64,
-    fi: usize,
-) -> Result<EvalEpisode> {
-    let m = measure_of(model)?;
+/// What eval watches of each step: the feature after it, and the policy step's time.
+struct Watch {
+    feature_index: usize,
+    hist: FeatureHistogram,
+    step_us: Vec<f32>,
+}
+
+impl Hook for Watch {
+    fn stepped(&mut self, took: Duration) {
+        self.step_us.push(took.as_secs_f32() * 1e6);
+    }
+
+    fn after_step(&mut self, obs: &[f32], _fault: bool, _warned: bool) -> Option<End> {
+        self.hist.add(obs[self.feature_index]);
+        None
+    }
+}
+
+fn run_episode(plan: &Plan, env: &mut Locomotion, seed: u64) -> Result<EvalEpisode> {
+    let (model, target) = (&plan.model, &plan.target);
     let mut policy = model.policy();
     if let Some(rows) = &target.rows {
         policy.set_conditioning(Conditioning::Histogram {
             rows,
-            n_bins: m.bins.len(),
+            n_bins: target.bins.len(),
         })?;
     }
     if let (Some(ret), Conditioning::ReturnToGo { scale, .. }) = (target.ret, model.conditioning())
     {
         policy.set_conditioning(Conditioning::ReturnToGo { target: ret, scale })?;
     }
-    let mut hist = FeatureHistogram::new(m.bins);
-    let mut step_us = Vec::with_capacity(1000);
-    let episode = closed_loop(&mut policy, env, seed, |obs, us| {
-        hist.add(obs[fi]);
-        step_us.push(us);
-    })?;
-    let counts = hist.counts().to_vec();
-    let w1 = Distances::between(&normalise(&counts), &target.hist, m.bins.width()).w1;
+    let mut watch = Watch {
+        feature_index: target.feature_index,
+        hist: FeatureHistogram::new(target.bins),
+        step_us: Vec::with_capacity(1000),
+    };
+    let episode = closed_loop(&mut policy, env, seed, &mut watch)?;
+    let counts = watch.hist.counts().to_vec();
+    let w1 = Distances::between(&normalise(&counts), &target.hist, target.bins.width()).w1;
     Ok(EvalEpisode {
         episode,
         w1,
         counts,
-        step_us,
+        step_us: watch.step_us,
     })
 }
 
-/// Run `episodes` closed-loop episodes on `threads` threads; results in episode order.
-#[allow(clippy::too_many_arguments)]
-pub fn rollouts(
-    model: &Model,
-    task: Task,
-    mujoco: Mujoco,
-    target: &Target,
-    episodes: usize,
-    seed: u64,
-    threads: usize,
-    progress: bool,
-) -> Result<Vec<EvalEpisode>> {
-    let fi = measure_of(model)?.feature_index;
-    let threads = threads.clamp(1, episodes.max(1));
-    let bar = if progress {
-        ProgressBar::new(episodes as u64)
-    } else {
+/// The plan's episodes on its threads; results in episode order.
+pub fn rollouts(plan: &Plan) -> Result<Vec<EvalEpisode>> {
+    let (episodes, threads) = (plan.episodes, plan.threads);
+    let bar = if plan.json {
         ProgressBar::hidden()
+    } else {
+        ProgressBar::new(episodes as u64)
     };
     bar.set_style(
         ProgressStyle::with_template("{msg} [{bar:30}] {pos}/{len} episodes, eta {eta}")
@@ -93,13 +95,13 @@ pub fn rollouts(
             .map(|j| {
                 let bar = &bar;
                 sc.spawn(move || -> Vec<(usize, Result<EvalEpisode>)> {
-                    let mut env = match Locomotion::on(task, mujoco) {
+                    let mut env = match Locomotion::on(plan.task, plan.mujoco) {
                         Ok(e) => e,
                         Err(e) => return vec![(j, Err(e.into()))],
                     };
                     let mut out = Vec::new();
                     for i in (j..episodes).step_by(threads) {
-                        out.push((i, run_episode(model, target, &mut env, seed + i as u64, fi)));
+                        out.push((i, run_episode(plan, &mut env, plan.seed + i as u64)));
                         bar.inc(1);
                     }
                     out

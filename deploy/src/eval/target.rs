@@ -1,15 +1,15 @@
 //! `cedm eval --target`: what the policy is asked to do (`TargetArg`, as parsed), and the
-//! `Target` it resolves to: what conditions the policy and what its rollout is measured against.
+//! `Target` it resolves to: what conditions the policy and what its rollout is measured against,
+//! with the policy's measure (its feature and bins).
 
-use std::collections::HashMap;
 use std::path::PathBuf;
 
 use anyhow::{Context as _, Result, bail};
 use cedm_models::{Measure, Model};
 use cedm_runtime::metrics::normalise;
-use cedm_runtime::{FeatureHistogram, HistMode, SequenceModel};
+use cedm_runtime::{Bins, FeatureHistogram, SequenceModel};
 
-use crate::files::{Array, read_arrays};
+use crate::files::{Dataset, For, Want};
 
 /// What the policy is asked to do (`--target`).
 #[derive(Clone, Debug, PartialEq)]
@@ -82,213 +82,209 @@ pub struct Target {
     pub episode_return: Option<f64>,
     /// What the user should know about the target (most of it outside the bins).
     pub note: Option<String>,
+    /// The observation the policy is measured on, and its bins (the policy's measure).
+    pub feature_index: usize,
+    pub bins: Bins,
+    /// The feature's name: "x-velocity" where it is the env's, else "obs[I]".
+    pub feature: String,
 }
 
-/// The bins and targets a policy file carries to measure its behaviour by.
-pub fn measure_of(model: &Model) -> Result<&Measure> {
-    model.common().measure.as_ref().context(
-        "this policy file carries no bins or target histogram (the zoo's untrained \
-         dt-hopper-demo is such a file), so its behaviour cannot be measured: `cedm rollout` \
-         and `cedm run` run it and report its returns; to measure a policy, use one that \
-         `python -m cedm_export train` or `export` wrote (each carries its dataset's bins), \
-         such as zoo/hopper-medium/dt.safetensors",
-    )
-}
-
-fn hist_of(bins: &cedm_runtime::Bins, features: &[f32]) -> Vec<f64> {
-    let mut h = FeatureHistogram::new(*bins);
-    features.iter().for_each(|&x| h.add(x));
-    normalise(h.counts())
-}
-
-/// How the policy's distribution-to-go rows are made.
-pub fn hist_mode(model: &Model) -> HistMode {
-    match model.config().hist_mode {
-        Some(cedm_models::format::HistModeCfg::Normalized) => HistMode::Normalized,
-        _ => HistMode::Cdt,
-    }
-}
-
-/// Features and return of a target made from features: rows for histogram kinds, the return for
-/// return-conditioned ones.
-fn from_features(
-    model: &Model,
-    name: String,
-    features: &[f32],
-    ret: Result<f64, &str>,
-) -> Result<Target> {
-    let m = measure_of(model)?;
-    let max = model.spec().max_ep_len;
-    if features.is_empty() {
-        bail!("target {name} is empty");
-    }
-    if features.len() > max {
-        bail!(
-            "target {name} has {} steps; the policy's episodes end at max_ep_len = {max}",
-            features.len()
-        );
-    }
-    if let Some(i) = features.iter().position(|v| !v.is_finite()) {
-        bail!("target {name}: feature at step {i} is NaN or infinite");
-    }
-    let hist = hist_of(&m.bins, features);
-    let (rows, ret_cond) = if model.config().arch.is_histogram() {
-        let mut rows = vec![0.0f32; features.len() * m.bins.len()];
-        m.bins.dist_to_go(features, hist_mode(model), &mut rows)?;
-        (Some(rows), None)
+/// The feature `measure` bins, by name: "x-velocity" where it is the env's
+/// (`x_velocity_index`), else "obs[I]".
+pub fn feature_name(measure: &Measure, x_velocity_index: usize) -> String {
+    if measure.feature_index == x_velocity_index {
+        "x-velocity".to_string()
     } else {
-        let r = ret.map_err(|fix| {
-            anyhow::anyhow!(
-                "target {name} gives no return, and a {} policy is conditioned on a return; {fix}",
-                model.config().arch.name()
-            )
-        })?;
-        (None, Some(r))
-    };
-    Ok(Target {
-        note: outside_note(&m.bins, &name, features),
-        name,
-        rows,
-        ret: ret_cond,
-        hist,
-        len: features.len(),
-        episode_return: ret.ok(),
-    })
-}
-
-/// A note when half or more of a target's features lie outside the bins: they all count in
-/// the two edge bins, so the histogram the rollout is measured against is mostly those.
-fn outside_note(bins: &cedm_runtime::Bins, name: &str, features: &[f32]) -> Option<String> {
-    let (lo, hi) = (bins.edges()[0], bins.edges()[bins.len()]);
-    let out = features
-        .iter()
-        .filter(|&&x| !(lo..=hi).contains(&(x as f64)))
-        .count();
-    (2 * out >= features.len()).then(|| {
-        format!(
-            "{out} of the {} steps of target {name} have an x-velocity outside the policy's \
-             bins [{lo:.2}, {hi:.2}] (the range of its training data); each counts in an edge \
-             bin, so the target's histogram is mostly its edge bins",
-            features.len()
-        )
-    })
-}
-
-/// What `arg` asks of `model` (a velocity target drawn from `seed`).
-pub fn resolve(model: &Model, arg: &TargetArg, seed: u64) -> Result<Target> {
-    let m = measure_of(model)?;
-    let cfg = model.config();
-    match arg {
-        TargetArg::Best => Ok(Target {
-            name: format!(
-                "best (training episode {})",
-                cfg.target_episode.unwrap_or_default()
-            ),
-            rows: None,
-            ret: None,
-            hist: m.target_hist.clone(),
-            len: cfg.target_len.unwrap_or(model.spec().max_ep_len),
-            episode_return: cfg.target_return,
-            note: None,
-        }),
-        TargetArg::Heldout(i) => {
-            if m.heldout.is_empty() {
-                bail!(
-                    "heldout:{i}: this policy carries no held-out targets (only `python -m \
-                     cedm_export train` writes them; `export` does not know which episodes \
-                     training held out): use --target best, a recorded episode FILE (one \
-                     episode of the run's heldout.safetensors), or velocity:MEAN"
-                );
-            }
-            let h = m.heldout.get(*i).with_context(|| {
-                format!(
-                    "heldout:{i}: the policy carries {} held-out targets, heldout:0 to heldout:{}",
-                    m.heldout.len(),
-                    m.heldout.len() - 1
-                )
-            })?;
-            let name = format!("heldout:{i} ({} {}, episode {})", h.rank, i % 5, h.episode);
-            from_features(model, name, &h.features, Ok(h.ret))
-        }
-        TargetArg::File(path) => {
-            let mut a = read_arrays(path)?;
-            let obs = a.remove("observations").with_context(|| {
-                format!(
-                    "{} has no 'observations' tensor; a target file is one recorded episode",
-                    path.display()
-                )
-            })?;
-            let s = model.spec().state_dim;
-            if obs.shape.len() != 2 || obs.shape[1] != s {
-                bail!(
-                    "{}: observations have shape {:?}, the policy needs [T, {s}]",
-                    path.display(),
-                    obs.shape
-                );
-            }
-            let t = obs.shape[0];
-            if let Some(n) = episode_count(&a, t)
-                && n > 1
-            {
-                bail!(
-                    "{} holds {n} episodes; a target is one episode: use heldout:I, or save one episode",
-                    path.display()
-                );
-            }
-            let fi = m.feature_index;
-            let features: Vec<f32> = (0..t).map(|r| obs.data[r * s + fi] as f32).collect();
-            let ret = a.get("rewards").map(|r| r.data.iter().sum::<f64>()).ok_or(
-                "the file has no 'rewards' tensor to sum: give a recorded episode with its \
-                 rewards, or use a histogram kind (cedt, cedc, cedmamba), which needs none",
-            );
-            from_features(model, path.display().to_string(), &features, ret)
-        }
-        TargetArg::Velocity { mean, std } => {
-            use rand::SeedableRng;
-            use rand_distr::{Distribution, Normal};
-            // a mean outside the bins puts the whole target in an edge bin: not what was meant
-            let edges = measure_of(model)?.bins.edges().to_vec();
-            let (lo, hi) = (edges[0], edges[edges.len() - 1]);
-            if !(lo..=hi).contains(mean) {
-                bail!(
-                    "--target velocity:{mean} lies outside the policy's x-velocity bins \
-                     [{lo:.2}, {hi:.2}] (the range of its training data): every target step \
-                     would fall in an edge bin; give a velocity within them"
-                );
-            }
-            let len = cfg.target_len.unwrap_or(1000).min(model.spec().max_ep_len);
-            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-            let normal = Normal::new(*mean, *std).context("velocity target")?;
-            let features: Vec<f32> = (0..len)
-                .map(|_| {
-                    if *std > 0.0 {
-                        normal.sample(&mut rng) as f32
-                    } else {
-                        *mean as f32
-                    }
-                })
-                .collect();
-            from_features(
-                model,
-                format!("velocity {mean} m/s (std {std})"),
-                &features,
-                Err(
-                    "a velocity target has none: use a histogram kind (cedt, cedc, cedmamba) \
-                     for a velocity target, or a recorded episode FILE with rewards",
-                ),
-            )
-        }
+        format!("obs[{}]", measure.feature_index)
     }
 }
 
-/// Complete episodes (terminal or timeout) in a file that has the flags, None if it has none.
-fn episode_count(a: &HashMap<String, Array>, rows: usize) -> Option<usize> {
-    let term = a.get("terminals")?;
-    let tout = a.get("timeouts");
-    let n = (0..rows.min(term.data.len()))
-        .filter(|&i| {
-            term.data[i] > 0.0 || tout.is_some_and(|t| t.data.get(i).is_some_and(|v| *v > 0.0))
+impl Target {
+    /// What `arg` asks of `model`, measured by `m` (the model's), on the feature named
+    /// `feature` ([`feature_name`]): a velocity target drawn from `seed`, a FILE target read
+    /// for the policy (refused if recorded in another env, unless `force_env`).
+    pub fn resolve(
+        model: &Model,
+        m: &Measure,
+        arg: &TargetArg,
+        seed: u64,
+        force_env: bool,
+        feature: String,
+    ) -> Result<Target> {
+        let cfg = model.config();
+        let of = Features {
+            model,
+            m,
+            feature: &feature,
+        };
+        Ok(match arg {
+            TargetArg::Best => Target {
+                name: format!(
+                    "best (training episode {})",
+                    cfg.target_episode.unwrap_or_default()
+                ),
+                rows: None,
+                ret: None,
+                hist: m.target_hist.clone(),
+                len: cfg.target_len.unwrap_or(model.spec().max_ep_len),
+                episode_return: cfg.target_return,
+                note: None,
+                feature_index: m.feature_index,
+                bins: m.bins,
+                feature: feature.clone(),
+            },
+            TargetArg::Heldout(i) => {
+                if m.heldout.is_empty() {
+                    bail!(
+                        "heldout:{i}: this policy carries no held-out targets (only `python -m \
+                         cedm_export train` writes them; `export` does not know which episodes \
+                         training held out): use --target best, a recorded episode FILE (one \
+                         episode of the run's heldout.safetensors), or velocity:MEAN"
+                    );
+                }
+                let h = m.heldout.get(*i).with_context(|| {
+                    format!(
+                        "heldout:{i}: the policy carries {} held-out targets, heldout:0 to heldout:{}",
+                        m.heldout.len(),
+                        m.heldout.len() - 1
+                    )
+                })?;
+                let name = format!("heldout:{i} ({} {}, episode {})", h.rank, i % 5, h.episode);
+                of.target(name, &h.features, Ok(h.ret))?
+            }
+            TargetArg::File(path) => {
+                let want = Want::default();
+                let ep = Dataset::read(path, For::Policy { model, force_env }, want)?;
+                ep.one_episode(
+                    "a target is one episode: use heldout:I, or save one episode \
+                     (scripts/episode_target.py)",
+                )?;
+                let fi = m.feature_index;
+                let features: Vec<f32> =
+                    (0..ep.rows).map(|t| ep.observation(t)[fi] as f32).collect();
+                let ret = match ep.rewards {
+                    Some(_) => Ok(ep.ret(0..ep.rows)),
+                    None => Err(
+                        "the file has no 'rewards' tensor to sum: give a recorded episode with \
+                         its rewards, or use a histogram kind (cedt, cedc, cedmamba), which needs \
+                         none",
+                    ),
+                };
+                of.target(path.display().to_string(), &features, ret)?
+            }
+            TargetArg::Velocity { mean, std } => {
+                use rand::SeedableRng;
+                use rand_distr::{Distribution, Normal};
+                // a mean outside the bins puts the whole target in an edge bin: not what was meant
+                let edges = m.bins.edges();
+                let (lo, hi) = (edges[0], edges[edges.len() - 1]);
+                if !(lo..=hi).contains(mean) {
+                    bail!(
+                        "--target velocity:{mean} lies outside the policy's {feature} bins \
+                         [{lo:.2}, {hi:.2}] (the range of its training data): every target step \
+                         would fall in an edge bin; give a velocity within them"
+                    );
+                }
+                let len = cfg.target_len.unwrap_or(1000).min(model.spec().max_ep_len);
+                let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+                let normal = Normal::new(*mean, *std).context("velocity target")?;
+                let features: Vec<f32> = (0..len)
+                    .map(|_| {
+                        if *std > 0.0 {
+                            normal.sample(&mut rng) as f32
+                        } else {
+                            *mean as f32
+                        }
+                    })
+                    .collect();
+                of.target(
+                    format!("velocity {mean} m/s (std {std})"),
+                    &features,
+                    Err(
+                        "a velocity target has none: use a histogram kind (cedt, cedc, cedmamba) \
+                         for a velocity target, or a recorded episode FILE with rewards",
+                    ),
+                )?
+            }
         })
-        .count();
-    Some(n.max(1))
+    }
+}
+
+/// A target made from a sequence of features, for `model` measured by `m`.
+struct Features<'a> {
+    model: &'a Model,
+    m: &'a Measure,
+    feature: &'a str,
+}
+
+impl Features<'_> {
+    /// Rows for histogram kinds, the return (`ret`, or why there is none) for
+    /// return-conditioned ones.
+    fn target(&self, name: String, features: &[f32], ret: Result<f64, &str>) -> Result<Target> {
+        let (model, m) = (self.model, self.m);
+        let max = model.spec().max_ep_len;
+        if features.is_empty() {
+            bail!("target {name} is empty");
+        }
+        if features.len() > max {
+            bail!(
+                "target {name} has {} steps; the policy's episodes end at max_ep_len = {max}",
+                features.len()
+            );
+        }
+        if let Some(i) = features.iter().position(|v| !v.is_finite()) {
+            bail!("target {name}: feature at step {i} is NaN or infinite");
+        }
+        let mut h = FeatureHistogram::new(m.bins);
+        features.iter().for_each(|&x| h.add(x));
+        let hist = normalise(h.counts());
+        let (rows, ret_cond) = if model.config().arch.is_histogram() {
+            let mut rows = vec![0.0f32; features.len() * m.bins.len()];
+            m.bins.dist_to_go(features, model.hist_mode(), &mut rows)?;
+            (Some(rows), None)
+        } else {
+            let r = ret.map_err(|fix| {
+                anyhow::anyhow!(
+                    "target {name} gives no return, and a {} policy is conditioned on a return; {fix}",
+                    model.config().arch.name()
+                )
+            })?;
+            (None, Some(r))
+        };
+        Ok(Target {
+            note: self.outside_note(&name, features),
+            name,
+            rows,
+            ret: ret_cond,
+            hist,
+            len: features.len(),
+            episode_return: ret.ok(),
+            feature_index: m.feature_index,
+            bins: m.bins,
+            feature: self.feature.to_string(),
+        })
+    }
+
+    /// A note when half or more of a target's features lie outside the bins: they all count in
+    /// the two edge bins, so the histogram the rollout is measured against is mostly those.
+    fn outside_note(&self, name: &str, features: &[f32]) -> Option<String> {
+        let bins = &self.m.bins;
+        let (lo, hi) = (bins.edges()[0], bins.edges()[bins.len()]);
+        let out = features
+            .iter()
+            .filter(|&&x| !(lo..=hi).contains(&(x as f64)))
+            .count();
+        let have = match self.feature {
+            "x-velocity" => "have an x-velocity".to_string(),
+            f => format!("have {f}"),
+        };
+        (2 * out >= features.len()).then(|| {
+            format!(
+                "{out} of the {} steps of target {name} {have} outside the policy's bins \
+                 [{lo:.2}, {hi:.2}] (the range of its training data); each counts in an edge \
+                 bin, so the target's histogram is mostly its edge bins",
+                features.len()
+            )
+        })
+    }
 }

@@ -1,5 +1,5 @@
 //! AVX2 + FMA: 8 lanes, 3 rows by 1 panel (12 accumulators) per micro-kernel; the vector
-//! helpers and the shared kernels of `x86.rs` expanded for them.
+//! helpers and the shared kernels of `simd.rs` expanded for them.
 
 use core::arch::x86_64::*;
 
@@ -123,4 +123,4 @@ fn select(m: M, x: V, y: V) -> V {
     _mm256_blendv_ps(y, x, m)
 }
 
-super::x86::vector_kernels!("avx2,fma");
+super::simd::vector_kernels!("avx2,fma");

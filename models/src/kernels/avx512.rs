@@ -1,5 +1,5 @@
 //! AVX-512F: 16 lanes, 4 rows by 2 panels (16 accumulators) per micro-kernel; the vector
-//! helpers, the shared kernels of `x86.rs` expanded for them, and the AVX512-BF16 matrix
+//! helpers, the shared kernels of `simd.rs` expanded for them, and the AVX512-BF16 matrix
 //! product (`vdpbf16ps`, `linear_bf16`), which only this path has.
 
 use core::arch::x86_64::*;
@@ -121,7 +121,7 @@ fn select(m: M, x: V, y: V) -> V {
     _mm512_mask_blend_ps(m, y, x)
 }
 
-super::x86::vector_kernels!("avx512f");
+super::simd::vector_kernels!("avx512f");
 
 use crate::layers::BF16_K_MAX;
 

@@ -7,10 +7,11 @@
 //! - [`reference`]: the plain twin of every kernel, the oracle (`forbid(unsafe_code)`);
 //! - [`portable`]: what runs where no SIMD path can (`no_std` builds, other targets, or
 //!   `--kernels portable`);
-//! - `x86.rs`: the x86-64 vector kernels, written once and expanded per ISA in `avx512.rs`
-//!   (AVX-512F, and the AVX512-BF16 product) and `avx2.rs` (AVX2 + FMA).
+//! - `simd.rs`: the vector kernels, written once and expanded per ISA in `avx512.rs`
+//!   (AVX-512F, and the AVX512-BF16 product) and `avx2.rs` (AVX2 + FMA) on x86-64, and in
+//!   `neon.rs` (NEON) on aarch64.
 //!
-//! Files import down this list only: mod.rs the others, the ISA files `x86.rs`, and all of
+//! Files import down this list only: mod.rs the others, the ISA files `simd.rs`, and all of
 //! them `reference` and `crate::layers`; nothing here imports `nn` or an architecture.
 
 use crate::cpu::{self, Path};
@@ -21,15 +22,17 @@ use crate::layers::{LayerNorm, Linear};
 pub mod avx2;
 #[cfg(all(feature = "std", target_arch = "x86_64"))]
 pub mod avx512;
+#[cfg(all(feature = "std", target_arch = "aarch64"))]
+pub mod neon;
 pub mod portable;
 pub mod reference;
-#[cfg(all(feature = "std", target_arch = "x86_64"))]
-mod x86;
+#[cfg(all(feature = "std", any(target_arch = "x86_64", target_arch = "aarch64")))]
+mod simd;
 
 pub use reference::{Attend, Scan};
 
-/// Runs `$simd` (an `avx512::*` or `avx2::*` call, written with `$m` for the module) on the
-/// SIMD paths, `$portable` otherwise.
+/// Runs `$simd` (an `avx512::*`, `avx2::*` or `neon::*` call, written with `$m` for the module)
+/// on the SIMD paths, `$portable` otherwise.
 macro_rules! dispatch {
     ($path:expr, $m:ident => $simd:expr, $portable:expr) => {
         match $path {
@@ -43,6 +46,12 @@ macro_rules! dispatch {
             Path::Avx2 if Path::Avx2.is_available() => {
                 use avx2 as $m;
                 // SAFETY: the CPU supports AVX2 and FMA (checked by `is_available`).
+                unsafe { $simd }
+            }
+            #[cfg(all(feature = "std", target_arch = "aarch64"))]
+            Path::Neon | Path::NeonBf16 if Path::Neon.is_available() => {
+                use neon as $m;
+                // SAFETY: the CPU supports NEON (checked by `is_available`).
                 unsafe { $simd }
             }
             _ => $portable,
@@ -157,7 +166,8 @@ pub fn linear(x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
 }
 
 /// [`linear`] on a given path (the portable one where `path` cannot run here or `l` was not
-/// packed); the bf16 product where the path is [`Path::Avx512Bf16`] and `l` has bf16 panels.
+/// packed); the bf16 product where the path is [`Path::Avx512Bf16`] or [`Path::NeonBf16`] and
+/// `l` has bf16 panels.
 pub fn linear_on(path: Path, x: &[f32], rows: usize, l: &Linear, out: &mut [f32]) {
     if l.packed.is_empty() {
         return portable::linear(x, rows, l, out);
@@ -166,6 +176,11 @@ pub fn linear_on(path: Path, x: &[f32], rows: usize, l: &Linear, out: &mut [f32]
     if path == Path::Avx512Bf16 && !l.bf16.is_empty() && path.is_available() {
         // SAFETY: the CPU supports AVX-512F and AVX512-BF16 (checked by `is_available`).
         return unsafe { avx512::linear_bf16(x, rows, l, out) };
+    }
+    #[cfg(all(feature = "std", target_arch = "aarch64"))]
+    if path == Path::NeonBf16 && !l.bf16.is_empty() && path.is_available() {
+        // SAFETY: the CPU supports NEON and bf16 (checked by `is_available`).
+        return unsafe { neon::linear_bf16(x, rows, l, out) };
     }
     dispatch!(path, m => m::linear(x, rows, l, out), portable::linear(x, rows, l, out))
 }
@@ -322,6 +337,21 @@ mod tests {
         assert_eq!(cpu::detect(), want);
     }
 
+    /// On aarch64, `detect()` picks NEON wherever the CPU reports it (every Cortex-A and
+    /// Neoverse core; under qemu, every `-cpu` model), read here from the CPU's features.
+    #[cfg(all(feature = "std", target_arch = "aarch64"))]
+    #[test]
+    fn detect_picks_neon_where_the_cpu_has_it() {
+        let want = if std::arch::is_aarch64_feature_detected!("neon") {
+            Path::Neon
+        } else {
+            Path::Portable
+        };
+        std::eprintln!("this CPU: {}", want.name());
+        assert_eq!(cpu::detect(), want);
+        assert!(cpu::available().any(|p| p == want));
+    }
+
     #[test]
     fn fast_linear_matches_reference() {
         let mut s = 7u64;
@@ -424,48 +454,61 @@ mod tests {
     /// bf16 panels) takes the f32 product, exact to the f32 bound.
     #[test]
     fn bf16_linear_matches_its_reference() {
-        if !Path::Avx512Bf16.is_available() {
-            eprintln!("skipped: this CPU has no AVX512-BF16");
+        let bf16_paths: Vec<Path> = paths()
+            .into_iter()
+            .filter(|p| p.has_bf16_products())
+            .collect();
+        if bf16_paths.is_empty() {
+            eprintln!("skipped: this CPU has no AVX512-BF16 and no NEON bf16");
             return;
         }
-        let mut s = 13u64;
-        let mut worst_rel = 0.0f32;
-        for &(rows, k, n) in &[
-            (1, 128, 128),
-            (3, 128, 512),
-            (59, 128, 384),
-            (59, 512, 128),
-            (8, 256, 40),
-            (1, 1, 1),
-            (5, 7, 31),
-            (6, 13, 65),
-            (7, 17, 97),
-            (9, 3, 16),
-            (2, 1025, 17),
-        ] {
-            let l = Linear::new(rand_vec(&mut s, k * n, 1.0), rand_vec(&mut s, n, 1.0), k, n);
-            let lb = l.clone().with_bf16();
-            assert_eq!(lb.bf16.is_empty(), k > crate::layers::BF16_K_MAX);
-            let x = rand_vec(&mut s, rows * k, 1.0);
-            let (mut a, mut b) = (vec![0.0; rows * n], vec![7.0; rows * n + 1]);
-            if lb.bf16.is_empty() {
-                linear_ref(&x, rows, &lb, &mut a);
-            } else {
-                linear_bf16_ref(&x, rows, &lb, &mut a);
+        for path in bf16_paths {
+            let mut s = 13u64;
+            let mut worst_rel = 0.0f32;
+            for &(rows, k, n) in &[
+                (1, 128, 128),
+                (3, 128, 512),
+                (59, 128, 384),
+                (59, 512, 128),
+                (8, 256, 40),
+                (1, 1, 1),
+                (5, 7, 31),
+                (6, 13, 65),
+                (7, 17, 97),
+                (9, 3, 16),
+                (2, 1025, 17),
+            ] {
+                let l = Linear::new(rand_vec(&mut s, k * n, 1.0), rand_vec(&mut s, n, 1.0), k, n);
+                let lb = l.clone().with_bf16();
+                assert_eq!(lb.bf16.is_empty(), k > crate::layers::BF16_K_MAX);
+                let x = rand_vec(&mut s, rows * k, 1.0);
+                let (mut a, mut b) = (vec![0.0; rows * n], vec![7.0; rows * n + 1]);
+                if lb.bf16.is_empty() {
+                    linear_ref(&x, rows, &lb, &mut a);
+                } else {
+                    linear_bf16_ref(&x, rows, &lb, &mut a);
+                }
+                linear_on(path, &x, rows, &lb, &mut b);
+                // f32 sums of k exact products: a few ulps of the sum of magnitudes
+                let scale = (k as f32) * 0.25 + 1.0;
+                let rel = max_diff(&a, &b[..rows * n]) / scale;
+                worst_rel = worst_rel.max(rel);
+                assert!(
+                    rel < 4e-7,
+                    "{path:?} rows {rows} k {k} n {n}: {rel:e} of the scale"
+                );
+                assert_eq!(
+                    b[rows * n],
+                    7.0,
+                    "{path:?} rows {rows} k {k} n {n}: wrote past"
+                );
+                // no bf16 panels: the f32 product, as on the path's f32 twin
+                linear_on(path, &x, rows, &l, &mut b);
+                linear_ref(&x, rows, &l, &mut a);
+                assert!(max_diff(&a, &b[..rows * n]) < 1e-6 * (k as f32).sqrt() * 4.0);
             }
-            linear_on(Path::Avx512Bf16, &x, rows, &lb, &mut b);
-            // f32 sums of k exact products: a few ulps of the sum of magnitudes
-            let scale = (k as f32) * 0.25 + 1.0;
-            let rel = max_diff(&a, &b[..rows * n]) / scale;
-            worst_rel = worst_rel.max(rel);
-            assert!(rel < 4e-7, "rows {rows} k {k} n {n}: {rel:e} of the scale");
-            assert_eq!(b[rows * n], 7.0, "rows {rows} k {k} n {n}: wrote past");
-            // no bf16 panels: the f32 product, as on the avx512 path
-            linear_on(Path::Avx512Bf16, &x, rows, &l, &mut b);
-            linear_ref(&x, rows, &l, &mut a);
-            assert!(max_diff(&a, &b[..rows * n]) < 1e-6 * (k as f32).sqrt() * 4.0);
+            eprintln!("{path:?} bf16 product: worst difference {worst_rel:e} of the scale");
         }
-        eprintln!("bf16 product: worst difference {worst_rel:e} of the scale");
     }
 
     #[test]
@@ -558,14 +601,18 @@ mod tests {
 
     #[test]
     fn vector_exp_ln_erf_hold_to_libm() {
-        #[cfg(all(feature = "std", target_arch = "x86_64"))]
+        #[cfg(all(feature = "std", any(target_arch = "x86_64", target_arch = "aarch64")))]
         for path in paths() {
             // SAFETY: each probe runs only on a path the CPU has.
             let f = |w: u8, v: f32| unsafe {
                 match path {
+                    #[cfg(target_arch = "x86_64")]
                     Path::Avx512 | Path::Avx512Bf16 => avx512::probe::f(w, v),
+                    #[cfg(target_arch = "x86_64")]
                     Path::Avx2 => avx2::probe::f(w, v),
-                    Path::Portable => f32::NAN,
+                    #[cfg(target_arch = "aarch64")]
+                    Path::Neon | Path::NeonBf16 => neon::probe::f(w, v),
+                    _ => f32::NAN,
                 }
             };
             if path == Path::Portable {

@@ -1,14 +1,15 @@
-//! The x86-64 vector kernels, written once over a few per-path vector helpers and expanded in
-//! `avx512.rs` and `avx2.rs` (the `vector_kernels!` macro), every function compiled with that
-//! path's `#[target_feature]`. A macro rather than generics over a vector trait: each function
-//! must carry its path's target features itself, or the intrinsics it calls are not inlined.
-//! Callers go through `kernels` (mod.rs), which checks the path with `crate::cpu` first; each
-//! function here is `unsafe` only because of that requirement.
+//! The vector kernels, written once over a few per-path vector helpers and expanded per ISA
+//! (the `vector_kernels!` macro): in `avx512.rs` and `avx2.rs` on x86-64, in `neon.rs` on
+//! aarch64, every function compiled with that path's `#[target_feature]`. A macro rather than
+//! generics over a vector trait: each function must carry its path's target features itself, or
+//! the intrinsics it calls are not inlined. Callers go through `kernels` (mod.rs), which checks
+//! the path with `crate::cpu` first; each function here is `unsafe` only because of that
+//! requirement.
 //!
 //! What the expanding module provides: `V` (the vector), `M` (a lane mask), `L` lanes, the
 //! micro-kernel tile `MR` rows by `NP` panels and a taller `MR_TALL`, and `splat`, `ld`, `st`,
 //! `add`, `sub`, `mul`, `div`, `max`, `min`, `fma`, `abs`, `hsum`, `hmax`, `round`, `pow2`,
-//! `frexp`, `lt`, `select`.
+//! `frexp`, `lt`, `select`. A micro-kernel holds at most 8 vectors per row (`NP * NR / L <= 8`).
 //!
 //! Matrix products read the weights packed at load (`Linear::packed`, `layers::pack`): column
 //! panels of `NR` = 32 floats, each `(1 + K, 32)`, the bias first, zero-padded past `N`. A
