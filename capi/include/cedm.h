@@ -27,8 +27,10 @@
 // The bytes are not a policy file this runtime can load (the message says what is wrong).
 #define CEDM_ERR_LOAD -3
 
-// An observation, reward or action holds NaN or an infinity, or a value that overflows float32
-// once normalised; nothing changed.
+// An observation, reward or action holds NaN or an infinity, or a finite value more than 1e4
+// standard deviations of the training data from its mean once normalised (the runtime's
+// `INPUT_BOUND`: a sensor's 3e38); nothing changed, and the next good observation gets its
+// action.
 #define CEDM_ERR_NON_FINITE -4
 
 // The episode is over: `max_ep_len` steps, or every row of a histogram policy's target, were
@@ -39,7 +41,9 @@
 // `cedm_policy_feed_action` was called before any step of the episode.
 #define CEDM_ERR_NO_PENDING_STEP -6
 
-// The model produced NaN or an infinity; no action is given. Reset, and check the file.
+// The model produced NaN or an infinity from inputs within bounds (a broken policy file); no
+// action is given and the episode is over: every step is refused with it until
+// `cedm_policy_reset`. Check the file if it happens again.
 #define CEDM_ERR_MODEL_OUTPUT -7
 
 // `cedm_policy_reset_with_return` on a histogram-conditioned policy, or a target return that
@@ -110,7 +114,7 @@ int cedm_policy_reset_with_return(cedm_policy *policy, double target_return);
 // `state_dim`), `last_reward` is `r_{t-1}` (ignored at step 0). The action `a_t` (tanh output,
 // not clipped) goes to `action_out[0..action_len]` (`action_len` must be `act_dim`; the buffers
 // must not overlap). On an error nothing is written and the episode is unchanged, except
-// `CEDM_ERR_MODEL_OUTPUT` (reset then).
+// `CEDM_ERR_MODEL_OUTPUT` (the episode is over: reset then).
 //
 // # Safety
 // `policy` must be a live policy not used by another call; `obs` must point to `obs_len`

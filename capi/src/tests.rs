@@ -238,6 +238,43 @@ fn same_actions_as_the_rust_replay_bit_for_bit() {
     }
 }
 
+/// One wild sensor reading (finite, but 3e38 or 1e37 overflows the model once normalised) is
+/// refused with `CEDM_ERR_NON_FINITE`, naming the observation, and changes nothing: every later
+/// step gives the action a policy that never saw it gives, bit for bit. Before the runtime's
+/// input bound, 3e38 made the action NaN and every later step `CEDM_ERR_MODEL_OUTPUT`.
+#[test]
+fn a_wild_observation_is_refused_and_the_episode_goes_on() {
+    let (obs, act, rew, n) = trajectory();
+    let (p, clean) = (demo(), demo());
+    let (mut got, mut want) = ([0.0f32; 3], [0.0f32; 3]);
+    for t in 0..n.min(30) {
+        let r = if t == 0 { 0.0 } else { rew[t - 1] as f64 };
+        let o = &obs[t * 11..(t + 1) * 11];
+        if t % 7 == 3 {
+            for wild in [3e38f32, -1e37, 1e30] {
+                let mut w = o.to_vec();
+                w[t % 11] = wild;
+                assert_eq!(step(&p, &w, r, &mut got), CEDM_ERR_NON_FINITE, "step {t}");
+                assert!(
+                    last_error().contains(&format!("observation[{}] is finite but", t % 11)),
+                    "{}",
+                    last_error()
+                );
+            }
+        }
+        assert_eq!(
+            step(&p, o, r, &mut got),
+            CEDM_OK,
+            "step {t}: {}",
+            last_error()
+        );
+        assert_eq!(step(&clean, o, r, &mut want), CEDM_OK);
+        assert_eq!(got, want, "step {t}");
+        assert_eq!(feed(&p, &act[t * 3..(t + 1) * 3]), CEDM_OK);
+        assert_eq!(feed(&clean, &act[t * 3..(t + 1) * 3]), CEDM_OK);
+    }
+}
+
 #[test]
 fn null_pointers_are_refused() {
     let p = demo();

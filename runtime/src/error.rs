@@ -18,12 +18,15 @@ pub enum StepError {
          state is unchanged (check the sensor or simulator that produced it)"
     )]
     NonFinite { what: &'static str, index: usize },
-    /// A finite input too large for the policy's float32 inputs: it overflows once normalised
-    /// (or, for the return-to-go, once divided by the scale).
+    /// A finite input too far out of the policy's training data: once normalised (an
+    /// observation `(s - mean) / std`, the return-to-go over its scale, a histogram value) it is
+    /// beyond [`crate::INPUT_BOUND`] standard deviations, where the model could overflow.
     #[error(
-        "{what}[{index}] is finite but overflows float32 once normalised (far outside the \
-         data the policy was trained on); the step was refused and the episode state is \
-         unchanged (check the sensor or simulator that produced it)"
+        "{what}[{index}] is finite but more than 1e4 standard deviations of the policy's \
+         training data from its mean once normalised (INPUT_BOUND), a reading no sensor or \
+         simulator in working order gives; the step was refused and the episode state is \
+         unchanged, so the next good {what} gets its action (check the sensor or simulator \
+         that produced it)"
     )]
     OutOfRange { what: &'static str, index: usize },
     /// The episode is longer than the timestep embedding (`max_ep_len`).
@@ -58,13 +61,23 @@ pub enum StepError {
     /// `feed_action` was called before any step of the episode.
     #[error("feed_action needs a step() first in this episode")]
     NoPendingStep,
-    /// The model produced NaN or an infinity (a broken model or scratch); no action is given.
+    /// The model produced NaN or an infinity from inputs within bounds (a broken policy file,
+    /// or a scratch from another model); no action is given and the episode ends.
     #[error(
-        "the model's action[{index}] is NaN or infinite, so no action is given; call \
-         reset() and check the policy file (`cedm inspect`) and that the scratch came \
-         from the same model"
+        "the model's action[{index}] is NaN or infinite although every input was within \
+         bounds, so no action is given and the episode is over: call reset(); if it happens \
+         again, check the policy file (`cedm inspect`) and that the scratch came from the same \
+         model"
     )]
     ModelOutput { index: usize },
+    /// A step after [`Self::ModelOutput`] in the same episode: that step entered the context
+    /// (and a streaming model's state), so the episode cannot go on.
+    #[error(
+        "an earlier step of this episode got a non-finite action from the model, and that \
+         step is in the context, so no later step of the episode is taken; call reset() to \
+         start a new episode"
+    )]
+    AfterModelFault,
     /// `set_conditioning` was given a target of the wrong kind or width.
     #[error(
         "the new target does not fit the policy: it needs {expected} (`cedm inspect` \

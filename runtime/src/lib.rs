@@ -28,7 +28,7 @@ pub use binning::{Bins, FeatureHistogram, HistMode};
 pub use conditioning::{Conditioning, ReturnToGo};
 pub use context::{Context, Slot};
 pub use error::StepError;
-pub use policy::{Feed, Policy, SequenceModel, Spec, replay};
+pub use policy::{ACTION_BOUND, Feed, INPUT_BOUND, Policy, SequenceModel, Spec, replay};
 
 /// Largest context length `K` a policy may use: the longest the benchmarks measure (issue #9:
 /// K = 20, 50, 100). The context ring holds `K_MAX` slots of about 580 bytes in every policy,

@@ -15,6 +15,25 @@ use crate::{A_MAX, COND_MAX, K_MAX, S_MAX};
 /// policy acts in `[-ACTION_BOUND, ACTION_BOUND]`, as its (D4RL-clipped) training data does.
 pub const ACTION_BOUND: f32 = 1.0;
 
+/// The bound of every normalised input the model sees: an observation once normalised,
+/// `(s - mean) / std`, the return-to-go over its scale, and each value of a histogram row. A
+/// step whose input is beyond it is refused ([`StepError::OutOfRange`]) before the input enters
+/// the context, so the next good observation gets the action it would have got without it.
+///
+/// Why 1e4: it is far beyond anything a robot's or a simulator's state reaches in units of its
+/// training data's spread (a falling hopper's widest velocity is tens of standard deviations),
+/// so it refuses only a broken reading; and below it no model can overflow. The first thing each
+/// architecture does with an input is a linear embedding (at most [`crate::S_MAX`] inputs
+/// times weights of order 1) and then a normalisation that squares it: 1e4 stays near 1e12 there,
+/// where a finite 1e37 (which passed a plain finite check) overflowed float32 and made the action
+/// NaN, and with it every later step that saw it in its window.
+pub const INPUT_BOUND: f32 = 1e4;
+
+/// The index of the first value beyond [`INPUT_BOUND`] (or not finite).
+fn beyond_bound(values: &[f32]) -> Option<usize> {
+    values.iter().position(|v| !(v.abs() <= INPUT_BOUND))
+}
+
 /// The dimensions a policy was exported with.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Spec {
@@ -72,6 +91,8 @@ pub struct Policy<'c, M: SequenceModel, P: Borrow<M> = &'c M> {
     action: [f32; A_MAX],
     /// A step was refused because the episode is over; `feed_action` is refused until `reset`.
     ended: bool,
+    /// The model gave a non-finite action: every step is refused until `reset`.
+    faulted: bool,
 }
 
 impl<'c, M: SequenceModel> Policy<'c, M> {
@@ -103,6 +124,7 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
             t: 0,
             action: [0.0; A_MAX],
             ended: false,
+            faulted: false,
         }
     }
 
@@ -146,6 +168,7 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
         self.t = 0;
         self.action = [0.0; A_MAX];
         self.ended = false;
+        self.faulted = false;
     }
 
     /// Condition on another target than the model's own, from the next step on (call before
@@ -163,10 +186,16 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
                         expected: "histogram rows of the model's bin count",
                     });
                 }
-                if rows.iter().any(|v| !v.is_finite()) {
+                if let Some(index) = rows.iter().position(|v| !v.is_finite()) {
                     return Err(StepError::NonFinite {
                         what: "conditioning row",
-                        index: rows.iter().position(|v| !v.is_finite()).unwrap_or(0),
+                        index,
+                    });
+                }
+                if let Some(index) = beyond_bound(rows) {
+                    return Err(StepError::OutOfRange {
+                        what: "conditioning row",
+                        index,
                     });
                 }
                 self.rtg = None;
@@ -175,10 +204,10 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
             (Conditioning::ReturnToGo { .. }, Conditioning::ReturnToGo { target, scale }) => {
                 // the model sees target / scale in float32
                 let fits = target.is_finite() && scale.is_finite() && scale > 0.0;
-                if !(fits && ((target / scale) as f32).is_finite()) {
+                if !(fits && beyond_bound(&[(target / scale) as f32]).is_none()) {
                     return Err(StepError::Conditioning {
-                        expected: "a finite target return and a positive scale, their \
-                                   quotient within float32",
+                        expected: "a finite target return and a positive scale, the target \
+                                   at most 1e4 times the scale (INPUT_BOUND)",
                     });
                 }
                 self.rtg = Some(ReturnToGo::new(target, scale));
@@ -224,9 +253,11 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
     /// Take one control step: `observation` is `s_t`, `last_reward` is `r_{t-1}` (ignored at
     /// `t = 0`). Returns the action `a_t` (tanh output, not clipped, as the references).
     ///
-    /// On an input error nothing changes, so the caller may fix the input and step again. If the
-    /// model's output is not finite the step is refused with [`StepError::ModelOutput`]; the
-    /// episode should then be reset.
+    /// On an input error nothing changes, so the caller may fix the input and step again: a
+    /// wrong length, NaN or an infinity, or a finite value beyond [`INPUT_BOUND`] once
+    /// normalised. If the model's output is still not finite (a broken model) the step is refused
+    /// with [`StepError::ModelOutput`], the episode is over, and every later step is refused with
+    /// [`StepError::AfterModelFault`] until `reset`.
     ///
     /// ```
     /// # use cedm_runtime::{Conditioning, Context, Policy, SequenceModel, Spec, StepError};
@@ -290,6 +321,9 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
                 index: 0,
             });
         }
+        if self.faulted {
+            return Err(StepError::AfterModelFault);
+        }
         if self.t >= max_ep_len {
             self.ended = true;
             return Err(StepError::EpisodeOver { max_ep_len });
@@ -302,9 +336,10 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
         for i in 0..state_dim {
             slot.state[i] = (observation[i] - mean[i]) / std[i];
         }
-        // a finite observation far out of the data (1e38) overflows once normalised; refused
-        // here, before it enters the context, where it would spoil the next K steps
-        if let Some(index) = slot.state[..state_dim].iter().position(|v| !v.is_finite()) {
+        // a finite observation far out of the data (1e37) overflows once normalised, or in the
+        // model; refused here, before it enters the context, where it would spoil the next K
+        // steps
+        if let Some(index) = beyond_bound(&slot.state[..state_dim]) {
             return Err(StepError::OutOfRange {
                 what: "observation",
                 index,
@@ -328,7 +363,7 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
                     rtg.after_reward(last_reward);
                 }
                 slot.cond[0] = rtg.value();
-                if !slot.cond[0].is_finite() {
+                if beyond_bound(&slot.cond[..1]).is_some() {
                     return Err(StepError::OutOfRange {
                         what: "return-to-go (after the reward)",
                         index: 0,
@@ -347,7 +382,13 @@ impl<'c, M: SequenceModel, P: Borrow<M>> Policy<'c, M, P> {
         let action = &mut self.action[..act_dim];
         model.predict(&self.ctx, &mut self.scratch, action);
         if let Some(index) = action.iter().position(|v| !v.is_finite()) {
+            // The inputs were within bounds, so the model is broken (a spoiled file, a scratch
+            // from another model). Its step has entered the context and, streaming, the model's
+            // own state, which cannot be taken back: the episode ends here, and every later call
+            // says so until `reset`, rather than acting on a window that holds this step.
             action.fill(0.0);
+            self.ended = true;
+            self.faulted = true;
             return Err(StepError::ModelOutput { index });
         }
         self.rtg = rtg;
@@ -646,6 +687,116 @@ mod tests {
             p.step(&[1.0, 0.0], 0.0).unwrap();
             assert_eq!(p.feed_action(&[0.5]), Ok(()));
         }
+    }
+
+    /// The bound is on the normalised input: obs[1]'s std is 1e-3, so 10.0 is 1e4 standard
+    /// deviations (taken) and 10.1 is past it (refused, changing nothing), as is a return-to-go
+    /// pushed past 1e4 times its scale by a reward, and a target row value past it.
+    #[test]
+    fn inputs_beyond_the_bound_are_refused_and_change_nothing() {
+        let m = Probe {
+            rows: [0.0; 6],
+            hist: false,
+        };
+        let mut p = Policy::new(&m, ());
+        assert_eq!(p.step(&[1.0, 10.0], 0.0).unwrap(), &[1.0]);
+        p.reset();
+        assert_eq!(p.step(&[3.0, 0.0], 0.0).unwrap(), &[2.0]);
+        assert_eq!(
+            p.step(&[1.0, 10.1], 0.0),
+            Err(StepError::OutOfRange {
+                what: "observation",
+                index: 1
+            })
+        );
+        assert_eq!(
+            p.step(&[1.0, -10.1], 0.0),
+            Err(StepError::OutOfRange {
+                what: "observation",
+                index: 1
+            })
+        );
+        // the return-to-go after a reward of -1e5: (10 + 1e5) / 10 > 1e4
+        assert_eq!(
+            p.step(&[1.0, 0.0], -1e5),
+            Err(StepError::OutOfRange {
+                what: "return-to-go (after the reward)",
+                index: 0
+            })
+        );
+        assert_eq!(p.t(), 1);
+        // as if the refused steps had not been: R1 = 0.5, s = 0, previous action 2
+        assert_eq!(p.step(&[1.0, 0.0], 5.0).unwrap(), &[2.5]);
+        // a target return of 1e5 times its scale
+        assert!(matches!(
+            p.set_conditioning(Conditioning::ReturnToGo {
+                target: 1e6,
+                scale: 10.0
+            }),
+            Err(StepError::Conditioning { .. })
+        ));
+        let wild = [0.0, 2e4, 0.0];
+        let h = Probe {
+            rows: [0.0; 6],
+            hist: true,
+        };
+        let mut q = Policy::new(&h, ());
+        assert_eq!(
+            q.set_conditioning(Conditioning::Histogram {
+                rows: &wild,
+                n_bins: 3
+            }),
+            Err(StepError::OutOfRange {
+                what: "conditioning row",
+                index: 1
+            })
+        );
+    }
+
+    /// A model that gives NaN when the newest normalised state[0] is 1 (an observation of 3),
+    /// and the probe's action otherwise: a broken model, met with inputs within bounds.
+    struct Broken(Probe);
+
+    impl SequenceModel for Broken {
+        type Scratch = ();
+        fn spec(&self) -> Spec {
+            self.0.spec()
+        }
+        fn state_mean(&self) -> &[f32] {
+            self.0.state_mean()
+        }
+        fn state_std(&self) -> &[f32] {
+            self.0.state_std()
+        }
+        fn conditioning(&self) -> Conditioning<'_> {
+            self.0.conditioning()
+        }
+        fn predict(&self, ctx: &Context, s: &mut (), action: &mut [f32]) {
+            self.0.predict(ctx, s, action);
+            if ctx.current().unwrap().state[0] == 1.0 {
+                action[0] = f32::NAN;
+            }
+        }
+    }
+
+    /// After the model's non-finite action the episode is over: its step is in the window, so
+    /// every later step and feed is refused, saying why, until `reset`, which starts afresh.
+    #[test]
+    fn after_a_model_fault_the_episode_is_over_until_reset() {
+        let m = Broken(Probe {
+            rows: [0.0; 6],
+            hist: false,
+        });
+        let mut p = Policy::new(&m, ());
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[1.0]);
+        assert_eq!(
+            p.step(&[3.0, 0.0], 0.0),
+            Err(StepError::ModelOutput { index: 0 })
+        );
+        assert_eq!(p.step(&[1.0, 0.0], 0.0), Err(StepError::AfterModelFault));
+        assert_eq!(p.feed_action(&[0.0]), Err(StepError::EpisodeEnded));
+        p.reset();
+        assert_eq!(p.step(&[1.0, 0.0], 0.0).unwrap(), &[1.0]);
     }
 
     /// Finite inputs that overflow float32 once normalised (an observation, the return-to-go
