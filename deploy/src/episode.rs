@@ -10,6 +10,8 @@ use cedm_runtime::{Policy, SequenceModel, StepError};
 use cedm_sim::{Env, Locomotion, Task, score};
 use serde::Serialize;
 
+use crate::interrupt;
+
 /// The simulator's f64 observation into the policy's f32 buffer.
 pub fn obs_to_f32(dst: &mut [f32], obs: &[f64]) {
     dst.iter_mut().zip(obs).for_each(|(o, &v)| *o = v as f32);
@@ -34,6 +36,12 @@ pub enum End {
     MaxEpLen,
     /// `cedm run` only: `--max-faults` faults in a row.
     Faults,
+    /// `cedm run` only: the model's action was not finite from inputs within bounds (a broken
+    /// policy file), so its step is in the window and the episode cannot go on; `rollout` and
+    /// `eval` end with the error instead.
+    ModelFault,
+    /// SIGINT or SIGTERM: the command reports the episodes it finished, not this one.
+    Interrupted,
 }
 
 impl End {
@@ -45,6 +53,8 @@ impl End {
             End::TargetExhausted => "target_exhausted",
             End::MaxEpLen => "max_ep_len",
             End::Faults => "faults",
+            End::ModelFault => "model_fault",
+            End::Interrupted => "interrupted",
         }
     }
 }
@@ -123,7 +133,7 @@ impl Hook for () {}
 
 /// One closed-loop episode of `policy` (already conditioned and reset) in `env`, from reset seed
 /// `seed`, until the env terminates or truncates, the policy's target or timestep embedding
-/// runs out, or `hook` ends it. The one closed loop of `cedm`: `rollout`, `eval` and `run` differ
+/// runs out, `hook` ends it, or a signal does ([`End::Interrupted`], after [`interrupt::watch`]). The one closed loop of `cedm`: `rollout`, `eval` and `run` differ
 /// only in their [`Hook`].
 ///
 /// A step the hook answers with the safe action leaves the policy's context as it was (a
@@ -145,6 +155,9 @@ pub fn closed_loop<M: SequenceModel>(
     let (mut ret, mut owed, mut steps) = (0.0f64, 0.0f64, 0usize);
     let mut warnings = env.warnings();
     let end = loop {
+        if interrupt::requested() {
+            break End::Interrupted;
+        }
         hook.before_step(steps, &mut obs32);
         let t0 = Instant::now();
         let fault = match policy.step(&obs32, owed) {
@@ -164,6 +177,8 @@ pub fn closed_loop<M: SequenceModel>(
             }
             Err(StepError::TargetExhausted { .. }) => break End::TargetExhausted,
             Err(StepError::EpisodeOver { .. }) => break End::MaxEpLen,
+            // the step after a model fault a hook let pass (`run`): the episode is over
+            Err(StepError::AfterModelFault) => break End::ModelFault,
             Err(err) => {
                 hook.refused(err)
                     .with_context(|| format!("policy step {steps} of episode seed {seed}"))?;

@@ -17,6 +17,7 @@ mod episode;
 mod eval;
 mod files;
 mod inspect;
+mod interrupt;
 mod metrics;
 mod mujoco_diff;
 mod out;
@@ -100,6 +101,10 @@ enum DataCmd {
 fn main() -> ExitCode {
     match dispatch(Cli::parse()) {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.is::<interrupt::Interrupted>() => {
+            eprintln!("{e}");
+            ExitCode::from(interrupt::EXIT_STATUS)
+        }
         Err(e) => {
             eprintln!("error: {e:#}");
             ExitCode::FAILURE

@@ -8,8 +8,9 @@ use cedm_sim::Locomotion;
 use serde::Serialize;
 
 use crate::args::{ClosedLoopArgs, check_episodes};
-use crate::episode::{Episode, closed_loop};
+use crate::episode::{End, Episode, closed_loop};
 use crate::files::load_model;
+use crate::interrupt::{self, Interrupted};
 use crate::out::{count, emit, emit_json};
 use crate::stats::mean_std;
 
@@ -35,10 +36,13 @@ struct Report {
     return_std: f64,
     normalized_mean: f64,
     normalized_std: f64,
+    /// A signal stopped the run: `episodes` are those finished before it.
+    interrupted: bool,
 }
 
 pub fn run(a: &Args) -> Result<()> {
     check_episodes(a.episodes)?;
+    interrupt::watch()?;
     let model = load_model(&a.common.policy)?;
     let task = a.common.task(&model)?;
     let seed = a.common.seed;
@@ -47,8 +51,13 @@ pub fn run(a: &Args) -> Result<()> {
     let mut episodes = Vec::with_capacity(a.episodes);
     for i in 0..a.episodes as u64 {
         policy.reset();
-        episodes.push(closed_loop(&mut policy, &mut e, seed + i, &mut ())?);
+        let episode = closed_loop(&mut policy, &mut e, seed + i, &mut ())?;
+        if episode.end == End::Interrupted {
+            break;
+        }
+        episodes.push(episode);
     }
+    let interrupted = episodes.len() < a.episodes;
     let (return_mean, return_std) = mean_std(episodes.iter().map(|e| e.ret));
     let (normalized_mean, normalized_std) = mean_std(episodes.iter().map(|e| e.normalized));
     let r = Report {
@@ -60,9 +69,24 @@ pub fn run(a: &Args) -> Result<()> {
         return_std,
         normalized_mean,
         normalized_std,
+        interrupted,
     };
-    if a.common.json {
-        return emit_json(&r);
+    print(&r, a.common.json)?;
+    if interrupted {
+        return Err(Interrupted {
+            finished: r.episodes.len(),
+            asked: a.episodes,
+            what: "episodes",
+            reported: "the report above covers those",
+        }
+        .into());
+    }
+    Ok(())
+}
+
+fn print(r: &Report, json: bool) -> Result<()> {
+    if json {
+        return emit_json(r);
     }
     let mut o = String::new();
     for e in &r.episodes {
@@ -83,5 +107,8 @@ pub fn run(a: &Args) -> Result<()> {
         r.normalized_mean,
         r.normalized_std,
     )?;
+    if r.interrupted {
+        writeln!(o, "interrupted: the episodes above are those finished")?;
+    }
     emit(&o)
 }

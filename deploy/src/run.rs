@@ -4,7 +4,8 @@
 //!
 //! The loop is `episode::closed_loop`, the one `rollout` and `eval` run; what makes it a
 //! controller is its hook, [`Controller`]: the pacing, the budget, the faults and the safe
-//! action. With no fault, a run's episodes are `rollout`'s for the same seed.
+//! action. Unpaced and given no `--budget-us`, a run holds its steps to no budget, so with no
+//! faulty input its episodes are `rollout`'s for the same seed, however loaded the machine.
 //!
 //! Pacing keeps an absolute schedule: the deadline of step `k` is `start + k * period`, so a
 //! late step never pushes the later ones back. A step that overruns the next deadline is counted
@@ -24,6 +25,7 @@ use serde::Serialize;
 use crate::args::{ClosedLoopArgs, check_episodes};
 use crate::episode::{self, End, Hook, closed_loop, obs_to_f32};
 use crate::files::load_model;
+use crate::interrupt::{self, Interrupted};
 use crate::out::{count, emit, emit_json};
 use crate::stats::{Latency, p999_note};
 
@@ -52,8 +54,10 @@ pub struct Args {
     /// Control rate in Hz for --realtime (default: 1 / the env's control period, 125 Hz).
     #[arg(long)]
     hz: Option<f64>,
-    /// Budget of one policy step in microseconds; a step over it is a fault (default: three
-    /// quarters of the control period, leaving the rest to the simulator and the schedule).
+    /// Budget of one policy step in microseconds; a step over it is a fault, answered with the
+    /// safe action. With --realtime the default is three quarters of the control period (the
+    /// rest left to the simulator and the schedule); without it there is none unless given, so
+    /// an unpaced run's episodes are `rollout`'s for the same seed, however loaded the machine.
     #[arg(long)]
     budget_us: Option<u64>,
     /// What is applied when a step faults: the last action again, or zeros.
@@ -69,6 +73,10 @@ pub struct Args {
     /// that a paced run misses deadlines for certain.
     #[arg(long, hide = true)]
     inject_stall_us: Option<u64>,
+    /// Testing: stall this many microseconds inside each policy step's timing (a slow policy
+    /// step, as on a loaded machine), so that a budget is overrun for certain.
+    #[arg(long, hide = true)]
+    inject_slow_step_us: Option<u64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum, Serialize)]
@@ -123,7 +131,8 @@ struct Report {
     arch: &'static str,
     realtime: bool,
     hz: f64,
-    budget_us: f64,
+    /// The step budget in microseconds; `null` for an unpaced run given none.
+    budget_us: Option<f64>,
     safe_action: SafeAction,
     max_faults: usize,
     episodes: Vec<RunEpisode>,
@@ -135,6 +144,8 @@ struct Report {
     jitter: Option<Latency>,
     missed_deadlines: usize,
     faults: Faults,
+    /// A signal stopped the run: `episodes` are those finished before it.
+    interrupted: bool,
     /// VmRSS and VmHWM of this process at the end, from /proc/self/status.
     rss_kib: Option<u64>,
     peak_rss_kib: Option<u64>,
@@ -168,8 +179,12 @@ fn validate(a: &Args) -> Result<()> {
             a.max_faults
         );
     }
-    if a.inject_stall_us.is_some_and(|us| us > MAX_BUDGET_US) {
-        bail!("--inject-stall-us: give at most {MAX_BUDGET_US} microseconds");
+    if a.inject_stall_us.is_some_and(|us| us > MAX_BUDGET_US)
+        || a.inject_slow_step_us.is_some_and(|us| us > MAX_BUDGET_US)
+    {
+        bail!(
+            "--inject-stall-us, --inject-slow-step-us: give at most {MAX_BUDGET_US} microseconds"
+        );
     }
     if a.inject_nan_every == Some(0) {
         bail!("--inject-nan-every 0: give N >= 1 (every Nth observation becomes NaN)");
@@ -206,7 +221,8 @@ fn wait_until(deadline: Instant) {
 struct Controller<'a> {
     a: &'a Args,
     period: Duration,
-    budget: Duration,
+    /// `None`: no budget (unpaced, none asked for).
+    budget: Option<Duration>,
     latency_ns: &'a mut Vec<u64>,
     jitter_ns: &'a mut Vec<u64>,
     faults: Faults,
@@ -248,7 +264,14 @@ impl Hook for Controller<'_> {
     }
 
     fn in_time(&mut self, took: Duration) -> bool {
-        let in_time = took <= self.budget;
+        let took = match self.a.inject_slow_step_us {
+            Some(us) => {
+                std::thread::sleep(Duration::from_micros(us));
+                took + Duration::from_micros(us)
+            }
+            None => took,
+        };
+        let in_time = self.budget.is_none_or(|b| took <= b);
         if !in_time {
             self.faults.over_budget += 1;
         }
@@ -257,6 +280,7 @@ impl Hook for Controller<'_> {
 
     fn refused(&mut self, err: StepError) -> Result<()> {
         match err {
+            // the episode ends at the next step (`End::ModelFault`): the step is in the window
             StepError::ModelOutput { .. } => self.faults.model_output += 1,
             // a wrong-length or non-finite observation (or reward): the policy is unchanged
             _ => self.faults.observation += 1,
@@ -292,6 +316,7 @@ impl Hook for Controller<'_> {
 
 pub fn run(a: &Args) -> Result<()> {
     validate(a)?;
+    interrupt::watch()?;
     // what the model holds: the heap it took to load, less what the load freed again (the
     // file's bytes, the tensors before their transposes)
     let before = live_bytes();
@@ -302,10 +327,11 @@ pub fn run(a: &Args) -> Result<()> {
     let sp = e.spec();
     let hz = a.hz.unwrap_or(1.0 / sp.dt);
     let period = Duration::from_secs_f64(1.0 / hz);
-    let budget = a
-        .budget_us
-        .map_or(period * 3 / 4, Duration::from_micros)
-        .max(Duration::from_nanos(1));
+    let budget = match (a.budget_us, a.realtime) {
+        (Some(us), _) => Some(Duration::from_micros(us)),
+        (None, true) => Some((period * 3 / 4).max(Duration::from_nanos(1))),
+        (None, false) => None,
+    };
 
     if a.realtime {
         eprintln!(
@@ -345,6 +371,9 @@ pub fn run(a: &Args) -> Result<()> {
             tick: 0,
         };
         let episode = closed_loop(&mut policy, &mut e, seed, &mut control)?;
+        if episode.end == End::Interrupted {
+            break;
+        }
         episodes.push(RunEpisode {
             episode,
             faults: control.faults,
@@ -352,6 +381,7 @@ pub fn run(a: &Args) -> Result<()> {
         });
     }
 
+    let interrupted = episodes.len() < a.episodes;
     let mut faults = Faults::default();
     episodes.iter().for_each(|ep| faults.add(&ep.faults));
     let (rss, peak) = rss_kib();
@@ -361,7 +391,7 @@ pub fn run(a: &Args) -> Result<()> {
         arch: model.config().arch.name(),
         realtime: a.realtime,
         hz,
-        budget_us: budget.as_secs_f64() * 1e6,
+        budget_us: budget.map(|b| b.as_secs_f64() * 1e6),
         safe_action: a.safe_action,
         max_faults: a.max_faults,
         steps: episodes.iter().map(|e| e.episode.steps).sum(),
@@ -371,13 +401,24 @@ pub fn run(a: &Args) -> Result<()> {
         step_latency: Latency::of_ns(&mut latency_ns),
         jitter: a.realtime.then(|| Latency::of_ns(&mut jitter_ns)),
         faults,
+        interrupted,
         rss_kib: rss,
         peak_rss_kib: peak,
         weight_bytes,
         episode_state_bytes,
         scratch_bytes,
     };
-    print_report(&report, a.common.json)
+    print_report(&report, a.common.json)?;
+    if interrupted {
+        return Err(Interrupted {
+            finished: report.episodes.len(),
+            asked: a.episodes,
+            what: "episodes",
+            reported: "the report above covers those",
+        }
+        .into());
+    }
+    Ok(())
 }
 
 fn print_report(r: &Report, json: bool) -> Result<()> {
@@ -414,13 +455,16 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
     )?;
     writeln!(
         o,
-        "step latency (observation to action): p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us{}, max {:.1} us (budget {:.0} us)",
+        "step latency (observation to action): p50 {:.1} us, p99 {:.1} us, p99.9 {:.1} us{}, max {:.1} us ({})",
         l.p50_us,
         l.p99_us,
         l.p999_us,
         p999_note(r.steps),
         l.max_us,
-        r.budget_us
+        match r.budget_us {
+            Some(b) => format!("budget {b:.0} us"),
+            None => "no budget: unpaced, and no --budget-us".to_string(),
+        }
     )?;
     if let Some(j) = &r.jitter {
         writeln!(
@@ -457,5 +501,8 @@ fn print_report(r: &Report, json: bool) -> Result<()> {
         r.weight_bytes,
         r.episode_state_bytes
     )?;
+    if r.interrupted {
+        writeln!(o, "interrupted: the episodes above are those finished")?;
+    }
     emit(&o)
 }

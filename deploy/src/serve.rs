@@ -22,6 +22,7 @@ use cedm_models::{CondData, Model};
 use cedm_runtime::{Conditioning, Policy, SequenceModel, StepError};
 
 use crate::files::load_model;
+use crate::interrupt;
 use crate::protocol::{self, Code, MAX_MESSAGE, Request, kind};
 
 /// Unix connections served at once; one more is told `Busy` and closed.
@@ -153,8 +154,13 @@ impl<'m> Session<'m> {
                 let t = self.policy.t() as u32;
                 match self.policy.step(&self.obs, last_reward) {
                     Ok(a) => self.act.copy_from_slice(a),
+                    // a model fault ends the episode as its end does: that step is in the
+                    // window (runtime's `Policy::step`)
                     Err(
-                        e @ (StepError::TargetExhausted { .. } | StepError::EpisodeOver { .. }),
+                        e @ (StepError::TargetExhausted { .. }
+                        | StepError::EpisodeOver { .. }
+                        | StepError::ModelOutput { .. }
+                        | StepError::AfterModelFault),
                     ) => {
                         self.no_episode = Some(NoEpisode::Ended);
                         return Err((Code::EpisodeOver, e.to_string()));
@@ -469,7 +475,11 @@ fn udp_socket(addr: SocketAddr) -> Result<UdpSocket> {
     Ok(sock.into())
 }
 
+/// Serve datagrams until SIGINT or SIGTERM: then the datagrams already received are answered
+/// (those the socket holds), and the server stops, as the unix one does; a second signal stops
+/// it at once.
 fn serve_udp(model: &Model, addr: SocketAddr, idle: Duration) -> Result<()> {
+    interrupt::watch()?;
     let sock = udp_socket(addr)?;
     eprintln!(
         "cedm serve: listening on udp {}",
@@ -483,7 +493,17 @@ fn serve_udp(model: &Model, addr: SocketAddr, idle: Duration) -> Result<()> {
     // any datagram fits (the largest UDP payload is 65,507 bytes): a long one's length is known
     let mut buf = vec![0u8; 1 << 16];
     let mut swept = Instant::now();
+    let mut stopping = false;
     loop {
+        if interrupt::requested() && !stopping {
+            eprintln!(
+                "cedm serve: signal: answering the datagrams already received, then stopping \
+                 (again to stop at once)"
+            );
+            stopping = true;
+            // what is queued is there at once; the first wait with nothing means it is answered
+            sock.set_read_timeout(Some(Duration::from_millis(20)))?;
+        }
         // at most once a second, busy or not: drop the peers silent for longer than `idle`
         let now = Instant::now();
         if now.duration_since(swept) >= Duration::from_secs(1) {
@@ -501,9 +521,14 @@ fn serve_udp(model: &Model, addr: SocketAddr, idle: Duration) -> Result<()> {
             Err(e)
                 if matches!(
                     e.kind(),
-                    io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut
+                    io::ErrorKind::WouldBlock
+                        | io::ErrorKind::TimedOut
+                        | io::ErrorKind::Interrupted
                 ) =>
             {
+                if stopping {
+                    break;
+                }
                 continue;
             }
             // on Linux a previous reply to a closed port can surface here; the server goes on
@@ -539,6 +564,8 @@ fn serve_udp(model: &Model, addr: SocketAddr, idle: Duration) -> Result<()> {
         }
         let _ = sock.send_to(&p.reply, peer);
     }
+    eprintln!("cedm serve: stopped");
+    Ok(())
 }
 
 #[cfg(test)]

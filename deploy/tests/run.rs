@@ -199,9 +199,11 @@ fn zoo(rel: &str) -> String {
         .to_string()
 }
 
-/// `run` is `rollout`'s closed loop with a controller's hook: where no fault fires (a budget no
-/// step can overrun), its episodes are `rollout`'s for the same seed, step for step. A DT (its
-/// return-to-go takes every reward) and a CEDC, two episodes each.
+/// `run` is `rollout`'s closed loop with a controller's hook: unpaced and given no budget, no
+/// step is over budget however slow it is (here each is made 7 ms, past the 6 ms a paced run
+/// would allow), so its episodes are `rollout`'s for the same seed, step for step. A DT (its
+/// return-to-go takes every reward) and a CEDC, two episodes each. (An unpaced run used to hold
+/// its steps to the paced budget, so a loaded machine changed its returns.)
 #[test]
 fn run_gives_rollouts_episodes_when_no_fault_fires() {
     for policy in [
@@ -225,8 +227,9 @@ fn run_gives_rollouts_episodes_when_no_fault_fires() {
             assert!(ok, "{args:?}: {err}");
             serde_json::from_str(&out).expect("json")
         };
-        let run = json("run", &["--budget-us", "10000000"]);
+        let run = json("run", &["--inject-slow-step-us", "7000"]);
         let rollout = json("rollout", &[]);
+        assert!(run["budget_us"].is_null(), "{policy}: {}", run["budget_us"]);
         assert_eq!(run["faults"]["over_budget"].as_u64(), Some(0), "{policy}");
         assert_eq!(run["faults"]["observation"].as_u64(), Some(0), "{policy}");
         assert_eq!(run["faults"]["model_output"].as_u64(), Some(0), "{policy}");

@@ -398,3 +398,38 @@ fn udp_limits_prefixes_and_retries() {
     );
     assert_eq!(t_of(ask_udp(&s, &step(&[0.0; 11], 0.0))), 3);
 }
+
+/// SIGINT or SIGTERM stops a UDP server as it stops a unix one: the datagrams already received
+/// are answered, it says it stopped and exits 0 (it used to die at once, answering nothing).
+#[test]
+fn udp_stops_on_a_signal_answering_what_was_received() {
+    for sig in ["-INT", "-TERM"] {
+        let mut server = Udp::start();
+        let a = server.peer();
+        assert_eq!(ask_udp(&a, &msg(2, &[])).0, 0x82);
+        // queued, then the signal: each still gets its reply
+        let sent = 20;
+        for _ in 0..sent {
+            a.send(&step(&[0.0; 11], 0.0)).expect("send");
+        }
+        let pid = server.child.id().to_string();
+        assert!(
+            Command::new("kill")
+                .args([sig, &pid])
+                .status()
+                .expect("kill")
+                .success()
+        );
+        let mut buf = vec![0u8; 1 << 16];
+        let mut answered = 0;
+        while answered < sent {
+            let n = a
+                .recv(&mut buf)
+                .expect("a reply to each datagram sent before the signal");
+            assert!(n >= 4 && buf[0] == 1);
+            answered += 1;
+        }
+        let status = server.child.wait().expect("the server stops");
+        assert!(status.success(), "{sig}: {status}");
+    }
+}

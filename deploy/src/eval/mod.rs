@@ -19,10 +19,12 @@ pub use crate::eval::plan::Args;
 use crate::eval::plan::Plan;
 use crate::eval::report::Report;
 use crate::eval::rollouts::rollouts;
+use crate::interrupt::{self, Interrupted};
 use crate::plot;
 
 pub fn run(a: &Args) -> Result<()> {
     let plan = Plan::new(a)?;
+    interrupt::watch()?;
     // the short work first: a fault in it ends the run before the episodes
     let eace = plan
         .eace
@@ -32,6 +34,15 @@ pub fn run(a: &Args) -> Result<()> {
     let results = rollouts(&plan)?;
     let report = Report::of(&plan, results, eace);
     report.print(plan.json)?;
+    if report.interrupted {
+        return Err(Interrupted {
+            finished: report.episodes.len(),
+            asked: plan.episodes,
+            what: "episodes",
+            reported: "the report above covers those (no plot written)",
+        }
+        .into());
+    }
     if let Some(p) = &plan.plot {
         figure2(&report).write(p)?;
         if !plan.json {

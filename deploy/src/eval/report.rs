@@ -37,6 +37,8 @@ pub struct Report {
     pub step_latency: Latency,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub eace: Option<EaceReport>,
+    /// A signal stopped the run: `episodes` (and every figure) are those finished before it.
+    pub interrupted: bool,
     /// The feature's name, for the text ("x-velocity", or "obs[I]").
     #[serde(skip)]
     pub feature: String,
@@ -132,6 +134,7 @@ impl Report {
             threads: plan.threads,
             step_latency: Latency::of_us(&mut lat),
             eace: eace.map(|e| e.report()),
+            interrupted: results.len() < plan.episodes,
             episodes: results,
             feature: target.feature.clone(),
         }
@@ -200,6 +203,12 @@ impl Report {
             r.steps,
             count(r.threads, "thread")
         )?;
+        if r.interrupted {
+            writeln!(
+                o,
+                "interrupted: every figure above is of the episodes finished"
+            )?;
+        }
         Ok(o)
     }
 }

@@ -1,6 +1,7 @@
 //! `cedm eval`'s episodes: the plan's policy closed loop on scoped threads, episode `i` on reset
 //! seed `seed + i` whichever thread runs it, results kept in episode order, so they are the same
-//! for any thread count.
+//! for any thread count. A signal (after `interrupt::watch`) stops every thread at its next
+//! step: the episodes finished before it are returned, the ones cut short are not.
 
 use std::time::Duration;
 
@@ -13,6 +14,7 @@ use serde::Serialize;
 
 use crate::episode::{End, Episode, Hook, closed_loop};
 use crate::eval::plan::Plan;
+use crate::interrupt;
 
 /// One episode of `cedm eval`: what every closed loop reports, and its W1 to the target.
 #[derive(Serialize, Clone)]
@@ -76,7 +78,8 @@ fn run_episode(plan: &Plan, env: &mut Locomotion, seed: u64) -> Result<EvalEpiso
     })
 }
 
-/// The plan's episodes on its threads; results in episode order.
+/// The plan's episodes on its threads; results in episode order: all of them, or after a signal
+/// those finished before it (fewer than `plan.episodes`).
 pub fn rollouts(plan: &Plan) -> Result<Vec<EvalEpisode>> {
     let (episodes, threads) = (plan.episodes, plan.threads);
     let bar = if plan.json {
@@ -101,7 +104,11 @@ pub fn rollouts(plan: &Plan) -> Result<Vec<EvalEpisode>> {
                     };
                     let mut out = Vec::new();
                     for i in (j..episodes).step_by(threads) {
-                        out.push((i, run_episode(plan, &mut env, plan.seed + i as u64)));
+                        let r = run_episode(plan, &mut env, plan.seed + i as u64);
+                        if matches!(&r, Ok(e) if e.episode.end == End::Interrupted) {
+                            break;
+                        }
+                        out.push((i, r));
                         bar.inc(1);
                     }
                     out
@@ -116,6 +123,9 @@ pub fn rollouts(plan: &Plan) -> Result<Vec<EvalEpisode>> {
         }
     });
     bar.finish_and_clear();
+    if interrupt::requested() {
+        return slots.into_iter().flatten().collect();
+    }
     slots
         .into_iter()
         .map(|s| s.unwrap_or_else(|| Err(anyhow::anyhow!("an episode was not run"))))
