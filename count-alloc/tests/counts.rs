@@ -78,8 +78,16 @@ fn another_threads_allocations_do_not_count_here() {
                 std::thread::yield_now();
             }
             let v: Vec<u8> = Vec::with_capacity(100);
-            assert_eq!(allocations() - calls, 1, "another thread's allocations counted here");
-            assert_eq!(live_bytes() - bytes, 100, "another thread's bytes counted here");
+            assert_eq!(
+                allocations() - calls,
+                1,
+                "another thread's allocations counted here"
+            );
+            assert_eq!(
+                live_bytes() - bytes,
+                100,
+                "another thread's bytes counted here"
+            );
             drop(v);
         }
     });
