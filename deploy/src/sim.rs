@@ -1,10 +1,12 @@
 //! `cedm sim`: MuJoCo open loop, from a given state through given actions, or from a dataset
 //! row's recorded state through its recorded actions, measuring the drift (`Drift`).
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::PathBuf;
 
 use anyhow::{Context as _, Result, bail};
+use cedm_sim::warnings::WarningLog;
 use cedm_sim::{Env, Locomotion, score};
 use serde::Serialize;
 
@@ -44,8 +46,8 @@ pub struct Args {
     pub row: Option<usize>,
     #[command(flatten)]
     pub mujoco: MujocoArg,
-    /// Print {"observations", "rewards", "terminated", "x_velocity"} (and "drift" with
-    /// --dataset).
+    /// Print {"observations", "rewards", "terminated", "x_velocity", "warnings"} (and "drift"
+    /// with --dataset).
     #[arg(long)]
     pub json: bool,
 }
@@ -58,8 +60,57 @@ struct SimOut {
     rewards: Vec<f64>,
     terminated: Vec<bool>,
     x_velocity: Vec<f64>,
+    /// MuJoCo's warnings during the steps (an unstable simulation is an error instead).
+    warnings: Warnings,
     #[serde(skip_serializing_if = "Option::is_none")]
     drift: Option<Drift>,
+}
+
+/// MuJoCo's warnings during the steps: all kinds together, each kind raised (`contact_full`,
+/// ...) with its count and the first step (0-based) it was raised in, and MuJoCo's own text.
+#[derive(Serialize, Debug, Default)]
+struct Warnings {
+    total: u64,
+    kinds: BTreeMap<&'static str, Kind>,
+    messages: Vec<String>,
+}
+
+#[derive(Serialize, Debug)]
+struct Kind {
+    count: u64,
+    first_step: usize,
+}
+
+impl Warnings {
+    fn of(log: &WarningLog) -> Warnings {
+        let kinds = log.kinds.iter().map(|w| {
+            let kind = Kind {
+                count: w.count,
+                first_step: w.first_step,
+            };
+            (w.kind.name(), kind)
+        });
+        Warnings {
+            total: log.total(),
+            kinds: kinds.collect(),
+            messages: log.messages.clone(),
+        }
+    }
+
+    /// "3 (contact_full 3, the first at step 12): MuJoCo's text".
+    fn said(&self) -> String {
+        let kinds: Vec<String> = self
+            .kinds
+            .iter()
+            .map(|(k, w)| format!("{k} {}, the first at step {}", w.count, w.first_step))
+            .collect();
+        format!(
+            "{} ({}): {}",
+            self.total,
+            kinds.join("; "),
+            self.messages.join("; ")
+        )
+    }
 }
 
 /// How far a replay from a dataset row drifts from the recording: the largest absolute
@@ -191,10 +242,13 @@ pub fn run(a: &Args) -> Result<()> {
         rewards: vec![],
         terminated: vec![],
         x_velocity: vec![],
+        warnings: Warnings::default(),
         drift: None,
     };
     for (t, act) in acts.chunks(na).enumerate() {
-        let st = e.step(act).with_context(|| format!("step {t}"))?;
+        let st = e
+            .step(act)
+            .with_context(|| format!("stepping the actions from {from}"))?;
         out.observations.push(st.obs.to_vec());
         out.rewards.push(st.reward);
         out.terminated.push(st.terminated);
@@ -228,6 +282,7 @@ pub fn run(a: &Args) -> Result<()> {
         d.terminations_agree &= d.steps == d.end - d.row;
     }
     out.drift = drift;
+    out.warnings = Warnings::of(e.warning_log());
     if a.json {
         return emit(&serde_json::to_string(&out)?);
     }
@@ -244,6 +299,9 @@ pub fn run(a: &Args) -> Result<()> {
         },
         score::normalized_score(task.name(), ret).unwrap_or(f64::NAN)
     )?;
+    if out.warnings.total > 0 {
+        writeln!(o, "  MuJoCo warnings: {}", out.warnings.said())?;
+    }
     if let Some(d) = &out.drift {
         writeln!(
             o,

@@ -228,3 +228,59 @@ fn every_bundled_policy_rolls_out_and_evaluates_on_2_2_2() {
     ]);
     assert_eq!(r["mujoco"], "2.2.2");
 }
+
+/// `cedm sim` from `qvel` (Hopper: nq 6, nv 6, 3 actuators) through 5 zero actions, run in
+/// `dir`: (success, stdout, stderr).
+fn sim_in(dir: &std::path::Path, qvel: f64, json: bool) -> (bool, String, String) {
+    let state = dir.join(format!("state-{qvel:e}.safetensors"));
+    let mut w = cedm_tensorfile::Writer::new();
+    w.f64("qpos", &[6], &[0.0, 1.25, 0.0, 0.0, 0.0, 0.0])
+        .f64("qvel", &[6], &[qvel; 6])
+        .f64("actions", &[5, 3], &[0.0; 15]);
+    std::fs::write(&state, w.to_bytes().expect("bytes")).expect("write");
+    let s = state.to_str().expect("utf8");
+    let mut args = vec!["sim", "--env", "hopper", "--init-state", s, "--actions", s];
+    if json {
+        args.push("--json");
+    }
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_cedm"))
+        .args(&args)
+        .current_dir(dir)
+        .output()
+        .expect("cedm runs");
+    (
+        out.status.success(),
+        String::from_utf8_lossy(&out.stdout).into(),
+        String::from_utf8_lossy(&out.stderr).into(),
+    )
+}
+
+/// A state of 1e300 made MuJoCo warn "the simulation is unstable" and reset itself, and `cedm
+/// sim` exited 0 with a 300-digit return from the reset pose, leaving MUJOCO_LOG.TXT in the
+/// folder it ran in. Now the step is an error naming it, MuJoCo's warnings are captured (no log
+/// file), and a sane state reports its 0 warnings.
+#[test]
+fn an_unstable_simulation_is_an_error_and_leaves_no_log_file() {
+    let dir = std::env::temp_dir().join(format!("cedm-unstable-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    let (ok, out, err) = sim_in(&dir, 1e300, false);
+    assert!(!ok, "a state of 1e300 was accepted: {out}");
+    assert!(
+        err.contains("the simulation is unstable at step 0")
+            && err.contains("bad_qvel")
+            && err.contains("start from a plausible state"),
+        "{err}"
+    );
+    assert!(
+        !dir.join("MUJOCO_LOG.TXT").exists(),
+        "MuJoCo wrote MUJOCO_LOG.TXT into the working folder"
+    );
+    let (ok, out, err) = sim_in(&dir, 0.0, true);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    assert_eq!(v["warnings"]["total"], 0, "{}", v["warnings"]);
+    assert_eq!(v["warnings"]["kinds"], serde_json::json!({}));
+    assert_eq!(v["rewards"].as_array().map(Vec::len), Some(5));
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -76,6 +76,20 @@ pub enum SimError {
         expected: usize,
         found: usize,
     },
+    /// MuJoCo found a bad `qpos`, `qvel` or `qacc` in a step (NaN, infinite or beyond 1e10)
+    /// and reset the state itself; the episode ends with this error, not from the reset pose.
+    #[error(
+        "the simulation is unstable at step {step}: MuJoCo raised {kind} (\"{message}\") and \
+         reset the state to the model's reference pose by itself, so the episode was stopped \
+         there rather than continued from that pose; start from a plausible state (qpos and \
+         qvel of the task's scale, not values like 1e300) and give finite actions in the \
+         task's range"
+    )]
+    Unstable {
+        step: usize,
+        kind: &'static str,
+        message: String,
+    },
     /// A step after termination or truncation.
     #[error("the episode has terminated or been truncated; call reset() before stepping again")]
     EpisodeOver,

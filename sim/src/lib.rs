@@ -18,6 +18,7 @@ mod locomotion;
 mod physics;
 pub mod score;
 pub mod versions;
+pub mod warnings;
 
 pub use env::{Env, EnvSpec, SimError, Step, StepInfo};
 pub use locomotion::{Locomotion, Task};
@@ -26,7 +27,8 @@ pub use physics::Mujoco;
 /// The MuJoCo version the bindings were generated for, as `mj_version()` reports it (3017000).
 pub const MUJOCO_VERSION: i32 = mujoco_rs::mujoco_c::mjVERSION_HEADER as i32;
 
-/// Check that the linked MuJoCo library is 3.17.0 (mujoco-rs would panic on another).
+/// Check that the linked MuJoCo library is 3.17.0 (mujoco-rs would panic on another), and
+/// capture its warnings from then on ([`warnings`]: none goes to `MUJOCO_LOG.TXT`).
 #[allow(unsafe_code)]
 pub fn check_mujoco() -> Result<(), SimError> {
     // SAFETY: mj_version only reads a constant of the loaded library.
@@ -34,5 +36,6 @@ pub fn check_mujoco() -> Result<(), SimError> {
     if found != MUJOCO_VERSION {
         return Err(SimError::MujocoVersion { found });
     }
+    warnings::capture();
     Ok(())
 }

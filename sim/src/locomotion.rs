@@ -11,6 +11,7 @@ use rand_distr::StandardNormal;
 use crate::env::{Env, EnvSpec, SimError, Step, StepInfo};
 use crate::physics::mj317::{self, Mj317};
 use crate::physics::{self, Mujoco, Physics};
+use crate::warnings::{self, WARNING_KINDS, WarningCounts, WarningLog};
 
 /// Which task.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -112,7 +113,7 @@ impl Task {
 }
 
 /// One task on MuJoCo: this episode's physics (on either library, [`Mujoco`]), its observation
-/// buffer and its step count.
+/// buffer, its step count and its MuJoCo warnings.
 #[derive(Debug)]
 pub struct Locomotion {
     task: Task,
@@ -121,6 +122,9 @@ pub struct Locomotion {
     obs: Vec<f64>,
     steps: usize,
     done: bool,
+    /// The warnings since the reset, and MuJoCo's counts when they were last read.
+    log: WarningLog,
+    counts: WarningCounts,
 }
 
 impl Locomotion {
@@ -171,6 +175,8 @@ impl Locomotion {
             obs: vec![0.0; obs_dim],
             steps: 0,
             done: false,
+            log: WarningLog::default(),
+            counts: [0; WARNING_KINDS],
         };
         env.phys.forward();
         env.write_obs();
@@ -186,10 +192,17 @@ impl Locomotion {
         self.phys.library()
     }
 
-    /// MuJoCo's warnings since the last reset (instability, contact or constraint overflow,
-    /// bad qacc: MuJoCo then resets the state itself), summed over the warning kinds.
+    /// MuJoCo's warnings since the last reset (contact or constraint overflow, ...), summed
+    /// over the kinds. An unstable simulation is also an error of the step that found it
+    /// ([`SimError::Unstable`]).
     pub fn warnings(&self) -> u64 {
-        self.phys.warnings()
+        self.log.total()
+    }
+
+    /// MuJoCo's warnings since the last reset: each kind's count and first step, and MuJoCo's
+    /// text of them.
+    pub fn warning_log(&self) -> &WarningLog {
+        &self.log
     }
 
     /// Steps taken since the last reset.
@@ -201,21 +214,42 @@ impl Locomotion {
     /// `ctrl`, the frame skip of `mj_step`s and `mj_rnePostConstraint`, as [`Env::step`] does, but
     /// no reward, no termination and no step count. For open-loop comparisons that run past the
     /// point where an episode would end (the two MuJoCo versions against each other,
-    /// [`crate::versions`]); a finite action of the task's length, or an error.
+    /// [`crate::versions`]); a finite action of the task's length, or an error. Its warnings are
+    /// logged, an unstable simulation's too, but it is no error here.
     pub fn advance(&mut self, action: &[f64]) -> Result<(), SimError> {
         check_action(action, self.spec.act_dim)?;
-        self.period(action);
+        let _unstable = self.period(action);
         self.write_obs();
         Ok(())
     }
 
     /// `ctrl`, the frame skip, `mj_rnePostConstraint`: one control period, the action checked.
-    fn period(&mut self, action: &[f64]) {
+    /// Its warnings are logged as step `self.steps`'s; returns the text of an unstable
+    /// simulation's, where the period found one.
+    fn period(&mut self, action: &[f64]) -> Option<(&'static str, String)> {
         self.phys.ctrl_mut().copy_from_slice(action); // MuJoCo clamps to ctrlrange
         for _ in 0..self.task.frame_skip() {
             self.phys.step();
         }
         self.phys.rne_post_constraint();
+        let (before, after) = (self.counts, self.phys.warning_counts());
+        self.counts = after;
+        let said = self.log.messages.len();
+        let raised = self.log.note(self.steps, &before, &after);
+        let unstable = raised.into_iter().find(|k| k.unstable())?;
+        let text = match self.log.messages[said..].join("; ") {
+            t if t.is_empty() => "MuJoCo gave no text".to_string(),
+            t => t,
+        };
+        Some((unstable.name(), text))
+    }
+
+    /// A new episode's warning log, after `mj_resetData` zeroed MuJoCo's counts. What the
+    /// `mj_forward` after it raises is counted with the first step.
+    fn clear_warnings(&mut self) {
+        warnings::take_messages();
+        self.log = WarningLog::default();
+        self.counts = [0; WARNING_KINDS];
     }
 
     fn write_obs(&mut self) {
@@ -254,6 +288,7 @@ impl Env for Locomotion {
     fn reset(&mut self, seed: u64) -> &[f64] {
         let mut rng = StdRng::seed_from_u64(seed);
         self.phys.reset();
+        self.clear_warnings();
         let qpos0: Vec<f64> = self.phys.qpos().to_vec();
         let (scale, gaussian_qvel) = match self.task {
             Task::HalfCheetah => (0.1, true),
@@ -298,6 +333,7 @@ impl Env for Locomotion {
             }
         }
         self.phys.reset();
+        self.clear_warnings();
         self.phys.qpos_mut().copy_from_slice(qpos);
         self.phys.qvel_mut().copy_from_slice(qvel);
         self.phys.forward();
@@ -319,7 +355,15 @@ impl Env for Locomotion {
             return Err(SimError::EpisodeOver);
         }
         let x_before = self.phys.qpos()[0];
-        self.period(action);
+        if let Some((kind, message)) = self.period(action) {
+            // MuJoCo has reset the state: nothing after this step is the episode's
+            self.done = true;
+            return Err(SimError::Unstable {
+                step: self.steps,
+                kind,
+                message,
+            });
+        }
         let x_after = self.phys.qpos()[0];
         let x_velocity = (x_after - x_before) / dt;
         // the control cost sees the action as given, before MuJoCo's clamp
@@ -352,5 +396,40 @@ impl Env for Locomotion {
 
     fn qvel(&self) -> &[f64] {
         self.phys.qvel()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The env step that `rollout`, `eval` and `run` share: from a state of 1e300 MuJoCo finds
+    /// a bad qvel and resets the state itself; the step is an error naming it (not a step from
+    /// the reset pose), the episode is over after it, and a reset starts a clean log.
+    #[test]
+    fn an_unstable_step_is_an_error_and_ends_the_episode() {
+        let mut env = Locomotion::new(Task::Hopper).expect("hopper");
+        env.reset(0);
+        for _ in 0..3 {
+            env.step(&[0.0; 3]).expect("a sane step");
+        }
+        assert_eq!(env.warnings(), 0);
+        let qpos = env.qpos().to_vec();
+        env.set_state(&qpos, &[1e300; 6]).expect("finite");
+        match env.step(&[0.0; 3]) {
+            Err(SimError::Unstable {
+                step: 0,
+                kind: "bad_qvel",
+                message,
+            }) => assert!(message.contains("unstable"), "{message}"),
+            other => panic!("not the unstable step: {other:?}"),
+        }
+        assert!(env.warnings() >= 1);
+        let log = env.warning_log();
+        assert_eq!(log.kinds[0].first_step, 0, "{log:?}");
+        assert_eq!(env.step(&[0.0; 3]).err(), Some(SimError::EpisodeOver));
+        env.reset(0);
+        env.step(&[0.0; 3]).expect("a sane step after the reset");
+        assert_eq!(env.warnings(), 0);
     }
 }

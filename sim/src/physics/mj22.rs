@@ -18,6 +18,7 @@ use libloading::os::unix::{Library, Symbol};
 
 use super::{Mujoco, Physics};
 use crate::env::SimError;
+use crate::warnings::{WARNING_KINDS, WarningCounts};
 
 /// Where Debian's `libmujoco2.2.2` puts the library; `CEDM_MUJOCO22_LIB` overrides it.
 pub(crate) const DEFAULT_LIB: &str = "/usr/lib/x86_64-linux-gnu/libmujoco.so.2.2.2";
@@ -45,7 +46,7 @@ unsafe extern "C" {
     fn cedm22_qpos(d: *mut c_void) -> *mut f64;
     fn cedm22_qvel(d: *mut c_void) -> *mut f64;
     fn cedm22_ctrl(d: *mut c_void) -> *mut f64;
-    fn cedm22_warnings(d: *const c_void) -> i64;
+    fn cedm22_warning_counts(d: *const c_void, out: *mut i64);
 }
 
 type ModelFn = unsafe extern "C" fn(*const c_void, *mut c_void);
@@ -345,9 +346,11 @@ impl Physics for Mj22 {
         unsafe { std::slice::from_raw_parts_mut(self.ctrl, self.nu) }
     }
 
-    fn warnings(&self) -> u64 {
-        // SAFETY: reads the data's warning counters
-        unsafe { cedm22_warnings(self.data).max(0) as u64 }
+    fn warning_counts(&self) -> WarningCounts {
+        let mut raw = [0i64; WARNING_KINDS];
+        // SAFETY: reads the data's warning counters into the WARNING_KINDS entries of `raw`
+        unsafe { cedm22_warning_counts(self.data, raw.as_mut_ptr()) };
+        raw.map(|n| n.max(0) as u64)
     }
 }
 

@@ -38,8 +38,13 @@ double cedm22_stat_meaninertia(const mjModel* m) { return m->stat.meaninertia; }
 double* cedm22_qpos(mjData* d) { return d->qpos; }
 double* cedm22_qvel(mjData* d) { return d->qvel; }
 double* cedm22_ctrl(mjData* d) { return d->ctrl; }
-long long cedm22_warnings(const mjData* d) {
-  long long n = 0;
-  for (int i = 0; i < mjNWARNING; i++) n += d->warning[i].number > 0 ? d->warning[i].number : 0;
-  return n;
+// the counts of the 7 kinds cedm names (sim/src/warnings.rs, 3.17's mjtWarning order), by name:
+// 2.2.2 has one more, mjWARN_VGEOMFULL (visual geoms, never raised by mj_step), before BADQPOS
+void cedm22_warning_counts(const mjData* d, long long out[7]) {
+  const int kinds[7] = {mjWARN_INERTIA, mjWARN_CONTACTFULL, mjWARN_CNSTRFULL, mjWARN_BADQPOS,
+                        mjWARN_BADQVEL, mjWARN_BADQACC,     mjWARN_BADCTRL};
+  for (int i = 0; i < 7; i++) {
+    int n = d->warning[kinds[i]].number;
+    out[i] = n > 0 ? n : 0;
+  }
 }

@@ -6,6 +6,7 @@ use mujoco_rs::prelude::*;
 
 use super::{Mujoco, Physics};
 use crate::env::SimError;
+use crate::warnings::{WARNING_KINDS, WarningCounts};
 
 /// Compile `mjcf` (checking the MuJoCo version first), and scale it to `total_mass` where given.
 pub(crate) fn compile(mjcf: &str, total_mass: Option<f64>) -> Result<Arc<MjModel>, SimError> {
@@ -101,11 +102,12 @@ impl Physics for Mj317 {
         self.data.ctrl_mut()
     }
 
-    fn warnings(&self) -> u64 {
-        self.data
-            .warning()
-            .iter()
-            .map(|w| w.number.max(0) as u64)
-            .sum()
+    fn warning_counts(&self) -> WarningCounts {
+        // mjtWarning's order, which WarningKind::ALL follows
+        let mut counts = [0; WARNING_KINDS];
+        for (c, w) in counts.iter_mut().zip(self.data.warning()) {
+            *c = w.number.max(0) as u64;
+        }
+        counts
     }
 }

@@ -13,6 +13,7 @@ pub(crate) mod mj22;
 pub(crate) mod mj317;
 
 use crate::env::SimError;
+use crate::warnings::WarningCounts;
 
 /// Which MuJoCo a task steps on (`--mujoco 3.17|2.2`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Hash)]
@@ -82,8 +83,8 @@ pub(crate) trait Physics: Send + std::fmt::Debug {
     fn qpos_mut(&mut self) -> &mut [f64];
     fn qvel_mut(&mut self) -> &mut [f64];
     fn ctrl_mut(&mut self) -> &mut [f64];
-    /// MuJoCo's warnings since the last reset, summed over the warning kinds.
-    fn warnings(&self) -> u64;
+    /// MuJoCo's warnings since the last reset, by kind (`WarningKind::ALL`'s order).
+    fn warning_counts(&self) -> WarningCounts;
 }
 
 /// Compile `mjcf` on the chosen library, scaled to `total_mass` where given.
