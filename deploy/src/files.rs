@@ -63,10 +63,12 @@ fn read_file(path: &Path) -> Result<(HashMap<String, Array>, BTreeMap<String, St
 
 /// Write `bytes` to `path` whole or not at all: into a uniquely named temporary file in the same
 /// folder (created new, so no other file is touched), renamed over `path` when complete; on any
-/// failure the temporary is removed and `path` is as it was.
+/// failure the temporary is removed and `path` is as it was. Only a regular file is ever
+/// replaced ([`replaceable`]): a device, fifo, socket or folder at `path` is refused.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write as _;
     let dir = match path.parent() {
+    let path = &replaceable(path)?;
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
@@ -530,8 +532,65 @@ impl Dataset {
     }
 }
 
-/// Refuse an output path that exists (unless `force`) or whose folder cannot be written, before
-/// any long work starts.
+/// The file an output written to `path` replaces: `path` itself when it is absent or a regular
+/// file; where `path` is a symlink, the file it points to, when that is a regular file (the
+/// link is kept and its file replaced, as `cp` writes through a link; the rename happens in the
+/// target's folder, so the link never becomes a file of its own). Anything else is refused,
+/// with or without `--force`: a folder, a device (`/dev/null`, `/dev/full`), a fifo or a socket,
+/// or a link to one (or to nothing). Writing an output is a rename over the path, which would
+/// put a regular file where the device or fifo was; `--force` means "replace my old output",
+/// never "replace a node of the system".
+pub fn replaceable(path: &Path) -> Result<PathBuf> {
+    use std::os::unix::fs::FileTypeExt as _;
+    let kind = |t: std::fs::FileType| {
+        if t.is_dir() {
+            "a folder"
+        } else if t.is_char_device() {
+            "a character device"
+        } else if t.is_block_device() {
+            "a block device"
+        } else if t.is_fifo() {
+            "a fifo (named pipe)"
+        } else if t.is_socket() {
+            "a socket"
+        } else {
+            "not a regular file"
+        }
+    };
+    let meta = match std::fs::symlink_metadata(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(path.to_path_buf()),
+        Err(e) => return Err(e).with_context(|| format!("cannot look at {}", path.display())),
+        Ok(m) => m,
+    };
+    let fix = "cedm writes its outputs as regular files and replaces only a regular file, \
+               even with --force; give the path of a file (new, or an old output)";
+    if meta.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if !meta.file_type().is_symlink() {
+        bail!("{} is {}; {fix}", path.display(), kind(meta.file_type()));
+    }
+    let target = std::fs::canonicalize(path).with_context(|| {
+        format!(
+            "{} is a symlink to nothing (its target does not exist); {fix}",
+            path.display()
+        )
+    })?;
+    let t = std::fs::metadata(&target)
+        .with_context(|| format!("cannot look at {}", target.display()))?;
+    if !t.is_file() {
+        bail!(
+            "{} is a symlink to {}, which is {}; {fix}",
+            path.display(),
+            target.display(),
+            kind(t.file_type())
+        );
+    }
+    Ok(target)
+}
+
+/// Refuse an output path that exists (unless `force`), that is not a regular file (even with
+/// `force`: [`replaceable`]) or whose folder cannot be written, before any long work starts.
 pub fn check_writable(path: &Path, force: bool) -> Result<()> {
     if path.is_dir() {
         bail!(
@@ -540,13 +599,14 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
             path.join("out").display()
         );
     }
-    if path.exists() && !force {
+    let target = replaceable(path)?;
+    if target.exists() && !force {
         bail!(
             "{} exists; pass --force to overwrite it or choose another path",
             path.display()
         );
     }
-    let dir = match path.parent() {
+    let dir = match target.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };

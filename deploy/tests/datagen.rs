@@ -405,6 +405,75 @@ fn datagen_refuses_bad_requests_without_overwriting() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// `--force` replaces only a regular file: a fifo, or a symlink to a device, is refused even with
+/// it (an output is a rename over its path, which once put a regular file where /dev/full was),
+/// and left as it was; a symlink to a regular file is kept and the file it points to replaced.
+/// Nothing here writes to a real device: the link to /dev/null is only ever looked at.
+#[test]
+fn force_replaces_only_regular_files() {
+    let dir = tmp("force");
+    let fifo = dir.join("a-fifo");
+    let made = std::process::Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .expect("mkfifo");
+    assert!(made.success(), "mkfifo");
+    let null = dir.join("to-null");
+    std::os::unix::fs::symlink("/dev/null", &null).expect("symlink");
+    let datagen = |out: &Path| {
+        let o = out.to_str().expect("utf8");
+        let args = [
+            "datagen",
+            "--env",
+            "hopper",
+            "--level",
+            "random",
+            "--transitions",
+            "10",
+            "--out",
+            o,
+            "--force",
+        ];
+        cedm(&args)
+    };
+    for (path, needle) in [
+        (&fifo, "is a fifo (named pipe)"),
+        (
+            &null,
+            "is a symlink to /dev/null, which is a character device",
+        ),
+    ] {
+        let (ok, _, err) = datagen(path);
+        assert!(!ok, "{}: accepted", path.display());
+        assert!(
+            err.contains(needle) && err.contains("replaces only a regular file, even with --force"),
+            "{}: {err}",
+            path.display()
+        );
+    }
+    use std::os::unix::fs::FileTypeExt as _;
+    let fifo_type = std::fs::symlink_metadata(&fifo).expect("fifo").file_type();
+    assert!(fifo_type.is_fifo(), "the fifo was replaced");
+    let null_type = std::fs::symlink_metadata(&null).expect("link").file_type();
+    assert!(null_type.is_symlink(), "the link to /dev/null was replaced");
+    // a link to an old output: the link stays, the output behind it is replaced
+    let old = dir.join("old.safetensors");
+    std::fs::write(&old, b"an old output").expect("write");
+    let link = dir.join("to-old");
+    std::os::unix::fs::symlink(&old, &link).expect("symlink");
+    let (ok, _, err) = datagen(&link);
+    assert!(ok, "{err}");
+    let link_type = std::fs::symlink_metadata(&link).expect("link").file_type();
+    assert!(link_type.is_symlink(), "the link became a file");
+    let written = std::fs::read(&old).expect("old");
+    assert_ne!(
+        written, b"an old output",
+        "the file behind the link was not replaced"
+    );
+    assert_eq!(read_arrays_f64(&written)["observations"].1, [10, 11]);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `data info`'s histogram against counts known by construction: an x-velocity (Hopper's
 /// obs[5]) of `k + 0.5` on `k % 4 + 1` rows for each bin `k` of 30 over [0, 30], and the two end
 /// values, which fall in the first and the last bin.
