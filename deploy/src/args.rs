@@ -84,8 +84,28 @@ fn parse_mujoco(s: &str) -> Result<Mujoco, String> {
 /// plan (and `--seed` leaves room for it).
 pub const MAX_EPISODES: usize = 100_000;
 
-/// The largest `--seed`: seed + i must not wrap for the most episodes a command runs.
-const SEED_MAX: u64 = u64::MAX - MAX_EPISODES as u64;
+/// Refuse a `--seed` whose episodes' seeds, `seed` to `seed + span`, would pass `u64::MAX` and
+/// wrap around to 0, so that its later episodes repeat seed 0's. The one seed check: `rollout`,
+/// `eval` and `run` (span: the most episodes, [`MAX_EPISODES`]) and `datagen` (span: its
+/// episodes' seed offsets, `cedm_sim::datagen::seed_span`). `episodes` says whose seeds.
+pub fn check_seed(seed: u64, span: u64, episodes: &str) -> Result<()> {
+    let max = u64::MAX - span;
+    if seed > max {
+        bail!(
+            "--seed {seed} leaves no room for {episodes}: their seeds, seed + 0 to seed + {span}, \
+             would pass 2^64 - 1 and wrap around to 0, repeating the episodes of seed 0; give a \
+             --seed of at most {max}"
+        );
+    }
+    Ok(())
+}
+
+/// `--seed` of a closed loop, through [`check_seed`].
+fn parse_seed(s: &str) -> Result<u64, String> {
+    let seed: u64 = s.parse().map_err(|e| format!("{e}"))?;
+    check_seed(seed, MAX_EPISODES as u64, "100000 episodes").map_err(|e| e.to_string())?;
+    Ok(seed)
+}
 
 /// Refuse an `--episodes` outside 1 to [`MAX_EPISODES`] (`rollout`, `eval`, `run`).
 pub fn check_episodes(episodes: usize) -> Result<()> {
@@ -111,7 +131,7 @@ pub struct ClosedLoopArgs {
     pub mujoco: MujocoArg,
     /// Seed of the first episode's reset noise; episode i uses seed + i (so the seed leaves
     /// room for 100,000 episodes below 2^64).
-    #[arg(long, default_value_t = 0, value_parser = clap::value_parser!(u64).range(..=SEED_MAX))]
+    #[arg(long, default_value_t = 0, value_parser = parse_seed)]
     pub seed: u64,
     /// Print one JSON object instead of text.
     #[arg(long)]

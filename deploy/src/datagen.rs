@@ -8,7 +8,7 @@ use cedm_sim::datagen::{self, Dataset, Level};
 use cedm_sim::{Task, score};
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::args::{EnvArg, LevelArg, Threads};
+use crate::args::{EnvArg, LevelArg, Threads, check_seed};
 use crate::files::{check_writable, write_atomic};
 use crate::out::count;
 
@@ -91,7 +91,8 @@ pub struct Args {
     /// Transitions to keep (default 1M as D4RL; medium-replay keeps every training rollout).
     #[arg(long)]
     transitions: Option<usize>,
-    /// Seed of the ARS training and of the rollouts.
+    /// Seed of the ARS training and of the rollouts (their reset seeds run from it to about
+    /// seed + 1000000 + the transitions; a seed that would wrap them past 2^64 is refused).
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// ARS iterations (default per env: hopper 300, halfcheetah 150, walker2d 400).
@@ -128,6 +129,11 @@ pub fn run(a: &Args) -> Result<()> {
     if n == 0 {
         bail!("--transitions must be positive");
     }
+    check_seed(
+        seed,
+        datagen::seed_span(n),
+        &format!("the episodes of {n} transitions"),
+    )?;
     let iterations = iterations.unwrap_or_else(|| datagen::default_iterations(task));
     let mut meta = serde_json::json!({
         "env": task.name(), "level": level.name(), "seed": seed, "generator": datagen::GENERATOR,

@@ -395,7 +395,7 @@ fn wrong_inputs_are_refused_with_the_fix() {
                 "--seed",
                 "18446744073709551615",
             ],
-            "is not in 0..=18446744073709451615",
+            "give a --seed of at most 18446744073709451615",
         ),
         // an output that cannot be written, refused before training
         (

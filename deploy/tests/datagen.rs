@@ -405,6 +405,47 @@ fn datagen_refuses_bad_requests_without_overwriting() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A seed whose episode seeds would wrap past 2^64 is refused, as `rollout` refuses one (the same
+/// check): `--seed 18446744073709551615` once gave an episode 1 that started where seed 0's
+/// episode 0 does. The largest seed that leaves room (10 transitions: seeds up to seed +
+/// 1,000,011) is taken.
+#[test]
+fn datagen_refuses_a_seed_whose_episode_seeds_wrap() {
+    let dir = tmp("seed");
+    let datagen = |seed: &str| {
+        let out = dir.join(format!("{seed}.safetensors"));
+        let o = out.to_str().expect("utf8");
+        let args = [
+            "datagen",
+            "--env",
+            "hopper",
+            "--level",
+            "random",
+            "--transitions",
+            "10",
+            "--seed",
+            seed,
+            "--out",
+            o,
+        ];
+        (cedm(&args), out)
+    };
+    let largest = u64::MAX - 1_000_011;
+    for seed in [u64::MAX, largest + 1] {
+        let ((ok, _, err), out) = datagen(&seed.to_string());
+        assert!(!ok, "--seed {seed} accepted");
+        assert!(
+            err.contains("wrap around to 0")
+                && err.contains(&format!("give a --seed of at most {largest}")),
+            "--seed {seed}: {err}"
+        );
+        assert!(!out.exists(), "--seed {seed} wrote {}", out.display());
+    }
+    let ((ok, _, err), out) = datagen(&largest.to_string());
+    assert!(ok && out.exists(), "--seed {largest}: {err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 /// `--force` replaces only a regular file: a fifo, or a symlink to a device, is refused even with
 /// it (an output is a rename over its path, which once put a regular file where /dev/full was),
 /// and left as it was; a symlink to a regular file is kept and the file it points to replaced.

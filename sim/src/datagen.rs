@@ -332,6 +332,18 @@ fn collect(
     Ok(ds)
 }
 
+/// Where the reset seeds of [`sample`]'s episodes start, after `seed`: `seed + SAMPLE_SEEDS + k`
+/// for episode `k` (apart from [`random`]'s, `seed + k`).
+const SAMPLE_SEEDS: u64 = 1_000_000;
+
+/// How far past `seed` the reset seeds of a dataset of `n` transitions reach: [`sample`]'s
+/// episode `k` resets from `seed + SAMPLE_SEEDS + k`, medium-expert's expert half is sampled from
+/// `seed + 1`, and a dataset keeps at most one episode per transition. A seed above
+/// `u64::MAX - seed_span(n)` would wrap them around to 0 (`cedm datagen` refuses it).
+pub fn seed_span(n: usize) -> u64 {
+    (SAMPLE_SEEDS + 1).saturating_add(n as u64)
+}
+
 /// Episodes of uniform random actions until `n` transitions, on `threads` threads (the same
 /// bytes for any number).
 pub fn random(task: Task, n: usize, seed: u64, threads: usize) -> Result<Dataset, SimError> {
@@ -367,11 +379,17 @@ pub fn sample(
         |env, k| {
             let mut rng = episode_rng(seed ^ 0xBE4A_0000, k);
             let mut act = policy.actor();
-            rollout(env, seed.wrapping_add(1_000_000 + k), 1000, true, |o, a| {
-                act(o, a);
-                a.iter_mut()
-                    .for_each(|v| *v = (*v + noise.sample(&mut rng)).clamp(-1.0, 1.0));
-            })
+            rollout(
+                env,
+                seed.wrapping_add(SAMPLE_SEEDS + k),
+                1000,
+                true,
+                |o, a| {
+                    act(o, a);
+                    a.iter_mut()
+                        .for_each(|v| *v = (*v + noise.sample(&mut rng)).clamp(-1.0, 1.0));
+                },
+            )
         },
         tick,
     )
