@@ -75,6 +75,7 @@ pub fn run(a: &Args) -> Result<()> {
     feat.iter().for_each(|&x| hist[bins.bin_of(x)] += 1);
     let out = serde_json::json!({
         "file": file.display().to_string(), "env": task.name(), "transitions": n, "episodes": count_episodes,
+        "partial_episode_steps": ds.partial.as_ref().map_or(0, |r| r.len()),
         "return_mean": mean, "return_min": min, "return_max": max,
         "normalized_mean": norm(mean), "normalized_min": norm(min), "normalized_max": norm(max),
         "best_episode": {"index": best, "return": returns[best], "length": lengths[best]},
@@ -96,7 +97,7 @@ pub fn run(a: &Args) -> Result<()> {
         file.display(),
         task.name(),
         n,
-        count(count_episodes, "episode"),
+        ds.episodes_said(),
         norm(mean),
         norm(min),
         norm(max),

@@ -14,6 +14,7 @@ use cedm_sim::{Env, Locomotion, Task};
 use cedm_tensorfile::File;
 
 use crate::args::EnvArg;
+use crate::out::count;
 
 /// Load the policy at `path`, its error saying what the file is when it is no policy.
 pub fn load_model(path: &Path) -> Result<Model> {
@@ -67,8 +68,8 @@ fn read_file(path: &Path) -> Result<(HashMap<String, Array>, BTreeMap<String, St
 /// replaced ([`replaceable`]): a device, fifo, socket or folder at `path` is refused.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write as _;
-    let dir = match path.parent() {
     let path = &replaceable(path)?;
+    let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
     };
@@ -309,9 +310,13 @@ pub struct Dataset {
     /// `(T, nq)` and `(T, nv)`; empty unless [`Want::states`].
     pub qpos: Vec<f64>,
     pub qvel: Vec<f64>,
-    /// The complete episodes, `start..end`, each ended by a terminal or a timeout (a trailing
-    /// incomplete one is not among them).
+    /// The file's episodes, `start..end`: its complete ones, each ended by a terminal or a
+    /// timeout. The one definition every command counts by (docs/datasets.md).
     pub episodes: Vec<Range<usize>>,
+    /// The rows after the last terminal or timeout, where there are any: a trailing partial
+    /// episode (a file cut to a size, as D4RL's are), never counted among `episodes`. A file
+    /// without a terminal or timeout is one partial episode.
+    pub partial: Option<Range<usize>>,
 }
 
 impl Dataset {
@@ -457,6 +462,7 @@ impl Dataset {
             episodes.push(start..i + 1);
             start = i + 1;
         }
+        let partial = (start < rows).then_some(start..rows);
         Ok(Dataset {
             path: path.to_path_buf(),
             task: w.env,
@@ -472,19 +478,35 @@ impl Dataset {
             qpos,
             qvel,
             episodes,
+            partial,
         })
     }
 
-    /// The complete episodes, refused if there are none (`data info`, `eace`; `sim` replays an
-    /// incomplete one too).
+    /// The episodes, refused if there are none (`data info`, `eace`; `sim` replays a partial
+    /// one too).
     pub fn complete_episodes(&self) -> Result<&[Range<usize>]> {
         if self.episodes.is_empty() {
             bail!(
-                "{} holds no complete episode (no terminal or timeout is set)",
-                self.path.display()
+                "{} holds no complete episode: no terminal or timeout is set, so its {} are one \
+                 partial episode; give a dataset whose episodes end at a terminal or a timeout",
+                self.path.display(),
+                count(self.rows, "row")
             );
         }
         Ok(&self.episodes)
+    }
+
+    /// Its episodes as every command words them: "158 episodes (and a trailing partial episode
+    /// of 40 steps, not counted)", or "158 episodes".
+    pub fn episodes_said(&self) -> String {
+        let n = count(self.episodes.len(), "episode");
+        match &self.partial {
+            Some(rows) => format!(
+                "{n} (and a trailing partial episode of {}, not counted)",
+                count(rows.len(), "step")
+            ),
+            None => n,
+        }
     }
 
     /// Observation row `t`.
@@ -497,19 +519,14 @@ impl Dataset {
         self.rewards.as_ref().map_or(0.0, |r| r[rows].iter().sum())
     }
 
-    /// The episodes its rows make: each terminal or timeout before the last row ends one.
-    pub fn episode_count(&self) -> usize {
-        1 + self.ends[..self.rows - 1].iter().filter(|&&e| e).count()
-    }
-
-    /// Refuse a file of several episodes where one recorded episode is wanted; `fix` says what
-    /// to give instead.
+    /// Refuse a file of more than one recorded episode (complete, or one partial one: a file
+    /// without a terminal or timeout) where one is wanted; `fix` says what to give instead.
     pub fn one_episode(&self, fix: &str) -> Result<()> {
-        let n = self.episode_count();
-        if n > 1 {
+        if self.episodes.len() + usize::from(self.partial.is_some()) > 1 {
             bail!(
-                "{} holds {n} episodes (terminals or timeouts end some before its last row); {fix}",
-                self.path.display()
+                "{} is not one recorded episode: it holds {}; {fix}",
+                self.path.display(),
+                self.episodes_said()
             );
         }
         Ok(())

@@ -51,10 +51,7 @@ pub fn run(a: &Args) -> Result<()> {
     };
     let traj = Dataset::read(trajectory, of, want)?;
     // several episodes replayed as one would run across their boundaries
-    traj.one_episode(
-        "it is a dataset, not one recorded episode; cut one episode out, or use `cedm eace \
-         --dataset` for every episode",
-    )?;
+    traj.one_episode("cut one episode out, or use `cedm eace --dataset` for every episode")?;
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
     let (observations, actions) = (f32s(&traj.observations), f32s(&traj.actions));
     let rewards = f32s(traj.rewards.as_deref().unwrap_or_default());

@@ -776,3 +776,53 @@ fn every_subcommand_into_a_closed_pipe_exits_cleanly() {
     }
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+/// One definition of a file's episodes: those a terminal or a timeout ends, and a trailing
+/// partial episode (rows after the last end, as a file cut to a size has) said but never counted.
+/// `data info`, `replay --trajectory` and `eval --target` once said 158, 159 and 158 of one file.
+#[test]
+fn data_info_replay_and_eval_count_episodes_alike() {
+    let dir = std::env::temp_dir().join(format!("cedm-partial-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp dir");
+    let path = dir.join("three-and-a-bit.safetensors");
+    // three episodes of 5 steps (the first two end at a fall, the third at a timeout), then 4
+    // steps that nothing ends
+    let n = 19;
+    let terminals: Vec<u8> = (0..n).map(|i| u8::from(i == 4 || i == 9)).collect();
+    let timeouts: Vec<u8> = (0..n).map(|i| u8::from(i == 14)).collect();
+    let mut w = cedm_tensorfile::Writer::new();
+    w.f32("observations", &[n, 11], &vec![0.1; n * 11])
+        .f32("actions", &[n, 3], &vec![0.0; n * 3])
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &terminals)
+        .u8("timeouts", &[n], &timeouts)
+        .meta("dataset", serde_json::json!({"env": "hopper"}));
+    std::fs::write(&path, w.to_bytes().expect("bytes")).expect("write");
+    let (f, dt) = (
+        path.to_str().expect("utf8"),
+        zoo("hopper-medium/dt.safetensors"),
+    );
+    let said = "3 episodes (and a trailing partial episode of 4 steps, not counted)";
+
+    let (ok, out, err) = cedm(&["data", "info", f]);
+    assert!(ok && out.contains(said), "data info: {out}{err}");
+    let (ok, out, err) = cedm(&["data", "info", f, "--json"]);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out).expect("json");
+    assert_eq!(
+        (v["episodes"].as_u64(), v["partial_episode_steps"].as_u64()),
+        (Some(3), Some(4))
+    );
+    for args in [
+        vec!["replay", "--policy", &dt, "--trajectory", f],
+        vec!["eval", "--policy", &dt, "--target", f, "--episodes", "1"],
+    ] {
+        let (ok, _, err) = cedm(&args);
+        assert!(
+            !ok && err.contains(&format!("is not one recorded episode: it holds {said}")),
+            "{}: {err}",
+            args[0]
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
