@@ -14,6 +14,7 @@ use cedm_sim::{Env, Locomotion, Task};
 use cedm_tensorfile::File;
 
 use crate::args::EnvArg;
+use crate::out::count;
 
 /// Load the policy at `path`, its error saying what the file is when it is no policy.
 pub fn load_model(path: &Path) -> Result<Model> {
@@ -63,9 +64,11 @@ fn read_file(path: &Path) -> Result<(HashMap<String, Array>, BTreeMap<String, St
 
 /// Write `bytes` to `path` whole or not at all: into a uniquely named temporary file in the same
 /// folder (created new, so no other file is touched), renamed over `path` when complete; on any
-/// failure the temporary is removed and `path` is as it was.
+/// failure the temporary is removed and `path` is as it was. Only a regular file is ever
+/// replaced ([`replaceable`]): a device, fifo, socket or folder at `path` is refused.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write as _;
+    let path = &replaceable(path)?;
     let dir = match path.parent() {
         Some(d) if !d.as_os_str().is_empty() => d,
         _ => Path::new("."),
@@ -307,9 +310,13 @@ pub struct Dataset {
     /// `(T, nq)` and `(T, nv)`; empty unless [`Want::states`].
     pub qpos: Vec<f64>,
     pub qvel: Vec<f64>,
-    /// The complete episodes, `start..end`, each ended by a terminal or a timeout (a trailing
-    /// incomplete one is not among them).
+    /// The file's episodes, `start..end`: its complete ones, each ended by a terminal or a
+    /// timeout. The one definition every command counts by (docs/datasets.md).
     pub episodes: Vec<Range<usize>>,
+    /// The rows after the last terminal or timeout, where there are any: a trailing partial
+    /// episode (a file cut to a size, as D4RL's are), never counted among `episodes`. A file
+    /// without a terminal or timeout is one partial episode.
+    pub partial: Option<Range<usize>>,
 }
 
 impl Dataset {
@@ -455,6 +462,7 @@ impl Dataset {
             episodes.push(start..i + 1);
             start = i + 1;
         }
+        let partial = (start < rows).then_some(start..rows);
         Ok(Dataset {
             path: path.to_path_buf(),
             task: w.env,
@@ -470,19 +478,35 @@ impl Dataset {
             qpos,
             qvel,
             episodes,
+            partial,
         })
     }
 
-    /// The complete episodes, refused if there are none (`data info`, `eace`; `sim` replays an
-    /// incomplete one too).
+    /// The episodes, refused if there are none (`data info`, `eace`; `sim` replays a partial
+    /// one too).
     pub fn complete_episodes(&self) -> Result<&[Range<usize>]> {
         if self.episodes.is_empty() {
             bail!(
-                "{} holds no complete episode (no terminal or timeout is set)",
-                self.path.display()
+                "{} holds no complete episode: no terminal or timeout is set, so its {} are one \
+                 partial episode; give a dataset whose episodes end at a terminal or a timeout",
+                self.path.display(),
+                count(self.rows, "row")
             );
         }
         Ok(&self.episodes)
+    }
+
+    /// Its episodes as every command words them: "158 episodes (and a trailing partial episode
+    /// of 40 steps, not counted)", or "158 episodes".
+    pub fn episodes_said(&self) -> String {
+        let n = count(self.episodes.len(), "episode");
+        match &self.partial {
+            Some(rows) => format!(
+                "{n} (and a trailing partial episode of {}, not counted)",
+                count(rows.len(), "step")
+            ),
+            None => n,
+        }
     }
 
     /// Observation row `t`.
@@ -495,19 +519,14 @@ impl Dataset {
         self.rewards.as_ref().map_or(0.0, |r| r[rows].iter().sum())
     }
 
-    /// The episodes its rows make: each terminal or timeout before the last row ends one.
-    pub fn episode_count(&self) -> usize {
-        1 + self.ends[..self.rows - 1].iter().filter(|&&e| e).count()
-    }
-
-    /// Refuse a file of several episodes where one recorded episode is wanted; `fix` says what
-    /// to give instead.
+    /// Refuse a file of more than one recorded episode (complete, or one partial one: a file
+    /// without a terminal or timeout) where one is wanted; `fix` says what to give instead.
     pub fn one_episode(&self, fix: &str) -> Result<()> {
-        let n = self.episode_count();
-        if n > 1 {
+        if self.episodes.len() + usize::from(self.partial.is_some()) > 1 {
             bail!(
-                "{} holds {n} episodes (terminals or timeouts end some before its last row); {fix}",
-                self.path.display()
+                "{} is not one recorded episode: it holds {}; {fix}",
+                self.path.display(),
+                self.episodes_said()
             );
         }
         Ok(())
@@ -530,8 +549,65 @@ impl Dataset {
     }
 }
 
-/// Refuse an output path that exists (unless `force`) or whose folder cannot be written, before
-/// any long work starts.
+/// The file an output written to `path` replaces: `path` itself when it is absent or a regular
+/// file; where `path` is a symlink, the file it points to, when that is a regular file (the
+/// link is kept and its file replaced, as `cp` writes through a link; the rename happens in the
+/// target's folder, so the link never becomes a file of its own). Anything else is refused,
+/// with or without `--force`: a folder, a device (`/dev/null`, `/dev/full`), a fifo or a socket,
+/// or a link to one (or to nothing). Writing an output is a rename over the path, which would
+/// put a regular file where the device or fifo was; `--force` means "replace my old output",
+/// never "replace a node of the system".
+pub fn replaceable(path: &Path) -> Result<PathBuf> {
+    use std::os::unix::fs::FileTypeExt as _;
+    let kind = |t: std::fs::FileType| {
+        if t.is_dir() {
+            "a folder"
+        } else if t.is_char_device() {
+            "a character device"
+        } else if t.is_block_device() {
+            "a block device"
+        } else if t.is_fifo() {
+            "a fifo (named pipe)"
+        } else if t.is_socket() {
+            "a socket"
+        } else {
+            "not a regular file"
+        }
+    };
+    let meta = match std::fs::symlink_metadata(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(path.to_path_buf()),
+        Err(e) => return Err(e).with_context(|| format!("cannot look at {}", path.display())),
+        Ok(m) => m,
+    };
+    let fix = "cedm writes its outputs as regular files and replaces only a regular file, \
+               even with --force; give the path of a file (new, or an old output)";
+    if meta.is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if !meta.file_type().is_symlink() {
+        bail!("{} is {}; {fix}", path.display(), kind(meta.file_type()));
+    }
+    let target = std::fs::canonicalize(path).with_context(|| {
+        format!(
+            "{} is a symlink to nothing (its target does not exist); {fix}",
+            path.display()
+        )
+    })?;
+    let t = std::fs::metadata(&target)
+        .with_context(|| format!("cannot look at {}", target.display()))?;
+    if !t.is_file() {
+        bail!(
+            "{} is a symlink to {}, which is {}; {fix}",
+            path.display(),
+            target.display(),
+            kind(t.file_type())
+        );
+    }
+    Ok(target)
+}
+
+/// Refuse an output path that exists (unless `force`), that is not a regular file (even with
+/// `force`: [`replaceable`]) or whose folder cannot be written, before any long work starts.
 pub fn check_writable(path: &Path, force: bool) -> Result<()> {
     if path.is_dir() {
         bail!(
@@ -540,13 +616,14 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
             path.join("out").display()
         );
     }
-    if path.exists() && !force {
+    let target = replaceable(path)?;
+    if target.exists() && !force {
         bail!(
             "{} exists; pass --force to overwrite it or choose another path",
             path.display()
         );
     }
-    let dir = match path.parent() {
+    let dir = match target.parent() {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };
