@@ -211,3 +211,84 @@ pub fn closed_loop<M: SequenceModel>(
     };
     Ok(Episode::new(env.task(), seed, steps, ret, end))
 }
+
+#[cfg(test)]
+mod tests {
+    use std::cell::RefCell;
+
+    use cedm_runtime::{Conditioning, Context, ReturnToGo, Spec};
+    use cedm_sim::Mujoco;
+
+    use super::*;
+
+    /// A Hopper-sized model that acts zeros and records the return-to-go token it is given at
+    /// each step.
+    struct Recorder {
+        seen: RefCell<Vec<f32>>,
+    }
+
+    impl SequenceModel for Recorder {
+        type Scratch = ();
+        fn spec(&self) -> cedm_runtime::Spec {
+            Spec {
+                state_dim: 11,
+                act_dim: 3,
+                context_len: 20,
+                max_ep_len: 1000,
+            }
+        }
+        fn state_mean(&self) -> &[f32] {
+            &[0.0; 11]
+        }
+        fn state_std(&self) -> &[f32] {
+            &[1.0; 11]
+        }
+        fn conditioning(&self) -> Conditioning<'_> {
+            Conditioning::ReturnToGo {
+                target: 3600.0,
+                scale: 1000.0,
+            }
+        }
+        fn predict(&self, ctx: &Context, _: &mut (), action: &mut [f32]) {
+            let newest = ctx.current().expect("a step");
+            self.seen.borrow_mut().push(newest.cond[0]);
+            action.fill(0.0);
+        }
+    }
+
+    /// Every reward of the closed loop reaches the return-to-go of the next step, exactly as the
+    /// runtime's `ReturnToGo` takes it: the same episode stepped by hand (zeros from the same
+    /// reset seed) gives the rewards. A loop that dropped them moved hopper-medium DT from 51.6
+    /// to 50.3, inside the zoo cards' tolerance, and passed every other test.
+    #[test]
+    fn every_reward_reaches_the_next_return_to_go() {
+        let m = Recorder {
+            seen: RefCell::new(Vec::new()),
+        };
+        let mut policy = Policy::new(&m, ());
+        let mut env = Locomotion::on(Task::Hopper, Mujoco::V317).expect("hopper");
+        let ep = closed_loop(&mut policy, &mut env, 7, &mut ()).expect("an episode");
+        env.reset(7);
+        let mut rewards = Vec::new();
+        loop {
+            let s = env.step(&[0.0; 3]).expect("a step");
+            rewards.push(s.reward);
+            if s.terminated || s.truncated {
+                break;
+            }
+        }
+        assert_eq!(rewards.len(), ep.steps);
+        assert!(ep.steps > 10, "{} steps", ep.steps);
+        assert_eq!(ep.ret, rewards.iter().sum::<f64>());
+        let mut rtg = ReturnToGo::new(3600.0, 1000.0);
+        let want: Vec<f32> = (0..ep.steps)
+            .map(|t| {
+                if t > 0 {
+                    rtg.after_reward(rewards[t - 1]);
+                }
+                rtg.value()
+            })
+            .collect();
+        assert_eq!(*m.seen.borrow(), want);
+    }
+}

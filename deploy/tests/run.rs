@@ -75,28 +75,38 @@ fn realtime_paces_at_the_control_period() {
 
 /// A step that overruns the next deadline is a missed one: with a 2.5 ms stall after every
 /// policy step at 1000 Hz, each step but an episode's last (which ends it) misses the next.
+/// Each step stalls past the next deadline, so every step after the first misses one: by more
+/// than a period (2.5 ms at 1 kHz) and by less (2.5 ms at 400 Hz, a period of 2.5 ms: the
+/// stall plus the step overruns it by the step's own time, well under a period). A count that
+/// only saw overruns longer than a period passed the first case alone.
 #[test]
 fn every_overrun_is_a_missed_deadline() {
-    let v = run_json(&[
-        "--realtime",
-        "--hz",
-        "1000",
-        "--inject-stall-us",
-        "2500",
-        "--budget-us",
-        "1000000",
-        "--episodes",
-        "2",
-    ]);
-    let mut total = 0;
-    for e in v["episodes"].as_array().expect("episodes") {
-        assert_ne!(e["end"], "faults", "{e}");
-        let steps = e["steps"].as_u64().expect("steps");
-        assert!(steps > 1, "{e}");
-        assert_eq!(e["missed_deadlines"].as_u64(), Some(steps - 1), "{e}");
-        total += steps - 1;
+    for hz in ["1000", "400"] {
+        let v = run_json(&[
+            "--realtime",
+            "--hz",
+            hz,
+            "--inject-stall-us",
+            "2500",
+            "--budget-us",
+            "1000000",
+            "--episodes",
+            "2",
+        ]);
+        let mut total = 0;
+        for e in v["episodes"].as_array().expect("episodes") {
+            assert_ne!(e["end"], "faults", "{e}");
+            let steps = e["steps"].as_u64().expect("steps");
+            assert!(steps > 1, "{e}");
+            assert_eq!(
+                e["missed_deadlines"].as_u64(),
+                Some(steps - 1),
+                "{hz} Hz: {e}"
+            );
+            total += steps - 1;
+        }
+        assert_eq!(v["missed_deadlines"].as_u64(), Some(total));
     }
-    assert_eq!(v["missed_deadlines"].as_u64(), Some(total));
 }
 
 /// `--safe-action zero` applies zeros where `hold` applies the last action again: with a fault

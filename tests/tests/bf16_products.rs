@@ -38,6 +38,21 @@ fn bf16_products_stay_within_measured_tolerance() {
     cpu::set_path(path).expect("available");
     assert_eq!(before.model.kernels(), path.f32_products());
     assert_eq!(before.against_torch(Feed::Own), default);
+    // f32- and f16-stored weights loaded on the bf16 path keep the f32 products, bit for bit:
+    // only bf16-stored layers get bf16 pairs (a load that chose them by the path alone rounded
+    // these weights to bf16 and passed every other test)
+    for (stem, dtype) in [
+        ("dt_hopper", "f32"),
+        ("dmamba_hopper", "f16"),
+        ("dc_hopper", "f32"),
+    ] {
+        cpu::set_path(path.f32_products()).expect("available");
+        let want = Golden::load(stem, dtype).against_torch(Feed::Own);
+        cpu::set_path(path).expect("available");
+        let g = Golden::load(stem, dtype);
+        assert_eq!(g.model.kernels(), path.f32_products(), "{stem} {dtype}");
+        assert_eq!(g.against_torch(Feed::Own), want, "{stem} {dtype}");
+    }
     for &(stem, tol) in KINDS {
         let g = Golden::load(stem, "bf16");
         assert_eq!(g.model.kernels(), path, "{stem}");
