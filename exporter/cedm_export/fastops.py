@@ -376,19 +376,31 @@ class FastDropout(nn.Module):
         return f"p={self.p}, counter-based"
 
 
+# oneDNN's bfloat16 linear needs AVX-512 (an AVX2-only EPYC refuses it: "could not create a
+# primitive descriptor"); there the product is aten's bf16 addmm, the one autocast itself runs,
+# then the ReLU: the same function in two passes more
+ONEDNN_BF16 = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
 class _Linear(torch.autograd.Function):
     """y = act(x @ W + b) with W stored (in, out) as HF's Conv1D stores it, its products in
     bfloat16 as autocast's addmm makes them (float32 sums, a bfloat16 result), run by oneDNN's
-    linear with the ReLU as its post-op: aten's bf16 addmm and the ReLU after it made three passes
-    over the output where this makes one. The backward pass is autocast's: bfloat16 products, the
-    input's gradient returned in the input's dtype and the parameters' in float32."""
+    linear with the ReLU as its post-op (where oneDNN has bf16: `ONEDNN_BF16`): aten's bf16 addmm
+    and the ReLU after it made three passes over the output where this makes one. The backward
+    pass is autocast's: bfloat16 products, the input's gradient returned in the input's dtype and
+    the parameters' in float32."""
 
     @staticmethod
     def forward(ctx, x, w, b, act):
         bf = torch.bfloat16
         n_in, n_out = w.shape
         x16, w16 = x.reshape(-1, n_in).to(bf), w.to(bf)
-        y = torch.ops.mkldnn._linear_pointwise(x16, w16.t().contiguous(), b.to(bf), act, [], "")
+        if ONEDNN_BF16:
+            y = torch.ops.mkldnn._linear_pointwise(x16, w16.t().contiguous(), b.to(bf), act, [], "")
+        else:
+            y = torch.addmm(b.to(bf), x16, w16)
+            if act == "relu":
+                y = y.relu_()
         ctx.save_for_backward(x16, w16, y if act == "relu" else None)
         ctx.in_dtype, ctx.shape, ctx.act = x.dtype, x.shape, act
         return y.view(*x.shape[:-1], n_out)
