@@ -166,7 +166,12 @@ def main(argv=None):
     t.add_argument("--seed", type=int, default=0, help="seed of the weights, the sampling and dropout")
     t.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"], help="where torch trains")
     t.add_argument("--threads", type=int, help="torch intra-op threads (default: torch's choice)")
-    t.add_argument("--amp", default="auto", choices=["auto", "bf16", "off"], help="bf16 autocast (auto: on CPU)")
+    t.add_argument(
+        "--amp",
+        default="auto",
+        choices=["auto", "bf16", "off"],
+        help="bf16 autocast (auto: on a CPU with AVX-512's bf16 products; float32 elsewhere)",
+    )
     t.add_argument(
         "--kernels",
         default="fast",

@@ -313,7 +313,7 @@ def train_many(
         if (p / "checkpoint.pt").exists():
             raise train.TrainError(f"{p / 'checkpoint.pt'} exists: continue it with `train --resume`")
     device = train.pick_device(device)
-    bf16 = (amp == "bf16") or (amp == "auto" and device == "cpu")
+    bf16 = train.use_bf16(amp, device)
     prep = train.prepare(arch, dataset, env, cfg, feature_index)
     runs = MultiRun(arch, cfg, prep.s_dim, prep.a_dim, seeds, device, bf16)
     rngs = [np.random.default_rng(s) for s in seeds]

@@ -357,6 +357,17 @@ def train(arch, dataset, env, run_dir, config=None, *, resume=False, resume_or_s
         raise
 
 
+def use_bf16(amp, device):
+    """Whether to train under bf16 autocast: when asked (`--amp bf16`), or by default (`auto`) on a
+    CPU whose oneDNN has bf16 products (AVX-512). An AVX2-only CPU has none: aten's bf16 product
+    there took 1190 ms where float32's took 15 ms ((3840 x 128) @ (128 x 512), one core of an AVX2
+    EPYC), and a DT step 4.6 s, so `auto` trains in float32 there (the summary's `bf16_autocast`
+    says which). The precision is not part of the recipe: a run may resume on another machine."""
+    if amp == "bf16":
+        return True
+    return amp == "auto" and device == "cpu" and fastops.ONEDNN_BF16
+
+
 def _train(arch, dataset, env, run_dir, conf, resume, resume_or_start, export_out, force):
     """`train`'s work, in the order it happens: check, read the data, build, resume, train, export."""
     cfg = conf.recipe()
@@ -366,7 +377,13 @@ def _train(arch, dataset, env, run_dir, conf, resume, resume_or_start, export_ou
     device = pick_device(conf.device)
     if conf.threads:
         torch.set_num_threads(int(conf.threads))
-    use_bf16 = (conf.amp == "bf16") or (conf.amp == "auto" and device == "cpu")
+    bf16 = use_bf16(conf.amp, device)
+    if conf.amp == "auto" and device == "cpu" and not bf16:
+        print(
+            "train: this CPU has no bf16 matrix products (AVX-512), so the run trains in float32 "
+            "(--amp bf16 would force bf16: about 80x slower here)",
+            file=sys.stderr,
+        )
     prep = prepare(arch, dataset, env, cfg, conf.feature_index)
     run = Run.build(arch, conf, prep, device)
     log_path = run_dir / "log.jsonl"
@@ -381,10 +398,10 @@ def _train(arch, dataset, env, run_dir, conf, resume, resume_or_start, export_ou
     elif log_path.exists():
         log_path.unlink()
     write_heldout(run_dir / "heldout.safetensors", prep.d, prep.eps, prep.best, prep.mid, prep.returns, env, dataset)
-    run.loop(arch, conf, prep, device, use_bf16, ckpt_path, log_path)
+    run.loop(arch, conf, prep, device, bf16, ckpt_path, log_path)
     kernels = "fast" if run.fast else "torch"
     summary = write_summary(
-        run_dir, arch, env, dataset, conf.seed, run.step, device, use_bf16, kernels, run.wall, prep, cfg
+        run_dir, arch, env, dataset, conf.seed, run.step, device, bf16, kernels, run.wall, prep, cfg
     )
     if export_out is not None:
         export_trained(

@@ -405,3 +405,18 @@ def test_a_train_config_is_the_runs_one_record_and_keywords_replace_its_fields(t
     assert s["final_loss"] == t["final_loss"] == u["final_loss"]
     with pytest.raises(TrainError, match="unknown training options: hiden"):
         TrainConfig.of(hiden=16)
+
+
+def test_auto_precision_is_bf16_only_where_the_cpu_has_bf16_products(monkeypatch):
+    """`--amp auto` trains in bf16 on a CPU whose oneDNN has bf16 products and in float32 on one
+    without (an AVX2-only EPYC ran a DT step in 4.6 s under bf16 autocast); asked for, bf16 is
+    used anyway, and `off` never."""
+    from cedm_export import fastops
+    from cedm_export.train import use_bf16
+
+    for native in (True, False):
+        monkeypatch.setattr(fastops, "ONEDNN_BF16", native)
+        assert use_bf16("auto", "cpu") is native
+        assert use_bf16("bf16", "cpu") is True
+        assert use_bf16("off", "cpu") is False
+        assert use_bf16("auto", "cuda") is False
