@@ -18,9 +18,13 @@ pytestmark = pytest.mark.skipif(not fastops.available(), reason="no C compiler: 
 def test_dropout_drops_p_and_scales_the_rest(dtype):
     n, p = 1_000_000, 0.1
     d = fastops.FastDropout(p, fastops.DropoutRng(0))
-    x = torch.randn(n).to(dtype).requires_grad_()
+    x = torch.randn(n)
+    # no exact zeros, so that y == 0 marks the dropped ones (a zero that was also dropped, about
+    # one run in a hundred, made the backward check below fail)
+    x[x == 0] = 1.0
+    x = x.to(dtype).requires_grad_()
     y = d(x)
-    dropped = (y == 0) & (x != 0)
+    dropped = y == 0
     frac = dropped.double().mean().item()
     assert abs(frac - p) < 5 * math.sqrt(p * (1 - p) / n), frac
     kept = ~dropped
