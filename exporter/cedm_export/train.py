@@ -378,12 +378,6 @@ def _train(arch, dataset, env, run_dir, conf, resume, resume_or_start, export_ou
     if conf.threads:
         torch.set_num_threads(int(conf.threads))
     bf16 = use_bf16(conf.amp, device)
-    if conf.amp == "auto" and device == "cpu" and not bf16:
-        print(
-            "train: this CPU has no bf16 matrix products (AVX-512), so the run trains in float32 "
-            "(--amp bf16 would force bf16: about 80x slower here)",
-            file=sys.stderr,
-        )
     prep = prepare(arch, dataset, env, cfg, conf.feature_index)
     run = Run.build(arch, conf, prep, device)
     log_path = run_dir / "log.jsonl"
