@@ -31,7 +31,9 @@ pub const INPUT_BOUND: f32 = 1e4;
 
 /// The index of the first value beyond [`INPUT_BOUND`] (or not finite).
 fn beyond_bound(values: &[f32]) -> Option<usize> {
-    values.iter().position(|v| !(v.abs() <= INPUT_BOUND))
+    values
+        .iter()
+        .position(|v| !v.is_finite() || v.abs() > INPUT_BOUND)
 }
 
 /// The dimensions a policy was exported with.
