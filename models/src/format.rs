@@ -299,20 +299,21 @@ impl<'a> PolicyFile<'a> {
         if c.n_layer == 0 || c.n_inner == 0 {
             return Err(cfg_err("n_layer", "n_layer and n_inner must be positive"));
         }
-        let spec = self.spec();
-        if !spec.fits() {
-            return Err(cfg_err(
-                "state_dim",
-                format!(
-                    "state {} / action {} / context {} exceed this runtime's capacities ({} / {} / {})",
-                    c.state_dim,
-                    c.act_dim,
-                    c.context_len,
-                    cedm_runtime::S_MAX,
-                    cedm_runtime::A_MAX,
-                    cedm_runtime::K_MAX
-                ),
-            ));
+        // each capacity checked on its own, so the error names the field that is out of range
+        for (field, value, max) in [
+            ("state_dim", c.state_dim, cedm_runtime::S_MAX),
+            ("act_dim", c.act_dim, cedm_runtime::A_MAX),
+            ("context_len", c.context_len, cedm_runtime::K_MAX),
+        ] {
+            if !(1..=max).contains(&value) {
+                return Err(cfg_err(
+                    field,
+                    format!("{value} is outside this runtime's capacity 1..={max}"),
+                ));
+            }
+        }
+        if c.max_ep_len == 0 {
+            return Err(cfg_err("max_ep_len", "0; an episode has at least one step"));
         }
         let need = |field: &'static str, v: Option<usize>| match v {
             Some(n) if n > 0 => Ok(()),

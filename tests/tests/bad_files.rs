@@ -193,6 +193,32 @@ fn a_dc_window_of_one_is_refused() {
     );
 }
 
+/// A capacity beyond the runtime's is named by its own field: a context of 500 used to be
+/// reported against 'state_dim' (#29 item 12b).
+#[test]
+fn a_capacity_beyond_the_runtime_names_its_field() {
+    for (field, from, to) in [
+        ("context_len", "\"context_len\": 20", "\"context_len\": 500"),
+        ("state_dim", "\"state_dim\": 11", "\"state_dim\": 65"),
+        ("act_dim", "\"act_dim\": 3", "\"act_dim\": 17"),
+    ] {
+        let e = refused(&rebuild(&policy(), |w| {
+            assert!(w.metadata["config"].contains(from), "{from}");
+            let c = w.metadata["config"].replace(from, to);
+            w.meta("config", c);
+        }));
+        let msg = e.to_string();
+        assert!(
+            matches!(e, LoadError::Config { field: f, .. } if f == field),
+            "{field}: {msg}"
+        );
+        assert!(
+            msg.contains(&format!("'{field}'")) && msg.contains("capacity"),
+            "{msg}"
+        );
+    }
+}
+
 /// The dtypes a policy stores its weights in, with the golden policy of each.
 const WEIGHT_DTYPES: [(&str, Dtype); 3] = [
     ("f32", Dtype::F32),
