@@ -826,3 +826,42 @@ fn data_info_replay_and_eval_count_episodes_alike() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The bins a velocity target is refused against are printed as applied: the largest edge
+/// shown is accepted, the next float above it refused (a bound rounded to two places refused
+/// velocities it showed as inside) (#29 item 12a).
+#[test]
+fn a_velocity_target_is_refused_at_the_bound_it_prints() {
+    let policy = zoo("hopper-medium-replay/cedt.safetensors");
+    let eval = |v: &str| {
+        cedm(&[
+            "eval",
+            "--policy",
+            &policy,
+            "--target",
+            &format!("velocity:{v}"),
+            "--episodes",
+            "1",
+            "--threads",
+            "1",
+        ])
+    };
+    let (ok, _, err) = eval("1e9");
+    assert!(!ok, "{err}");
+    let shown = err
+        .split_once("bins [")
+        .and_then(|(_, r)| r.split_once(']'))
+        .map(|(b, _)| b.to_string())
+        .unwrap_or_else(|| panic!("no bins in {err}"));
+    let (lo, hi) = shown.split_once(", ").expect("lo, hi");
+    let hi: f64 = hi.parse().expect("hi");
+    assert!(lo.parse::<f64>().is_ok(), "{shown}");
+    let (ok, _, err) = eval(&hi.to_string());
+    assert!(ok, "velocity:{hi}, the bound shown, refused: {err}");
+    let above = f64::from_bits(hi.to_bits() + 1);
+    let (ok, _, err) = eval(&above.to_string());
+    assert!(
+        !ok && err.contains("lies outside"),
+        "velocity:{above}: {err}"
+    );
+}

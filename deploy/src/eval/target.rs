@@ -175,13 +175,15 @@ impl Target {
             TargetArg::Velocity { mean, std } => {
                 use rand::SeedableRng;
                 use rand_distr::{Distribution, Normal};
-                // a mean outside the bins puts the whole target in an edge bin: not what was meant
+                // a mean outside the bins puts the whole target in an edge bin: not what was meant.
+                // The edges are printed in full (Display's shortest round-trip form): a rounded
+                // bound would refuse a velocity it shows as inside.
                 let edges = m.bins.edges();
                 let (lo, hi) = (edges[0], edges[edges.len() - 1]);
                 if !(lo..=hi).contains(mean) {
                     bail!(
                         "--target velocity:{mean} lies outside the policy's {feature} bins \
-                         [{lo:.2}, {hi:.2}] (the range of its training data): every target step \
+                         [{lo}, {hi}] (the range of its training data): every target step \
                          would fall in an edge bin; give a velocity within them"
                     );
                 }
@@ -281,7 +283,7 @@ impl Features<'_> {
         (2 * out >= features.len()).then(|| {
             format!(
                 "{out} of the {} steps of target {name} {have} outside the policy's bins \
-                 [{lo:.2}, {hi:.2}] (the range of its training data); each counts in an edge \
+                 [{lo}, {hi}] (the range of its training data); each counts in an edge \
                  bin, so the target's histogram is mostly its edge bins",
                 features.len()
             )
