@@ -149,18 +149,50 @@ impl ClosedLoopArgs {
             None => Task::from_name(own)?,
         };
         let spec = model.spec();
-        let sp = Locomotion::new(task)?.spec();
-        if (sp.obs_dim, sp.act_dim) != (spec.state_dim, spec.act_dim) {
+        let dims = (spec.state_dim, spec.act_dim);
+        let dims_of = |t: Task| -> Result<(usize, usize)> {
+            let sp = Locomotion::new(t)?.spec();
+            Ok((sp.obs_dim, sp.act_dim))
+        };
+        // a file whose dims are not those of the env it names is inconsistent: no --env makes
+        // it right, so say so rather than advise its own env
+        let own_task = Task::from_name(own).ok();
+        let inconsistent = match own_task {
+            Some(t) => dims_of(t)? != dims,
+            None => false,
+        };
+        let (obs, act) = dims_of(task)?;
+        if (obs, act) != dims {
+            if inconsistent {
+                bail!(
+                    "the policy file says it was made for {own}, but it acts on {}-dim \
+                     observations with {} actions, which are not {own}'s: the file is \
+                     inconsistent; re-export it naming the env it was trained in{}",
+                    dims.0,
+                    dims.1,
+                    fits_dims(dims)?
+                );
+            }
             bail!(
-                "the policy acts on {}-dim observations with {} actions, {} has {} and {}; choose --env {own}",
-                spec.state_dim,
-                spec.act_dim,
+                "the policy acts on {}-dim observations with {} actions, {} has {obs} and {act}; choose --env {own}",
+                dims.0,
+                dims.1,
                 task.name(),
-                sp.obs_dim,
-                sp.act_dim,
             );
         }
         if own != task.name() && !self.force_env {
+            if inconsistent {
+                bail!(
+                    "the policy file says it was made for {own}, but its dims ({}-dim \
+                     observations, {} actions) are {}'s, not {own}'s: the file is inconsistent; \
+                     re-export it naming the env it was trained in, or pass --force-env to run \
+                     it in {} anyway",
+                    dims.0,
+                    dims.1,
+                    task.name(),
+                    task.name()
+                );
+            }
             bail!(
                 "the policy was made for {own}, not {}; pass --force-env to run it there anyway",
                 task.name()
@@ -168,6 +200,23 @@ impl ClosedLoopArgs {
         }
         Ok(task)
     }
+}
+
+/// The envs whose dims are `dims` (observations, actions), as the end of an advice ("; its
+/// dims are hopper's: --env hopper --force-env runs it there"); empty where none has them.
+fn fits_dims(dims: (usize, usize)) -> Result<String> {
+    let mut fits = Vec::new();
+    for t in Task::ALL {
+        let sp = Locomotion::new(t)?.spec();
+        if (sp.obs_dim, sp.act_dim) == dims {
+            fits.push(t.name());
+        }
+    }
+    Ok(match fits[..] {
+        [] => String::new(),
+        [one] => format!("; its dims are {one}'s: --env {one} --force-env runs it there"),
+        _ => format!("; its dims fit {}", fits.join(" and ")),
+    })
 }
 
 /// `--threads`, wherever work is spread over threads (`eval`'s episodes, `datagen`'s episodes and

@@ -865,3 +865,46 @@ fn a_velocity_target_is_refused_at_the_bound_it_prints() {
         "velocity:{above}: {err}"
     );
 }
+
+/// A policy file that names an env whose dims are not its own is said to be inconsistent; it
+/// is not advised to choose the env it names (#29 item 12c).
+#[test]
+fn a_policy_naming_another_envs_dims_is_inconsistent() {
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-inconsistent-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let demo = std::fs::read(zoo("dt-hopper-demo.f16.safetensors")).expect("demo");
+    let odd = tmp.join("walker-says-hopper-dims.safetensors");
+    let bytes = cedm_tests::rebuild(&demo, |w| {
+        let c = w.metadata["config"].replace("\"env\": \"hopper\"", "\"env\": \"walker2d\"");
+        w.meta("config", c);
+    });
+    std::fs::write(&odd, bytes).expect("write");
+    let odd = odd.display().to_string();
+    for args in [
+        vec!["rollout", "--policy", &odd],
+        vec!["rollout", "--policy", &odd, "--env", "walker2d"],
+        vec!["rollout", "--policy", &odd, "--env", "hopper"],
+    ] {
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok, "{args:?}");
+        assert!(
+            err.contains("says it was made for walker2d")
+                && err.contains("the file is inconsistent"),
+            "{args:?}: {err}"
+        );
+        assert!(!err.contains("choose --env walker2d"), "{args:?}: {err}");
+    }
+    // its dims are hopper's: forced, it runs there
+    let (ok, _, err) = cedm(&[
+        "rollout",
+        "--policy",
+        &odd,
+        "--env",
+        "hopper",
+        "--force-env",
+        "--episodes",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    std::fs::remove_dir_all(&tmp).ok();
+}
