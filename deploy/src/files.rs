@@ -356,13 +356,35 @@ impl Dataset {
                 let own = &model.config().env;
                 if let Some(env) = recorded
                     && env != own
-                    && !force_env
                 {
-                    bail!(
-                        "{} was recorded in {env}, but the policy was made for {own}; pass a \
-                         {own} dataset, or --force-env to measure it there anyway",
-                        path.display()
-                    );
+                    // --force-env only lifts the name check: where the widths differ too, the
+                    // file is for another env's policy and no flag makes it fit
+                    let spec = model.spec();
+                    let width = |k: &str| match a.get(k).map(|t| &t.shape[..]) {
+                        Some([_, n]) => Some(*n),
+                        _ => None,
+                    };
+                    let (obs, act) = (width("observations"), width("actions"));
+                    if obs.is_some_and(|s| s != spec.state_dim)
+                        || act.is_some_and(|n| n != spec.act_dim)
+                    {
+                        bail!(
+                            "{} was recorded in {env} ({}-dim observations), but the policy was \
+                             made for {own} ({}-dim observations, {} actions): it is a dataset \
+                             of another env, and no flag makes it fit; pass a {own} dataset",
+                            path.display(),
+                            obs.map_or("unknown".to_string(), |s| s.to_string()),
+                            spec.state_dim,
+                            spec.act_dim
+                        );
+                    }
+                    if !force_env {
+                        bail!(
+                            "{} was recorded in {env}, but the policy was made for {own}; pass \
+                             a {own} dataset, or --force-env to measure it there anyway",
+                            path.display()
+                        );
+                    }
                 }
                 Widths::of_policy(model)
             }

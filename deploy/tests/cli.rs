@@ -366,7 +366,7 @@ fn wrong_inputs_are_refused_with_the_fix() {
         ),
         (
             vec!["eace", "--policy", &cheetah, "--dataset", &held],
-            "was recorded in hopper, but the policy was made for halfcheetah",
+            "was recorded in hopper (11-dim observations), but the policy was made for halfcheetah (17-dim observations, 6 actions): it is a dataset of another env, and no flag makes it fit",
         ),
         (
             vec!["rollout", "--policy", &demo, "--env", "ant"],
@@ -906,5 +906,36 @@ fn a_policy_naming_another_envs_dims_is_inconsistent() {
         "1",
     ]);
     assert!(ok, "{err}");
+    std::fs::remove_dir_all(&tmp).ok();
+}
+
+/// A dataset of another env with other dims is said to be so, without advising --force-env,
+/// which cannot make it fit (#29 item 12d).
+#[test]
+fn a_dataset_of_another_envs_dims_is_not_offered_force_env() {
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-otherdims-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let walker = tmp.join("walker.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    let n = 4;
+    w.f32("observations", &[n, 17], &vec![0.5; n * 17])
+        .f32("actions", &[n, 6], &vec![0.0; n * 6])
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &[0, 0, 0, 1])
+        .u8("timeouts", &[n], &[0; 4])
+        .meta("dataset", serde_json::json!({"env": "walker2d"}));
+    std::fs::write(&walker, w.to_bytes().expect("bytes")).expect("write");
+    let walker = walker.display().to_string();
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    for force in [false, true] {
+        let mut args = vec!["eace", "--policy", &demo, "--dataset", &walker];
+        if force {
+            args.push("--force-env");
+        }
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok, "{args:?}");
+        assert!(err.contains("no flag makes it fit"), "{args:?}: {err}");
+        assert!(!err.contains("--force-env"), "{args:?}: {err}");
+    }
     std::fs::remove_dir_all(&tmp).ok();
 }
