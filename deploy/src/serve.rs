@@ -337,14 +337,48 @@ fn gone(e: &io::Error) -> bool {
     )
 }
 
-fn serve_unix(model: &Model, path: &Path) -> Result<()> {
-    use signal_hook::consts::{SIGINT, SIGTERM};
-    if path.exists() {
+/// Whether `--unix PATH` may be bound: nothing there. Else what is there, told apart, since
+/// only one of them may be removed: a regular file or a folder is the user's (never suggested
+/// for deletion); a socket a server answers on is in use; only a socket nothing listens on (left
+/// by a server that was killed) is suggested for removal.
+fn unix_path_is_free(path: &Path) -> Result<()> {
+    use std::os::unix::fs::FileTypeExt;
+    let p = path.display();
+    let meta = match std::fs::symlink_metadata(path) {
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => bail!("cannot look at --unix {p} ({e}); choose another --unix path"),
+        Ok(m) => m,
+    };
+    let kind = meta.file_type();
+    if kind.is_dir() {
         bail!(
-            "{} exists; remove it (a socket left by a server that was killed) or choose another --unix path",
-            path.display()
+            "--unix {p} is a folder; give the path of a socket to create, such as {}",
+            path.join("cedm.sock").display()
         );
     }
+    if !kind.is_socket() {
+        bail!(
+            "--unix {p} is a file, not a socket; choose a path where nothing is, such as {p}.sock"
+        );
+    }
+    match UnixStream::connect(path) {
+        Ok(_) => {
+            bail!("a server is listening on --unix {p}; stop it, or choose another --unix path")
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::ConnectionRefused => bail!(
+            "--unix {p} is a socket nothing listens on (left by a server that was killed); \
+             remove it (rm {p}) or choose another --unix path"
+        ),
+        Err(e) => bail!(
+            "--unix {p} is a socket this process cannot connect to ({e}); choose another \
+             --unix path"
+        ),
+    }
+}
+
+fn serve_unix(model: &Model, path: &Path) -> Result<()> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    unix_path_is_free(path)?;
     let mut signals = signal_hook::iterator::Signals::new([SIGINT, SIGTERM])
         .context("installing the SIGINT and SIGTERM handlers")?;
     let listener =

@@ -433,3 +433,49 @@ fn udp_stops_on_a_signal_answering_what_was_received() {
         assert!(status.success(), "{sig}: {status}");
     }
 }
+
+/// `--unix PATH` where something already is: a regular file, a folder, a socket a server
+/// answers on and one nothing listens on are told apart, and only the last is suggested for
+/// removal (the others are the user's, or in use) (#29 item 12f).
+#[test]
+fn unix_tells_apart_what_is_at_its_path() {
+    use std::os::unix::net::UnixListener;
+    let tmp = std::env::temp_dir().join(format!("cedm-serve-unix-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let file = tmp.join("notes.txt");
+    std::fs::write(&file, "mine").expect("file");
+    let folder = tmp.join("folder");
+    std::fs::create_dir_all(&folder).expect("folder");
+    let live = tmp.join("live.sock");
+    let _listening = UnixListener::bind(&live).expect("bind");
+    let stale = tmp.join("stale.sock");
+    drop(UnixListener::bind(&stale).expect("bind"));
+    for (path, says, may_remove) in [
+        (
+            &file,
+            "is a file, not a socket; choose a path where nothing is",
+            false,
+        ),
+        (
+            &folder,
+            "is a folder; give the path of a socket to create",
+            false,
+        ),
+        (&live, "a server is listening on --unix", false),
+        (&stale, "is a socket nothing listens on", true),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_cedm"))
+            .args(["serve", "--policy", &zoo("dt-hopper-demo.f16.safetensors")])
+            .arg("--unix")
+            .arg(path)
+            .stdin(Stdio::null())
+            .output()
+            .expect("cedm runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{path:?}: {err}");
+        assert!(err.contains(says), "{path:?}: {err}");
+        assert_eq!(err.contains("remove"), may_remove, "{path:?}: {err}");
+    }
+    assert!(file.exists() && folder.is_dir() && live.exists() && stale.exists());
+    std::fs::remove_dir_all(&tmp).ok();
+}
