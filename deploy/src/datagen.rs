@@ -198,25 +198,35 @@ pub fn run(a: &Args) -> Result<()> {
         }
     };
     let st = datagen::episode_stats(&ds.rewards, &ds.terminals, &ds.timeouts);
-    let mean = st.returns.iter().sum::<f64>() / st.episodes.max(1) as f64;
+    // a mean of no episodes is no number: a file too short to finish one says so instead
+    let mean = (st.episodes > 0).then(|| st.returns.iter().sum::<f64>() / st.episodes as f64);
+    let normalised = mean.and_then(|m| score::normalized_score(task.name(), m));
     meta["episodes"] = st.episodes.into();
     meta["return_mean"] = mean.into();
-    meta["normalized_mean"] = score::normalized_score(task.name(), mean)
-        .unwrap_or(f64::NAN)
-        .into();
+    meta["normalized_mean"] = normalised.into();
     meta["transitions"] = ds.len().into();
     let bytes = ds.to_bytes(&meta)?;
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     write_atomic(out, &bytes)?;
+    let summary = match (mean, normalised) {
+        (Some(m), Some(z)) => format!(
+            "{}, mean return {m:.1} (D4RL-normalised {z:.1})",
+            count(st.episodes, "episode")
+        ),
+        (Some(m), None) => format!("{}, mean return {m:.1}", count(st.episodes, "episode")),
+        (None, _) => format!(
+            "no complete episode (its {} transitions end before a terminal or timeout, and an \
+             unfinished episode counts as none; give more --transitions for one)",
+            ds.len()
+        ),
+    };
     eprintln!(
-        "wrote {}: {} {} transitions, {}, mean return {mean:.1} (D4RL-normalised {:.1}) in {:.1} s",
+        "wrote {}: {} {} transitions, {summary} in {:.1} s",
         out.display(),
         ds.len(),
         level.name(),
-        count(st.episodes, "episode"),
-        score::normalized_score(task.name(), mean).unwrap_or(f64::NAN),
         started.elapsed().as_secs_f64()
     );
     Ok(())

@@ -672,3 +672,29 @@ fn sim_from_a_dataset_row() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// Too few transitions to finish an episode: the summary says there is no complete episode,
+/// not a mean return of none (it printed "0 episodes, mean return -0.0 (D4RL-normalised 0.6)")
+/// (#29 item 12g).
+#[test]
+fn datagen_of_no_complete_episode_prints_no_mean() {
+    let dir = tmp("no-episode");
+    let out = dir.join("five.safetensors");
+    let o = out.to_str().expect("utf8");
+    let args = [
+        "datagen",
+        "--env",
+        "hopper",
+        "--level",
+        "random",
+        "--transitions",
+        "5",
+        "--out",
+        o,
+    ];
+    let (ok, _, err) = cedm(&args);
+    assert!(ok, "{err}");
+    assert!(err.contains("no complete episode"), "{err}");
+    assert!(!err.contains("mean return"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
