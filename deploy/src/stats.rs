@@ -41,8 +41,14 @@ pub struct Latency {
     pub mean_us: f64,
 }
 
+/// `us` rounded to the nanosecond: no clock here resolves finer, and durations measured as
+/// f32 (eval's) widen to f64 as float noise (326.607 read as `326.60699462890625` in JSON).
+fn to_ns(us: f64) -> f64 {
+    (us * 1e3).round() / 1e3
+}
+
 impl Latency {
-    /// From durations in microseconds (sorted here).
+    /// From durations in microseconds (sorted here); each figure rounded to the nanosecond.
     pub fn of_us(us: &mut [f64]) -> Latency {
         if us.is_empty() {
             return Latency::default();
@@ -50,13 +56,13 @@ impl Latency {
         // summed in the order measured, before the sort
         let mean_us = us.iter().sum::<f64>() / us.len() as f64;
         us.sort_by(f64::total_cmp);
-        let q = |p: f64| percentile(us, p).unwrap_or(0.0);
+        let q = |p: f64| to_ns(percentile(us, p).unwrap_or(0.0));
         Latency {
             p50_us: q(0.5),
             p99_us: q(0.99),
             p999_us: q(0.999),
-            max_us: us[us.len() - 1],
-            mean_us,
+            max_us: to_ns(us[us.len() - 1]),
+            mean_us: to_ns(mean_us),
         }
     }
 
@@ -112,6 +118,22 @@ mod tests {
         );
         assert_eq!(a.mean_us, 500.5);
         assert_eq!(Latency::of_ns(&mut []), Latency::default());
+    }
+
+    /// Durations measured as f32 print as the microseconds they were, not as the f32's
+    /// widened noise (#29 item 12h).
+    #[test]
+    fn latencies_from_f32_print_without_float_noise() {
+        let mut us: Vec<f64> = [326.607f32, 12.5f32, 1000.001f32]
+            .iter()
+            .map(|&x| x as f64)
+            .collect();
+        let l = Latency::of_us(&mut us);
+        let json = serde_json::to_string(&l).expect("json");
+        assert!(json.contains("\"max_us\":1000.001"), "{json}");
+        assert!(json.contains("\"p99_us\":1000.001"), "{json}");
+        assert!(json.contains("\"p50_us\":326.607"), "{json}");
+        assert!(json.contains("\"mean_us\":446.369"), "{json}");
     }
 
     /// The p99.9 note is said exactly where the nearest-rank p99.9 is the maximum.
