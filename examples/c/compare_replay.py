@@ -9,6 +9,8 @@ the kernels sum in another order: `--bound` then says by how much they may diffe
 
     python compare_replay.py --cedm target/release/cedm --policy P --trajectory T REPLAY [REPLAY...]
     python compare_replay.py --cedm "qemu-aarch64-static cedm" --runner qemu-aarch64-static ...
+
+Each binary is also given a folder for its policy, which it must refuse by name.
 """
 
 import argparse
@@ -16,6 +18,7 @@ import json
 import shlex
 import subprocess
 import sys
+import tempfile
 
 import numpy as np
 
@@ -62,7 +65,17 @@ def main():
             f"{worst:.3g} (bound {bound:g}){where} -> {'ok' if ok else 'FAILED'}"
         )
         failed |= not ok
+        failed |= not refuses_a_folder([*shlex.split(a.runner), exe], a.trajectory)
     sys.exit(1 if failed else 0)
+
+
+def refuses_a_folder(exe, trajectory):
+    """A folder given as the policy is named as one (it used to read as "out of memory")."""
+    with tempfile.TemporaryDirectory() as folder:
+        r = subprocess.run([*exe, folder, trajectory], capture_output=True, text=True)
+    ok = r.returncode != 0 and "is a folder; give a policy file" in r.stderr
+    print(f"capi: {exe[-1]} given a folder: {r.stderr.strip()!r} -> {'ok' if ok else 'FAILED'}")
+    return ok
 
 
 if __name__ == "__main__":

@@ -11,10 +11,12 @@
  * safetensors file is an 8-byte little-endian header length, a JSON header naming each tensor's
  * dtype, shape and byte range, then the raw data; read_tensor below reads just enough of that
  * JSON for such a file (no library needed). */
+#define _POSIX_C_SOURCE 200809L /* fstat */
 #include <stdint.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/stat.h>
 
 #include "cedm.h"
 
@@ -30,10 +32,23 @@ static void die(const char *path, const char *why) {
     exit(1);
 }
 
-/* The whole file in a malloc'd buffer. */
-static uint8_t *read_file(const char *path, size_t *size) {
+/* The whole file in a malloc'd buffer; `what` names the file it should be ("a policy file").
+ * A folder opens, but its size reads as a huge number (the malloc then fails, which used to
+ * be reported as "out of memory"): it is refused, and anything else but a regular file, first. */
+static uint8_t *read_file(const char *path, const char *what, size_t *size) {
+    char why[256];
     FILE *f = fopen(path, "rb");
     if (!f) die(path, "cannot open");
+    struct stat st;
+    if (fstat(fileno(f), &st) != 0) die(path, "cannot stat");
+    if (S_ISDIR(st.st_mode)) {
+        snprintf(why, sizeof why, "is a folder; give %s", what);
+        die(path, why);
+    }
+    if (!S_ISREG(st.st_mode)) {
+        snprintf(why, sizeof why, "is not a regular file; give %s", what);
+        die(path, why);
+    }
     if (fseek(f, 0, SEEK_END) != 0) die(path, "cannot seek");
     long n = ftell(f);
     if (n < 0) die(path, "cannot tell its size");
@@ -140,7 +155,7 @@ int main(int argc, char **argv) {
     if (*(const uint8_t *)&one != 1) die(argv[0], "needs a little-endian machine");
 
     size_t psize, tsize;
-    uint8_t *pbytes = read_file(argv[1], &psize);
+    uint8_t *pbytes = read_file(argv[1], "a policy file (.safetensors)", &psize);
     cedm_policy *policy = NULL;
     int rc = cedm_policy_new(pbytes, psize, &policy);
     free(pbytes); /* the policy keeps its own copy of what it needs */
@@ -150,7 +165,7 @@ int main(int argc, char **argv) {
     if ((rc = cedm_policy_dims(policy, &s_dim, &a_dim, &k)) != CEDM_OK)
         die_cedm("cedm_policy_dims", rc);
 
-    uint8_t *traj = read_file(argv[2], &tsize);
+    uint8_t *traj = read_file(argv[2], "a trajectory file (.safetensors)", &tsize);
     size_t t_obs, t_act, t_rew;
     float *obs = read_tensor(argv[2], traj, tsize, "observations", s_dim, &t_obs);
     float *act = read_tensor(argv[2], traj, tsize, "actions", a_dim, &t_act);
