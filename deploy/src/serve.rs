@@ -246,27 +246,66 @@ enum Frame {
     TooLong(usize),
 }
 
-/// Read one length-prefixed message into `buf`; `None` at a clean end of input.
+/// Read one length-prefixed message into `buf`; `None` at a clean end of input (between
+/// frames). An input that ends inside a frame (in its length prefix or its bytes) is an error of
+/// kind `InvalidData` that says where, not a clean end: the last message went unanswered.
 fn read_frame(r: &mut impl Read, buf: &mut Vec<u8>) -> io::Result<Option<Frame>> {
     let mut len = [0u8; 4];
-    match r.read_exact(&mut len) {
-        Err(e) if e.kind() == io::ErrorKind::UnexpectedEof => return Ok(None),
-        other => other?,
+    match fill(r, &mut len)? {
+        0 => return Ok(None),
+        4 => {}
+        k => {
+            return Err(mid_frame(format!(
+                "after {k} of the 4 bytes of a length prefix"
+            )));
+        }
     }
     let n = u32::from_le_bytes(len) as usize;
     if n > MAX_MESSAGE {
         return Ok(Some(Frame::TooLong(n)));
     }
     buf.resize(n, 0);
-    r.read_exact(buf)?;
+    let k = fill(r, buf)?;
+    if k < n {
+        return Err(mid_frame(format!(
+            "after {k} of the {n} bytes its length prefix announced"
+        )));
+    }
     Ok(Some(Frame::Message))
+}
+
+/// Read into `buf` until it is full or the input ends; the bytes read.
+fn fill(r: &mut impl Read, buf: &mut [u8]) -> io::Result<usize> {
+    let mut k = 0;
+    while k < buf.len() {
+        match r.read(&mut buf[k..]) {
+            Ok(0) => break,
+            Ok(n) => k += n,
+            Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(k)
+}
+
+/// The error of an input that ended inside a frame, `where_` in it.
+fn mid_frame(where_: String) -> io::Error {
+    io::Error::new(
+        io::ErrorKind::InvalidData,
+        format!(
+            "the input ended mid-frame, {where_}: that message was not answered; send whole \
+             frames (a 4-byte little-endian length, then that many bytes; docs/protocol.md)"
+        ),
+    )
 }
 
 /// Skip the `n` bytes of a message too long to read, to stay in step with the stream.
 fn skip(r: &mut impl Read, n: usize) -> io::Result<()> {
     let skipped = io::copy(&mut r.take(n as u64), &mut io::sink())?;
     if skipped < n as u64 {
-        return Err(io::ErrorKind::UnexpectedEof.into());
+        return Err(mid_frame(format!(
+            "after {skipped} of the {n} bytes of a message over the limit"
+        )));
     }
     Ok(())
 }
@@ -433,7 +472,7 @@ fn serve_unix(model: &Model, path: &Path) -> Result<()> {
             let (live, conns) = (&live, &conns);
             s.spawn(move || {
                 if let Err(e) = serve_connection(model, conn) {
-                    eprintln!("cedm serve: a connection ended with {e}");
+                    eprintln!("cedm serve: a connection ended: {e}");
                 }
                 lock(conns).remove(&id);
                 live.fetch_sub(1, Ordering::SeqCst);
@@ -624,6 +663,22 @@ mod tests {
         assert_eq!(read_frame(&mut r, &mut buf).unwrap(), Some(Frame::Message));
         assert_eq!(buf, [1, 1, 0, 0]);
         assert_eq!(read_frame(&mut r, &mut buf).unwrap(), None);
+    }
+
+    /// An end inside a frame is an error that says where; an end between frames is clean.
+    #[test]
+    fn an_end_mid_frame_is_no_clean_end() {
+        let mut buf = Vec::new();
+        for (input, says) in [
+            (&[3u8][..], "after 1 of the 4 bytes of a length prefix"),
+            (&[8, 0, 0, 0, 1, 2, 3][..], "after 3 of the 8 bytes"),
+        ] {
+            let e = read_frame(&mut &input[..], &mut buf).expect_err("mid-frame");
+            assert_eq!(e.kind(), io::ErrorKind::InvalidData);
+            assert!(e.to_string().contains(says), "{e}");
+            assert!(!gone(&e), "not a peer that went away: {e}");
+        }
+        assert_eq!(read_frame(&mut &[][..], &mut buf).ok(), Some(None));
     }
 
     /// A frame of exactly `MAX_MESSAGE` bytes is read; one byte more is too long.

@@ -479,3 +479,45 @@ fn unix_tells_apart_what_is_at_its_path() {
     assert!(file.exists() && folder.is_dir() && live.exists() && stale.exists());
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+/// Input that ends inside a frame (in its length prefix, or before the bytes it announced) is
+/// said on stderr and the stdio server exits non-zero; an end between frames stays clean
+/// (#29 item 12i).
+#[test]
+fn stdio_input_ending_mid_frame_is_an_error() {
+    for (input, says) in [
+        (vec![4u8, 0], "after 2 of the 4 bytes of a length prefix"),
+        (
+            vec![4u8, 0, 0, 0, 1],
+            "after 1 of the 4 bytes its length prefix announced",
+        ),
+        (Vec::new(), ""),
+    ] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_cedm"))
+            .args([
+                "serve",
+                "--policy",
+                &zoo("dt-hopper-demo.f16.safetensors"),
+                "--stdio",
+            ])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("cedm serve starts");
+        let mut stdin = child.stdin.take().expect("stdin");
+        stdin.write_all(&input).expect("write");
+        drop(stdin);
+        let out = child.wait_with_output().expect("exit");
+        let err = String::from_utf8_lossy(&out.stderr);
+        if says.is_empty() {
+            assert!(out.status.success(), "a clean end: {err}");
+        } else {
+            assert!(!out.status.success(), "{input:?} exited 0: {err}");
+            assert!(
+                err.contains("ended mid-frame") && err.contains(says),
+                "{err}"
+            );
+        }
+    }
+}
