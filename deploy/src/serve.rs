@@ -214,6 +214,8 @@ impl<'m> Session<'m> {
 pub fn run(a: &Args) -> Result<()> {
     let model = load_model(&a.policy)?;
     if a.stdio {
+        // every reply goes to stdout: refused before serving into nothing
+        crate::out::stdout_is_open()?;
         let mut r = io::stdin().lock();
         let mut w = io::stdout().lock();
         serve_stream(&model, &mut r, &mut w).context("serving stdio")?;

@@ -939,3 +939,45 @@ fn a_dataset_of_another_envs_dims_is_not_offered_force_env() {
     }
     std::fs::remove_dir_all(&tmp).ok();
 }
+
+/// A command whose output is its result fails, saying so, when stdout is closed (`>&-`: it
+/// used to exit 0 having written nothing); a reader that goes away (`| head`) stays quiet and
+/// successful (#29 item 12j).
+#[test]
+fn a_closed_stdout_is_an_error_and_a_closed_pipe_is_not() {
+    use std::process::{Command, Stdio};
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    let cedm_bin = env!("CARGO_BIN_EXE_cedm");
+    for args in [
+        vec!["rollout", "--policy", &demo, "--json", "--episodes", "1"],
+        vec!["inspect", &demo, "--json"],
+        vec!["serve", "--policy", &demo, "--stdio"],
+    ] {
+        let out = Command::new("sh")
+            .arg("-c")
+            .arg("exec \"$0\" \"$@\" >&-")
+            .arg(cedm_bin)
+            .args(&args)
+            .stdin(Stdio::null())
+            .output()
+            .expect("sh runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success(),
+            "{args:?} exited 0 with stdout closed: {err}"
+        );
+        assert!(err.contains("stdout is closed"), "{args:?}: {err}");
+    }
+    // a pipe whose reader is gone before the output is written: no error
+    let mut child = Command::new(cedm_bin)
+        .args(["rollout", "--policy", &demo, "--json", "--episodes", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cedm runs");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("exit");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.trim().is_empty() || !err.contains("error"), "{err}");
+}
