@@ -72,3 +72,135 @@ fn per_episode_state_fits_in_256_kib() {
         }
     }
 }
+
+/// The per-episode memory table of docs/deploy.md, computed: each golden kind's scratch, its
+/// episode state (`Policy` + scratch) in each step mode, and its weights (the heap the load
+/// holds, measured with the counting allocator as `cedm run` measures `weight_bytes`). The
+/// figures depend on the target (struct packing, the SIMD panels a layer packs), so the table
+/// holds for x86-64 and is checked only there. The text between the markers in the doc must be
+/// what this writes: on a difference the test fails printing the block to paste, or, with
+/// `CEDM_UPDATE_DOCS=1`, rewrites the doc itself (#29 item 14).
+#[test]
+fn the_memory_table_in_docs_deploy_md_is_current() {
+    const BEGIN: &str = "<!-- memory table: written by tests/tests/alloc.rs";
+    const END: &str = "<!-- end of the memory table -->";
+    if !cfg!(target_arch = "x86_64") {
+        eprintln!("skipped: docs/deploy.md's memory table holds for x86-64, not this target");
+        return;
+    }
+    let block = memory_table();
+    let doc_path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../docs/deploy.md");
+    let doc = std::fs::read_to_string(&doc_path).expect("docs/deploy.md");
+    let (Some(b), Some(e)) = (doc.find(BEGIN), doc.find(END)) else {
+        panic!("docs/deploy.md has no memory table markers ({BEGIN} ... {END})");
+    };
+    let e = e + END.len();
+    if doc[b..e] == block {
+        return;
+    }
+    if std::env::var_os("CEDM_UPDATE_DOCS").is_some() {
+        let updated = format!("{}{block}{}", &doc[..b], &doc[e..]);
+        std::fs::write(&doc_path, updated).expect("rewrite docs/deploy.md");
+        eprintln!("rewrote the memory table of {}", doc_path.display());
+        return;
+    }
+    panic!(
+        "docs/deploy.md's memory table is stale; replace it with this (or rerun with \
+         CEDM_UPDATE_DOCS=1 to rewrite it):\n\n{block}\n"
+    );
+}
+
+/// The golden policies of the table: Hopper's where the golden set has one of the kind.
+const TABLE: [&str; 6] = [
+    "dt_hopper",
+    "cedt_hopper",
+    "dc_hopper",
+    "cedc_walker2d",
+    "dmamba_hopper",
+    "cedmamba_halfcheetah",
+];
+
+/// The block [`the_memory_table_in_docs_deploy_md_is_current`] holds docs/deploy.md to.
+fn memory_table() -> String {
+    let policy = size_of::<Policy<'_, Model>>();
+    let mut out = format!(
+        "<!-- memory table: written by tests/tests/alloc.rs \
+         (the_memory_table_in_docs_deploy_md_is_current) for x86-64; CEDM_UPDATE_DOCS=1 \
+         rewrites it -->\n\
+         The `Policy` struct is {} bytes for every kind (x86-64).\n\n\
+         | kind | golden (S, A) | step mode | scratch (heap) | episode state (Policy + scratch) | weights (heap: f32 tensors and their packed panels) |\n\
+         |---|---|---|---|---|---|\n",
+        commas(policy)
+    );
+    for stem in TABLE {
+        let bytes = cedm_tests::golden_bytes(&format!("{stem}.f32.policy.safetensors"));
+        let before = cedm_count_alloc::live_bytes();
+        let model = Model::from_bytes(&bytes).unwrap_or_else(|e| panic!("{stem}: {e}"));
+        let weights =
+            (cedm_count_alloc::live_bytes() - before).max(0) as usize + size_of::<Model>();
+        let cfg = model.config();
+        let (kind, modes): (&str, &[(StepMode, &str)]) = match cfg.arch.name() {
+            "dt" => (
+                "DT",
+                &[
+                    (StepMode::Stream, "stream (default)"),
+                    (StepMode::Window, "window"),
+                ],
+            ),
+            "cedt" => (
+                "CEDT",
+                &[
+                    (StepMode::Stream, "stream (default)"),
+                    (StepMode::Window, "window"),
+                ],
+            ),
+            "dc" => (
+                "DC",
+                &[
+                    (StepMode::Stream, "stream (default)"),
+                    (StepMode::Window, "window"),
+                ],
+            ),
+            "cedc" => (
+                "CEDC",
+                &[
+                    (StepMode::Stream, "stream (default)"),
+                    (StepMode::Window, "window"),
+                ],
+            ),
+            "dmamba" => ("DMamba", &[(StepMode::Window, "window (its only mode)")]),
+            _ => ("CEDMamba", &[(StepMode::Window, "window (its only mode)")]),
+        };
+        for (i, (mode, mode_name)) in modes.iter().enumerate() {
+            let scratch = model.scratch_with(*mode).heap_bytes();
+            let state = policy + scratch;
+            let w = if i == 0 {
+                format!("{} B", commas(weights))
+            } else {
+                String::new()
+            };
+            out += &format!(
+                "| {kind} | {stem} ({}, {}) | {mode_name} | {} B | {} B ({:.1} KiB) | {w} |\n",
+                cfg.state_dim,
+                cfg.act_dim,
+                commas(scratch),
+                commas(state),
+                state as f64 / 1024.0
+            );
+        }
+    }
+    out + "<!-- end of the memory table -->"
+}
+
+/// `n` with thousands separated by commas, as the docs write figures.
+fn commas(n: usize) -> String {
+    let s = n.to_string();
+    let mut out = String::new();
+    for (i, c) in s.chars().enumerate() {
+        if i > 0 && (s.len() - i).is_multiple_of(3) {
+            out.push(',');
+        }
+        out.push(c);
+    }
+    out
+}
