@@ -597,7 +597,16 @@ pub fn replaceable(path: &Path) -> Result<PathBuf> {
         }
     };
     let meta = match std::fs::symlink_metadata(path) {
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(path.to_path_buf()),
+        // nothing there; nor where a part of the folder is a file (ENOTDIR), which the
+        // caller's folder check then names ("cannot create the folder ...")
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::NotFound | std::io::ErrorKind::NotADirectory
+            ) =>
+        {
+            return Ok(path.to_path_buf());
+        }
         Err(e) => return Err(e).with_context(|| format!("cannot look at {}", path.display())),
         Ok(m) => m,
     };
@@ -649,6 +658,15 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };
+    if let Some(file) = dir.ancestors().find(|a| a.is_file()) {
+        bail!(
+            "{}: cannot create the folder {}: {} is a file, not a folder; give a path inside a \
+             folder",
+            path.display(),
+            dir.display(),
+            file.display()
+        );
+    }
     std::fs::create_dir_all(&dir).with_context(|| {
         format!(
             "{}: cannot create the folder {}",
