@@ -356,13 +356,35 @@ impl Dataset {
                 let own = &model.config().env;
                 if let Some(env) = recorded
                     && env != own
-                    && !force_env
                 {
-                    bail!(
-                        "{} was recorded in {env}, but the policy was made for {own}; pass a \
-                         {own} dataset, or --force-env to measure it there anyway",
-                        path.display()
-                    );
+                    // --force-env only lifts the name check: where the widths differ too, the
+                    // file is for another env's policy and no flag makes it fit
+                    let spec = model.spec();
+                    let width = |k: &str| match a.get(k).map(|t| &t.shape[..]) {
+                        Some([_, n]) => Some(*n),
+                        _ => None,
+                    };
+                    let (obs, act) = (width("observations"), width("actions"));
+                    if obs.is_some_and(|s| s != spec.state_dim)
+                        || act.is_some_and(|n| n != spec.act_dim)
+                    {
+                        bail!(
+                            "{} was recorded in {env} ({}-dim observations), but the policy was \
+                             made for {own} ({}-dim observations, {} actions): it is a dataset \
+                             of another env, and no flag makes it fit; pass a {own} dataset",
+                            path.display(),
+                            obs.map_or("unknown".to_string(), |s| s.to_string()),
+                            spec.state_dim,
+                            spec.act_dim
+                        );
+                    }
+                    if !force_env {
+                        bail!(
+                            "{} was recorded in {env}, but the policy was made for {own}; pass \
+                             a {own} dataset, or --force-env to measure it there anyway",
+                            path.display()
+                        );
+                    }
                 }
                 Widths::of_policy(model)
             }
@@ -575,7 +597,16 @@ pub fn replaceable(path: &Path) -> Result<PathBuf> {
         }
     };
     let meta = match std::fs::symlink_metadata(path) {
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(path.to_path_buf()),
+        // nothing there; nor where a part of the folder is a file (ENOTDIR), which the
+        // caller's folder check then names ("cannot create the folder ...")
+        Err(e)
+            if matches!(
+                e.kind(),
+                std::io::ErrorKind::NotFound | std::io::ErrorKind::NotADirectory
+            ) =>
+        {
+            return Ok(path.to_path_buf());
+        }
         Err(e) => return Err(e).with_context(|| format!("cannot look at {}", path.display())),
         Ok(m) => m,
     };
@@ -627,6 +658,15 @@ pub fn check_writable(path: &Path, force: bool) -> Result<()> {
         Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
         _ => std::path::PathBuf::from("."),
     };
+    if let Some(file) = dir.ancestors().find(|a| a.is_file()) {
+        bail!(
+            "{}: cannot create the folder {}: {} is a file, not a folder; give a path inside a \
+             folder",
+            path.display(),
+            dir.display(),
+            file.display()
+        );
+    }
     std::fs::create_dir_all(&dir).with_context(|| {
         format!(
             "{}: cannot create the folder {}",

@@ -366,7 +366,7 @@ fn wrong_inputs_are_refused_with_the_fix() {
         ),
         (
             vec!["eace", "--policy", &cheetah, "--dataset", &held],
-            "was recorded in hopper, but the policy was made for halfcheetah",
+            "was recorded in hopper (11-dim observations), but the policy was made for halfcheetah (17-dim observations, 6 actions): it is a dataset of another env, and no flag makes it fit",
         ),
         (
             vec!["rollout", "--policy", &demo, "--env", "ant"],
@@ -825,4 +825,159 @@ fn data_info_replay_and_eval_count_episodes_alike() {
         );
     }
     let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// The bins a velocity target is refused against are printed as applied: the largest edge
+/// shown is accepted, the next float above it refused (a bound rounded to two places refused
+/// velocities it showed as inside) (#29 item 12a).
+#[test]
+fn a_velocity_target_is_refused_at_the_bound_it_prints() {
+    let policy = zoo("hopper-medium-replay/cedt.safetensors");
+    let eval = |v: &str| {
+        cedm(&[
+            "eval",
+            "--policy",
+            &policy,
+            "--target",
+            &format!("velocity:{v}"),
+            "--episodes",
+            "1",
+            "--threads",
+            "1",
+        ])
+    };
+    let (ok, _, err) = eval("1e9");
+    assert!(!ok, "{err}");
+    let shown = err
+        .split_once("bins [")
+        .and_then(|(_, r)| r.split_once(']'))
+        .map(|(b, _)| b.to_string())
+        .unwrap_or_else(|| panic!("no bins in {err}"));
+    let (lo, hi) = shown.split_once(", ").expect("lo, hi");
+    let hi: f64 = hi.parse().expect("hi");
+    assert!(lo.parse::<f64>().is_ok(), "{shown}");
+    let (ok, _, err) = eval(&hi.to_string());
+    assert!(ok, "velocity:{hi}, the bound shown, refused: {err}");
+    let above = f64::from_bits(hi.to_bits() + 1);
+    let (ok, _, err) = eval(&above.to_string());
+    assert!(
+        !ok && err.contains("lies outside"),
+        "velocity:{above}: {err}"
+    );
+}
+
+/// A policy file that names an env whose dims are not its own is said to be inconsistent; it
+/// is not advised to choose the env it names (#29 item 12c).
+#[test]
+fn a_policy_naming_another_envs_dims_is_inconsistent() {
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-inconsistent-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let demo = std::fs::read(zoo("dt-hopper-demo.f16.safetensors")).expect("demo");
+    let odd = tmp.join("walker-says-hopper-dims.safetensors");
+    let bytes = cedm_tests::rebuild(&demo, |w| {
+        let c = w.metadata["config"].replace("\"env\": \"hopper\"", "\"env\": \"walker2d\"");
+        w.meta("config", c);
+    });
+    std::fs::write(&odd, bytes).expect("write");
+    let odd = odd.display().to_string();
+    for args in [
+        vec!["rollout", "--policy", &odd],
+        vec!["rollout", "--policy", &odd, "--env", "walker2d"],
+        vec!["rollout", "--policy", &odd, "--env", "hopper"],
+    ] {
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok, "{args:?}");
+        assert!(
+            err.contains("says it was made for walker2d")
+                && err.contains("the file is inconsistent"),
+            "{args:?}: {err}"
+        );
+        assert!(!err.contains("choose --env walker2d"), "{args:?}: {err}");
+    }
+    // its dims are hopper's: forced, it runs there
+    let (ok, _, err) = cedm(&[
+        "rollout",
+        "--policy",
+        &odd,
+        "--env",
+        "hopper",
+        "--force-env",
+        "--episodes",
+        "1",
+    ]);
+    assert!(ok, "{err}");
+    std::fs::remove_dir_all(&tmp).ok();
+}
+
+/// A dataset of another env with other dims is said to be so, without advising --force-env,
+/// which cannot make it fit (#29 item 12d).
+#[test]
+fn a_dataset_of_another_envs_dims_is_not_offered_force_env() {
+    let tmp = std::env::temp_dir().join(format!("cedm-cli-otherdims-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let walker = tmp.join("walker.safetensors");
+    let mut w = cedm_tensorfile::Writer::new();
+    let n = 4;
+    w.f32("observations", &[n, 17], &vec![0.5; n * 17])
+        .f32("actions", &[n, 6], &vec![0.0; n * 6])
+        .f32("rewards", &[n], &vec![1.0; n])
+        .u8("terminals", &[n], &[0, 0, 0, 1])
+        .u8("timeouts", &[n], &[0; 4])
+        .meta("dataset", serde_json::json!({"env": "walker2d"}));
+    std::fs::write(&walker, w.to_bytes().expect("bytes")).expect("write");
+    let walker = walker.display().to_string();
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    for force in [false, true] {
+        let mut args = vec!["eace", "--policy", &demo, "--dataset", &walker];
+        if force {
+            args.push("--force-env");
+        }
+        let (ok, _, err) = cedm(&args);
+        assert!(!ok, "{args:?}");
+        assert!(err.contains("no flag makes it fit"), "{args:?}: {err}");
+        assert!(!err.contains("--force-env"), "{args:?}: {err}");
+    }
+    std::fs::remove_dir_all(&tmp).ok();
+}
+
+/// A command whose output is its result fails, saying so, when stdout is closed (`>&-`: it
+/// used to exit 0 having written nothing); a reader that goes away (`| head`) stays quiet and
+/// successful (#29 item 12j).
+#[test]
+fn a_closed_stdout_is_an_error_and_a_closed_pipe_is_not() {
+    use std::process::{Command, Stdio};
+    let demo = zoo("dt-hopper-demo.f16.safetensors");
+    let cedm_bin = env!("CARGO_BIN_EXE_cedm");
+    for args in [
+        vec!["rollout", "--policy", &demo, "--json", "--episodes", "1"],
+        vec!["inspect", &demo, "--json"],
+        vec!["serve", "--policy", &demo, "--stdio"],
+    ] {
+        let out = Command::new("sh")
+            .arg("-c")
+            .arg("exec \"$0\" \"$@\" >&-")
+            .arg(cedm_bin)
+            .args(&args)
+            .stdin(Stdio::null())
+            .output()
+            .expect("sh runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(
+            !out.status.success(),
+            "{args:?} exited 0 with stdout closed: {err}"
+        );
+        assert!(err.contains("stdout is closed"), "{args:?}: {err}");
+    }
+    // a pipe whose reader is gone before the output is written: no error
+    let mut child = Command::new(cedm_bin)
+        .args(["rollout", "--policy", &demo, "--json", "--episodes", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cedm runs");
+    drop(child.stdout.take());
+    let out = child.wait_with_output().expect("exit");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(err.trim().is_empty() || !err.contains("error"), "{err}");
 }

@@ -433,3 +433,91 @@ fn udp_stops_on_a_signal_answering_what_was_received() {
         assert!(status.success(), "{sig}: {status}");
     }
 }
+
+/// `--unix PATH` where something already is: a regular file, a folder, a socket a server
+/// answers on and one nothing listens on are told apart, and only the last is suggested for
+/// removal (the others are the user's, or in use) (#29 item 12f).
+#[test]
+fn unix_tells_apart_what_is_at_its_path() {
+    use std::os::unix::net::UnixListener;
+    let tmp = std::env::temp_dir().join(format!("cedm-serve-unix-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp).expect("tmp");
+    let file = tmp.join("notes.txt");
+    std::fs::write(&file, "mine").expect("file");
+    let folder = tmp.join("folder");
+    std::fs::create_dir_all(&folder).expect("folder");
+    let live = tmp.join("live.sock");
+    let _listening = UnixListener::bind(&live).expect("bind");
+    let stale = tmp.join("stale.sock");
+    drop(UnixListener::bind(&stale).expect("bind"));
+    for (path, says, may_remove) in [
+        (
+            &file,
+            "is a file, not a socket; choose a path where nothing is",
+            false,
+        ),
+        (
+            &folder,
+            "is a folder; give the path of a socket to create",
+            false,
+        ),
+        (&live, "a server is listening on --unix", false),
+        (&stale, "is a socket nothing listens on", true),
+    ] {
+        let out = Command::new(env!("CARGO_BIN_EXE_cedm"))
+            .args(["serve", "--policy", &zoo("dt-hopper-demo.f16.safetensors")])
+            .arg("--unix")
+            .arg(path)
+            .stdin(Stdio::null())
+            .output()
+            .expect("cedm runs");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(!out.status.success(), "{path:?}: {err}");
+        assert!(err.contains(says), "{path:?}: {err}");
+        assert_eq!(err.contains("remove"), may_remove, "{path:?}: {err}");
+    }
+    assert!(file.exists() && folder.is_dir() && live.exists() && stale.exists());
+    std::fs::remove_dir_all(&tmp).ok();
+}
+
+/// Input that ends inside a frame (in its length prefix, or before the bytes it announced) is
+/// said on stderr and the stdio server exits non-zero; an end between frames stays clean
+/// (#29 item 12i).
+#[test]
+fn stdio_input_ending_mid_frame_is_an_error() {
+    for (input, says) in [
+        (vec![4u8, 0], "after 2 of the 4 bytes of a length prefix"),
+        (
+            vec![4u8, 0, 0, 0, 1],
+            "after 1 of the 4 bytes its length prefix announced",
+        ),
+        (Vec::new(), ""),
+    ] {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_cedm"))
+            .args([
+                "serve",
+                "--policy",
+                &zoo("dt-hopper-demo.f16.safetensors"),
+                "--stdio",
+            ])
+            .stdin(Stdio::piped())
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("cedm serve starts");
+        let mut stdin = child.stdin.take().expect("stdin");
+        stdin.write_all(&input).expect("write");
+        drop(stdin);
+        let out = child.wait_with_output().expect("exit");
+        let err = String::from_utf8_lossy(&out.stderr);
+        if says.is_empty() {
+            assert!(out.status.success(), "a clean end: {err}");
+        } else {
+            assert!(!out.status.success(), "{input:?} exited 0: {err}");
+            assert!(
+                err.contains("ended mid-frame") && err.contains(says),
+                "{err}"
+            );
+        }
+    }
+}
