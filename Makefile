@@ -172,14 +172,17 @@ test-aarch64-e2e: setup-cross
 	$(CARGO) build --release -p cedm-deploy $(DEPLOY_FEATURES)
 	PY=$(PY) XCC=$(XCC) scripts/test_aarch64.sh $(CROSS_TEST_OUT) $(QEMU_E2E_CPU) target/release/cedm
 
-# `make test` runs the MuJoCo 2.2.2 tests where 2.2.2's headers are (MUJOCO22, above) and says in
-# its last line whether they ran. `make setup MUJOCO22=1` installs 2.2.2 (apt-get, root);
-# `scripts/setup_mujoco22.sh --if-possible` does where the machine can and says why where not. It
-# is not yet run by `make test` itself: the 2.2 build has not been checked since the deploy/
-# redesign (issue #29 item 9).
-test: test-all
-	@if [ "$(MUJOCO22)" = 1 ]; then echo "make test: every test passed, the MuJoCo 2.2.2 ones included"; \
-	else echo "make test: every test passed; the MuJoCo 2.2.2 tests were skipped: no 2.2.2 headers at $(MUJOCO22_HEADER) (make setup MUJOCO22=1 installs them)"; fi
+# `make test` installs MuJoCo 2.2.2 wherever it can (`scripts/setup_mujoco22.sh --if-possible`:
+# Debian's packages, with apt-get and root or sudo; about 15 s), then runs every test in a second
+# make, which sees the headers and so turns the mujoco22 feature on (MUJOCO22, above); where it
+# cannot, the script says why, and the last line of make test repeats it. MUJOCO22=0 skips both.
+test:
+	@if [ "$(origin MUJOCO22)" = file ] || [ "$(MUJOCO22)" != 0 ]; then scripts/setup_mujoco22.sh --if-possible; \
+	else mkdir -p target && echo "MUJOCO22=0 was given" > target/mujoco22-skipped; fi
+	@$(MAKE) --no-print-directory test-all
+	@if [ -f $(MUJOCO22_HEADER) ] && [ "$(MUJOCO22)" != 0 -o "$(origin MUJOCO22)" = file ]; then \
+	    echo "make test: every test passed, the MuJoCo 2.2.2 ones included"; \
+	else echo "make test: every test passed; the MuJoCo 2.2.2 tests were skipped: $$(cat target/mujoco22-skipped 2>/dev/null || echo no 2.2.2 headers at $(MUJOCO22_HEADER))"; fi
 
 test-all: setup golden test-rust nostd test-py capi test-aarch64
 
