@@ -10,6 +10,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::args::{EnvArg, LevelArg, Threads, check_seed};
 use crate::files::{check_writable, write_atomic};
+use crate::interrupt;
 use crate::out::count;
 
 fn bar(len: u64, what: &str) -> ProgressBar {
@@ -135,6 +136,11 @@ pub fn run(a: &Args) -> Result<()> {
         &format!("the episodes of {n} transitions"),
     )?;
     let iterations = iterations.unwrap_or_else(|| datagen::default_iterations(task));
+    interrupt::exit_on_signal(format!(
+        "cedm datagen: interrupted (SIGINT or SIGTERM): nothing was written to {} (a dataset is \
+         written whole, when it is done); run the command again to make it",
+        out.display()
+    ))?;
     let mut meta = serde_json::json!({
         "env": task.name(), "level": level.name(), "seed": seed, "generator": datagen::GENERATOR,
         "behaviour": "ARS V2-t linear policies", "behaviour_noise_std": datagen::BEHAVIOUR_NOISE,

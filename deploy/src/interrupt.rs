@@ -1,7 +1,8 @@
-//! Ctrl-C (SIGINT) and SIGTERM for the commands that run episodes (`rollout`, `eval`, `run`,
-//! `datagen`): the first signal asks the loops to stop at the next step, so the command reports
-//! (and writes `--json` for) what it finished, marked as interrupted, and exits 130; a second
-//! one exits 130 at once, for a loop that does not stop.
+//! Ctrl-C (SIGINT) and SIGTERM for the commands that run episodes (`rollout`, `eval`, `run`):
+//! the first signal asks the loops to stop at the next step, so the command reports (and writes
+//! `--json` for) what it finished, marked as interrupted, and exits 130; a second one exits 130
+//! at once, for a loop that does not stop. `datagen`, whose work keeps nothing until it ends (its
+//! dataset is written whole), says so and exits 130 at the first ([`exit_on_signal`]).
 //!
 //! `serve` has its own handling (it answers what was sent, then closes its sockets); it does
 //! not call [`watch`].
@@ -29,6 +30,25 @@ pub fn watch() -> Result<()> {
             .and_then(|_| signal_hook::flag::register(sig, &REQUESTED))
             .with_context(|| format!("installing the handler of signal {sig}"))?;
     }
+    Ok(())
+}
+
+/// For work that keeps nothing until it ends: a thread that, at the first signal, prints `what`
+/// on stderr and ends the process with [`EXIT_STATUS`].
+pub fn exit_on_signal(what: String) -> Result<()> {
+    watch()?;
+    std::thread::Builder::new()
+        .name("cedm-interrupt".into())
+        .spawn(move || {
+            loop {
+                if requested() {
+                    eprintln!("{what}");
+                    std::process::exit(EXIT_STATUS.into());
+                }
+                std::thread::sleep(std::time::Duration::from_millis(50));
+            }
+        })
+        .context("starting the signal watcher")?;
     Ok(())
 }
 

@@ -114,3 +114,35 @@ fn a_paced_run_interrupted_reports_its_finished_episodes() {
         "3 s of 8 ms steps finish an episode: {err}"
     );
 }
+
+/// `datagen` keeps nothing until it is done (the dataset is written whole): a signal during its
+/// training says so, leaves no file at --out and exits 130.
+#[test]
+fn datagen_interrupted_says_nothing_was_written() {
+    let dir = std::env::temp_dir().join(format!("cedm-datagen-int-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    let out = dir.join("d.safetensors");
+    let cache = dir.join("ars");
+    let (code, _, err) = interrupted(
+        &[
+            "datagen",
+            "--env",
+            "hopper",
+            "--level",
+            "medium",
+            "--cache",
+            &cache.display().to_string(),
+            "--out",
+            &out.display().to_string(),
+        ],
+        "-INT",
+        Duration::from_secs(2),
+    );
+    assert_eq!(code, Some(130), "{err}");
+    assert!(
+        err.contains("interrupted (SIGINT or SIGTERM): nothing was written to"),
+        "{err}"
+    );
+    assert!(!out.exists());
+    let _ = std::fs::remove_dir_all(&dir);
+}
