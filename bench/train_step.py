@@ -1,7 +1,8 @@
 """`make bench-train`: seconds per training step, cedm's CPU training against a plain eager loop.
 
 For each kind, two copies of the same model (the paper's sizes: H = 128, 3 layers, K = 20,
-batch 64, one thread, bf16 autocast) train on the same batches in alternating rounds in this
+batch 64, one thread, at the precision `train --amp auto` picks: bf16 autocast where the CPU has
+bf16 products, float32 on an AVX2-only CPU) train on the same batches in alternating rounds in this
 one process, pinned to one core:
 - plain: the reference modules on PyTorch's own ops, `torch.optim.AdamW` (a plain eager loop);
 - cedm: what `train` runs on CPU (fastops' kernels swapped in, AdamW's fused step).
@@ -23,7 +24,10 @@ import torch
 from cedm_export import archs, fastops
 from cedm_export.cbuild import cpu_model
 from cedm_export.envs import env_info
-from cedm_export.train import build, gradient_step, recipe
+from cedm_export.train import build, gradient_step, recipe, use_bf16
+
+# what `train --amp auto` trains at on this CPU
+BF16 = use_bf16("auto", "cpu")
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -67,7 +71,7 @@ def runner(arch, env, fast):
     def run(bs):
         t0 = time.perf_counter()
         for b in bs:
-            gradient_step(model, opt, b, with_mask=with_mask, bf16=True, clip=cfg["clip"])
+            gradient_step(model, opt, b, with_mask=with_mask, bf16=BF16, clip=cfg["clip"])
         return (time.perf_counter() - t0) / len(bs)
 
     return run
@@ -102,7 +106,8 @@ def main():
             f"cedm {[round(x * 1000) for x in t['cedm']]})",
             flush=True,
         )
-    print(f"one thread on core {a.core} of a {cpu_model()}; torch {torch.__version__}, bf16 autocast, batch 64")
+    precision = "bf16 autocast" if BF16 else "float32 (no bf16 products on this CPU)"
+    print(f"one thread on core {a.core} of a {cpu_model()}; torch {torch.__version__}, {precision}, batch 64")
     if a.json:
         Path(a.json).write_text(json.dumps(dict(cpu=cpu_model(), core=a.core, rows=rows), indent=1) + "\n")
     return 0
