@@ -360,13 +360,31 @@ def test_ctrl_c_during_train_names_the_step_and_the_checkpoint_to_resume(tmp_pat
     args = [sys.executable, "-m", "cedm_export", "train", "--arch", "dt", "--dataset", str(data), "--env", "hopper",
             "--out-dir", str(run), "--steps", "1000000", "--hidden", "16", "--layers", "1", "--warmup", "10",
             "--checkpoint-every", "5", "--log-every", "5"]  # fmt: skip
-    p = subprocess.Popen(args, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 120
+    # SIGINT at its default in the child whatever the caller's is (a shell's background job
+    # starts with it ignored, and Python then installs no KeyboardInterrupt), and faulthandler on,
+    # so that a child that does not stop can be made to print where it is
+    p = subprocess.Popen(
+        args,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONFAULTHANDLER": "1"},
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+    )
+    deadline = time.monotonic() + 300
     while not (run / "checkpoint.pt").exists() and time.monotonic() < deadline and p.poll() is None:
         time.sleep(0.2)
+    assert p.poll() is None and (run / "checkpoint.pt").exists(), "train wrote no checkpoint in 300 s"
     time.sleep(0.5)
+    with open(f"/proc/{p.pid}/status") as f:
+        status = f.read()
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=60)
+    try:
+        _, err = p.communicate(timeout=180)
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGABRT)  # faulthandler prints every thread's stack
+        _, err = p.communicate(timeout=60)
+        masks = [ln for ln in status.splitlines() if ln.startswith(("SigBlk", "SigIgn", "SigCgt"))]
+        pytest.fail(f"train did not stop within 180 s of SIGINT ({masks}); its stderr:\n{err}")
     assert p.returncode == 130, err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1, err
     m = re.fullmatch(
