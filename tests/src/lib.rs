@@ -19,6 +19,40 @@ pub fn golden_dir() -> PathBuf {
     }
 }
 
+/// How many steps of each recorded or generated episode the tests run: `full`, or fewer where
+/// `CEDM_TEST_STEPS` says so. Under qemu every float operation is emulated, about a hundred times
+/// slower than on the host, so `make test-aarch64-golden` runs the first 22 steps (`QEMU_TEST_STEPS`:
+/// the padded start, the rings' first wrap at K = 20, and a step past it) instead of 240 or 1000.
+pub fn test_steps(full: usize) -> usize {
+    match std::env::var("CEDM_TEST_STEPS") {
+        Ok(v) => match v.parse::<usize>() {
+            Ok(n) if n > 0 => n.min(full),
+            _ => panic!("CEDM_TEST_STEPS={v:?} is not a positive step count; unset it or give one"),
+        },
+        Err(_) => full,
+    }
+}
+
+/// The golden stems (with their bounds) that the tests of half-precision weights (f16- and
+/// bf16-stored, and the bf16 products) run: all of `kinds`, or those `CEDM_HALF_STEMS` lists
+/// (comma-separated; a name not in `kinds` fails the test). Under qemu they run one stem of each
+/// family: their products are the same kernels for every kind, and the f32 parity test runs
+/// every stem.
+pub fn half_stems<'a, T>(kinds: &'a [(&'static str, T)]) -> Vec<&'a (&'static str, T)> {
+    let Ok(list) = std::env::var("CEDM_HALF_STEMS") else {
+        return kinds.iter().collect();
+    };
+    let names: Vec<&str> = list.split(',').map(str::trim).collect();
+    for n in &names {
+        assert!(
+            kinds.iter().any(|(s, _)| s == n),
+            "CEDM_HALF_STEMS names {n:?}, not a stem of this test (one of {:?})",
+            kinds.iter().map(|(s, _)| *s).collect::<Vec<_>>()
+        );
+    }
+    kinds.iter().filter(|(s, _)| names.contains(s)).collect()
+}
+
 /// Read a golden-folder file, failing with the command that makes it.
 pub fn golden_bytes(name: &str) -> Vec<u8> {
     let p = golden_dir().join(name);
@@ -98,15 +132,23 @@ pub struct Golden {
 }
 
 impl Golden {
+    /// The policy and its recording, cut to its first [`test_steps`] steps.
     pub fn load(stem: &str, dtype: &str) -> Golden {
         let model = cedm_models::Model::from_bytes(&golden_bytes(&format!(
             "{stem}.{dtype}.policy.safetensors"
         )))
         .unwrap_or_else(|e| panic!("{stem}.{dtype}: {e}"));
-        Golden {
-            model,
-            arrays: read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors"))),
+        let mut arrays = read_arrays(&golden_bytes(&format!("{stem}.golden.safetensors")));
+        let recorded = arrays["rewards"].0.len();
+        let steps = test_steps(recorded);
+        for (v, shape) in arrays.values_mut() {
+            // the per-step arrays: one row (or value) a step
+            if shape.first() == Some(&recorded) && steps < recorded {
+                v.truncate(v.len() / recorded * steps);
+                shape[0] = steps;
+            }
         }
+        Golden { model, arrays }
     }
 
     /// The recorded episode, flat: `(observations, actions, rewards)`.

@@ -5,7 +5,7 @@
 
 use cedm_models::cpu::{self, Path};
 use cedm_runtime::{Feed, SequenceModel};
-use cedm_tests::Golden;
+use cedm_tests::{Golden, half_stems};
 
 /// Golden stems with their bounds: about three times the difference measured on a Sapphire
 /// Rapids Xeon (2026-12-14; 1.2e-2 to 2.3e-2 over both feeds, against 8.4e-3 to 1.9e-2 for
@@ -53,7 +53,7 @@ fn bf16_products_stay_within_measured_tolerance() {
         assert_eq!(g.model.kernels(), path.f32_products(), "{stem} {dtype}");
         assert_eq!(g.against_torch(Feed::Own), want, "{stem} {dtype}");
     }
-    for &(stem, tol) in KINDS {
+    for &(stem, tol) in half_stems(KINDS) {
         let g = Golden::load(stem, "bf16");
         assert_eq!(g.model.kernels(), path, "{stem}");
         let a = g.model.spec().act_dim;

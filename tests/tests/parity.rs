@@ -3,7 +3,7 @@
 //! actions and the policy's own.
 
 use cedm_runtime::{Feed, SequenceModel};
-use cedm_tests::{Golden, max_diff};
+use cedm_tests::{Golden, half_stems, max_diff};
 
 /// Golden stems with their bounds for f32-, f16- and bf16-stored weights: all six kinds, all
 /// three envs, both histogram modes. Each bound is about three times the largest difference
@@ -52,10 +52,10 @@ fn f32_policies_match_pytorch_at_every_step() {
 }
 
 /// Half-precision storage rounds the weights; the figures are measured against the float32
-/// reference and documented in docs/format.md.
+/// reference and documented in docs/format.md. `CEDM_HALF_STEMS` may pick fewer stems (qemu).
 #[test]
 fn f16_and_bf16_policies_stay_within_measured_tolerance() {
-    for (stem, [_, f16, bf16]) in KINDS {
+    for (stem, [_, f16, bf16]) in half_stems(KINDS) {
         check(stem, "f16", *f16);
         check(stem, "bf16", *bf16);
     }

@@ -4,7 +4,7 @@
 
 use cedm_models::{Model, StepMode};
 use cedm_runtime::{SequenceModel, StepError};
-use cedm_tests::{golden_bytes, max_diff};
+use cedm_tests::{golden_bytes, max_diff, test_steps};
 
 /// A deterministic, varied observation for step `t`.
 fn obs(t: usize, s: usize) -> Vec<f32> {
@@ -13,6 +13,8 @@ fn obs(t: usize, s: usize) -> Vec<f32> {
         .collect()
 }
 
+/// Window against stream over two episodes of `steps` steps each (fewer under
+/// `CEDM_TEST_STEPS`, or where a histogram target runs out); returns the steps taken.
 fn compare(stem: &str, steps: usize) -> usize {
     let model =
         Model::from_bytes(&golden_bytes(&format!("{stem}.f32.policy.safetensors"))).expect("loads");
@@ -54,19 +56,22 @@ fn compare(stem: &str, steps: usize) -> usize {
 
 #[test]
 fn dc_stream_equals_window_for_1000_steps() {
-    assert_eq!(compare("dc_hopper", 1000), 2000);
+    let n = test_steps(1000);
+    assert_eq!(compare("dc_hopper", n), 2 * n);
 }
 
 #[test]
 fn cedc_stream_equals_window_over_its_whole_target() {
     // a histogram policy runs for its target's length (300 rows here)
-    assert!(compare("cedc_walker2d", 1000) >= 2 * 260);
+    let n = test_steps(1000);
+    assert!(compare("cedc_walker2d", n) >= 2 * n.min(260));
 }
 
 #[test]
 fn dt_stream_equals_window_for_1000_steps() {
-    assert_eq!(compare("dt_hopper", 1000), 2000);
-    assert!(compare("cedt_walker2d", 1000) >= 2 * 260);
+    let n = test_steps(1000);
+    assert_eq!(compare("dt_hopper", n), 2 * n);
+    assert!(compare("cedt_walker2d", n) >= 2 * n.min(260));
 }
 
 #[test]
