@@ -23,7 +23,7 @@ DEPLOY_FEATURES := $(if $(filter 1,$(MUJOCO22)),--features mujoco22,)
 
 help:
 	@echo "make run         - set up MuJoCo (no venv), build, evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
-	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi, test-aarch64"
+	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi, test-aarch64(-golden)"
 	@echo "                   (the MuJoCo 2.2.2 ones where its headers are; its last line says whether they ran)"
 	@echo "make setup       - the Python venv (.venv, PyTorch) and the MuJoCo 3.17.0 library (idempotent);"
 	@echo "                   MUJOCO22=1 also installs MuJoCo 2.2.2 (Debian's libmujoco2.2.2, for --mujoco 2.2)"
@@ -37,7 +37,7 @@ help:
 	@echo "make cross       - aarch64 (Raspberry Pi, Jetson): cedm, libcedm.{so,a} and the no_std staticlib in"
 	@echo "                   target/cross/aarch64-unknown-linux-gnu/release (sets up the toolchain with apt)"
 	@echo "make test-aarch64 - models' and runtime's aarch64 unit tests under qemu on three emulated CPUs (QEMU_CPUS)"
-	@echo "make test-aarch64-golden - the tests crate (golden parity, streaming, allocations) under qemu"
+	@echo "make test-aarch64-golden - the tests crate (golden parity, streaming, allocations, bf16) under qemu -cpu max, 22 steps"
 	@echo "make test-aarch64-e2e - aarch64 under qemu: no_std driver, C example, a rollout against x86's"
 	@echo "make bench       - criterion benches (step latency)"
 	@echo "make bench-sim   - cedm-sim against Gymnasium, env steps per second"
@@ -129,7 +129,7 @@ XCC := aarch64-linux-gnu-gcc
 QEMU := timeout -s KILL 1800 qemu-aarch64-static
 # max: NEON and bf16 (NeonBf16 runs); cortex-a76 (Raspberry Pi 5) and cortex-a53 (Pi 3): NEON alone
 QEMU_CPUS ?= max cortex-a76 cortex-a53
-CROSS_TESTS := --test parity --test streaming --test alloc --test bf16_products
+CROSS_TESTS := --no-default-features --test parity --test streaming --test alloc --test bf16_products
 
 $(MUJOCO_AARCH64)/libmujoco.so.3.17.0 /usr/bin/qemu-aarch64-static /usr/lib/rustlib/$(CROSS_TARGET):
 	@scripts/setup_cross.sh
@@ -144,20 +144,31 @@ cross: setup-cross
 	    $(CROSS_OUT)/release/libcedm_nostd_check.a | sed 's/, BuildID.*//'
 
 # in the test profile (faster to build than release): models' and runtime's unit tests (every
-# kernel against its plain twin on every path the emulated CPU reports) under each of QEMU_CPUS.
-# test-aarch64-golden adds the tests crate's golden parity, streaming, allocation and bf16 tests:
-# built and started here, not yet run to the end under qemu, so not yet in `make test`.
+# kernel against its plain twin on every path the emulated CPU reports) under each of QEMU_CPUS,
+# then (in `make test`) test-aarch64-golden.
 test-aarch64: setup-cross
 	$(CROSS_CARGO) test --target $(CROSS_TARGET) --no-run -p cedm-models -p cedm-runtime --lib
 	@for cpu in $(QEMU_CPUS); do echo "test-aarch64: qemu -cpu $$cpu"; \
 	    export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="$(QEMU) -cpu $$cpu"; \
 	    $(CROSS_CARGO) test -q --target $(CROSS_TARGET) -p cedm-models -p cedm-runtime --lib || exit 1; done
 
+# the tests crate on the aarch64 build (without its MuJoCo tests): golden parity for all kinds,
+# streaming equals window, zero allocations per step, the bf16 products (neon-bf16), under
+# `-cpu max` only, as every one of QEMU_CPUS picks the same default path (neon; the unit tests
+# above run each CPU's branches). qemu emulates every float operation (about 90x the host), so
+# the episodes are cut to QEMU_TEST_STEPS (the padded start, the rings' first wrap at K = 20 and
+# a step past it), the half-precision tests run one stem a family (QEMU_HALF_STEMS), and the two
+# tests that hold the fast step to the literal padded forward (the unit tests hold each kernel
+# to its twin) are left to the x86 run. docs/aarch64.md has the times.
+QEMU_TEST_STEPS ?= 22
+QEMU_HALF_STEMS ?= dt_hopper,cedc_walker2d,cedmamba_halfcheetah
+QEMU_SKIP := --skip fast_step_equals_reference_forward --skip dt_stream_equals_the_literal_reference_forward
 test-aarch64-golden: setup-cross golden
 	$(CROSS_CARGO) test --target $(CROSS_TARGET) --no-run -p cedm-tests $(CROSS_TESTS)
-	@for cpu in $(QEMU_CPUS); do echo "test-aarch64-golden: qemu -cpu $$cpu"; \
-	    export CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="$(QEMU) -cpu $$cpu"; \
-	    $(CROSS_CARGO) test -q --target $(CROSS_TARGET) -p cedm-tests $(CROSS_TESTS) || exit 1; done
+	@echo "test-aarch64-golden: qemu -cpu max, $(QEMU_TEST_STEPS) steps an episode"
+	CARGO_TARGET_AARCH64_UNKNOWN_LINUX_GNU_RUNNER="$(QEMU) -cpu max" CEDM_TEST_STEPS=$(QEMU_TEST_STEPS) \
+	    CEDM_HALF_STEMS=$(QEMU_HALF_STEMS) $(CROSS_CARGO) test -q --target $(CROSS_TARGET) -p cedm-tests \
+	    $(CROSS_TESTS) -- $(QEMU_SKIP)
 
 # the aarch64 build end to end under qemu (scripts/test_aarch64.sh, on QEMU_E2E_CPU): the no_std
 # driver, the C example against the aarch64 and the x86 `cedm replay`, one closed loop against
@@ -184,7 +195,7 @@ test:
 	    echo "make test: every test passed, the MuJoCo 2.2.2 ones included"; \
 	else echo "make test: every test passed; the MuJoCo 2.2.2 tests were skipped: $$(cat target/mujoco22-skipped 2>/dev/null || echo no 2.2.2 headers at $(MUJOCO22_HEADER))"; fi
 
-test-all: setup golden test-rust nostd test-py capi test-aarch64
+test-all: setup golden test-rust nostd test-py capi test-aarch64 test-aarch64-golden
 
 # the main job: the bundled Hopper CEDT and DT closed loop against their target, with the paper's
 # metrics, EACE over the held-out targets, step latency, and Figure 2 (target/figure2-*.svg).
