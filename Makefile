@@ -172,8 +172,8 @@ test-aarch64-golden: setup-cross golden
 
 # the aarch64 build end to end under qemu (scripts/test_aarch64.sh, on QEMU_E2E_CPU): the no_std
 # driver, the C example against the aarch64 and the x86 `cedm replay`, one closed loop against
-# the x86 build's. Not yet run to the end, so not in `make test` (docs/aarch64.md: its bounds are
-# still to be measured).
+# the x86 build's (bounds measured, docs/aarch64.md). Not in `make test`: cross-building
+# cedm-deploy takes about 10 min of a core on top of the rest, beyond CI's budget.
 QEMU_E2E_CPU ?= cortex-a76
 CROSS_TEST_OUT := $(CROSS_OUT)/debug
 test-aarch64-e2e: setup-cross

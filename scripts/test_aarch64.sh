@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# The aarch64 build end to end under qemu (issue #30; run by `make test-aarch64` after the cargo
-# tests, with the variables the Makefile passes): the no_std staticlib's C driver; the C example
+# The aarch64 build end to end under qemu (issue #30; run by `make test-aarch64-e2e` after its
+# builds, with the variables the Makefile passes): the no_std staticlib's C driver; the C example
 # (examples/c/replay.c) against the aarch64 libcedm.so and libcedm.a, compared with the aarch64
 # `cedm replay` (bound 0) and the x86 one (REPLAY_BOUND); one closed-loop `cedm rollout` of a
 # bundled policy under qemu, compared with the x86 build's (ROLLOUT_BOUND). qemu's timings mean
@@ -18,10 +18,13 @@ XCC=${XCC:-aarch64-linux-gnu-gcc}
 # never with -L (hangs on threads); SIGKILL, as a hung qemu ignores SIGTERM
 qemu="timeout -s KILL 1200 qemu-aarch64-static -cpu $cpu"
 # What the x86 and aarch64 builds may differ by: their kernels sum in different orders (NEON 4
-# lanes, AVX-512 16 or AVX2 8), and libmujoco is another compilation. Measured 2026-12-21
-# (x86: Xeon with AVX-512; aarch64 under qemu -cpu max): see docs/aarch64.md.
-REPLAY_BOUND=${REPLAY_BOUND:-2e-5}
-ROLLOUT_BOUND=${ROLLOUT_BOUND:-1e-3}
+# lanes, AVX-512 16 or AVX2 8), and libmujoco is another compilation. Measured 2026-12-22 (x86:
+# AMD EPYC with AVX2; aarch64 under qemu -cpu cortex-a76): the C example's actions 8.3e-7 from the
+# x86 `cedm replay`, and the rollout's return 9.4e-7 (relative) from the x86 one in the same 547
+# steps. The bounds are about 5x and 10x those: the rollout's is wider, as a closed loop feeds a
+# difference back into the physics, and an AVX-512 host sums in yet another order (docs/aarch64.md).
+REPLAY_BOUND=${REPLAY_BOUND:-4e-6}
+ROLLOUT_BOUND=${ROLLOUT_BOUND:-1e-5}
 
 echo "test-aarch64: the no_std staticlib's C driver (qemu -cpu $cpu)"
 $XCC -O2 -o "$out/nostd-driver" nostd-check/driver.c "$out/libcedm_nostd_check.a"
