@@ -46,6 +46,13 @@ def mode(ln):
     return ln["hist_mode"] + kept
 
 
+def mode_words(mode):
+    """A variant in a trial's label: nothing for the reference's `cdt` histograms with CDT's
+    held-out targets, else " normalized" and/or " kept" (two trials of a cell never share one)."""
+    hist, _, kept = mode.partition("+")
+    return (" normalized" if hist == "normalized" else "") + (f" {kept}" if kept else "")
+
+
 def steps_text(s):
     """A step count as the tables print it: thousands as `30k`, fewer steps as they are."""
     if s >= 1000:
@@ -159,7 +166,7 @@ def plot_curves(cs, path):
         for (e, lv, kind, mode, seed), pts in sorted(cs.items()):
             if (e, lv) != (env, level):
                 continue
-            label = f"{kind}{' (normalized)' if mode == 'normalized' else ''} seed {seed}"
+            label = f"{kind}{mode_words(mode)} seed {seed}"
             steps = [p[0] / 1000 for p in pts]
             style = "-" if kind.startswith("ce") else "--"
             axes[0][j].plot(steps, [p[1] for p in pts], style, marker="o", label=label)
@@ -606,7 +613,7 @@ def curve_table(cs):
     out = ["| trial | " + "steps: normalised return / W1 to the best target |", "|---|---|"]
     for (env, level, kind, mode, seed), pts in sorted(cs.items()):
         cells = "; ".join(f"{steps_text(s)}: {n:.1f} / {w:.2f}" for s, n, w in pts)
-        out.append(f"| {env}-{level} {kind}{' normalized' if mode == 'normalized' else ''} s{seed} | {cells} |")
+        out.append(f"| {env}-{level} {kind}{mode_words(mode)} s{seed} | {cells} |")
     out.append("")
     return out
 

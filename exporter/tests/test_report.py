@@ -6,6 +6,8 @@ import statistics
 import pytest
 from cedm_export import paper
 from cedm_export.report import (
+    curve_table,
+    curves,
     final_cells,
     flat_table,
     paper_table,
@@ -220,6 +222,11 @@ def test_the_protocol_ablation_is_its_own_cell_beside_the_held_out_one():
     )
     assert row in text
     assert protocol_table(lines[2:4], 30_000) == []
+    # each trial's learning-curve row says which variant it is (a kept trial once printed as the
+    # held-out one of the same seed)
+    rows = curve_table(curves(lines))
+    assert "| hopper-medium-replay dt kept s0 | 30k: 40.0 / 0.30 |" in rows
+    assert "| hopper-medium-replay dt s0 | 30k: 20.0 / 0.90 |" in rows
 
 
 def test_steps_below_a_thousand_print_as_steps():
