@@ -140,8 +140,13 @@ cross: setup-cross
 	$(CROSS_CARGO) build --release --target $(CROSS_TARGET) -p cedm-deploy -p cedm-capi
 	cd nostd-check && $(CROSS_CARGO) build --release --target $(CROSS_TARGET)
 	$(XCC) -O2 -o $(CROSS_OUT)/release/nostd-driver nostd-check/driver.c $(CROSS_OUT)/release/libcedm_nostd_check.a
-	@file $(CROSS_OUT)/release/cedm $(CROSS_OUT)/release/libcedm.so $(CROSS_OUT)/release/libcedm.a \
-	    $(CROSS_OUT)/release/libcedm_nostd_check.a | sed 's/, BuildID.*//'
+	@file $(CROSS_OUT)/release/cedm $(CROSS_OUT)/release/libcedm.so $(CROSS_OUT)/release/nostd-driver \
+	    | sed 's/, BuildID.*//'
+	@# `file` calls an archive only "ar archive": the machine of every object in it, from its ELF header
+	@for a in libcedm.a libcedm_nostd_check.a; do \
+	    m=$$(aarch64-linux-gnu-readelf -h $(CROSS_OUT)/release/$$a | sed -n 's/^ *Machine: *//p' | sort -u | paste -sd,); \
+	    echo "$(CROSS_OUT)/release/$$a: ar archive, objects for $$m"; \
+	    [ "$$m" = AArch64 ] || { echo "cross: $$a holds objects for $$m, not only AArch64" >&2; exit 1; }; done
 
 # in the test profile (faster to build than release): models' and runtime's unit tests (every
 # kernel against its plain twin on every path the emulated CPU reports) under each of QEMU_CPUS,
