@@ -461,9 +461,20 @@ def dc_mixer(conv, u):
         return _DwConv.apply(u.float(), w.float(), bias.float())
 
 
+def _gated_scan_ok(mamba, u):
+    """Whether Mamba's softplus, scan and gate can run as fastscan's one C loop (`scan_gated`):
+    the fused scan asked for, built, and on CPU."""
+    from . import fastscan
+
+    return mamba.scan == "fused" and u.device.type == "cpu" and fastscan.available()
+
+
 def mamba_forward(mamba, u):
     """dmamba.Mamba's forward with its causal depthwise conv1d as the C loop on (b, L, E), without
-    the two transposes and the padded tail the reference's nn.Conv1d makes."""
+    the two transposes and the padded tail the reference's nn.Conv1d makes. With the fused scan,
+    the softplus of dt_proj's output, the scan and the gate y * silu(z) are one C loop each way
+    (`fastscan.scan_gated`, float32), which saves no y and no delta for backward."""
+    from . import fastscan
     from .dmamba import selective_scan
 
     b, L, _ = u.shape
@@ -473,8 +484,13 @@ def mamba_forward(mamba, u):
         x = _DwConv.apply(x.float(), w.float(), mamba.conv1d.bias[None].float())
     x = F.silu(x)
     dt, B, C = torch.split(mamba.x_proj(x), [mamba.dt_rank, mamba.d_state, mamba.d_state], dim=-1)
-    delta = F.softplus(mamba.dt_proj(dt))
     A = -torch.exp(mamba.A_log.float())
+    if _gated_scan_ok(mamba, u):
+        delta_raw = mamba.dt_proj(dt)
+        with torch.autocast("cpu", enabled=False):
+            y = fastscan.scan_gated(x, delta_raw, A, B, C, mamba.D, z)
+        return mamba.out_proj(y)
+    delta = F.softplus(mamba.dt_proj(dt))
     y = selective_scan(x, delta, A, B, C, mamba.D, mamba.scan)
     return mamba.out_proj(y * F.silu(z))
 

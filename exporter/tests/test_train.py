@@ -206,6 +206,75 @@ def test_training_scans_equal_the_sequential_one_with_their_gradients(mode):
         assert err <= 1e-5, (name, err)
 
 
+def gated_inputs(g, b=3, L=37, e=24, n=16):
+    """The gated scan's inputs, delta_raw with values above softplus' threshold (20) and far
+    below 0, z the second half of one (b, L, 2e) tensor as Mamba's chunk of in_proj is."""
+    x = torch.randn(b, L, e, generator=g)
+    r = torch.randn(b, L, e, generator=g) * 4
+    flat = r.view(-1)
+    flat[::7] = 20 + 5 * torch.rand(flat[::7].shape, generator=g)
+    flat[1::11] = -30 * torch.rand(flat[1::11].shape, generator=g)
+    A = -torch.exp(torch.randn(e, n, generator=g))
+    B, C = torch.randn(b, L, n, generator=g), torch.randn(b, L, n, generator=g)
+    D = torch.randn(e, generator=g)
+    xz = 3 * torch.randn(b, L, 2 * e, generator=g)
+    return [x, r, A, B, C, D, xz]
+
+
+def test_the_gated_scan_equals_softplus_scan_and_gate_with_their_gradients():
+    from cedm_export import fastscan
+
+    if not fastscan.available():
+        pytest.skip("no C compiler for the fused scan")
+    F = torch.nn.functional
+    g = torch.Generator().manual_seed(0)
+    ins = gated_inputs(g)
+    assert (ins[1] > 20).any() and (ins[1] < -20).any()
+    w = torch.randn(ins[0].shape, generator=g)
+
+    def ref(x, r, A, B, C, D, z):
+        return selective_scan(x, F.softplus(r), A, B, C, D, "sequential") * F.silu(z)
+
+    out = {}
+    for name, f in (("ref", ref), ("gated", fastscan.scan_gated)):
+        vs = [v.clone().requires_grad_() for v in ins]
+        z = vs[-1].chunk(2, dim=-1)[1]  # strided rows, as in Mamba
+        y = f(*vs[:-1], z)
+        (y * w).sum().backward()
+        out[name] = [y] + [v.grad for v in vs]
+    names = ["out", "x", "delta_raw", "A", "B", "C", "D", "z"]
+    # measured 4.2e-7 at most (D)
+    for name, ref_v, got in zip(names, out["ref"], out["gated"], strict=True):
+        if name == "z":  # xz's gradient: its first half (x's part) is zero in both
+            ref_v, got = ref_v.chunk(2, dim=-1)[1], got.chunk(2, dim=-1)[1]
+        err = ((ref_v - got).abs().max() / ref_v.abs().max()).item()
+        assert err <= 2e-6, (name, err)
+
+
+def test_the_fast_mamba_block_equals_the_reference_one():
+    from cedm_export import dmamba, fastops, fastscan
+
+    if not fastscan.available() or not fastops.available():
+        pytest.skip("no C compiler for the fast kernels")
+    torch.manual_seed(0)
+    ref = dmamba.Mamba(32)
+    with torch.no_grad():
+        ref.dt_proj.bias.uniform_(-25, 25)  # softplus on both sides of its threshold
+    fast = dmamba.Mamba(32, scan="fused")
+    fast.load_state_dict(ref.state_dict())
+    assert fastops.speed_up(fast, fastops.DropoutRng(0))
+    assert fastops._gated_scan_ok(fast, torch.zeros(1))
+    u = torch.randn(4, 30, 32)
+    grads = []
+    for m in (ref, fast):
+        ui = u.clone().requires_grad_()
+        y = m(ui)
+        (y * torch.linspace(-1, 1, y.numel()).reshape(y.shape)).sum().backward()
+        grads.append([y, ui.grad] + [p.grad for p in m.parameters()])
+    for a, b in zip(*grads, strict=True):
+        assert ((a - b).abs().max() / a.abs().max()).item() <= 2e-6
+
+
 def test_bad_training_inputs_are_refused(tmp_path, data):
     with pytest.raises(TrainError, match="walker2d"):
         train("dt", data, "walker2d", tmp_path / "a", steps=1, **TINY)
