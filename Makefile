@@ -23,7 +23,7 @@ DEPLOY_FEATURES := $(if $(filter 1,$(MUJOCO22)),--features mujoco22,)
 
 help:
 	@echo "make run         - set up MuJoCo (no venv), build, evaluate the bundled Hopper CEDT and DT (Figure 2 in target/)"
-	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi, test-aarch64(-golden)"
+	@echo "make test        - set up, then every test: test-rust, nostd, test-py, capi, test-aarch64(-golden, -e2e)"
 	@echo "                   (the MuJoCo 2.2.2 ones where its headers are; its last line says whether they ran)"
 	@echo "make setup       - the Python venv (.venv, PyTorch) and the MuJoCo 3.17.0 library (idempotent);"
 	@echo "                   MUJOCO22=1 also installs MuJoCo 2.2.2 (Debian's libmujoco2.2.2, for --mujoco 2.2)"
@@ -177,8 +177,8 @@ test-aarch64-golden: setup-cross golden
 
 # the aarch64 build end to end under qemu (scripts/test_aarch64.sh, on QEMU_E2E_CPU): the no_std
 # driver, the C example against the aarch64 and the x86 `cedm replay`, one closed loop against
-# the x86 build's (bounds measured, docs/aarch64.md). Not in `make test`: cross-building
-# cedm-deploy takes about 10 min of a core on top of the rest, beyond CI's budget.
+# the x86 build's (bounds measured, docs/aarch64.md). In `make test`: the cross build of cedm in
+# the test profile shares models, runtime and the tests' dependencies with test-aarch64-golden.
 QEMU_E2E_CPU ?= cortex-a76
 CROSS_TEST_OUT := $(CROSS_OUT)/debug
 test-aarch64-e2e: setup-cross
@@ -200,7 +200,7 @@ test:
 	    echo "make test: every test passed, the MuJoCo 2.2.2 ones included"; \
 	else echo "make test: every test passed; the MuJoCo 2.2.2 tests were skipped: $$(cat target/mujoco22-skipped 2>/dev/null || echo no 2.2.2 headers at $(MUJOCO22_HEADER))"; fi
 
-test-all: setup golden test-rust nostd test-py capi test-aarch64 test-aarch64-golden
+test-all: setup golden test-rust nostd test-py capi test-aarch64 test-aarch64-golden test-aarch64-e2e
 
 # the main job: the bundled Hopper CEDT and DT closed loop against their target, with the paper's
 # metrics, EACE over the held-out targets, step latency, and Figure 2 (target/figure2-*.svg).

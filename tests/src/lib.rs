@@ -20,7 +20,7 @@ pub fn golden_dir() -> PathBuf {
 }
 
 /// How many steps of each recorded or generated episode the tests run: `full`, or fewer where
-/// `CEDM_TEST_STEPS` says so. Under qemu every float operation is emulated, about a hundred times
+/// `CEDM_TEST_STEPS` says so. Under qemu every float operation is emulated, about 90 times
 /// slower than on the host, so `make test-aarch64-golden` runs the first 22 steps (`QEMU_TEST_STEPS`:
 /// the padded start, the rings' first wrap at K = 20, and a step past it) instead of 240 or 1000.
 pub fn test_steps(full: usize) -> usize {
