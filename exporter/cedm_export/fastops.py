@@ -12,6 +12,11 @@ state dict, and so export and the golden references, do not change.
   the dropout before it (`_ResidDrop`). The reference rounds through bfloat16 at the same points,
   so these are its function to bfloat16 rounding (the softmax's exp and float32 sums are not
   aten's), with the same dropout masks drawn in the same order.
+- DT's block in float32 (`dt_block` without autocast, as `train --amp auto` trains on a CPU
+  without bf16 products): the reference's LayerNorms, attention and products, the MLP's first
+  product with its ReLU in place and ReLU's backward one C loop (`_LinearReluF32`), each residual
+  add fused with the dropout before it (`_ResidDropF32`): the reference's arithmetic in its order,
+  so its values bit for bit, with the same masks.
 - DC's token mixer: three depthwise causal convolutions over the whole sequence of which each
   token keeps one (`Convolution.forward`), as one float32 C loop that computes only the kept
   outputs, forward and backward; `convolution_backward` was 30% of a DC step. Mamba's causal
@@ -27,7 +32,9 @@ multiplies in a second pass: in a DT training step that is 18% of the time. Here
 dropout call c keeps its value iff `hash(key_c, i) >= p * 2^32`, where `hash` is SplitMix64's
 finaliser over `key_c + i * golden` (32 high bits) and `key_c` is the hash of (run seed, c); the
 kept values are scaled by 1 / (1 - p) in float32. One C loop draws and applies the mask, and the
-backward pass draws the same mask again from (key, i) instead of storing it.
+backward pass draws the same mask again from (key, i) instead of storing it. The float32 loop is
+vectorised (the select written in integer ops: as a float ?: gcc left it a branch per element, 14x
+slower on an AVX2 EPYC, and dropout was 10% of a float32 DT step).
 
 The generator's whole state is the run seed and the call counter (`DropoutRng`), which the
 training checkpoint keeps, so a resumed run draws the same masks as an uninterrupted one. The
@@ -67,9 +74,29 @@ static inline uint32_t fmix32(uint32_t h) {  /* MurmurHash3's finaliser */
 static inline uint32_t bits(uint64_t key, int64_t i) {
     return fmix32(fmix32((uint32_t)i ^ (uint32_t)key) + (uint32_t)(key >> 32));
 }
+/* v where k, else +0.0f: a select in integer ops, which gcc vectorises where it leaves a float
+   ?: (a conditional load or value) as a branch per element */
+static inline float keep_f32(int k, float v) {
+    union { float f; uint32_t u; } t = { v };
+    t.u &= 0u - (uint32_t)(k != 0);
+    return t.f;
+}
 void drop_f32(int64_t n, uint64_t key, uint32_t thr, float scale, const float* restrict x,
               float* restrict y) {
-    for (int64_t i = 0; i < n; i++) y[i] = bits(key, i) >= thr ? x[i] * scale : 0.0f;
+    #pragma omp simd
+    for (int64_t i = 0; i < n; i++) y[i] = keep_f32(bits(key, i) >= thr, x[i] * scale);
+}
+/* ReLU's backward on float32, as threshold_backward(g, y, 0): g where !(y <= 0); gx may be g */
+void relu_bwd_f32(int64_t n, const float* y, const float* g, float* gx) {
+    #pragma omp simd
+    for (int64_t i = 0; i < n; i++) gx[i] = keep_f32(!(y[i] <= 0.0f), g[i]);
+}
+/* the residual add after a float32 dropout, out = x + drop(y), in one pass (the backward is
+   drop_f32 of the gradient) */
+void resid_drop_fwd_f32(int64_t n, uint64_t key, uint32_t thr, float scale, const float* restrict x,
+                        const float* restrict y, float* restrict out) {
+    #pragma omp simd
+    for (int64_t i = 0; i < n; i++) out[i] = x[i] + keep_f32(bits(key, i) >= thr, y[i] * scale);
 }
 static inline float bf16_to_f32(uint16_t h) {
     union { uint32_t u; float f; } v = { (uint32_t)h << 16 };
@@ -279,6 +306,8 @@ def _load():
     lib.drop_bf16.argtypes = [i64, u64, u32, f32, vp, vp]
     lib.mask_u8.argtypes = [i64, u64, u32, vp]
     lib.relu_bwd_bf16.argtypes = [i64, vp, vp, vp]
+    lib.relu_bwd_f32.argtypes = [i64, vp, vp, vp]
+    lib.resid_drop_fwd_f32.argtypes = [i64, u64, u32, f32, vp, vp, vp]
     i = ctypes.c_int
     lib.dwconv_fwd.argtypes = [i, i, i, i, i, vp, vp, vp, vp]
     lib.dwconv_bwd.argtypes = [i, i, i, i, i, vp, vp, vp, vp, vp, vp]
@@ -629,6 +658,51 @@ class _ResidDrop(torch.autograd.Function):
         return g, gy, None, None
 
 
+class _LinearReluF32(torch.autograd.Function):
+    """relu(x @ W + b) in float32, W stored (in, out) as HF's Conv1D stores it: the reference's
+    arithmetic (addmm, then ReLU) with the ReLU in place on the product, a (3840, 512) buffer less
+    a call (a fresh buffer of that size costs more in page faults than its pass: 2048 of them at
+    ~5 us each on a VM). oneDNN's f32 linear with the ReLU as its post-op gives the same values but
+    measured 3-7% slower than this on an AVX2 EPYC (its weight transposed per call). The backward:
+    ReLU's mask in one C pass (`relu_bwd_f32`, as threshold_backward), the products aten's mm as
+    addmm's backward runs them and the bias gradient their sum: the reference's gradients."""
+
+    @staticmethod
+    def forward(ctx, x, w, b):
+        n_in, n_out = w.shape
+        x2 = x.reshape(-1, n_in)
+        y = torch.addmm(b, x2, w).relu_()
+        ctx.save_for_backward(x2, w, y)
+        ctx.shape = x.shape
+        return y.view(*x.shape[:-1], n_out)
+
+    @staticmethod
+    def backward(ctx, g):
+        x2, w, y = ctx.saved_tensors
+        g = g.reshape(y.shape).contiguous()
+        gr = torch.empty_like(g)
+        _lib.relu_bwd_f32(g.numel(), y.data_ptr(), g.data_ptr(), gr.data_ptr())
+        return (gr @ w.t()).view(ctx.shape), x2.t() @ gr, gr.sum(0)
+
+
+class _ResidDropF32(torch.autograd.Function):
+    """x + dropout(y) in float32 in one pass (`resid_drop_fwd_f32`), the mask from (key, index)
+    as FastDropout's on y; the backward is FastDropout's."""
+
+    @staticmethod
+    def forward(ctx, x, y, key, p):
+        x, y = x.contiguous(), y.contiguous()
+        thr, scale = threshold(p), 1.0 / (1.0 - p)  # p = 0: every element kept, scale 1
+        out = torch.empty_like(x)
+        _lib.resid_drop_fwd_f32(x.numel(), key, thr, scale, x.data_ptr(), y.data_ptr(), out.data_ptr())
+        ctx.key, ctx.p = key, p
+        return out
+
+    @staticmethod
+    def backward(ctx, g):
+        return g, _apply(g, ctx.key, ctx.p), None, None
+
+
 def _draw(drop):
     """(key, p) for a FastDropout's next call, (0, 0) when it is off (eval, or p = 0)."""
     return (drop.rng.next_key(), drop.p) if drop.training and drop.p > 0 else (0, 0.0)
@@ -639,9 +713,13 @@ def dt_block(block, x, attention_mask):
     (`_LnBf16`), the products `_Linear` (a ReLU fused into the first of the MLP's), attention's
     core `_Attn`, and each residual add fused with its dropout (`_ResidDrop`). Dropout masks come
     from the block's FastDropouts in the reference's order (attention, residual, MLP), each over
-    the same tensor and elements."""
-    bf16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
-    if not bf16 or x.device.type != "cpu":
+    the same tensor and elements. Without autocast, `_dt_block_f32`; under another autocast dtype
+    or off the CPU, the reference's forward."""
+    if x.device.type != "cpu":
+        return type(block).forward(block, x, attention_mask)
+    if not torch.is_autocast_enabled("cpu"):
+        return _dt_block_f32(block, x, attention_mask)
+    if torch.get_autocast_dtype("cpu") != torch.bfloat16:
         return type(block).forward(block, x, attention_mask)
     attn, mlp = block.attn, block.mlp
     b, T = x.shape[0], x.shape[1]
@@ -658,3 +736,22 @@ def dt_block(block, x, attention_mask):
         h = mlp.act(_Linear.apply(h, mlp.c_fc.weight, mlp.c_fc.bias, "none"))
     y = _Linear.apply(h, mlp.c_proj.weight, mlp.c_proj.bias, "none")
     return _ResidDrop.apply(x, y, *_draw(mlp.dropout))
+
+
+def _dt_block_f32(block, x, attention_mask):
+    """dt.Block's forward in float32 (no autocast: a CPU without bf16 products): the reference's
+    LayerNorms, attention and products, but the MLP's first product and its ReLU `_LinearReluF32`
+    and each residual add fused with its dropout (`_ResidDropF32`). The same arithmetic in the same
+    order, with the same dropout masks drawn in the same order."""
+    if x.dtype != torch.float32:
+        return type(block).forward(block, x, attention_mask)
+    attn, mlp = block.attn, block.mlp
+    q, k, v = attn.c_attn(block.ln_1(x)).split(attn.split_size, dim=2)
+    a = attn._attn(attn.split_heads(q), attn.split_heads(k, k=True), attn.split_heads(v), attention_mask)
+    x = _ResidDropF32.apply(x, attn.c_proj(attn.merge_heads(a)), *_draw(attn.resid_dropout))
+    h = block.ln_2(x)
+    if mlp.act is F.relu:
+        h = _LinearReluF32.apply(h, mlp.c_fc.weight, mlp.c_fc.bias)
+    else:
+        h = mlp.act(mlp.c_fc(h))
+    return _ResidDropF32.apply(x, mlp.c_proj(h), *_draw(mlp.dropout))

@@ -265,6 +265,121 @@ def test_the_fused_block_leaves_other_autocast_dtypes_to_the_reference():
     assert a.dtype == torch.float16 and torch.equal(a, b)
 
 
+@pytest.mark.parametrize("n", [1, 7, 8, 1_000_003])
+def test_float32_dropout_is_the_hash_mask_bit_for_bit(n):
+    """drop_f32 (a vectorised loop) against fastops' hash written in torch integer ops
+    (multirun.keep_mask): kept elements x * scale in float32, the rest +0, whatever they held
+    (inf and NaN included), for lengths that are and are not a multiple of the vector width."""
+    from cedm_export import multirun
+
+    p, key = 0.1, fastops.DropoutRng(42).next_key()
+    x = torch.randn(n, generator=torch.Generator().manual_seed(n))
+    x[::5] = torch.tensor([math.inf, -math.inf, math.nan, -0.0, 0.0]).repeat(n)[: len(x[::5])]
+    keep = multirun.keep_mask((n,), key, p, "cpu")
+    want = torch.where(keep, x * torch.tensor(1 / (1 - p), dtype=torch.float32), torch.zeros(()))
+    got = fastops._apply(x, key, p)
+    assert torch.equal(got.view(torch.int32), want.view(torch.int32))
+
+
+def _f32_blocks(heads, training, activation, layers=2):
+    """A DT, and its copy with the fast kernels, both with FastDropouts from the same seed (the same
+    masks), the copy's blocks `dt_block`, the reference's its own forward."""
+    import copy
+
+    torch.manual_seed(0)
+    cfg = {**recipe("dt"), "heads": heads, "layers": layers, "activation": activation, "hist_mode": "cdt"}
+    ref = build("dt", cfg, 11, 3).train(training)
+    fast = copy.deepcopy(ref)
+    fastops.speed_up(ref, fastops.DropoutRng(5))
+    fastops.speed_up(fast, fastops.DropoutRng(5))
+    for mod in ref.modules():  # back to the reference's forward, keeping its FastDropouts
+        mod.__dict__.pop("forward", None)
+    return ref, fast
+
+
+def _f32_forward_backward(m, batch):
+    y = m(*batch)
+    y.pow(2).sum().backward()
+    return y.detach(), {n: p.grad.clone() for n, p in m.named_parameters() if p.grad is not None}
+
+
+@pytest.mark.parametrize(
+    ("heads", "training", "activation"),
+    [(1, True, "relu"), (2, True, "relu"), (1, False, "relu"), (1, True, "gelu_new")],
+)
+def test_float32_dt_block_equals_the_reference_block_with_the_same_masks(heads, training, activation):
+    """Without autocast (float32, a CPU without bf16 products) `dt_block` runs `_dt_block_f32`:
+    the MLP's first product and ReLU as `_LinearReluF32`, the residual adds fused with their
+    dropout. The reference's arithmetic in its order, so the reference block's function with the
+    same masks: outputs and every gradient measured equal bit for bit on an AVX2 EPYC; allowed: a
+    float32 rounding or two of each one's scale, for a BLAS whose result depends on its buffers'
+    alignment."""
+    ref, fast = _f32_blocks(heads, training, activation)
+    batch = _dt_batch(32, 20, 1)
+    (y0, g0), (y1, g1) = _f32_forward_backward(ref, batch), _f32_forward_backward(fast, batch)
+    assert ref.transformer.drop.rng.calls == fast.transformer.drop.rng.calls == (1 + 3 * 2 if training else 0)
+    assert y1.dtype == torch.float32
+    assert (y0 - y1).abs().max() <= 2**-22 * y0.abs().max()
+    for n, g in g0.items():
+        assert (g - g1[n]).abs().max() <= 2**-21 * g.abs().max(), (n, ((g - g1[n]).abs().max() / g.abs().max()).item())
+
+
+def test_float32_dt_block_runs_the_fused_kernels_on_cpu_only_in_float32():
+    """The route: in float32 on CPU the block's graph holds the f32 kernels (ReLU's among them);
+    a float64 model runs the reference's forward (the same output bit for bit)."""
+    _, fast = _f32_blocks(1, True, "relu", layers=1)
+    y = fast.transformer.h[0](torch.randn(2, 6, fast.hidden_size), None)
+    seen, todo = set(), [y.grad_fn]
+    while todo:
+        node = todo.pop()
+        if node is not None and node not in seen:
+            seen.add(node)
+            todo += [f for f, _ in node.next_functions]
+    names = {type(node).__name__ for node in seen}
+    assert {"_ResidDropF32Backward", "_LinearReluF32Backward"} <= names, names
+    ref, fast = _f32_blocks(1, False, "relu", layers=1)
+    batch = [t.double() if t.is_floating_point() else t for t in _dt_batch(4, 20, 1)]
+    assert torch.equal(fast.double()(*batch), ref.double()(*batch))
+
+
+def test_float32_linear_relu_and_residual_dropout_kernels():
+    """`_LinearReluF32` against Conv1D + F.relu and `_ResidDropF32` against x + FastDropout(y):
+    the same values and gradients (measured equal; elementwise, so exactly equal for the residual
+    dropout), exact zeros of the product included (where ReLU's backward passes nothing)."""
+    torch.manual_seed(0)
+    conv = dt.Conv1D(96, 64)
+    conv.bias.data.normal_()
+    x = torch.randn(7, 30, 64)
+    x[0, :3] = 0.0
+    conv.bias.data[:5] = 0.0  # rows of x that are zero give products exactly 0 in these columns
+    g = torch.randn(7, 30, 96)
+    out, grads = [], []
+    for fast in (False, True):
+        xi = x.clone().requires_grad_()
+        conv.zero_grad(set_to_none=True)
+        y = fastops._LinearReluF32.apply(xi, conv.weight, conv.bias) if fast else F.relu(conv(xi))
+        y.backward(g)
+        out.append(y.detach())
+        grads.append([xi.grad, conv.weight.grad, conv.bias.grad])
+    assert (out[0][0, :3, :5] == 0).all()
+    assert (out[0] - out[1]).abs().max() <= 2**-22 * out[0].abs().max()
+    for a, b in zip(*grads, strict=True):
+        assert (a - b).abs().max() <= 2**-21 * a.abs().max(), ((a - b).abs().max() / a.abs().max()).item()
+    r = torch.randn(4, 60, 128, requires_grad=True)
+    y = torch.randn(4, 60, 128, requires_grad=True)
+    gr = torch.randn(4, 60, 128)
+    rng = fastops.DropoutRng(9)
+    ref = r + fastops.FastDropout(0.1, rng)(y)
+    ref.backward(gr)
+    want = [ref.detach(), r.grad.clone(), y.grad.clone()]
+    r.grad = y.grad = None
+    rng.set_state({"seed": 9, "calls": 0})
+    out = fastops._ResidDropF32.apply(r, y, rng.next_key(), 0.1)
+    out.backward(gr)
+    for w, h in zip(want, [out.detach(), r.grad, y.grad], strict=True):
+        assert w.dtype == h.dtype == torch.float32 and torch.equal(w, h)
+
+
 def test_fused_kernels_are_as_accurate_as_autocast():
     """Against float32 without autocast: the fused path's error is autocast's own (the reference
     modules under bf16 autocast), not more; measured the same to 0.2% (1.08% mean relative
