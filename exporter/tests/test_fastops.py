@@ -230,16 +230,7 @@ def test_fused_dt_block_equals_the_reference_block_with_the_same_masks(heads, tr
     """The fused block (`dt_block`: LayerNorm in bfloat16, `_Attn`, residual adds fused with their
     dropout) against the reference modules with the same FastDropouts (so the same masks, drawn
     in the same order): the same function to bfloat16 rounding, outputs and every gradient."""
-    import copy
-
-    torch.manual_seed(0)
-    cfg = {**recipe("dt"), "heads": heads, "layers": 2, "activation": activation, "hist_mode": "cdt"}
-    ref = build("dt", cfg, 11, 3).train(training)
-    fast = copy.deepcopy(ref)
-    fastops.speed_up(ref, fastops.DropoutRng(5))
-    fastops.speed_up(fast, fastops.DropoutRng(5))
-    for mod in ref.modules():  # back to the reference's forward, keeping its FastDropouts
-        mod.__dict__.pop("forward", None)
+    ref, fast = _dt_blocks(heads, training, activation)
     batch = _dt_batch(32, 20, 1)
     (y0, g0), (y1, g1) = _forward_backward(ref, batch), _forward_backward(fast, batch)
     assert ref.transformer.drop.rng.calls == fast.transformer.drop.rng.calls == (1 + 3 * 2 if training else 0)
@@ -281,7 +272,7 @@ def test_float32_dropout_is_the_hash_mask_bit_for_bit(n):
     assert torch.equal(got.view(torch.int32), want.view(torch.int32))
 
 
-def _f32_blocks(heads, training, activation, layers=2):
+def _dt_blocks(heads, training, activation, layers=2):
     """A DT, and its copy with the fast kernels, both with FastDropouts from the same seed (the same
     masks), the copy's blocks `dt_block`, the reference's its own forward."""
     import copy
@@ -314,7 +305,7 @@ def test_float32_dt_block_equals_the_reference_block_with_the_same_masks(heads, 
     same masks: outputs and every gradient measured equal bit for bit on an AVX2 EPYC; allowed: a
     float32 rounding or two of each one's scale, for a BLAS whose result depends on its buffers'
     alignment."""
-    ref, fast = _f32_blocks(heads, training, activation)
+    ref, fast = _dt_blocks(heads, training, activation)
     batch = _dt_batch(32, 20, 1)
     (y0, g0), (y1, g1) = _f32_forward_backward(ref, batch), _f32_forward_backward(fast, batch)
     assert ref.transformer.drop.rng.calls == fast.transformer.drop.rng.calls == (1 + 3 * 2 if training else 0)
@@ -327,7 +318,7 @@ def test_float32_dt_block_equals_the_reference_block_with_the_same_masks(heads, 
 def test_float32_dt_block_runs_the_fused_kernels_on_cpu_only_in_float32():
     """The route: in float32 on CPU the block's graph holds the f32 kernels (ReLU's among them);
     a float64 model runs the reference's forward (the same output bit for bit)."""
-    _, fast = _f32_blocks(1, True, "relu", layers=1)
+    _, fast = _dt_blocks(1, True, "relu", layers=1)
     y = fast.transformer.h[0](torch.randn(2, 6, fast.hidden_size), None)
     seen, todo = set(), [y.grad_fn]
     while todo:
@@ -337,7 +328,7 @@ def test_float32_dt_block_runs_the_fused_kernels_on_cpu_only_in_float32():
             todo += [f for f, _ in node.next_functions]
     names = {type(node).__name__ for node in seen}
     assert {"_ResidDropF32Backward", "_LinearReluF32Backward"} <= names, names
-    ref, fast = _f32_blocks(1, False, "relu", layers=1)
+    ref, fast = _dt_blocks(1, False, "relu", layers=1)
     batch = [t.double() if t.is_floating_point() else t for t in _dt_batch(4, 20, 1)]
     assert torch.equal(fast.double()(*batch), ref.double()(*batch))
 
@@ -365,19 +356,7 @@ def test_float32_linear_relu_and_residual_dropout_kernels():
     assert (out[0] - out[1]).abs().max() <= 2**-22 * out[0].abs().max()
     for a, b in zip(*grads, strict=True):
         assert (a - b).abs().max() <= 2**-21 * a.abs().max(), ((a - b).abs().max() / a.abs().max()).item()
-    r = torch.randn(4, 60, 128, requires_grad=True)
-    y = torch.randn(4, 60, 128, requires_grad=True)
-    gr = torch.randn(4, 60, 128)
-    rng = fastops.DropoutRng(9)
-    ref = r + fastops.FastDropout(0.1, rng)(y)
-    ref.backward(gr)
-    want = [ref.detach(), r.grad.clone(), y.grad.clone()]
-    r.grad = y.grad = None
-    rng.set_state({"seed": 9, "calls": 0})
-    out = fastops._ResidDropF32.apply(r, y, rng.next_key(), 0.1)
-    out.backward(gr)
-    for w, h in zip(want, [out.detach(), r.grad, y.grad], strict=True):
-        assert w.dtype == h.dtype == torch.float32 and torch.equal(w, h)
+    assert_resid_drop_exact(fastops._ResidDropF32, torch.float32)
 
 
 def test_fused_kernels_are_as_accurate_as_autocast():
@@ -425,19 +404,7 @@ def test_layer_norm_and_residual_dropout_kernels():
     for w, h in zip(w_grads, [x.grad, ln.weight.grad, ln.bias.grad], strict=True):
         assert (w - h).abs().max() <= 2e-6 * w.abs().max(), (w - h).abs().max() / w.abs().max()  # measured 4.1e-7
     # the residual add after a bfloat16 dropout: exactly the reference's arithmetic and mask
-    r = torch.randn(4, 60, 128, requires_grad=True)
-    y = torch.randn(4, 60, 128).bfloat16().requires_grad_()
-    gr = torch.randn(4, 60, 128)
-    rng = fastops.DropoutRng(9)
-    ref = r + fastops.FastDropout(0.1, rng)(y)
-    ref.backward(gr)
-    want = [ref.detach(), r.grad.clone(), y.grad.clone()]
-    r.grad = y.grad = None
-    rng.set_state({"seed": 9, "calls": 0})
-    out = fastops._ResidDrop.apply(r, y, rng.next_key(), 0.1)
-    out.backward(gr)
-    for w, h in zip(want, [out.detach(), r.grad, y.grad], strict=True):
-        assert w.dtype == h.dtype and torch.equal(w, h)
+    assert_resid_drop_exact(fastops._ResidDrop, torch.bfloat16)
 
 
 @pytest.mark.parametrize(("arch", "bound"), [("dt", 3e-4), ("cedc", 1e-3)])
@@ -469,3 +436,21 @@ def test_without_dropout_fast_training_follows_the_plain_loop(arch, bound):
     rel = max(abs(a - b) / a for a, b in zip(losses[False], losses[True], strict=True))
     assert rel <= bound, (rel, losses)
     assert losses[True][-1] < losses[True][0]
+
+
+def assert_resid_drop_exact(fused, dtype):
+    """`fused` (x + dropout(y) in one pass, y of `dtype`) equals the reference's add after a
+    FastDropout with the same mask, its value and both gradients exactly."""
+    r = torch.randn(4, 60, 128, requires_grad=True)
+    y = torch.randn(4, 60, 128).to(dtype).requires_grad_()
+    gr = torch.randn(4, 60, 128)
+    rng = fastops.DropoutRng(9)
+    ref = r + fastops.FastDropout(0.1, rng)(y)
+    ref.backward(gr)
+    want = [ref.detach(), r.grad.clone(), y.grad.clone()]
+    r.grad = y.grad = None
+    rng.set_state({"seed": 9, "calls": 0})
+    out = fused.apply(r, y, rng.next_key(), 0.1)
+    out.backward(gr)
+    for w, h in zip(want, [out.detach(), r.grad, y.grad], strict=True):
+        assert w.dtype == h.dtype and torch.equal(w, h)
