@@ -177,8 +177,9 @@ test-aarch64-golden: setup-cross golden
 
 # the aarch64 build end to end under qemu (scripts/test_aarch64.sh, on QEMU_E2E_CPU): the no_std
 # driver, the C example against the aarch64 and the x86 `cedm replay`, one closed loop against
-# the x86 build's (bounds measured, docs/aarch64.md). In `make test`: the cross build of cedm in
-# the test profile shares models, runtime and the tests' dependencies with test-aarch64-golden.
+# the x86 build's (bounds measured, docs/aarch64.md). In `make test` since the test profile
+# builds proc macros and build scripts unoptimised (Cargo.toml); it shares only the proc macros
+# with test-aarch64-golden (models, runtime and serde are rebuilt, with other features).
 QEMU_E2E_CPU ?= cortex-a76
 CROSS_TEST_OUT := $(CROSS_OUT)/debug
 test-aarch64-e2e: setup-cross
